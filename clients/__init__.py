@@ -1,0 +1,1 @@
+"""gssc-serve clients: the Python client, the `gssc` command line, batch refinement and benchmarks."""

@@ -1,0 +1,24 @@
+"""Shared test fixtures. Real SemanticKITTI files come from ../shared/data/real beside the checkout."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REAL_DATA = Path(os.environ.get("GSSC_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
+MINI_ROOT = REAL_DATA / "semantickitti_mini_v1.0"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    if not REAL_DATA.is_dir():
+        raise RuntimeError(f"real SemanticKITTI test data not found at {REAL_DATA} (../shared beside the checkout)")
+    return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def mini_root(real_data) -> Path:
+    return MINI_ROOT
