@@ -78,8 +78,9 @@ TRAIN_TO_RAW: np.ndarray = np.array(
 COLORS_BGR: np.ndarray = np.array([RAW_CLASSES[int(r)][2] for r in TRAIN_TO_RAW], dtype=np.uint8)
 COLORS_RGB: np.ndarray = COLORS_BGR[:, ::-1].copy()
 
-# The evaluator's lookup table covers raw ids 0..358 (max key 259 + 100 in evaluate_completion.py).
-EVAL_LUT_SIZE: int = 360
+# The evaluator's lookup table has max key 259 + 100 = 359 entries, i.e. raw ids 0..358
+# (evaluate_completion.py); a larger id makes the official script fail with an index error.
+EVAL_LUT_SIZE: int = 359
 
 
 def _build_eval_lut(size: int) -> np.ndarray:
