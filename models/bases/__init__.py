@@ -1,0 +1,64 @@
+"""The frozen bases: LMSCNet, LMSCNet-SS, SCPNet, JS3C-Net, client-supplied predictions, SGSC.
+
+Every base is an :class:`SSCBase`: ``forward(occupancy [B,1,X,Y,Z] float32, scans=None) ->
+[B,20,X,Y,Z]`` float32 in our (x, y, z) order. ``BASES`` maps a base name to its
+:class:`BaseSpec` (builder, official parameter count, official-checkpoint importer);
+``get_base(name, config)`` builds one. Each builder is also registered in
+``models.registry.ARCHITECTURES`` under the same name, so model cards rebuild it.
+"""
+
+from __future__ import annotations
+
+from models.bases.interface import BaseSpec, CheckpointError, SSCBase, check_occupancy, check_scans
+from models.bases.lmscnet import (
+    OFFICIAL_PARAMETERS as _LMSCNET_PARAMETERS,
+    LMSCNet,
+    build_lmscnet,
+    build_lmscnet_ss,
+    load_official_lmscnet,
+)
+from models.registry import ARCHITECTURES, Registry
+
+BASES: Registry[BaseSpec] = Registry("base")
+
+
+def _register(spec: BaseSpec) -> None:
+    BASES.register(spec.name, spec)
+    ARCHITECTURES.register(spec.name, spec.builder)
+
+
+_register(BaseSpec(
+    name="lmscnet", builder=build_lmscnet, needs_scan=False,
+    description="LMSCNet (Roldao et al. 2020): 2D U-Net over (x, y) with z as channels, 3D heads at 4 scales",
+    official_parameter_count=_LMSCNET_PARAMETERS["lmscnet"],
+    import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=False),
+))
+_register(BaseSpec(
+    name="lmscnet-ss", builder=build_lmscnet_ss, needs_scan=False,
+    description="LMSCNet-SS: LMSCNet with only the full-scale 3D head",
+    official_parameter_count=_LMSCNET_PARAMETERS["lmscnet-ss"],
+    import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=True),
+))
+
+
+def get_base(name: str, config: dict | None = None) -> SSCBase:
+    """Build the base ``name`` (random weights) from ``config`` (``{}``/``None`` = official configuration)."""
+    return BASES.get(name).builder(dict(config or {}))
+
+
+def base_names() -> list[str]:
+    return BASES.names()
+
+
+def import_official(name: str, path, config: dict | None = None) -> SSCBase:
+    """Load the upstream checkpoint of base ``name`` from ``path`` (strict; see each base's importer)."""
+    spec = BASES.get(name)
+    if spec.import_official is None:
+        raise ValueError(f"base {name!r} has no official upstream checkpoint to import")
+    return spec.import_official(path, config)
+
+
+__all__ = [
+    "BASES", "BaseSpec", "CheckpointError", "LMSCNet", "SSCBase", "base_names", "check_occupancy",
+    "check_scans", "get_base", "import_official", "load_official_lmscnet",
+]

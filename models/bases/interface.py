@@ -1,0 +1,152 @@
+"""The shared interface of every frozen base and the small helpers the bases share.
+
+A base maps one sweep to 20-class scores over the grid, in our ``(x, y, z)`` order:
+
+- ``occupancy``: ``[B, 1, X, Y, Z]`` float32, binary (1 = the sweep hit the voxel);
+- ``scans``: for bases with ``needs_scan = True``, a list of ``B`` float32 tensors ``[N_b, 4]``
+  (x, y, z, remission in the LiDAR frame, metres);
+- output: ``[B, 20, X, Y, Z]`` float32 logits (or, for label-only bases, one-hot scores).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from typing import Callable, Mapping, Sequence
+
+import torch
+from torch import nn
+
+from models.semkitti import NUM_CLASSES
+
+log = logging.getLogger(__name__)
+
+
+class CheckpointError(ValueError):
+    """An official checkpoint that cannot be loaded: wrong container, missing or unexpected keys, bad shapes."""
+
+
+class SSCBase(nn.Module):
+    """A frozen semantic-scene-completion base.
+
+    Subclasses set ``needs_scan`` (whether :meth:`forward` needs the raw scans) and implement
+    ``forward(occupancy [B,1,X,Y,Z] float32, scans: list[Tensor[N,4]] | None) -> [B,20,X,Y,Z]``.
+    ``config`` holds the constructor arguments (JSON-able) so a model card can rebuild the module.
+    """
+
+    needs_scan: bool = False
+    num_classes: int = NUM_CLASSES
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.config: dict = {}
+
+    @torch.no_grad()
+    def predict_labels(self, occupancy: torch.Tensor, scans: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        """Argmax labels ``[B, X, Y, Z]`` uint8 (train ids 0..19) of :meth:`forward`."""
+        return self(occupancy, scans).argmax(dim=1).to(torch.uint8)
+
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def check_occupancy(occupancy: torch.Tensor, *, divisible_by: Sequence[int] = (1, 1, 1), depth: int | None = None,
+                    who: str = "base") -> None:
+    """Validate an occupancy batch ``[B, 1, X, Y, Z]`` (floating point); raise ``ValueError`` naming the problem."""
+    if not isinstance(occupancy, torch.Tensor):
+        raise TypeError(f"{who}: occupancy must be a torch.Tensor [B,1,X,Y,Z], got {type(occupancy).__name__}")
+    if occupancy.dim() != 5 or occupancy.shape[1] != 1:
+        raise ValueError(f"{who}: occupancy must be [B,1,X,Y,Z], got shape {tuple(occupancy.shape)}")
+    if not occupancy.is_floating_point():
+        raise ValueError(f"{who}: occupancy must be floating point (0/1 values), got {occupancy.dtype}")
+    dims = tuple(occupancy.shape[2:])
+    for axis, (n, d) in enumerate(zip(dims, divisible_by)):
+        if n % d:
+            raise ValueError(f"{who}: grid {dims} axis {'XYZ'[axis]} = {n} is not divisible by {d}")
+    if depth is not None and dims[2] != depth:
+        raise ValueError(f"{who}: this model was built for Z = {depth} (its channel count), got grid {dims}")
+
+
+def check_scans(scans, batch: int, who: str) -> list[torch.Tensor]:
+    """Validate the raw scans of a scan-based base: a list of ``batch`` float tensors ``[N, 4]``."""
+    if scans is None:
+        raise ValueError(f"{who} needs the raw LiDAR scans (x, y, z, remission); got scans=None")
+    scans = list(scans)
+    if len(scans) != batch:
+        raise ValueError(f"{who}: {len(scans)} scans for a batch of {batch} occupancy grids")
+    out = []
+    for i, s in enumerate(scans):
+        s = torch.as_tensor(s)
+        if s.dim() != 2 or s.shape[1] < 4:
+            raise ValueError(f"{who}: scan {i} must be [N, 4] (x, y, z, remission), got shape {tuple(s.shape)}")
+        out.append(s[:, :4].float())
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading official state dicts
+
+
+def strict_load(module: nn.Module, state_dict: Mapping[str, torch.Tensor], *, who: str) -> None:
+    """Load ``state_dict`` into ``module`` strictly, with one error listing every mismatch."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    bad_shapes = [f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
+                  for k in own if k in state_dict and tuple(state_dict[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or bad_shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing keys (e.g. {', '.join(missing[:5])})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected keys (e.g. {', '.join(unexpected[:5])})")
+        if bad_shapes:
+            parts.append(f"{len(bad_shapes)} shape mismatches (e.g. {'; '.join(bad_shapes[:3])})")
+        raise CheckpointError(f"{who}: state dict does not match the architecture: " + "; ".join(parts))
+    module.load_state_dict(dict(state_dict), strict=True)
+
+
+def torch_load_state_dict(path: str | os.PathLike, *, entry: str | None, who: str) -> dict[str, torch.Tensor]:
+    """Read an official torch checkpoint with ``weights_only=True`` (never unpickles code).
+
+    ``entry``: the key of the state dict inside the saved dict (LMSCNet: ``"model"``), or ``None``
+    for a plain state dict (SCPNet, JS3C-Net).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{who}: checkpoint {path} does not exist")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError/RuntimeError with long texts
+        raise CheckpointError(f"{who}: cannot read {path} as a weights-only torch checkpoint: {exc}") from exc
+    if entry is not None:
+        if not isinstance(obj, Mapping) or entry not in obj:
+            keys = sorted(obj)[:10] if isinstance(obj, Mapping) else type(obj).__name__
+            raise CheckpointError(f"{who}: {path} should be a dict with a {entry!r} entry; found {keys}")
+        obj = obj[entry]
+    if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise CheckpointError(f"{who}: {path} does not hold a state dict of tensors")
+    return dict(obj)
+
+
+# ---------------------------------------------------------------------------------------------
+# The registry record of a base
+
+
+@dataclasses.dataclass(frozen=True)
+class BaseSpec:
+    """What the registry knows about one base.
+
+    ``builder(config) -> SSCBase`` with ``{}`` giving the official configuration;
+    ``import_official(path, config=None) -> SSCBase`` loads an upstream checkpoint (``None`` for
+    bases without one); ``official_parameter_count`` is the published/derived count of the
+    official configuration (``None`` where no official model exists).
+    """
+
+    name: str
+    builder: Callable[[dict], SSCBase]
+    description: str
+    needs_scan: bool
+    official_parameter_count: int | None = None
+    import_official: Callable[..., SSCBase] | None = None
