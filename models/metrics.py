@@ -35,10 +35,16 @@ from models.semkitti import (
     CLASS_NAMES,
     EVAL_LUT_SIZE,
     IGNORE_INDEX,
+    LABEL_BYTES,
     NUM_CLASSES,
     RAW_TO_TRAIN,
     VRU_CLASSES,
     FormatError,
+    Frame,
+    MissingFilesError,
+    list_frames,
+    read_bits,
+    read_labels,
 )
 
 logger = logging.getLogger(__name__)
@@ -383,7 +389,68 @@ def dw_vru_iou(vru_ious: Iterable[float], rate_fps: float, window_s: float = 1.0
     return float(np.mean(dw_iou(vals, rate_fps, window_s)))
 
 
+# ---------------------------------------------------------------------------------------------
+# Scoring a prediction folder
+
+
+def check_predictions(frames: Sequence[Frame], predictions_root: str | Path) -> list[Path]:
+    """The prediction file of every frame, after checking them ALL: every missing file is listed in
+    one :class:`MissingFilesError`, every file of the wrong size in one :class:`FormatError`."""
+    predictions_root = Path(predictions_root)
+    paths = [f.prediction_path(predictions_root) for f in frames]
+    missing = [p for p in paths if not p.is_file()]
+    if missing:
+        err = MissingFilesError(missing, f"prediction files under {predictions_root}")
+        typo = {p.parent.parent / "predicitons" for p in missing}
+        if any(d.is_dir() for d in typo):
+            err.args = (err.args[0] + "\n(found a misspelled 'predicitons/' folder, as LMSCNet's test script "
+                        "writes: rename it to 'predictions/')",)
+        raise err
+    wrong = [(p, p.stat().st_size) for p in paths if p.stat().st_size != LABEL_BYTES]
+    if wrong:
+        shown = "\n  ".join(f"{p}: {n} bytes" for p, n in wrong[:50])
+        raise FormatError(
+            f"{len(wrong)} prediction files do not hold {LABEL_BYTES} bytes (256 x 256 x 32 uint16 raw ids):\n  {shown}"
+        )
+    return paths
+
+
+def evaluate_predictions(
+    dataset_root: str | Path,
+    predictions_root: str | Path | None = None,
+    *,
+    split: str = "valid",
+    sequences: Sequence[str] | None = None,
+    sc_tiers: Sequence[SCTier] | None = None,
+    progress: bool = True,
+) -> SSCScores:
+    """Score ``<predictions_root>/sequences/XX/predictions/NNNNNN.label`` against the ground truth
+    ``<dataset_root>/sequences/XX/voxels/NNNNNN.{label,invalid}`` exactly as the official script.
+
+    Frames are those with a ground-truth ``.label`` in the split (or ``sequences``). All inputs are
+    checked before any scoring; memory stays at a few frames (one 20 x 20 matrix is accumulated)."""
+    from tqdm import tqdm
+
+    predictions_root = Path(dataset_root if predictions_root is None else predictions_root)
+    frames = list_frames(dataset_root, split, sequences, require=("label", "invalid"), discover="label")
+    if not frames:
+        where = f"sequences {list(sequences)}" if sequences is not None else f"the {split!r} split"
+        raise MissingFilesError(
+            [Path(dataset_root) / "sequences" / "XX" / "voxels" / "NNNNNN.label"],
+            f"ground-truth voxel labels for {where} (the test split has none: score it on the leaderboard)",
+        )
+    paths = check_predictions(frames, predictions_root)
+    conf = SSCConfusion()
+    for frame, pred_path in tqdm(list(zip(frames, paths)), desc="scoring", unit="frame", disable=not progress):
+        target = read_labels(frame.label_path)
+        invalid = read_bits(frame.invalid_path)
+        pred = read_labels(pred_path)
+        conf.add_raw(pred, target, invalid, source=str(pred_path))
+    logger.info("scored %d frames from %s", conf.frames, predictions_root)
+    return conf.compute(sc_tiers)
+
+
 __all__ = [
     "DEFAULT_SC_TIERS", "IOU_UNION_EPSILON", "OFFICIAL_EPSILON", "SCTier", "SSCConfusion", "SSCScores",
-    "dw_iou", "dw_vru_iou", "load_sc_tiers", "parse_sc_tiers", "sc_miou",
+    "check_predictions", "evaluate_predictions", "dw_iou", "dw_vru_iou", "load_sc_tiers", "parse_sc_tiers", "sc_miou",
 ]

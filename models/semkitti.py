@@ -157,17 +157,44 @@ def write_bits(path: str | os.PathLike, grid: np.ndarray) -> None:
 # uint16 voxel labels
 
 
-def decode_labels(data: bytes | np.ndarray, *, source: str = "buffer") -> np.ndarray:
-    """4,194,304 bytes -> uint16 raw-id grid ``[256, 256, 32]``."""
-    arr = np.frombuffer(data, dtype=np.uint16) if isinstance(data, (bytes, bytearray, memoryview)) else np.asarray(data)
+def decode_labels(data: bytes | np.ndarray, *, source: str = "buffer", strict: bool = False) -> np.ndarray:
+    """4,194,304 bytes (or a uint16 array of 2,097,152 values) -> uint16 raw-id grid ``[256, 256, 32]``.
+
+    With ``strict=True`` raw ids that SemanticKITTI does not define raise :class:`FormatError`
+    naming them (the evaluator itself treats them as ignored, so scoring never uses ``strict``)."""
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        if len(data) != LABEL_BYTES:
+            raise FormatError(f"{source}: expected {LABEL_BYTES} bytes of uint16 voxel labels, got {len(data)}")
+        arr = np.frombuffer(data, dtype=np.uint16)
+    else:
+        arr = np.asarray(data)
+        if arr.dtype != np.uint16:
+            raise FormatError(f"{source}: voxel labels are uint16 raw ids, got dtype {arr.dtype}")
     if arr.size != NUM_VOXELS:
         raise FormatError(f"{source}: expected {NUM_VOXELS} uint16 voxel labels, got {arr.size}")
+    if strict:
+        check_raw_ids(arr, source=source)
     return arr.reshape(GRID_SHAPE)
 
 
-def read_labels(path: str | os.PathLike) -> np.ndarray:
-    """Read a voxel ``.label`` file (uint16 raw ids) -> uint16 ``[256, 256, 32]``."""
-    return decode_labels(_read_exact(path, LABEL_BYTES, "uint16 voxel label"), source=str(path)).copy()
+def read_labels(path: str | os.PathLike, *, strict: bool = False) -> np.ndarray:
+    """Read a voxel ``.label`` file (uint16 raw ids) -> uint16 ``[256, 256, 32]``.
+
+    Wrong sizes raise :class:`FormatError` naming the file; ``strict=True`` also rejects unknown raw ids."""
+    data = _read_exact(path, LABEL_BYTES, "uint16 voxel label")
+    return decode_labels(data, source=str(path), strict=strict).copy()
+
+
+def check_raw_ids(raw: np.ndarray, *, source: str = "labels") -> None:
+    """Raise :class:`FormatError` naming ``source`` and the ids if ``raw`` holds ids that are not
+    SemanticKITTI raw ids (SPEC §3)."""
+    present = np.unique(np.asarray(raw))
+    unknown = [int(v) for v in present if int(v) not in KNOWN_RAW_IDS]
+    if unknown:
+        raise FormatError(
+            f"{source}: unknown raw SemanticKITTI ids {unknown[:10]}{' ...' if len(unknown) > 10 else ''} "
+            f"(known: {sorted(KNOWN_RAW_IDS)})"
+        )
 
 
 def write_labels(path: str | os.PathLike, raw_labels: np.ndarray) -> None:
@@ -186,15 +213,12 @@ def raw_to_train(raw: np.ndarray, *, strict: bool = False, source: str = "labels
 
     With ``strict=True`` an unknown raw id raises :class:`FormatError` naming it."""
     raw = np.asarray(raw)
-    if strict:
-        present = np.unique(raw)
-        unknown = [int(v) for v in present if int(v) not in KNOWN_RAW_IDS]
-        if unknown:
-            raise FormatError(f"{source}: unknown raw SemanticKITTI ids {unknown[:10]}")
     if raw.dtype.kind not in "ui":
         raise FormatError(f"{source}: raw ids must be integers, got {raw.dtype}")
     if raw.size and (raw.min() < 0 or raw.max() > 65535):
-        raise FormatError(f"{source}: raw ids must lie in 0..65535")
+        raise FormatError(f"{source}: raw ids must lie in 0..65535, found {int(raw.min())}..{int(raw.max())}")
+    if strict:
+        check_raw_ids(raw, source=source)
     return RAW_TO_TRAIN[raw.astype(np.int64)]
 
 
@@ -299,21 +323,30 @@ class MissingFilesError(FileNotFoundError):
         super().__init__(f"{len(self.missing)} missing {what}:\n  {shown}{more}")
 
 
+_FRAME_FILES: dict[str, tuple[str, str]] = {
+    # kind -> (Frame attribute, file suffix inside voxels/ used to discover frames)
+    "occupancy": ("occupancy_path", ".bin"),
+    "label": ("label_path", ".label"),
+    "invalid": ("invalid_path", ".invalid"),
+    "occluded": ("occluded_path", ".occluded"),
+    "scan": ("scan_path", ""),
+    "point_label": ("point_label_path", ""),
+}
+
+
 def iter_frames(
     root: str | os.PathLike,
     split: str = "valid",
     sequences: Sequence[str] | None = None,
     require: Sequence[str] = ("occupancy",),
+    *,
+    discover: str = "occupancy",
 ) -> Iterator[Frame]:
     """Yield the voxel frames of ``split`` (or of the given ``sequences``) under ``root``.
 
-    Frames are discovered from ``voxels/*.bin`` of each sequence. ``require`` names frame
-    attributes (``occupancy``, ``label``, ``invalid``, ``occluded``, ``scan``, ``point_label``)
-    that must exist; every missing one is listed in a single :class:`MissingFilesError`
-    raised before the first frame is yielded. A sequence directory that does not exist raises too.
-    """
-    frames = list_frames(root, split, sequences, require)
-    yield from frames
+    Same arguments and checks as :func:`list_frames`; every check runs before the first frame
+    is yielded."""
+    yield from list_frames(root, split, sequences, require, discover=discover)
 
 
 def list_frames(
@@ -321,29 +354,45 @@ def list_frames(
     split: str = "valid",
     sequences: Sequence[str] | None = None,
     require: Sequence[str] = ("occupancy",),
+    *,
+    discover: str = "occupancy",
 ) -> list[Frame]:
+    """The voxel frames of ``split`` (or of ``sequences``, which overrides it) under ``root``, sorted
+    by sequence then frame id.
+
+    Frames are discovered from the ``voxels/*`` files of kind ``discover`` (``"occupancy"`` =
+    ``*.bin``, the only kind the test split has; ``"label"`` = ``*.label``, as the official evaluator
+    does). ``require`` names the file kinds (``occupancy``, ``label``, ``invalid``, ``occluded``,
+    ``scan``, ``point_label``) every frame must have: all missing files are listed in ONE
+    :class:`MissingFilesError`. Missing sequence directories raise a :class:`MissingFilesError` too."""
     root = Path(root)
     if sequences is None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; known: {sorted(SPLITS)}")
         sequences = SPLITS[split]
-    seqs = [f"{int(s):02d}" for s in sequences]
-    frames: list[Frame] = []
+    for name in (*require, discover):
+        if name not in _FRAME_FILES:
+            raise ValueError(f"unknown frame file kind {name!r}; known: {sorted(_FRAME_FILES)}")
+    suffix = _FRAME_FILES[discover][1]
+    if not suffix:
+        raise ValueError(f"frames are discovered from voxels/ files; {discover!r} does not live there")
+    seqs = []
+    for s in sequences:
+        try:
+            seqs.append(f"{int(s):02d}")
+        except ValueError:
+            raise ValueError(f"sequence names are numbers like '08', got {s!r}") from None
     missing_dirs = [root / "sequences" / s / "voxels" for s in seqs if not (root / "sequences" / s / "voxels").is_dir()]
     if missing_dirs:
-        raise MissingFilesError(missing_dirs, "sequence voxel directories")
+        raise MissingFilesError(missing_dirs, f"sequence voxel directories under {root}")
+    frames: list[Frame] = []
     for seq in seqs:
         vdir = root / "sequences" / seq / "voxels"
-        ids = sorted(p.stem for p in vdir.glob("*.bin"))
+        ids = sorted(p.name[: -len(suffix)] for p in vdir.glob(f"*{suffix}"))
         frames.extend(Frame(root, seq, i) for i in ids)
-    attr = {
-        "occupancy": "occupancy_path", "label": "label_path", "invalid": "invalid_path",
-        "occluded": "occluded_path", "scan": "scan_path", "point_label": "point_label_path",
-    }
-    for name in require:
-        if name not in attr:
-            raise ValueError(f"unknown frame file kind {name!r}; known: {sorted(attr)}")
-    missing = [getattr(f, attr[n]) for f in frames for n in require if not getattr(f, attr[n]).exists()]
+    missing = [
+        getattr(f, _FRAME_FILES[n][0]) for f in frames for n in require if not getattr(f, _FRAME_FILES[n][0]).exists()
+    ]
     if missing:
         raise MissingFilesError(missing)
     return frames
