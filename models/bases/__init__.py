@@ -17,14 +17,16 @@ from models.bases.lmscnet import (
     build_lmscnet_ss,
     load_official_lmscnet,
 )
+from models.bases.precomputed import LAYOUTS as PREDICTION_LAYOUTS, PrecomputedBase, PredictionFolder, build_precomputed
 from models.registry import ARCHITECTURES, Registry
 
 BASES: Registry[BaseSpec] = Registry("base")
 
 
-def _register(spec: BaseSpec) -> None:
+def _register(spec: BaseSpec, architecture: bool = True) -> None:
     BASES.register(spec.name, spec)
-    ARCHITECTURES.register(spec.name, spec.builder)
+    if architecture:
+        ARCHITECTURES.register(spec.name, spec.builder)
 
 
 _register(BaseSpec(
@@ -39,6 +41,12 @@ _register(BaseSpec(
     official_parameter_count=_LMSCNET_PARAMETERS["lmscnet-ss"],
     import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=True),
 ))
+
+# Not an architecture (nothing to save in a model card): predictions computed elsewhere.
+_register(BaseSpec(
+    name="precomputed", builder=build_precomputed, needs_scan=False,
+    description="client-supplied base predictions (with the request, or a folder in either layout)",
+), architecture=False)
 
 
 def get_base(name: str, config: dict | None = None) -> SSCBase:
@@ -59,6 +67,7 @@ def import_official(name: str, path, config: dict | None = None) -> SSCBase:
 
 
 __all__ = [
-    "BASES", "BaseSpec", "CheckpointError", "LMSCNet", "SSCBase", "base_names", "check_occupancy",
+    "BASES", "BaseSpec", "CheckpointError", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
+    "PredictionFolder", "SSCBase", "base_names", "check_occupancy",
     "check_scans", "get_base", "import_official", "load_official_lmscnet",
 ]
