@@ -1,0 +1,164 @@
+"""The S2D2 denoiser: a dense 3D U-Net conditioned on the state, the base prediction, the BEV map, the
+LiDAR sweep and the timestep (SPEC §6.1; module names, order and data flow follow
+reference/gssc_s2d2_state_dict.md exactly, so the official checkpoint loads with strict key matching).
+
+The network's ``forward`` is one denoiser evaluation: no loop, no schedule.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.refiner.config import RefinerConfig, resolve_config
+from models.refiner.lidar_encoder import build_lidar_encoder
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding of raw integer timesteps: ``[B]`` -> ``[B, dim]`` float32, cos then sin,
+    ``freqs[i] = exp(-ln(max_period) * i / (dim/2))``; t is not rescaled."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    args = t.to(torch.float32)[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+def _group_norm(channels: int, num_groups: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(num_groups, channels), channels)
+
+
+class ResidualBlock3D(nn.Module):
+    """GroupNorm -> SiLU -> conv1 -> +bev_proj(bev) -> +lidar_proj(lidar) -> GroupNorm -> w*h + b (time)
+    -> SiLU -> conv2 -> + skip(x). ``x`` ``[B, C_in, ...]`` -> ``[B, C_out, ...]``; ``bev_emb`` and
+    ``lidar_emb`` are at the block's resolution, ``t_emb`` ``[B, time_emb_dim]``."""
+
+    def __init__(self, in_channels: int, out_channels: int, time_emb_dim: int, bev_channels: int,
+                 lidar_channels: int, num_groups: int):
+        super().__init__()
+        self.norm1 = _group_norm(in_channels, num_groups)
+        self.conv1 = nn.Conv3d(in_channels, out_channels, 3, padding=1)
+        self.bev_proj = nn.Conv3d(bev_channels, out_channels, 3, padding=1)
+        self.lidar_proj = nn.Conv3d(lidar_channels, out_channels, 3, padding=1)
+        self.norm2 = _group_norm(out_channels, num_groups)
+        self.time_fc = nn.Linear(time_emb_dim, 2 * out_channels)
+        self.conv2 = nn.Conv3d(out_channels, out_channels, 3, padding=1)
+        self.skip = nn.Identity() if in_channels == out_channels else nn.Conv3d(in_channels, out_channels, 1)
+
+    def forward(self, x, t_emb, bev_emb, lidar_emb):
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h + self.bev_proj(bev_emb)
+        h = h + self.lidar_proj(lidar_emb)
+        h = self.norm2(h)
+        scale, shift = self.time_fc(t_emb).chunk(2, dim=-1)
+        h = scale[:, :, None, None, None] * h + shift[:, :, None, None, None]
+        h = self.conv2(F.silu(h))
+        return h + self.skip(x)
+
+
+class S2D2Denoiser(nn.Module):
+    """``forward(x_t, t, x_src, bev, lidar) -> logits``.
+
+    - ``x_t`` ``[B, K, X, Y, Z]`` float32: the state (one-hot or probabilities),
+    - ``t`` ``[B]`` int64 raw timesteps (0..99),
+    - ``x_src`` ``[B, K, X, Y, Z]`` float32 one-hot of the base argmax,
+    - ``bev`` ``[B, K, X, Y]`` float32 one-hot BEV (or ``[B, X, Y]`` int64 labels, one-hot here),
+    - ``lidar`` ``[B, 1, X, Y, Z]`` float32 binary sweep occupancy;
+    returns ``[B, K, X, Y, Z]`` float32 logits of x̂_0. X, Y, Z must be divisible by ``2**levels`` (16).
+    """
+
+    def __init__(self, config: RefinerConfig | dict | str | None = None):
+        super().__init__()
+        cfg = resolve_config(config)
+        self.config = cfg
+        k, c0, temb = cfg.num_classes, cfg.base_channels, cfg.time_emb_dim
+        ch = cfg.level_channels
+        levels = cfg.num_levels
+        block = lambda cin, cout: ResidualBlock3D(cin, cout, temb, c0, cfg.lidar_out_channels, cfg.num_groups)  # noqa: E731
+
+        # registration order = official state_dict order
+        self.lidar_encoder = build_lidar_encoder(cfg.sparse_backend, cfg.lidar_in_channels, cfg.lidar_channels,
+                                                 cfg.lidar_out_channels)
+        self.voxel_embed = nn.Conv3d(k, c0, 3, padding=1)
+        self.bev_embed = nn.Conv3d(k, c0, 3, padding=1)
+        self.ssc_embed = nn.Conv3d(k, c0, 3, padding=1)
+        self.time_mlp = nn.Sequential(nn.Linear(c0, temb), nn.SiLU(), nn.Linear(temb, temb))
+        for i in range(levels):
+            setattr(self, f"enc{i}", block(ch[i], ch[i]))
+            setattr(self, f"down{i}", nn.Conv3d(ch[i], ch[min(i + 1, levels - 1)], 3, stride=2, padding=1))
+        for j in range(cfg.num_mid_blocks):
+            setattr(self, f"mid{j}", block(ch[-1], ch[-1]))
+        for i in reversed(range(levels)):
+            setattr(self, f"up{i}", nn.ConvTranspose3d(ch[min(i + 1, levels - 1)], ch[i], 4, stride=2, padding=1))
+            setattr(self, f"dec{i}", block(2 * ch[i], ch[i]))
+        self.out_conv = nn.Sequential(_group_norm(c0, cfg.num_groups), nn.SiLU(), nn.Conv3d(c0, k, 3, padding=1))
+
+    # -- input checks ---------------------------------------------------------------------------
+    def _check_inputs(self, x_t, t, x_src, bev, lidar):
+        k = self.config.num_classes
+        for name, value in (("x_t", x_t), ("x_src", x_src), ("lidar", lidar)):
+            if not isinstance(value, torch.Tensor) or value.ndim != 5:
+                raise ValueError(f"{name} must be a [B, C, X, Y, Z] tensor, got shape {tuple(getattr(value, 'shape', ()))}")
+        b, _, nx, ny, nz = x_t.shape
+        if x_t.shape[1] != k or x_src.shape[1] != k:
+            raise ValueError(f"x_t and x_src need {k} class channels, got {x_t.shape[1]} and {x_src.shape[1]}")
+        if tuple(x_src.shape) != tuple(x_t.shape):
+            raise ValueError(f"x_src shape {tuple(x_src.shape)} differs from x_t shape {tuple(x_t.shape)}")
+        if lidar.shape[0] != b or tuple(lidar.shape[2:]) != (nx, ny, nz):
+            raise ValueError(f"lidar shape {tuple(lidar.shape)} does not match the grid {(b, nx, ny, nz)}")
+        d = self.config.grid_divisor
+        if nx % d or ny % d or nz % d:
+            raise ValueError(f"grid {(nx, ny, nz)} must be divisible by {d} on every axis")
+        if not isinstance(t, torch.Tensor) or t.ndim != 1 or t.shape[0] != b:
+            raise ValueError(f"t must be a [B={b}] integer tensor, got {tuple(getattr(t, 'shape', ()))}")
+        if t.is_floating_point():
+            raise ValueError(f"t must hold integer timesteps, got {t.dtype}")
+        if bev.ndim == 3:
+            if bev.is_floating_point():
+                raise ValueError("a 3-dim bev must be integer labels [B, X, Y]")
+            if tuple(bev.shape) != (b, nx, ny):
+                raise ValueError(f"bev labels shape {tuple(bev.shape)} does not match {(b, nx, ny)}")
+        elif bev.ndim == 4:
+            if tuple(bev.shape) != (b, k, nx, ny):
+                raise ValueError(f"bev shape {tuple(bev.shape)} must be {(b, k, nx, ny)}")
+        else:
+            raise ValueError(f"bev must be [B, {k}, X, Y] one-hot or [B, X, Y] labels, got {tuple(bev.shape)}")
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
+                lidar: torch.Tensor) -> torch.Tensor:
+        if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+            self._check_inputs(x_t, t, x_src, bev, lidar)
+        cfg = self.config
+        levels = cfg.num_levels
+        if bev.ndim == 3:
+            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(x_t.dtype)
+        nz = x_t.shape[-1]
+        t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period))
+
+        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz)
+        bev_embs = [self.bev_embed(bev_3d)]
+        for _ in range(levels):
+            bev_embs.append(F.avg_pool3d(bev_embs[-1], 2))
+        lidar_embs = self.lidar_encoder(lidar)
+
+        h = self.voxel_embed(x_t) + self.ssc_embed(x_src)
+        skips = []
+        for i in range(levels):
+            h = getattr(self, f"enc{i}")(h, t_emb, bev_embs[i], lidar_embs[i])
+            skips.append(h)
+            h = getattr(self, f"down{i}")(h)
+        for j in range(cfg.num_mid_blocks):
+            h = getattr(self, f"mid{j}")(h, t_emb, bev_embs[levels], lidar_embs[levels])
+        for i in reversed(range(levels)):
+            h = getattr(self, f"up{i}")(h)
+            h = torch.cat([h, skips[i]], dim=1)
+            h = getattr(self, f"dec{i}")(h, t_emb, bev_embs[i], lidar_embs[i])
+        return self.out_conv(h)
+
+
+def build_s2d2(config: dict | None = None) -> S2D2Denoiser:
+    """ARCHITECTURES builder: ``{}`` is the official headline config; ``{"preset": "s2d2-small", ...}``
+    or any RefinerConfig fields."""
+    return S2D2Denoiser(resolve_config(config or {}))
