@@ -1,0 +1,127 @@
+"""The batch-refinement job's bookkeeping (clients.refine) with a stand-in refiner: atomic writes,
+resume verification, retries and failure reporting. The real pipeline runs in tests/e2e."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from clients.refine import RefineError, RefineJob, run_refine
+from models.semkitti import MissingFilesError, RAW_TO_TRAIN, read_labels
+from support_refine import make_base_predictions, make_dataset
+
+
+class ShiftRefiner:
+    """A stand-in: labels = (base + 1) mod 20 where occupied, else the base. Counts its calls and
+    fails on the frames named in ``fail`` (``times`` times each, None = always)."""
+
+    identity = {"model": "shift-stand-in"}
+
+    def __init__(self, fail: dict | None = None):
+        self.calls, self.fail, self.lock = [], dict(fail or {}), threading.Lock()
+
+    def __call__(self, occupancy, base_labels, *, steps, tta):
+        key = int(base_labels.sum())  # frames differ in content; identify them by it
+        with self.lock:
+            self.calls.append(key)
+            remaining = self.fail.get(key, 0)
+            if remaining is None or remaining > 0:
+                if remaining:
+                    self.fail[key] = remaining - 1
+                raise RuntimeError(f"injected failure for frame sum {key}")
+        out = base_labels.copy()
+        out[occupancy] = (out[occupancy] + 1) % 20
+        return out
+
+
+@pytest.fixture()
+def dataset(tmp_path, mini_root):
+    keys = make_dataset(mini_root, tmp_path / "kitti", {"11": 2, "12": 1})
+    make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys)
+    return tmp_path, keys
+
+
+def _job(tmp, **kw):
+    return RefineJob(dataset=tmp / "kitti", base_predictions=tmp / "base", output=tmp / "out", split="test",
+                     sequences=["11", "12"], backoff_s=0.0, **kw)
+
+
+def _frame_sum(tmp, key):
+    seq, fid = key.split("/")
+    return int(RAW_TO_TRAIN[read_labels(tmp / "base" / "sequences" / seq / "predictions" / f"{fid}.label")].sum())
+
+
+def test_writes_raw_ids_of_the_refined_labels(dataset):
+    tmp, keys = dataset
+    report = run_refine(_job(tmp), ShiftRefiner())
+    assert report.ok and report.refined == 3 and report.resumed == 0
+    seq, fid = keys[0].split("/")
+    base_train = RAW_TO_TRAIN[read_labels(tmp / "base" / "sequences" / seq / "predictions" / f"{fid}.label")]
+    out_raw = read_labels(tmp / "out" / "sequences" / seq / "predictions" / f"{fid}.label")
+    occ = base_train > 0
+    # raw ids per SPEC §3's inverse map: train 9 (road) + 1 = 10 (parking) -> raw 44; 13 + 1 -> 14 (fence) -> 51
+    assert set(np.unique(out_raw[occ])) <= {11, 44, 51}
+    assert (out_raw[~occ] == 0).all()  # the stand-in leaves voxels outside the sweep empty
+    assert not list((tmp / "out").rglob("*.tmp"))
+
+
+def test_resume_skips_verified_frames_and_redoes_a_tampered_one(dataset):
+    tmp, keys = dataset
+    run_refine(_job(tmp), ShiftRefiner())
+    seq, fid = keys[1].split("/")
+    tampered = tmp / "out" / "sequences" / seq / "predictions" / f"{fid}.label"
+    good = tampered.read_bytes()
+    tampered.write_bytes(bytes([good[0] ^ 0x0A]) + good[1:])  # right size, wrong content
+    refiner = ShiftRefiner()
+    report = run_refine(_job(tmp, resume=True), refiner)
+    assert report.ok and report.resumed == 2 and report.refined == 1
+    assert refiner.calls == [_frame_sum(tmp, keys[1])]
+    assert tampered.read_bytes() == good
+
+
+def test_resume_refuses_an_output_written_with_other_options(dataset):
+    tmp, _ = dataset
+    run_refine(_job(tmp), ShiftRefiner())
+    with pytest.raises(RefineError, match="written by a different job"):
+        run_refine(_job(tmp, resume=True, steps=4), ShiftRefiner())
+
+
+def test_a_transient_failure_is_retried(dataset):
+    tmp, keys = dataset
+    refiner = ShiftRefiner(fail={_frame_sum(tmp, keys[0]): 1})
+    report = run_refine(_job(tmp, retries=2), refiner)
+    assert report.ok and report.refined == 3
+    assert refiner.calls.count(_frame_sum(tmp, keys[0])) == 2
+
+
+def test_a_persistent_failure_is_reported_and_blocks_the_zip(dataset):
+    tmp, keys = dataset
+    refiner = ShiftRefiner(fail={_frame_sum(tmp, keys[2]): None})
+    report = run_refine(_job(tmp, retries=1, zip_path=tmp / "sub.zip"), refiner)
+    assert not report.ok and list(report.failed) == [keys[2]]
+    assert "injected failure" in report.failed[keys[2]]
+    assert refiner.calls.count(_frame_sum(tmp, keys[2])) == 2
+    assert report.refined == 2 and not (tmp / "sub.zip").exists()
+    done = [json.loads(line)["frame"] for line in (tmp / "out" / ".gssc-refine" / "done.jsonl").read_text().splitlines()]
+    assert sorted(done) == sorted(keys[:2])
+
+
+def test_missing_base_predictions_are_listed_before_any_work(dataset):
+    tmp, keys = dataset
+    seq, fid = keys[2].split("/")
+    (tmp / "base" / "sequences" / seq / "predictions" / f"{fid}.label").unlink()
+    refiner = ShiftRefiner()
+    with pytest.raises(MissingFilesError, match=f"{seq}/predictions/{fid}.label"):
+        run_refine(_job(tmp), refiner)
+    assert refiner.calls == []
+
+
+def test_workers_give_the_same_files_as_one_worker(dataset):
+    tmp, keys = dataset
+    run_refine(_job(tmp), ShiftRefiner())
+    one = {p.name: p.read_bytes() for p in (tmp / "out").rglob("*.label")}
+    run_refine(_job(tmp, workers=3), ShiftRefiner())
+    assert {p.name: p.read_bytes() for p in (tmp / "out").rglob("*.label")} == one
