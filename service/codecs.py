@@ -1,0 +1,229 @@
+"""Decoding and validating request bodies, encoding results.
+
+Inputs (grid ``(X, Y, Z)`` from the settings, 256 x 256 x 32 = 2,097,152 voxels by default):
+
+- ``occupancy``: the packed occupancy of one sweep, 1 bit a voxel, most significant bit first
+  (``X*Y*Z/8`` = 262,144 bytes), or ``dtype=uint8``: one byte a voxel, values 0/1;
+- ``scan``: a raw velodyne scan, float32 ``[N, 4]`` (x, y, z, remission), voxelised server-side;
+- ``base``: a base prediction, ``dtype=uint16`` raw SemanticKITTI ids (4,194,304 bytes) or
+  ``dtype=uint8`` train ids 0..19 (2,097,152 bytes), optionally followed by its packed sweep.
+
+Every problem raises a :class:`service.errors.ServiceError` whose message names it (4xx).
+Bodies may carry ``Content-Encoding: zstd``; the decoded size is bounded.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import zstandard
+
+from models.geometry import voxelize
+from models.semkitti import KNOWN_RAW_IDS, NUM_CLASSES, RAW_TO_TRAIN, TRAIN_TO_RAW
+from service.errors import BadInput, PayloadTooLarge, UnsupportedMediaType
+
+INPUT_KINDS = ("occupancy", "scan", "base")
+OCCUPANCY_DTYPES = ("packed", "uint8")
+BASE_DTYPES = ("uint16", "uint8")
+LABEL_ENCODINGS = ("train", "raw")  # uint8 train ids | uint16 raw ids
+OUTPUT_NAMES = ("labels", "bev", "confidence", "base_labels")
+SCAN_VOXEL_CONVENTION = "v1.1"
+_IGNORED_RAW = frozenset(int(r) for r in KNOWN_RAW_IDS if RAW_TO_TRAIN[r] == 255)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The voxel grid a deployment serves: shape (X, Y, Z) and the byte sizes that follow from it."""
+
+    shape: tuple[int, int, int]
+
+    @property
+    def num_voxels(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def packed_bytes(self) -> int:
+        return self.num_voxels // 8
+
+
+@dataclass
+class DecodedInput:
+    """What a request hands to the pipeline. ``occupancy`` bool ``[X, Y, Z]`` or None; ``scan``
+    float32 ``[N, 4]`` or None; ``base_labels`` uint8 train ids ``[X, Y, Z]`` or None."""
+
+    occupancy: np.ndarray | None = None
+    scan: np.ndarray | None = None
+    base_labels: np.ndarray | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Content coding
+
+
+def decode_content(body: bytes, content_encoding: str | None, max_decompressed_bytes: int) -> bytes:
+    """Undo ``Content-Encoding`` (identity or zstd); the decoded size may not exceed the bound."""
+    coding = (content_encoding or "identity").strip().lower()
+    if coding in ("", "identity"):
+        return body
+    if coding != "zstd":
+        raise UnsupportedMediaType(f"unsupported Content-Encoding {content_encoding!r}; use zstd or none")
+    reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(body), read_across_frames=True)
+    out = bytearray()
+    try:
+        while len(out) <= max_decompressed_bytes:
+            chunk = reader.read(min(1 << 20, max_decompressed_bytes + 1 - len(out)))
+            if not chunk:
+                break
+            out += chunk
+    except zstandard.ZstdError as exc:
+        raise BadInput(f"zstd body is corrupt or truncated: {exc}") from None
+    if len(out) > max_decompressed_bytes:
+        raise PayloadTooLarge(
+            f"zstd body decompresses to more than the limit of {max_decompressed_bytes:,} bytes")
+    if body and not out:
+        raise BadInput("zstd body is corrupt or truncated: it decodes to nothing")
+    return bytes(out)
+
+
+def encode_content(data: bytes, accept_encoding: str | None) -> tuple[bytes, str | None]:
+    """zstd-compress a response body when the client accepts it; returns (body, Content-Encoding)."""
+    accepted = {part.split(";")[0].strip().lower() for part in (accept_encoding or "").split(",")}
+    if "zstd" in accepted and len(data) > 1024:
+        return zstandard.ZstdCompressor(level=3).compress(data), "zstd"
+    return data, None
+
+
+def b64decode(text: str, what: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise BadInput(f"{what}: not valid base64 ({exc})") from None
+
+
+def b64encode(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+def _check_size(data: bytes, expected: int, what: str) -> None:
+    if len(data) < expected:
+        raise BadInput(f"{what}: body truncated: got {len(data):,} bytes, expected {expected:,}")
+    if len(data) > expected:
+        raise BadInput(f"{what}: wrong size: got {len(data):,} bytes, expected {expected:,}")
+
+
+def decode_occupancy(data: bytes, grid: Grid, dtype: str = "packed") -> np.ndarray:
+    """Packed bits (MSB first) or uint8 0/1 per voxel -> bool ``[X, Y, Z]``."""
+    if dtype == "packed":
+        _check_size(data, grid.packed_bytes, f"occupancy (packed bits, {grid.shape})")
+        bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+        return bits.reshape(grid.shape).astype(bool)
+    if dtype == "uint8":
+        _check_size(data, grid.num_voxels, f"occupancy (uint8 per voxel, {grid.shape})")
+        values = np.frombuffer(data, dtype=np.uint8)
+        if values.max(initial=0) > 1:
+            raise BadInput(f"occupancy (uint8 per voxel) must hold 0 or 1, found {int(values.max())}; "
+                           "send packed bits with dtype=packed")
+        return values.reshape(grid.shape).astype(bool)
+    raise BadInput(f"occupancy dtype {dtype!r} is not supported; use one of {OCCUPANCY_DTYPES}")
+
+
+def decode_scan_points(data: bytes, max_points: int, dtype: str = "float32") -> np.ndarray:
+    """A velodyne scan, float32 ``[N, 4]`` little-endian (16 bytes a point)."""
+    if dtype != "float32":
+        raise BadInput(f"scan dtype {dtype!r} is not supported; a velodyne scan is float32 N x 4")
+    if len(data) == 0:
+        raise BadInput("scan: empty body; expected float32 N x 4 points")
+    if len(data) % 16:
+        raise BadInput(f"scan: body truncated: {len(data):,} bytes is not a multiple of 16 (float32 x, y, z, remission)")
+    points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
+    if points.shape[0] > max_points:
+        raise BadInput(f"scan: {points.shape[0]:,} points exceed the limit of {max_points:,}")
+    bad = int((~np.isfinite(points)).sum())
+    if bad:
+        raise BadInput(f"scan: {bad} values are NaN or infinite")
+    return points.astype(np.float32)
+
+
+def scan_to_occupancy(points: np.ndarray, grid: Grid) -> np.ndarray:
+    """Voxelise a live scan (every point in range kept) into bool ``[X, Y, Z]``."""
+    return voxelize(points, version=SCAN_VOXEL_CONVENTION, grid_shape=grid.shape)
+
+
+def decode_base_labels(data: bytes, grid: Grid, dtype: str) -> np.ndarray:
+    """A base prediction -> uint8 train ids ``[X, Y, Z]``.
+
+    ``uint16``: raw SemanticKITTI ids (every id must be a known, non-ignored class);
+    ``uint8``: train ids 0..19."""
+    if dtype == "uint16":
+        _check_size(data, grid.num_voxels * 2, f"base prediction (uint16 raw ids, {grid.shape})")
+        raw = np.frombuffer(data, dtype="<u2")
+        present = {int(v) for v in np.unique(raw)}
+        unknown = sorted(present - KNOWN_RAW_IDS)
+        if unknown:
+            raise BadInput(f"base prediction: unknown raw SemanticKITTI ids {unknown[:10]}")
+        ignored = sorted(present & _IGNORED_RAW)
+        if ignored:
+            raise BadInput(f"base prediction: raw ids {ignored} are ignore classes, not predictions of the 20 classes")
+        return RAW_TO_TRAIN[raw.astype(np.int64)].reshape(grid.shape)
+    if dtype == "uint8":
+        _check_size(data, grid.num_voxels, f"base prediction (uint8 train ids, {grid.shape})")
+        train = np.frombuffer(data, dtype=np.uint8)
+        top = int(train.max(initial=0))
+        if top >= NUM_CLASSES:
+            raise BadInput(f"base prediction: train ids must lie in 0..{NUM_CLASSES - 1}, found {top}")
+        return train.reshape(grid.shape).copy()
+    raise BadInput(f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)")
+
+
+def decode_binary_input(data: bytes, grid: Grid, kind: str, dtype: str | None, max_points: int) -> DecodedInput:
+    """One binary body of the given ``kind`` (see the module docstring)."""
+    if kind == "occupancy":
+        return DecodedInput(occupancy=decode_occupancy(data, grid, dtype or "packed"))
+    if kind == "scan":
+        points = decode_scan_points(data, max_points, dtype or "float32")
+        return DecodedInput(occupancy=scan_to_occupancy(points, grid), scan=points)
+    if kind == "base":
+        dtype = dtype or "uint8"
+        if dtype not in BASE_DTYPES:
+            raise BadInput(f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)")
+        label_bytes = grid.num_voxels * (2 if dtype == "uint16" else 1)
+        if len(data) == label_bytes + grid.packed_bytes:  # prediction followed by its sweep
+            return DecodedInput(base_labels=decode_base_labels(data[:label_bytes], grid, dtype),
+                                occupancy=decode_occupancy(data[label_bytes:], grid, "packed"))
+        if len(data) > label_bytes:
+            raise BadInput(f"base prediction ({dtype}): wrong size: got {len(data):,} bytes, expected {label_bytes:,} "
+                           f"(prediction only) or {label_bytes + grid.packed_bytes:,} (prediction + packed sweep)")
+        return DecodedInput(base_labels=decode_base_labels(data, grid, dtype))
+    raise BadInput(f"unknown input kind {kind!r}; use one of {INPUT_KINDS}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs
+
+
+def encode_labels(labels: np.ndarray, encoding: str) -> np.ndarray:
+    """uint8 train ids -> the requested encoding: uint8 train ids or uint16 raw ids."""
+    if encoding == "train":
+        return np.ascontiguousarray(labels, dtype=np.uint8)
+    if encoding == "raw":
+        return np.ascontiguousarray(TRAIN_TO_RAW[labels.astype(np.int64)], dtype="<u2")
+    raise BadInput(f"unknown label encoding {encoding!r}; use one of {LABEL_ENCODINGS}")
+
+
+def parse_outputs(value: str | list[str] | None) -> tuple[str, ...]:
+    """``"labels,bev"`` or ``["labels", "bev"]`` -> validated output names, labels by default."""
+    if value is None or value == "" or value == []:
+        return ("labels",)
+    names = [v.strip() for v in (value.split(",") if isinstance(value, str) else value) if v.strip()]
+    unknown = [n for n in names if n not in OUTPUT_NAMES]
+    if unknown:
+        raise BadInput(f"unknown outputs {unknown}; choose from {list(OUTPUT_NAMES)}")
+    return tuple(dict.fromkeys(names))

@@ -1,0 +1,167 @@
+"""The one inference path every route uses: check readiness, resolve model names, validate the
+parameters, queue the work on the batcher, wait (deadline, disconnect), record per-stage telemetry.
+
+``ServiceState`` is what the app's lifespan builds and stores on ``app.state.service``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Awaitable, Callable, NamedTuple
+
+from service.batching import Batcher
+from service.codecs import DecodedInput, Grid
+from service.errors import NotReady, UnprocessableInput
+from service.repository import CLIENT_BASE, ModelRepository
+from service.settings import ServiceSettings
+from service.telemetry import Telemetry
+
+logger = logging.getLogger(__name__)
+
+TTA_MODES = ("none", "d4")
+
+
+class BatchKey(NamedTuple):
+    """Requests with equal keys may share a pipeline batch."""
+
+    refiner: str
+    base: str
+    steps: int
+    tta: str
+    return_probs: bool
+
+
+@dataclass
+class ServiceState:
+    settings: ServiceSettings
+    telemetry: Telemetry
+    grid: Grid
+    repository: ModelRepository | None = None
+    batcher: Batcher | None = None
+    ready: bool = False
+    load_error: str | None = None
+    started_at: float = field(default_factory=time.monotonic)
+
+    def require_ready(self) -> tuple[ModelRepository, Batcher]:
+        if self.load_error is not None:
+            raise NotReady(f"the model repository failed to load: {self.load_error}", retry_after_s=30)
+        if not self.ready or self.repository is None or self.batcher is None:
+            raise NotReady("the models are still loading and warming up", retry_after_s=2)
+        if self.batcher.closing:
+            raise NotReady("the service is shutting down")
+        return self.repository, self.batcher
+
+    def repository_or_503(self) -> ModelRepository:
+        return self.require_ready()[0]
+
+
+@dataclass
+class InferenceResult:
+    """A pipeline output plus what the service measured around it (seconds)."""
+
+    output: Any  # models.pipeline.PipelineOutput
+    key: BatchKey
+    queue_s: float
+    batch_size: int
+    decode_s: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: list[DecodedInput]) -> list[Any]:
+    """Worker-thread side: one ``run_batch`` call for requests sharing ``key``."""
+    from models.pipeline import PipelineRequest
+
+    pipe = repository.pipeline(key.refiner, key.base)
+    requests = [
+        PipelineRequest(occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan,
+                        steps=key.steps, tta=key.tta, return_probs=key.return_probs)
+        for p in payloads
+    ]
+    return pipe.run_batch(requests)
+
+
+def resolve_key(state: ServiceState, model: str | None, base: str | None, steps: int | None, tta: str | None,
+                return_probs: bool, client_base: bool) -> BatchKey:
+    repository, _ = state.require_ready()
+    refiner, base_name = repository.resolve(model, base, client_base)
+    settings = state.settings
+    steps = settings.default_steps if steps is None else int(steps)
+    if not 1 <= steps <= settings.max_steps:
+        raise UnprocessableInput(f"steps must lie in 1..{settings.max_steps}, got {steps}")
+    tta = tta or settings.default_tta
+    if tta not in TTA_MODES:
+        raise UnprocessableInput(f"tta must be one of {TTA_MODES}, got {tta!r}")
+    return BatchKey(refiner, base_name, steps, tta, bool(return_probs))
+
+
+async def run_inference(state: ServiceState, key: BatchKey, decoded: DecodedInput, decode_s: float,
+                        is_disconnected: Callable[[], Awaitable[bool]] | None) -> InferenceResult:
+    """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
+    _, batcher = state.require_ready()
+    if key.base != CLIENT_BASE and decoded.occupancy is None:
+        raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
+    item = batcher.submit(key, decoded, state.settings.request_deadline_s)
+    state.telemetry.in_flight.inc()
+    try:
+        output = await batcher.wait(item, is_disconnected)
+    finally:
+        state.telemetry.in_flight.dec()
+    telemetry = state.telemetry
+    timings = dict(getattr(output, "timings", {}) or {})
+    telemetry.observe_stage("queue", item.queue_s)
+    telemetry.observe_stage("decode", decode_s)
+    for stage in ("base", "bev", "tta"):
+        if isinstance(timings.get(stage), (int, float)):
+            telemetry.observe_stage(stage, timings[stage])
+    for step_s in timings.get("refiner_steps", []) or []:
+        telemetry.observe_stage("refiner_step", step_s)
+    return InferenceResult(output, key, item.queue_s, item.batch_size, decode_s, timings)
+
+
+def timing_summary(result: InferenceResult, encode_s: float, total_s: float) -> dict[str, float]:
+    """Stage -> seconds for the body and the ``Server-Timing`` header."""
+    summary = {"queue": result.queue_s, "decode": result.decode_s}
+    for stage in ("base", "bev", "refiner", "tta"):
+        value = result.timings.get(stage)
+        if isinstance(value, (int, float)):
+            summary[stage] = float(value)
+    summary["encode"] = encode_s
+    summary["total"] = total_s
+    return summary
+
+
+def finish(state: ServiceState, result: InferenceResult, encode_s: float, started: float) -> tuple[dict, dict[str, str]]:
+    """Record the end-to-end latency; return (body metadata, response headers)."""
+    total_s = time.monotonic() - started
+    telemetry = state.telemetry
+    telemetry.observe_stage("encode", encode_s)
+    telemetry.observe_stage("total", total_s)
+    telemetry.record_end_to_end(total_s)
+    timings = timing_summary(result, encode_s, total_s)
+    rate = telemetry.rate_fps()
+    dw = telemetry.dw_estimates(result.key.refiner)
+    meta = {
+        "model": result.key.refiner,
+        "base": result.key.base,
+        "steps": result.key.steps,
+        "tta": result.key.tta,
+        "batch_size": result.batch_size,
+        "timings_s": timings,
+        "refiner_steps_s": [float(s) for s in result.timings.get("refiner_steps", []) or []],
+        "end_to_end_fps": rate,
+        "dw_vru_iou": dw,
+    }
+    headers = {
+        "Server-Timing": ", ".join(f"{k};dur={v * 1000:.2f}" for k, v in timings.items()),
+        "X-GSSC-Model": result.key.refiner,
+        "X-GSSC-Base": result.key.base,
+        "X-GSSC-Steps": str(result.key.steps),
+        "X-GSSC-TTA": result.key.tta,
+    }
+    if rate is not None:
+        headers["X-GSSC-End-To-End-FPS"] = f"{rate:.4f}"
+    if dw is not None:
+        headers["X-GSSC-DW-VRU-IoU"] = ";".join(f"{w}={v:.4f}" for w, v in dw.items())
+    return meta, headers

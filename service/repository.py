@@ -1,0 +1,209 @@
+"""The model repository the service loads: a directory holding one folder per model
+(``<name>/config.json`` + safetensors, as written by ``models.checkpoints.save_checkpoint``) and
+``deployment.json`` naming the default base and refiner::
+
+    {"base": "lmscnet-zoo", "refiner": "s2d2-zoo"}
+
+Every model is loaded (sha256 verified by ``load_checkpoint``) and checked against the served grid;
+pipelines are built per (refiner, base) pair on first use and cached. Owns no math: the
+composition is ``models.pipeline.RefinementPipeline``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from models.semkitti import CLASS_NAMES, VRU_CLASSES
+from service.errors import BadInput, NotFound
+
+logger = logging.getLogger(__name__)
+
+BUNDLED_REPOSITORY = Path(__file__).resolve().parents[1] / "models" / "zoo"
+DEPLOYMENT_FILE = "deployment.json"
+CLIENT_BASE = "client"  # the base name meaning "the client sent its own base prediction"
+
+
+class RepositoryError(RuntimeError):
+    """The model repository cannot be served (missing files, wrong grid, unknown defaults)."""
+
+
+@dataclass
+class LoadedModel:
+    card: Any  # models.checkpoints.ModelCard
+    module: torch.nn.Module
+    directory: Path
+
+    @property
+    def name(self) -> str:
+        return self.card.name
+
+    @property
+    def kind(self) -> str:
+        return self.card.kind
+
+
+def validated_vru_iou(card: Any) -> tuple[float, float, float] | None:
+    """(person, bicyclist, motorcyclist) IoU fractions from a card's validated metrics, or None.
+
+    Reads ``metrics["per_class"]`` (the ``gssc eval --json`` schema: class name -> IoU in percent) or
+    ``metrics["per_class_iou"]`` (fractions; a mapping class name -> IoU or a list of 20 IoUs)."""
+    metrics = getattr(card, "metrics", None) or {}
+    if "per_class" in metrics:
+        per_class, scale = metrics["per_class"], 0.01
+    elif "per_class_iou" in metrics:
+        per_class, scale = metrics["per_class_iou"], 1.0
+    else:
+        return None
+    try:
+        if isinstance(per_class, dict):
+            values = [float(per_class[CLASS_NAMES[c]]) * scale for c in VRU_CLASSES]
+        else:
+            if len(per_class) != len(CLASS_NAMES):
+                return None
+            values = [float(per_class[c]) * scale for c in VRU_CLASSES]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if any(not (0.0 <= v <= 1.0) for v in values):
+        logger.warning("model %s: validated VRU IoUs %s are not fractions; no DW-IoU estimate", card.name, values)
+        return None
+    return tuple(values)  # type: ignore[return-value]
+
+
+def card_summary(model: LoadedModel, default: bool) -> dict:
+    """The public description of a model (``GET /v1/models``): its card, plus where it serves."""
+    card = dataclasses.asdict(model.card) if dataclasses.is_dataclass(model.card) else dict(vars(model.card))
+    card["default"] = default
+    vru = validated_vru_iou(model.card)
+    card["validated_vru_iou"] = list(vru) if vru is not None else None
+    return json.loads(json.dumps(card, default=str))
+
+
+class ModelRepository:
+    """Loads and serves the models of one repository directory."""
+
+    def __init__(self, root: Path | None, *, grid_shape: tuple[int, int, int], device: str = "cpu",
+                 dtype: str = "float32", execution_path: str = "eager"):
+        self.root = Path(root) if root is not None else BUNDLED_REPOSITORY
+        self.grid_shape = tuple(grid_shape)
+        self.device = device
+        self.dtype = dtype
+        self.execution_path = execution_path
+        self.models: dict[str, LoadedModel] = {}
+        self.default_base: str | None = None
+        self.default_refiner: str | None = None
+        self._pipelines: dict[tuple[str, str], Any] = {}
+        self._lock = threading.Lock()
+
+    # --- loading
+    def load(self) -> None:
+        from models.checkpoints import load_checkpoint
+        import models.bases  # noqa: F401  registers the base architectures
+        import models.refiner  # noqa: F401  registers the refiner architecture
+
+        deployment_path = self.root / DEPLOYMENT_FILE
+        if not deployment_path.is_file():
+            raise RepositoryError(f"model repository {self.root}: {DEPLOYMENT_FILE} is missing "
+                                  "(it names the default base and refiner)")
+        try:
+            deployment = json.loads(deployment_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RepositoryError(f"{deployment_path}: not valid JSON ({exc})") from None
+        directories = sorted(p for p in self.root.iterdir() if (p / "config.json").is_file())
+        if not directories:
+            raise RepositoryError(f"model repository {self.root}: no model folders (<name>/config.json)")
+        for directory in directories:
+            module, card = load_checkpoint(directory)
+            if tuple(card.grid) != self.grid_shape:
+                raise RepositoryError(f"{directory}: model grid {tuple(card.grid)} differs from the served grid "
+                                      f"{self.grid_shape} (setting grid_shape)")
+            if card.kind not in ("base", "refiner"):
+                logger.info("skipping %s: kind %r is not served", directory, card.kind)
+                continue
+            if card.name in self.models:
+                raise RepositoryError(f"two models named {card.name!r} in {self.root}")
+            module.to(self.device).eval()
+            self.models[card.name] = LoadedModel(card, module, directory)
+            logger.info("loaded %s %s from %s", card.kind, card.name, directory)
+        self.default_base = deployment.get("base")
+        self.default_refiner = deployment.get("refiner")
+        if self.default_refiner not in self.refiner_names():
+            raise RepositoryError(f"{deployment_path}: default refiner {self.default_refiner!r} is not among the "
+                                  f"loaded refiners {self.refiner_names()}")
+        if self.default_base is not None and self.default_base not in self.base_names():
+            raise RepositoryError(f"{deployment_path}: default base {self.default_base!r} is not among the "
+                                  f"loaded bases {self.base_names()}")
+
+    def refiner_names(self) -> list[str]:
+        return sorted(n for n, m in self.models.items() if m.kind == "refiner")
+
+    def base_names(self) -> list[str]:
+        return sorted(n for n, m in self.models.items() if m.kind == "base")
+
+    # --- resolving request parameters
+    def resolve(self, model: str | None, base: str | None, client_base: bool) -> tuple[str, str]:
+        """(refiner name, base name or ``CLIENT_BASE``); 404 naming the known models otherwise."""
+        refiner = model or self.default_refiner
+        if refiner not in self.refiner_names():
+            raise NotFound(f"unknown model {refiner!r}; known models: {', '.join(self.refiner_names())}")
+        if client_base:
+            if base not in (None, CLIENT_BASE):
+                raise BadInput(f"base={base!r} conflicts with the base prediction in the request; "
+                               f"omit base or pass base={CLIENT_BASE}")
+            return refiner, CLIENT_BASE
+        base = base or self.default_base
+        if base == CLIENT_BASE:
+            raise BadInput(f"base={CLIENT_BASE} needs a base prediction in the request")
+        if base not in self.base_names():
+            raise NotFound(f"unknown base {base!r}; known bases: {', '.join(self.base_names())}, "
+                           f"or send a base prediction")
+        return refiner, base
+
+    def pipeline(self, refiner: str, base: str):
+        """The cached ``RefinementPipeline`` for this pair (``base == CLIENT_BASE``: client labels)."""
+        key = (refiner, base)
+        with self._lock:
+            if key not in self._pipelines:
+                self._pipelines[key] = self._build_pipeline(refiner, base)
+            return self._pipelines[key]
+
+    def _build_pipeline(self, refiner: str, base: str):
+        from models.backends import TorchBackend
+        from models.pipeline import RefinementPipeline
+        from models.schedulers import DiffusionSchedule
+
+        card = self.models[refiner].card
+        path = self.execution_path
+        if self.dtype == "bfloat16" and path == "eager":
+            path = "bf16_autocast"
+        backend = TorchBackend(self.models[refiner].module, device=self.device, path=path)
+        schedule = DiffusionSchedule.from_dict(card.schedule)
+        base_module = None if base == CLIENT_BASE else self.models[base].module
+        return RefinementPipeline(backend, base_module, schedule, device=self.device)
+
+    # --- warm-up
+    def warm_up(self, runs: int = 1) -> None:
+        """Run ``runs`` dummy requests through the default pipeline of every refiner (default base
+        and client base), so the first real request pays no lazy initialisation."""
+        if runs <= 0:
+            return
+        occupancy = np.zeros(self.grid_shape, dtype=bool)
+        occupancy[: self.grid_shape[0] // 4, :, : max(1, self.grid_shape[2] // 8)] = True  # a ground slab
+        base_labels = np.where(occupancy, 9, 0).astype(np.uint8)  # road
+        for refiner in self.refiner_names():
+            for base in ([self.default_base] if self.default_base else []) + [CLIENT_BASE]:
+                pipe = self.pipeline(refiner, base)
+                for _ in range(runs):
+                    if base == CLIENT_BASE:
+                        pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
+                    else:
+                        pipe(occupancy=occupancy, steps=1)
+                logger.info("warmed up %s with base %s", refiner, base)

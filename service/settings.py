@@ -1,0 +1,137 @@
+"""Service settings: every tunable that changes per deployment, read once.
+
+Values come, highest priority first, from keyword arguments, ``GSSC_*`` environment variables,
+an optional YAML/JSON settings file (``gssc serve --config FILE`` or ``GSSC_CONFIG_FILE``) and the
+defaults below. The app reads them through :func:`get_settings` (one cached instance); tests pass a
+``ServiceSettings`` to ``create_app`` instead of patching.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+ENV_PREFIX = "GSSC_"
+CONFIG_FILE_ENV = "GSSC_CONFIG_FILE"
+MIB = 1 << 20
+
+
+class ServiceSettings(BaseSettings):
+    """Settings of one service process (environment prefix ``GSSC_``, e.g. ``GSSC_PORT=8080``)."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", frozen=True)
+
+    # --- models and compute
+    model_repository: Path | None = Field(
+        None, description="directory of models (<name>/config.json + safetensors) and deployment.json; "
+        "None = the bundled models/zoo")
+    device: str = Field("cpu", description="torch device the models run on")
+    dtype: Literal["float32", "bfloat16"] = Field("float32", description="compute dtype of the refiner")
+    execution_path: str = Field("eager", description="refiner execution path (models.backends.EXECUTION_PATHS)")
+    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch default")
+    grid_shape: tuple[int, int, int] = Field(
+        (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share")
+    default_steps: int = Field(1, ge=1, le=100, description="refiner steps N when a request names none")
+    max_steps: int = Field(100, ge=1, le=100, description="largest N a request may ask for")
+    default_tta: Literal["none", "d4"] = Field("none", description="test-time augmentation when a request names none")
+    warmup_runs: int = Field(1, ge=0, description="dummy forwards per model before the service reports ready")
+    warmup_delay_s: float = Field(0.0, ge=0.0, description="extra wait before ready (tests use it to observe warm-up)")
+
+    # --- batching and limits
+    max_batch_size: int = Field(1, ge=1, le=64, description="largest batch handed to the pipeline")
+    max_wait_ms: float = Field(5.0, ge=0.0, description="how long the batcher waits to fill a batch")
+    queue_size: int = Field(16, ge=1, description="requests that may wait in the queue; more get 429")
+    request_deadline_s: float = Field(60.0, gt=0.0, description="a request not answered by then gets 504")
+    drain_timeout_s: float = Field(30.0, ge=0.0, description="how long shutdown waits for queued work")
+    max_body_bytes: int = Field(24 * MIB, ge=1024, description="largest request body on the wire; more get 413")
+    max_decompressed_bytes: int = Field(
+        24 * MIB, ge=1024, description="largest body after zstd decoding; more get 413")
+    max_scan_points: int = Field(400_000, ge=1, description="largest raw scan accepted (points)")
+
+    # --- network
+    host: str = Field("127.0.0.1", description="bind address (loopback unless deliberately exposed)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port")
+    api_token: SecretStr | None = Field(None, description="bearer token required on every non-health route")
+    log_level: str = Field("info", description="uvicorn and service log level")
+
+    @field_validator("model_repository", mode="before")
+    @classmethod
+    def _empty_repository_is_default(cls, value: Any) -> Any:
+        return None if value in ("", None) else value
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, value: Any) -> Any:
+        return None if value in ("", None) else value
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> "ServiceSettings":
+        if self.default_steps > self.max_steps:
+            raise ValueError(f"default_steps={self.default_steps} exceeds max_steps={self.max_steps}")
+        if any(v < 1 for v in self.grid_shape):
+            raise ValueError(f"grid_shape must be positive, got {self.grid_shape}")
+        if (self.grid_shape[0] * self.grid_shape[1] * self.grid_shape[2]) % 8:
+            raise ValueError(f"grid_shape {self.grid_shape} holds a voxel count not divisible by 8 (bit-packing)")
+        return self
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, _FileSettingsSource(settings_cls))
+
+    @property
+    def num_voxels(self) -> int:
+        x, y, z = self.grid_shape
+        return x * y * z
+
+    @property
+    def packed_bytes(self) -> int:
+        return self.num_voxels // 8
+
+
+def read_settings_file(path: str | os.PathLike) -> dict[str, Any]:
+    """A YAML or JSON mapping of setting names (without the ``GSSC_`` prefix) to values."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"settings file {path} does not exist")
+    text = path.read_text()
+    data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"settings file {path} must hold a mapping of setting names to values, got {type(data).__name__}")
+    known = set(ServiceSettings.model_fields)
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"settings file {path}: unknown settings {unknown}; known: {sorted(known)}")
+    return data
+
+
+class _FileSettingsSource(PydanticBaseSettingsSource):
+    """Settings from the file named by ``GSSC_CONFIG_FILE`` (lowest priority above the defaults)."""
+
+    def get_field_value(self, field, field_name):  # pragma: no cover - __call__ does the work
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        path = os.environ.get(CONFIG_FILE_ENV)
+        return read_settings_file(path) if path else {}
+
+
+@functools.lru_cache(maxsize=1)
+def get_settings() -> ServiceSettings:
+    """The process-wide settings, read once (environment and ``GSSC_CONFIG_FILE``)."""
+    return ServiceSettings()

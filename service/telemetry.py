@@ -1,0 +1,125 @@
+"""Telemetry: every Prometheus metric of the service, declared once, here, with units in the names.
+
+- ``gssc_requests_total{route,model,status}``: every answered request (route = the route template);
+- ``gssc_stage_latency_seconds{stage}``: queue, decode, base, bev, refiner_step, tta, encode, total;
+- ``gssc_batch_size``: requests per pipeline batch;
+- ``gssc_requests_in_flight``: accepted work not answered yet;
+- ``gssc_end_to_end_fps``: the rolling end-to-end rate, 1 / mean total latency of the last
+  ``window`` answered inference requests (the rate one sensor stream gets when it sends its next
+  sweep as soon as the previous answer arrives);
+- ``gssc_dw_vru_iou{model,window_s}``: DW-VRU-IoU (SPEC §5, a fraction) from the model card's
+  validated person / bicyclist / motorcyclist IoUs at that rate, per reaction window;
+- ``gssc_validated_vru_iou{model,class_name}``: those validated IoUs (fractions) themselves.
+
+Each app owns one :class:`Telemetry` with its own registry, so several apps in one test process
+never collide.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+from models.metrics import dw_vru_iou
+
+STAGES = ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total")
+DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
+VRU_NAMES = ("person", "bicyclist", "motorcyclist")
+_LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+METRICS_CONTENT_TYPE = CONTENT_TYPE_LATEST
+
+
+def window_label(window_s: float) -> str:
+    return f"{window_s:g}"
+
+
+class Telemetry:
+    """The service's metrics and the rolling end-to-end rate."""
+
+    def __init__(self, max_batch_size: int = 64, rate_window: int = 64):
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.requests = Counter(
+            "gssc_requests_total", "Answered requests by route template, model and HTTP status.",
+            ("route", "model", "status"), registry=self.registry)
+        self.stage_latency = Histogram(
+            "gssc_stage_latency_seconds", "Latency per stage of an inference request, seconds.",
+            ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry)
+        self.batch_size = Histogram(
+            "gssc_batch_size", "Requests per pipeline batch.",
+            buckets=tuple(float(b) for b in sorted({1, 2, 4, 8, 16, 32, 64, max_batch_size})), registry=self.registry)
+        self.in_flight = Gauge(
+            "gssc_requests_in_flight", "Accepted inference requests not answered yet.", registry=self.registry)
+        self.end_to_end_fps = Gauge(
+            "gssc_end_to_end_fps", "Rolling end-to-end rate, 1 / mean total latency, frames per second.",
+            registry=self.registry)
+        self.dw_vru_iou = Gauge(
+            "gssc_dw_vru_iou", "DW-VRU-IoU (fraction) from the validated VRU IoUs at the measured rate.",
+            ("model", "window_s"), registry=self.registry)
+        self.validated_vru_iou = Gauge(
+            "gssc_validated_vru_iou", "Validated per-class IoU (fraction) from the model card.",
+            ("model", "class_name"), registry=self.registry)
+        self._totals_s: collections.deque[float] = collections.deque(maxlen=rate_window)
+        self._vru_ious: dict[str, tuple[float, float, float]] = {}
+        self._lock = threading.Lock()
+        for stage in STAGES:  # expose every stage from the start, even before the first request
+            self.stage_latency.labels(stage)
+
+    # --- recording
+    def count_request(self, route: str, model: str, status: int) -> None:
+        self.requests.labels(route, model, str(status)).inc()
+
+    def observe_stage(self, stage: str, seconds: float) -> None:
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
+        self.stage_latency.labels(stage).observe(max(0.0, float(seconds)))
+
+    def observe_batch(self, size: int) -> None:
+        self.batch_size.observe(size)
+
+    def set_validated_vru_iou(self, model: str, vru_ious: tuple[float, float, float]) -> None:
+        """Register a model's validated (person, bicyclist, motorcyclist) IoUs, fractions."""
+        with self._lock:
+            self._vru_ious[model] = tuple(float(v) for v in vru_ious)  # type: ignore[assignment]
+        for name, value in zip(VRU_NAMES, vru_ious):
+            self.validated_vru_iou.labels(model, name).set(value)
+        self._update_dw()
+
+    def record_end_to_end(self, total_s: float) -> None:
+        """One answered inference request of ``total_s`` seconds end to end."""
+        with self._lock:
+            self._totals_s.append(float(total_s))
+        self._update_dw()
+
+    # --- reading
+    def rate_fps(self) -> float | None:
+        with self._lock:
+            if not self._totals_s:
+                return None
+            mean = sum(self._totals_s) / len(self._totals_s)
+        return 1.0 / mean if mean > 0 else None
+
+    def dw_estimates(self, model: str) -> dict[str, float] | None:
+        """DW-VRU-IoU per reaction window (fractions) for ``model`` at the current rate, or None."""
+        rate = self.rate_fps()
+        with self._lock:
+            ious = self._vru_ious.get(model)
+        if rate is None or ious is None:
+            return None
+        return {window_label(w): dw_vru_iou(ious, rate, w) for w in DW_WINDOWS_S}
+
+    def _update_dw(self) -> None:
+        rate = self.rate_fps()
+        if rate is None:
+            return
+        self.end_to_end_fps.set(rate)
+        with self._lock:
+            models = dict(self._vru_ious)
+        for model, ious in models.items():
+            for w in DW_WINDOWS_S:
+                self.dw_vru_iou.labels(model, window_label(w)).set(dw_vru_iou(ious, rate, w))
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

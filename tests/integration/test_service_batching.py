@@ -1,0 +1,159 @@
+"""The batcher on its own: grouping by key, limits, 429 / 504 / cancellation, exactly one answer per
+accepted request, drain on close. The work function is a plain Python function recording its calls
+(the batcher must not care what it runs); the pipeline behind it is tested through the app."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import pytest
+
+from service.batching import Batcher
+from service.errors import ClientGone, DeadlineExceeded, NotReady, QueueFull
+
+
+class Recorder:
+    """run_batch that returns each payload doubled and records the batches it saw."""
+
+    def __init__(self, delay_s: float = 0.0, gate: threading.Event | None = None):
+        self.batches: list[tuple[object, list]] = []
+        self.delay_s = delay_s
+        self.gate = gate
+
+    def __call__(self, key, payloads):
+        if self.gate is not None:
+            self.gate.wait(5)
+        time.sleep(self.delay_s)
+        self.batches.append((key, list(payloads)))
+        return [2 * p for p in payloads]
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 20))
+
+
+def test_requests_with_the_same_key_share_a_batch_up_to_the_maximum():
+    async def main():
+        rec = Recorder()
+        batcher = Batcher(rec, max_batch_size=3, max_wait_s=0.2, queue_size=10)
+        batcher.start()
+        items = [batcher.submit("a", i, 5) for i in range(5)]
+        results = await asyncio.gather(*(batcher.wait(it) for it in items))
+        await batcher.close()
+        return rec, results
+
+    rec, results = run(main())
+    assert results == [0, 2, 4, 6, 8]
+    assert [len(p) for _, p in rec.batches] == [3, 2]
+    assert [p for _, p in rec.batches] == [[0, 1, 2], [3, 4]]
+
+
+def test_different_keys_never_share_a_batch():
+    async def main():
+        rec = Recorder()
+        batcher = Batcher(rec, max_batch_size=4, max_wait_s=0.1, queue_size=10)
+        batcher.start()
+        items = [batcher.submit(k, i, 5) for i, k in enumerate("abab")]
+        results = await asyncio.gather(*(batcher.wait(it) for it in items))
+        await batcher.close()
+        return rec, results
+
+    rec, results = run(main())
+    assert results == [0, 2, 4, 6]
+    assert sorted((k, p) for k, p in rec.batches) == [("a", [0, 2]), ("b", [1, 3])]
+
+
+def test_full_queue_answers_429_with_retry_after():
+    async def main():
+        gate = threading.Event()
+        batcher = Batcher(Recorder(gate=gate), max_batch_size=1, max_wait_s=0.0, queue_size=2)
+        batcher.start()
+        first = batcher.submit("a", 0, 5)
+        await asyncio.sleep(0.1)  # the worker takes the first item and blocks on the gate
+        queued = [batcher.submit("a", i, 5) for i in (1, 2)]
+        with pytest.raises(QueueFull) as excinfo:
+            batcher.submit("a", 3, 5)
+        gate.set()
+        results = await asyncio.gather(*(batcher.wait(it) for it in [first, *queued]))
+        await batcher.close()
+        return excinfo.value, results
+
+    err, results = run(main())
+    assert err.status == 429 and int(err.headers["Retry-After"]) >= 1
+    assert results == [0, 2, 4]
+
+
+def test_request_past_its_deadline_gets_504_and_its_work_is_skipped():
+    async def main():
+        gate = threading.Event()
+        rec = Recorder(gate=gate)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
+        batcher.start()
+        blocker = batcher.submit("a", 0, 5)
+        await asyncio.sleep(0.05)
+        late = batcher.submit("a", 1, 0.2)
+        with pytest.raises(DeadlineExceeded):
+            await batcher.wait(late)
+        gate.set()
+        assert await batcher.wait(blocker) == 0
+        await batcher.close()
+        return rec
+
+    rec = run(main())
+    assert [p for _, p in rec.batches] == [[0]]  # the expired request never ran
+
+
+def test_disconnected_client_is_cancelled_before_its_work_runs():
+    async def main():
+        gate = threading.Event()
+        rec = Recorder(gate=gate)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
+        batcher.start()
+        blocker = batcher.submit("a", 0, 5)
+        await asyncio.sleep(0.05)
+        gone = batcher.submit("a", 1, 5)
+
+        async def disconnected() -> bool:
+            return True
+
+        with pytest.raises(ClientGone):
+            await batcher.wait(gone, disconnected)
+        gate.set()
+        await batcher.wait(blocker)
+        await batcher.close()
+        return rec
+
+    rec = run(main())
+    assert [p for _, p in rec.batches] == [[0]]
+
+
+def test_close_drains_accepted_work_and_refuses_new_work():
+    async def main():
+        rec = Recorder(delay_s=0.05)
+        batcher = Batcher(rec, max_batch_size=2, max_wait_s=0.0, queue_size=10)
+        batcher.start()
+        items = [batcher.submit("a", i, 5) for i in range(4)]
+        await batcher.close(drain_timeout_s=5)
+        with pytest.raises(NotReady):
+            batcher.submit("a", 9, 5)
+        return [it.future.result() for it in items]
+
+    assert run(main()) == [0, 2, 4, 6]
+
+
+def test_a_batch_returning_the_wrong_number_of_outputs_fails_every_request_once():
+    def short(key, payloads):
+        return payloads[:-1]
+
+    async def main():
+        batcher = Batcher(short, max_batch_size=2, max_wait_s=0.1, queue_size=4)
+        batcher.start()
+        items = [batcher.submit("a", i, 5) for i in range(2)]
+        outcomes = await asyncio.gather(*(batcher.wait(it) for it in items), return_exceptions=True)
+        await batcher.close()
+        return outcomes
+
+    outcomes = run(main())
+    assert all(isinstance(o, RuntimeError) and "1 outputs for 2 inputs" in str(o) for o in outcomes)

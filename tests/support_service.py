@@ -1,0 +1,60 @@
+"""Helpers shared by the service tests (integration and e2e): a tiny model repository.
+
+The models here have RANDOM weights: they exercise the real loading, pipeline and HTTP paths, they
+are not trained models and their outputs mean nothing. Their cards say so in ``notes``. The
+fixture card of the refiner carries the per-class VRU IoUs of the paper's Table VIII (S2D2, SPEC §5)
+under ``metrics``, labelled as fixture values, so the DW-VRU-IoU telemetry has numbers to work with.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from models.semkitti import CLASS_NAMES
+
+SMALL_GRID = (32, 32, 16)
+FULL_GRID = (256, 256, 32)
+BASE_NAME = "lmscnet-test"
+REFINER_NAME = "s2d2-test"
+# Table VIII of the paper (SPEC §5): S2D2 N=1 per-class VRU IoUs, percent.
+FIXTURE_VRU_IOU_PERCENT = {"person": 23.2, "bicyclist": 23.3, "motorcyclist": 12.4}
+RANDOM_WEIGHTS_NOTE = "random weights for tests; not a trained model"
+
+
+def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *, seed: int = 0,
+                          refiner_preset: str = "s2d2-tiny") -> Path:
+    """Write a model repository (LMSCNet base + S2D2 refiner, random weights) under ``root``."""
+    import torch
+
+    import models.bases  # noqa: F401  registers the base architectures
+    import models.refiner  # noqa: F401  registers the refiner architecture
+    from models.checkpoints import ModelCard, build_architecture, save_checkpoint
+    from models.refiner import REFINER_CONFIGS
+
+    torch.manual_seed(seed)
+    root = Path(root)
+    base_config = {"num_classes": 20, "grid": list(grid), "single_scale": True}
+    base = build_architecture("lmscnet", base_config)
+    save_checkpoint(root / BASE_NAME, base, ModelCard(
+        name=BASE_NAME, kind="base", architecture="lmscnet", config=base_config, grid=grid,
+        class_names=list(CLASS_NAMES), notes=RANDOM_WEIGHTS_NOTE))
+    refiner_config = REFINER_CONFIGS.get(refiner_preset).to_dict()
+    refiner = build_architecture("s2d2", refiner_config)
+    per_class = {name: 0.0 for name in CLASS_NAMES[1:]}
+    per_class.update(FIXTURE_VRU_IOU_PERCENT)
+    save_checkpoint(root / REFINER_NAME, refiner, ModelCard(
+        name=REFINER_NAME, kind="refiner", architecture="s2d2", config=refiner_config, grid=grid,
+        class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
+        metrics={"per_class": per_class, "data": "fixture values (SPEC §5 Table VIII), not measured on these weights"},
+        notes=RANDOM_WEIGHTS_NOTE))
+    (root / "deployment.json").write_text(json.dumps({"base": BASE_NAME, "refiner": REFINER_NAME}) + "\n")
+    return root
+
+
+def sparse_occupancy(grid: tuple[int, int, int], fraction: float = 0.02, seed: int = 0) -> np.ndarray:
+    """A random bool occupancy ``grid`` for small-grid tests (real sweeps are full-grid)."""
+    rng = np.random.default_rng(seed)
+    return rng.random(grid) < fraction
