@@ -1,7 +1,9 @@
 """Grid geometry: voxelising point clouds, the topmost-class BEV map and the D4 group.
 
-Arrays are indexed ``[..., X, Y, Z]`` (3D grids) or ``[..., X, Y]`` (BEV maps). Every function
-here accepts numpy arrays and torch tensors alike and returns the same kind it was given.
+Arrays are indexed ``[..., X, Y, Z]`` (3D grids) or ``[..., X, Y]`` (BEV maps). ``bev_topmost`` and
+the D4 functions accept numpy arrays and torch tensors alike and return the same kind they were given
+(numpy results of D4 may be views with negative strides: ``np.ascontiguousarray`` them before
+``torch.from_numpy``); ``voxelize`` takes and returns numpy arrays.
 """
 
 from __future__ import annotations

@@ -63,8 +63,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"R = {args.rate:g} FPS end to end; IoU (%) " + ", ".join(f"{n} {v:.1f}" for n, v in report["iou"].items())
           + f"; VRU-IoU {report['vru_iou']:.1f}")
     header = ["T_w [s]"] + [f"DW-IoU {n}" for n in names] + ["DW-VRU-IoU"]
-    print("  ".join(f"{h:>20}" for h in header))
+    widths = [len(h) for h in header]
+    print("  ".join(header))
     for row in report["windows"]:
         cells = [f"{row['window_s']:g}"] + [f"{row['dw_iou'][n]:.1f}" for n in names] + [f"{row['dw_vru_iou']:.1f}"]
-        print("  ".join(f"{c:>20}" for c in cells))
+        print("  ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
     return 0
