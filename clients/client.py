@@ -235,6 +235,29 @@ def parse_v2_response(response: httpx.Response) -> dict[str, np.ndarray]:
     return out
 
 
+def v2_completion_request(occupancy=None, base_labels=None, *, steps=None, tta=None,
+                          outputs: Iterable[str] = ("labels", "bev")) -> tuple[list[V2Tensor], list[str], dict]:
+    """The service's inference-protocol tensors for one sweep: ``occupancy`` as UINT8 packed bits
+    ``[1, X*Y*Z/8]``, ``base_labels`` as UINT8 train ids ``[1, X, Y, Z]``; (inputs, outputs, parameters)."""
+    inputs = []
+    if occupancy is not None:
+        packed = np.packbits(_check_grid("occupancy", occupancy, bool).reshape(-1))
+        inputs.append(V2Tensor("occupancy", packed[None, :], "UINT8"))
+    if base_labels is not None:
+        inputs.append(V2Tensor("base_labels", _check_grid("base_labels", base_labels, np.uint8)[None], "UINT8"))
+    if not inputs:
+        raise ValueError("nothing to send: give occupancy or base_labels")
+    parameters = {k: v for k, v in (("steps", steps), ("tta", tta)) if v is not None}
+    return inputs, list(dict.fromkeys(("labels",) + tuple(outputs))), parameters
+
+
+def v2_completion_result(arrays: dict[str, np.ndarray]) -> CompletionResult:
+    """Batch-of-one inference-protocol outputs -> :class:`CompletionResult` (telemetry aside)."""
+    first = {name: a[0] for name, a in arrays.items()}
+    return CompletionResult(labels=first["labels"], bev=first.get("bev"), confidence=first.get("confidence"),
+                            base_labels=first.get("base_labels"))
+
+
 def _error_message(response: httpx.Response) -> str:
     try:
         payload = response.json()
@@ -333,6 +356,15 @@ class GSSCClient(_Base):
         self._raise_for(response)
         return parse_v2_response(response)
 
+    def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
+                    outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+        """One sweep through the inference protocol (the route the Triton client uses)."""
+        inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
+        t0 = time.perf_counter()
+        result = v2_completion_result(self.infer_v2(model, inputs, names, parameters=parameters))
+        result.latency_s, result.model = time.perf_counter() - t0, model
+        return result
+
     def models(self) -> dict:
         response, _ = self.request("GET", "/v1/models")
         self._raise_for(response)
@@ -412,6 +444,14 @@ class AsyncGSSCClient(_Base):
         response, _ = await self.request("POST", f"/v2/models/{model}/infer", content=body, headers=headers)
         self._raise_for(response)
         return parse_v2_response(response)
+
+    async def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
+                          outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+        inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
+        t0 = time.perf_counter()
+        result = v2_completion_result(await self.infer_v2(model, inputs, names, parameters=parameters))
+        result.latency_s, result.model = time.perf_counter() - t0, model
+        return result
 
     async def models(self) -> dict:
         response, _ = await self.request("GET", "/v1/models")

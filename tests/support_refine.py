@@ -52,21 +52,19 @@ def make_base_predictions(dataset: Path, root: Path, keys: list[str]) -> None:
 
 
 def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
-    """Save a tiny S2D2 denoiser with random weights (seeded) as a model-repository checkpoint."""
+    """Save a tiny S2D2 denoiser (one level, width 2) with seeded RANDOM weights as a checkpoint
+    directory of a model repository. Full grid: the SemanticKITTI files are 256 x 256 x 32."""
     import torch
 
-    from models.checkpoints import ModelCard, save_checkpoint
-    from models.refiner import RefinerConfig, S2D2Denoiser
+    from models.checkpoints import ModelCard, build_architecture, save_checkpoint
+    from models.semkitti import CLASS_NAMES
 
     torch.manual_seed(seed)
-    config = RefinerConfig(base_channels=2, channel_mult=(1,), time_emb_dim=4, num_groups=1, num_mid_blocks=0,
-                           lidar_channels=(2, 2), lidar_out_channels=2)
-    module = S2D2Denoiser(config)
-    card = ModelCard(
-        name=directory.name, kind="refiner", architecture="s2d2", config=config.to_dict(), grid=list(GRID_SHAPE),
-        num_classes=20, class_names=[], schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
-        metrics={}, parameter_count=sum(p.numel() for p in module.parameters()), files={},
-        notes="random weights, for tests only (not a trained model)",
-    )
-    save_checkpoint(directory, module, card)
+    config = {"base_channels": 2, "channel_mult": [1], "time_emb_dim": 4, "num_groups": 1, "num_mid_blocks": 0,
+              "lidar_channels": [2, 2], "lidar_out_channels": 2}
+    module = build_architecture("s2d2", config)
+    save_checkpoint(directory, module, ModelCard(
+        name=directory.name, kind="refiner", architecture="s2d2", config=config, grid=GRID_SHAPE,
+        class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
+        notes="random weights for tests; not a trained model"))
     return directory
