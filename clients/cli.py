@@ -11,6 +11,7 @@ import sys
 # Each module defines add_parser(subparsers) and registers a `func` default on its parser.
 COMMAND_MODULES: tuple[str, ...] = (
     "refine",
+    "render",
     "eval",
     "dwiou",
 )
