@@ -55,13 +55,14 @@ OFFICIAL_EPSILON: float = float(np.finfo(np.float32).eps)
 IOU_UNION_EPSILON: float = 1e-15
 
 
-def _as_numpy(x: Any, name: str) -> np.ndarray:
-    """numpy arrays pass through; torch tensors (any device) are detached and copied to the host."""
+def _as_numpy(x: Any, name: str, kinds: str = "ui") -> np.ndarray:
+    """numpy arrays pass through; torch tensors (any device) are detached and copied to the host.
+    ``kinds``: the accepted numpy dtype kinds (integer labels by default, ``"uib"`` for masks)."""
     if hasattr(x, "detach") and hasattr(x, "cpu"):
         x = x.detach().cpu().numpy()
     arr = np.asarray(x)
-    if arr.dtype.kind not in "uib":
-        raise FormatError(f"{name}: expected integer labels, got dtype {arr.dtype}")
+    if arr.dtype.kind not in kinds:
+        raise FormatError(f"{name}: expected integer {'labels' if kinds == 'ui' else 'mask'}, got dtype {arr.dtype}")
     return arr
 
 
@@ -122,7 +123,7 @@ class SSCConfusion:
         target_train = RAW_TO_TRAIN[target]
         mask = target_train != IGNORE_INDEX
         if invalid is not None:
-            invalid = np.asarray(invalid)
+            invalid = _as_numpy(invalid, f"{source} (invalid)", kinds="uib")
             if invalid.shape != target.shape:
                 raise FormatError(f"{source}: invalid mask shape {invalid.shape} differs from target shape {target.shape}")
             mask &= invalid != 1
@@ -142,7 +143,7 @@ class SSCConfusion:
             raise FormatError(f"{source}: prediction shape {pred.shape} differs from target shape {target.shape}")
         valid = target != IGNORE_INDEX
         if mask is not None:
-            mask = _as_numpy(mask, f"{source} (mask)")
+            mask = _as_numpy(mask, f"{source} (mask)", kinds="uib")
             if mask.shape != target.shape:
                 raise FormatError(f"{source}: mask shape {mask.shape} differs from target shape {target.shape}")
             valid &= mask.astype(bool)

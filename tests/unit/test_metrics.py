@@ -264,3 +264,10 @@ def test_dw_iou_rejects_bad_input():
         m.dw_iou(0.2, 1.0, -1.0)
     with pytest.raises(ValueError, match="3 VRU IoUs"):
         m.dw_vru_iou([0.1, 0.2], 1.0)
+
+
+def test_bool_labels_and_float_masks_are_rejected():
+    with pytest.raises(FormatError, match="expected integer labels, got dtype bool"):
+        m.SSCConfusion().add_raw(np.zeros(3, bool), np.zeros(3, np.uint16))
+    with pytest.raises(FormatError, match="invalid.*got dtype float64"):
+        m.SSCConfusion().add_raw(np.zeros(3, np.uint16), np.zeros(3, np.uint16), np.zeros(3))
