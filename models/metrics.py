@@ -436,9 +436,9 @@ def evaluate_predictions(
     frames = list_frames(dataset_root, split, sequences, require=("label", "invalid"), discover="label")
     if not frames:
         where = f"sequences {list(sequences)}" if sequences is not None else f"the {split!r} split"
-        raise MissingFilesError(
-            [Path(dataset_root) / "sequences" / "XX" / "voxels" / "NNNNNN.label"],
-            f"ground-truth voxel labels for {where} (the test split has none: score it on the leaderboard)",
+        raise FileNotFoundError(
+            f"{dataset_root}: no ground-truth voxel labels (sequences/XX/voxels/NNNNNN.label) for {where}: "
+            "nothing to score (the test split has no public labels: score it on the leaderboard)"
         )
     paths = check_predictions(frames, predictions_root)
     conf = SSCConfusion()

@@ -209,3 +209,9 @@ def test_dwiou_table_and_errors(capsys):
     assert "percent in [0, 100]" in capsys.readouterr().err
     assert main(["dwiou", "--iou", "20", "20", "20", "--rate", "0"]) == 1
     assert "rate_fps" in capsys.readouterr().err
+
+
+def test_dataset_without_voxel_labels_fails_clearly(mini_root, tmp_path, capsys):
+    # the real mini dataset ships .bin/.invalid/.occluded but no voxel .label files
+    assert main(["eval", "-d", str(mini_root), "--output", str(tmp_path)]) == 1
+    assert "no ground-truth voxel labels" in capsys.readouterr().err
