@@ -10,6 +10,7 @@ import sys
 # Explicit, ordered list of sub-command modules (no import-everything discovery).
 # Each module defines add_parser(subparsers) and registers a `func` default on its parser.
 COMMAND_MODULES: tuple[str, ...] = (
+    "synth",
     "refine",
     "render",
     "eval",

@@ -1,0 +1,103 @@
+"""`gssc synth`: generate PS³-style synthetic pairs (procedural scene + HALO sweep) as a SemanticKITTI root."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from tqdm import tqdm
+
+log = logging.getLogger("gssc.synth")
+
+GENERATOR_NAME = "procedural-street-v1+halo"
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "synth",
+        help="generate synthetic SSC pairs (complete scene + HALO sweep) in the SemanticKITTI layout",
+        description=(
+            "Writes <out>/sequences/XX/voxels/NNNNNN.{bin,label,invalid,occluded} (+ velodyne/labels). "
+            "Scene i of --seed S is deterministic and independent of --scenes. Split names map to "
+            "sequences: train -> 00..07,09,10; valid -> 08; test -> 11..21; or comma-separated ids; "
+            "scene i goes to sequence seqs[i %% len(seqs)] as frame i."
+        ),
+    )
+    p.add_argument("--scenes", type=int, required=True, help="number of scenes N (scene indices 0..N-1)")
+    p.add_argument("--seed", type=int, required=True, help="dataset seed S (non-negative)")
+    p.add_argument("--out", type=Path, required=True, help="output SemanticKITTI root")
+    p.add_argument("--split-name", default="train", help="train | valid | test | NN[,NN...] (default train)")
+    p.add_argument("--start", type=int, default=0, help="first scene index (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="regenerate frames that already exist")
+    p.add_argument("--ready-file", action="store_true", help="write <out>/READY when every scene is written")
+    p.set_defaults(func=run)
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+            cwd=Path(__file__).resolve().parents[2],
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _make_one(job: tuple[str, str, int, int]) -> int:
+    from models.synthesis.pairs import generate_pair
+    from models.synthesis.writer import frame_for, write_pair
+
+    root, split_name, seed, index = job
+    write_pair(frame_for(root, split_name, index), generate_pair(seed, index))
+    return index
+
+
+def run(args: argparse.Namespace) -> int:
+    from models.synthesis.writer import frame_complete, frame_for, split_sequences, write_manifest
+
+    if args.scenes < 1:
+        raise SystemExit("--scenes must be at least 1")
+    if args.seed < 0 or args.start < 0:
+        raise SystemExit("--seed and --start must be non-negative")
+    if args.workers < 1:
+        raise SystemExit("--workers must be at least 1")
+    try:
+        seqs = split_sequences(args.split_name)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
+    log.info("synth: %d scenes from index %d, seed %d -> %s (split %s: sequences %s)",
+             args.scenes, args.start, args.seed, args.out, args.split_name, ",".join(seqs))
+    indices = range(args.start, args.start + args.scenes)
+    todo = [i for i in indices if args.overwrite or not frame_complete(frame_for(args.out, args.split_name, i))]
+    if len(todo) < args.scenes:
+        log.info("%d of %d frames already exist and are kept", args.scenes - len(todo), args.scenes)
+    try:
+        write_manifest(args.out, {
+            "generator": GENERATOR_NAME, "seed": args.seed, "split_name": args.split_name,
+            "sequences": list(seqs), "scenes": args.start + args.scenes, "commit": _git_commit(),
+            "z_convention": "v1.1",
+        })
+    except ValueError as exc:
+        if not args.overwrite:
+            raise SystemExit(str(exc)) from None
+    (Path(args.out) / "READY").unlink(missing_ok=True)
+    jobs = [(str(args.out), args.split_name, args.seed, i) for i in todo]
+    t0 = time.perf_counter()
+    with tqdm(total=len(jobs), desc="synth", unit="scene") as bar:
+        if args.workers == 1:
+            for job in jobs:
+                _make_one(job)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=args.workers) as pool:
+                for _ in pool.map(_make_one, jobs, chunksize=1):
+                    bar.update()
+    log.info("wrote %d scenes in %.1f s", len(jobs), time.perf_counter() - t0)
+    if args.ready_file:
+        (Path(args.out) / "READY").write_text(f"{args.start + args.scenes} scenes, seed {args.seed}\n")
+    return 0
