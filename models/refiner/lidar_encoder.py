@@ -67,7 +67,7 @@ def _padded_flat(b, x, y, z, shape) -> torch.Tensor:
 
 def make_sites(mask: torch.Tensor) -> SparseSites:
     """Active sites of a ``[B, X, Y, Z]`` bool mask."""
-    shape = tuple(int(s) for s in mask.shape)
+    shape = tuple(mask.shape)  # not int(): keeps the batch size symbolic under ONNX tracing
     coords = torch.nonzero(mask)
     b, x, y, z = coords.unbind(1)
     flat = _padded_flat(b, x + 1, y + 1, z + 1, shape)

@@ -26,6 +26,13 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
+def _avg_pool2(x: torch.Tensor) -> torch.Tensor:
+    """2x average pooling; CPU avg_pool3d has no bfloat16 kernel, so pool in float32 and cast back."""
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu":
+        return F.avg_pool3d(x.float(), 2).to(x.dtype)
+    return F.avg_pool3d(x, 2)
+
+
 def _group_norm(channels: int, num_groups: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(num_groups, channels), channels)
 
@@ -135,12 +142,12 @@ class S2D2Denoiser(nn.Module):
         if bev.ndim == 3:
             bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(x_t.dtype)
         nz = x_t.shape[-1]
-        t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period))
+        t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(self.time_mlp[0].weight.dtype))
 
         bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz)
         bev_embs = [self.bev_embed(bev_3d)]
         for _ in range(levels):
-            bev_embs.append(F.avg_pool3d(bev_embs[-1], 2))
+            bev_embs.append(_avg_pool2(bev_embs[-1]))
         lidar_embs = self.lidar_encoder(lidar)
 
         h = self.voxel_embed(x_t) + self.ssc_embed(x_src)

@@ -1,0 +1,231 @@
+"""The one composition used by the service, the CLI and the batch job (ARCHITECTURE.md):
+
+base labels (from the frozen base, or given by the client) + the sweep's occupancy -> BEV -> views ->
+N correction steps (one denoiser forward per step for the whole batch) -> fused probabilities -> labels.
+
+Arrays at the edges are numpy (uint8 train-id labels, bool occupancy, float32 scan ``[N, 4]``); torch
+tensors inside. Grids of any size divisible by the refiner's ``grid_divisor`` work (tests use 32x32x16).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.geometry import bev_topmost
+from models.schedulers import CorrectionScheduler, DiffusionSchedule
+from models.tta import TTA_MODES, View, fuse_views, tta_elements
+
+log = logging.getLogger(__name__)
+
+NUM_CLASSES_DEFAULT = 20
+
+
+@dataclass
+class PipelineRequest:
+    """One frame: ``occupancy`` ``[X, Y, Z]`` bool (the sweep; needed when steps >= 1 or no base labels),
+    ``base_labels`` ``[X, Y, Z]`` uint8 train ids (client-supplied; else the base runs), ``scan``
+    ``[N, 4]`` float32 (for scan-based bases), ``steps`` N >= 0 (0 = base only), ``tta`` "none" | "d4"."""
+
+    occupancy: np.ndarray | torch.Tensor | None = None
+    base_labels: np.ndarray | torch.Tensor | None = None
+    scan: np.ndarray | torch.Tensor | None = None
+    steps: int = 1
+    tta: str = "none"
+    return_probs: bool = False
+    temperature: float = 1.0
+
+
+@dataclass
+class PipelineOutput:
+    """``labels`` ``[X, Y, Z]`` uint8, ``base_labels`` uint8, ``bev`` ``[X, Y]`` uint8 (of the refined
+    labels), ``probs`` ``[K, X, Y, Z]`` float32 or None, ``confidence`` ``[X, Y, Z]`` float32 (max fused
+    probability; None when steps = 0), ``timings`` seconds per stage: base, bev, refiner, tta, total,
+    and ``refiner_steps`` (one entry per denoiser forward)."""
+
+    labels: np.ndarray
+    base_labels: np.ndarray
+    bev: np.ndarray
+    probs: np.ndarray | None
+    confidence: np.ndarray | None
+    timings: dict = field(default_factory=dict)
+
+
+def _as_tensor(value, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(value).__name__}")
+
+
+class RefinementPipeline:
+    """``RefinementPipeline(refiner, base=None, schedule=None, device="cpu")``.
+
+    ``refiner``: a DenoiserBackend (or an ``S2D2Denoiser``, wrapped in the eager torch backend);
+    ``base``: an ``SSCBase`` (``forward(occupancy [B,1,X,Y,Z], scans) -> logits``) or None when base labels
+    always come from the client."""
+
+    def __init__(self, refiner, base=None, schedule: DiffusionSchedule | None = None, device="cpu",
+                 num_classes: int | None = None):
+        if isinstance(refiner, torch.nn.Module):
+            from models.backends import TorchBackend
+
+            refiner = TorchBackend(refiner, device)
+        self.refiner = refiner
+        self.base = base.eval() if base is not None else None
+        self.schedule = schedule or DiffusionSchedule()
+        self.device = torch.device(device)
+        config = getattr(refiner, "config", None)
+        self.num_classes = int(num_classes or getattr(config, "num_classes", NUM_CLASSES_DEFAULT))
+        self.grid_divisor = int(getattr(config, "grid_divisor", 16))
+
+    # -- public API ---------------------------------------------------------------------------
+    def __call__(self, occupancy=None, base_labels=None, scan=None, steps: int = 1, tta: str = "none",
+                 return_probs: bool = False, temperature: float = 1.0) -> PipelineOutput:
+        request = PipelineRequest(occupancy, base_labels, scan, steps, tta, return_probs, temperature)
+        return self.run_batch([request])[0]
+
+    def run_batch(self, requests: Sequence[PipelineRequest]) -> list[PipelineOutput]:
+        """Refine a batch: requests sharing (grid, steps, tta, temperature) share one denoiser forward per
+        step. Returns one output per request, in order."""
+        requests = list(requests)
+        if not requests:
+            return []
+        prepared = [self._validate(i, r) for i, r in enumerate(requests)]
+        outputs: list[PipelineOutput | None] = [None] * len(requests)
+        groups: dict[tuple, list[int]] = {}
+        for i, (req, grid) in enumerate(prepared):
+            groups.setdefault((grid, req.steps, req.tta, float(req.temperature)), []).append(i)
+        for (grid, steps, tta, temperature), indices in groups.items():
+            for i, out in zip(indices, self._run_group([prepared[i][0] for i in indices], grid, steps, tta, temperature)):
+                outputs[i] = out
+        return outputs  # type: ignore[return-value]
+
+    # -- internals ----------------------------------------------------------------------------
+    def _validate(self, index: int, req: PipelineRequest) -> tuple[PipelineRequest, tuple[int, int, int]]:
+        who = f"request {index}"
+        if not isinstance(req.steps, (int, np.integer)) or isinstance(req.steps, bool) or req.steps < 0:
+            raise ValueError(f"{who}: steps must be an integer >= 0, got {req.steps!r}")
+        if req.tta not in TTA_MODES:
+            raise ValueError(f"{who}: tta must be one of {TTA_MODES}, got {req.tta!r}")
+        if not req.temperature > 0:
+            raise ValueError(f"{who}: temperature must be > 0, got {req.temperature}")
+        grid = None
+        occupancy = base_labels = None
+        if req.occupancy is not None:
+            occupancy = _as_tensor(req.occupancy, f"{who}: occupancy")
+            if occupancy.ndim != 3:
+                raise ValueError(f"{who}: occupancy must be [X, Y, Z], got shape {tuple(occupancy.shape)}")
+            if occupancy.dtype != torch.bool:
+                if occupancy.is_floating_point() or occupancy.dtype in (torch.uint8, torch.int64, torch.int32):
+                    values = torch.unique(occupancy)
+                    if not bool(((values == 0) | (values == 1)).all()):
+                        raise ValueError(f"{who}: occupancy must be binary, found values {values[:5].tolist()}")
+                occupancy = occupancy != 0
+            grid = tuple(occupancy.shape)
+        if req.base_labels is not None:
+            base_labels = _as_tensor(req.base_labels, f"{who}: base_labels")
+            if base_labels.ndim != 3:
+                raise ValueError(f"{who}: base_labels must be [X, Y, Z], got shape {tuple(base_labels.shape)}")
+            if base_labels.is_floating_point() or base_labels.dtype == torch.bool:
+                raise ValueError(f"{who}: base_labels must be integer train ids, got {base_labels.dtype}")
+            lo, hi = int(base_labels.min()), int(base_labels.max())
+            if lo < 0 or hi >= self.num_classes:
+                raise ValueError(f"{who}: base_labels must be train ids 0..{self.num_classes - 1}, found {lo}..{hi}")
+            if grid is not None and tuple(base_labels.shape) != grid:
+                raise ValueError(f"{who}: base_labels shape {tuple(base_labels.shape)} differs from occupancy {grid}")
+            grid = tuple(base_labels.shape)
+        if base_labels is None:
+            if self.base is None:
+                raise ValueError(f"{who}: no base model is loaded, so base_labels must be given")
+            if occupancy is None:
+                raise ValueError(f"{who}: the base needs the sweep's occupancy")
+            if getattr(self.base, "needs_scan", False) and req.scan is None:
+                raise ValueError(f"{who}: base {type(self.base).__name__} needs the raw scan")
+        if req.steps >= 1 and occupancy is None:
+            raise ValueError(f"{who}: the refiner conditions on the sweep: occupancy is required when steps >= 1")
+        if grid is None:
+            raise ValueError(f"{who}: give occupancy and/or base_labels")
+        d = self.grid_divisor
+        if req.steps >= 1 and any(g % d for g in grid):
+            raise ValueError(f"{who}: grid {grid} must be divisible by {d} on every axis")
+        if req.steps >= 1:
+            tta_elements(req.tta, grid)
+        scan = None if req.scan is None else _as_tensor(req.scan, f"{who}: scan").float()
+        checked = PipelineRequest(occupancy, base_labels, scan, int(req.steps), req.tta, req.return_probs,
+                                  float(req.temperature))
+        return checked, grid
+
+    def _run_base(self, reqs: list[PipelineRequest]) -> torch.Tensor:
+        need = [i for i, r in enumerate(reqs) if r.base_labels is None]
+        labels = [None if r.base_labels is None else r.base_labels.to(torch.int64) for r in reqs]
+        if need:
+            occ = torch.stack([reqs[i].occupancy for i in need]).unsqueeze(1).to(self.device, torch.float32)
+            scans = [reqs[i].scan for i in need] if getattr(self.base, "needs_scan", False) else None
+            with torch.inference_mode():
+                logits = self.base(occ, scans)
+            predicted = logits.argmax(dim=1).cpu()
+            for j, i in enumerate(need):
+                labels[i] = predicted[j]
+        return torch.stack(labels)
+
+    def _sample(self, view: View, steps: int, temperature: float, step_times: list) -> torch.Tensor:
+        """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step)."""
+        k = self.num_classes
+        scheduler = CorrectionScheduler(self.schedule)
+        scheduler.set_timesteps(steps)
+        x_src = F.one_hot(view.base_labels, k).permute(0, 4, 1, 2, 3).to(torch.float32).to(self.device)
+        bev = F.one_hot(view.bev, k).permute(0, 3, 1, 2).to(torch.float32).to(self.device)
+        lidar = view.lidar.to(self.device)
+        x = x_src
+        batch = x_src.shape[0]
+        for t in scheduler.timesteps:
+            start = time.perf_counter()
+            logits = self.refiner(x, torch.full((batch,), t, dtype=torch.int64, device=self.device), x_src, bev, lidar)
+            step_times.append(time.perf_counter() - start)
+            x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
+        return x
+
+    def _run_group(self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float) -> list[PipelineOutput]:
+        total_start = time.perf_counter()
+        timings = {"base": 0.0, "bev": 0.0, "refiner": 0.0, "tta": 0.0}
+        start = time.perf_counter()
+        base_labels = self._run_base(reqs)  # [B, X, Y, Z] int64
+        timings["base"] = time.perf_counter() - start
+        step_times: list[float] = []
+        probs = None
+        if steps == 0:
+            labels = base_labels
+        else:
+            lidar = torch.stack([r.occupancy for r in reqs]).unsqueeze(1).to(torch.float32)
+
+            def run_view(view: View) -> torch.Tensor:
+                start_v = time.perf_counter()
+                probs_v = self._sample(view, steps, temperature, step_times)
+                timings["refiner"] += time.perf_counter() - start_v
+                return probs_v.cpu()
+
+            probs = fuse_views(run_view, base_labels, lidar, tta, timings)
+            labels = probs.argmax(dim=1)
+        refined_bev = bev_topmost(labels)
+        elapsed = time.perf_counter() - total_start
+        outputs = []
+        for b, req in enumerate(reqs):
+            confidence = None if probs is None else probs[b].amax(dim=0).numpy().astype(np.float32)
+            out_timings = dict(timings, total=elapsed, refiner_steps=list(step_times), batch_size=len(reqs))
+            outputs.append(PipelineOutput(
+                labels=labels[b].to(torch.uint8).numpy(),
+                base_labels=base_labels[b].to(torch.uint8).numpy(),
+                bev=refined_bev[b].to(torch.uint8).numpy(),
+                probs=probs[b].numpy().astype(np.float32) if (req.return_probs and probs is not None) else None,
+                confidence=confidence,
+                timings=out_timings,
+            ))
+        return outputs
