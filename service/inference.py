@@ -30,7 +30,6 @@ class BatchKey(NamedTuple):
     base: str
     steps: int
     tta: str
-    return_probs: bool
 
 
 @dataclass
@@ -76,32 +75,38 @@ def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: lis
     pipe = repository.pipeline(key.refiner, key.base)
     requests = [
         PipelineRequest(occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan,
-                        steps=key.steps, tta=key.tta, return_probs=key.return_probs)
+                        steps=key.steps, tta=key.tta)
         for p in payloads
     ]
     return pipe.run_batch(requests)
 
 
 def resolve_key(state: ServiceState, model: str | None, base: str | None, steps: int | None, tta: str | None,
-                return_probs: bool, client_base: bool) -> BatchKey:
+                client_base: bool) -> BatchKey:
+    """Validated batch key; 404 for unknown names, 422 for parameters out of range."""
     repository, _ = state.require_ready()
     refiner, base_name = repository.resolve(model, base, client_base)
     settings = state.settings
     steps = settings.default_steps if steps is None else int(steps)
-    if not 1 <= steps <= settings.max_steps:
-        raise UnprocessableInput(f"steps must lie in 1..{settings.max_steps}, got {steps}")
+    if not 0 <= steps <= settings.max_steps:
+        raise UnprocessableInput(f"steps must lie in 0..{settings.max_steps} (0 = base only), got {steps}")
     tta = tta or settings.default_tta
     if tta not in TTA_MODES:
         raise UnprocessableInput(f"tta must be one of {TTA_MODES}, got {tta!r}")
-    return BatchKey(refiner, base_name, steps, tta, bool(return_probs))
+    if tta == "d4" and state.grid.shape[0] != state.grid.shape[1]:
+        raise UnprocessableInput(f"tta=d4 rotates the x-y plane and needs a square grid; this grid is {state.grid.shape}")
+    return BatchKey(refiner, base_name, steps, tta)
 
 
 async def run_inference(state: ServiceState, key: BatchKey, decoded: DecodedInput, decode_s: float,
                         is_disconnected: Callable[[], Awaitable[bool]] | None) -> InferenceResult:
     """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
     _, batcher = state.require_ready()
-    if key.base != CLIENT_BASE and decoded.occupancy is None:
+    if decoded.occupancy is None and key.base != CLIENT_BASE:
         raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
+    if decoded.occupancy is None and key.steps >= 1:
+        raise UnprocessableInput("the refiner conditions on the sweep: send its packed occupancy with the base "
+                                 "prediction (or steps=0)")
     item = batcher.submit(key, decoded, state.settings.request_deadline_s)
     state.telemetry.in_flight.inc()
     try:

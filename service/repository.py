@@ -125,6 +125,10 @@ class ModelRepository:
             if tuple(card.grid) != self.grid_shape:
                 raise RepositoryError(f"{directory}: model grid {tuple(card.grid)} differs from the served grid "
                                       f"{self.grid_shape} (setting grid_shape)")
+            divisor = int(getattr(getattr(module, "config", None), "grid_divisor", 1) or 1)
+            if card.kind == "refiner" and any(g % divisor for g in self.grid_shape):
+                raise RepositoryError(f"{directory}: refiner {card.name} needs a grid divisible by {divisor}, "
+                                      f"the served grid is {self.grid_shape}")
             if card.kind not in ("base", "refiner"):
                 logger.info("skipping %s: kind %r is not served", directory, card.kind)
                 continue
@@ -176,7 +180,7 @@ class ModelRepository:
             return self._pipelines[key]
 
     def _build_pipeline(self, refiner: str, base: str):
-        from models.backends import TorchBackend
+        from models.backends import build_backend
         from models.pipeline import RefinementPipeline
         from models.schedulers import DiffusionSchedule
 
@@ -184,7 +188,7 @@ class ModelRepository:
         path = self.execution_path
         if self.dtype == "bfloat16" and path == "eager":
             path = "bf16_autocast"
-        backend = TorchBackend(self.models[refiner].module, device=self.device, path=path)
+        backend = build_backend(path, self.models[refiner].module, self.device)
         schedule = DiffusionSchedule.from_dict(card.schedule)
         base_module = None if base == CLIENT_BASE else self.models[base].module
         return RefinementPipeline(backend, base_module, schedule, device=self.device)

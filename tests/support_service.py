@@ -58,3 +58,31 @@ def sparse_occupancy(grid: tuple[int, int, int], fraction: float = 0.02, seed: i
     """A random bool occupancy ``grid`` for small-grid tests (real sweeps are full-grid)."""
     rng = np.random.default_rng(seed)
     return rng.random(grid) < fraction
+
+
+def wait_until_ready(client, timeout_s: float = 120.0) -> None:
+    """Poll ``/readyz`` of an in-process ``TestClient`` until 200 (raises with the last answer)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    response = None
+    while time.monotonic() < deadline:
+        response = client.get("/readyz")
+        if response.status_code == 200:
+            return
+        if "failed to load" in response.text:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"the app did not become ready: {response.status_code if response else None} "
+                         f"{response.text if response else ''}")
+
+
+def metric_value(text: str, name: str, **labels) -> float:
+    """The value of one sample in a Prometheus text exposition (0.0 when absent)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == str(v) for k, v in labels.items()):
+                return float(sample.value)
+    return 0.0

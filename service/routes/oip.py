@@ -25,7 +25,7 @@ from fastapi.responses import JSONResponse, Response
 
 from service import codecs
 from service.codecs import DecodedInput
-from service.errors import BadInput, NotFound
+from service.errors import BadInput, NotFound, UnprocessableInput
 from service.inference import finish, resolve_key, run_inference
 from service.routes.deps import State, label_model, parse_json_object, read_body, require_token
 
@@ -269,8 +269,7 @@ async def infer(name: str, request: Request, state: State, version: str | None =
     steps = parameters.get("steps")
     if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool)):
         raise BadInput(f"parameter steps must be an integer, got {steps!r}")
-    key = resolve_key(state, name, parameters.get("base"), steps, parameters.get("tta"),
-                      any(n == "confidence" for n, _ in requested), "base_labels" in inputs)
+    key = resolve_key(state, name, parameters.get("base"), steps, parameters.get("tta"), "base_labels" in inputs)
     label_model(request, key.refiner)
     frames = _decode_inputs(state, inputs)
     decode_s = time.monotonic() - started
@@ -280,6 +279,8 @@ async def infer(name: str, request: Request, state: State, version: str | None =
     out_specs, chunks = [], []
     for out_name, as_binary in requested:
         if out_name == "confidence":
+            if any(r.output.confidence is None for r in results):
+                raise UnprocessableInput("confidence needs at least one refiner step (steps >= 1)")
             array = np.stack([np.asarray(r.output.confidence, dtype="<f4") for r in results])
             datatype = "FP32"
         else:

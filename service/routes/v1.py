@@ -46,7 +46,7 @@ class CompleteJSONRequest(BaseModel):
     base_dtype: Literal["uint16", "uint8"] = Field("uint8", description="uint16 raw ids or uint8 train ids")
     model: str | None = None
     base: str | None = None
-    steps: int | None = Field(None, ge=1, le=100)
+    steps: int | None = Field(None, ge=0, le=100)
     tta: Literal["none", "d4"] | None = None
     outputs: list[str] | None = None
     encoding: Literal["train", "raw"] | None = None
@@ -99,7 +99,7 @@ def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[
     for name in names:
         if name == "confidence":
             if output.confidence is None:
-                raise UnprocessableInput("the pipeline returned no confidence for this request")
+                raise UnprocessableInput("confidence needs at least one refiner step (steps >= 1)")
             arrays.append((name, np.ascontiguousarray(output.confidence, dtype="<f4")))
         else:
             arrays.append((name, codecs.encode_labels(np.asarray(getattr(output, name)), encoding)))
@@ -122,12 +122,12 @@ async def _complete(request: Request, state, body: bytes, decode_started: float,
     if req is not None:
         # names first: an unknown model is a 404 before any decoding work
         key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          "confidence" in outputs, req.base_labels is not None)
+                          req.base_labels is not None)
         label_model(request, key.refiner)
         decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
     else:
         key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          "confidence" in outputs, binary_kind == "base")
+                          binary_kind == "base")
         label_model(request, key.refiner)
         decoded = codecs.decode_binary_input(body, grid, binary_kind or "occupancy", binary_dtype,
                                              state.settings.max_scan_points)
@@ -144,7 +144,7 @@ async def complete(
     state: State,
     model: Annotated[str | None, Query(description="refiner name (GET /v1/models); default from deployment.json")] = None,
     base: Annotated[str | None, Query(description="base name, or 'client' with a base prediction in the body")] = None,
-    steps: Annotated[int | None, Query(ge=1, le=100, description="refiner steps N")] = None,
+    steps: Annotated[int | None, Query(ge=0, le=100, description="refiner steps N (0 = base only)")] = None,
     tta: Annotated[Literal["none", "d4"] | None, Query(description="test-time augmentation")] = None,
     outputs: Annotated[str | None, Query(description="comma-separated: labels, bev, confidence, base_labels")] = None,
     encoding: Annotated[Literal["train", "raw"] | None, Query(description="labels as uint8 train ids or uint16 raw ids")] = None,
@@ -203,7 +203,7 @@ async def evaluate(request: Request, state: State) -> JSONResponse:
     invalid = None
     if req.invalid is not None:
         invalid = codecs.decode_occupancy(codecs.b64decode(req.invalid, "invalid"), grid, "packed")
-    key = resolve_key(state, req.model, req.base, req.steps, req.tta, False, req.base_labels is not None)
+    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None)
     label_model(request, key.refiner)
     decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
     decode_s = time.monotonic() - started
