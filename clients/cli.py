@@ -15,6 +15,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "render",
     "eval",
     "dwiou",
+    "serve",
 )
 
 
