@@ -1,0 +1,296 @@
+"""``gssc bench``: load a running gssc server over loopback and report what it sustains.
+
+Two load shapes:
+- closed loop (default): ``concurrency`` clients, each sending its next request as soon as the
+  previous answer arrives, for ``requests`` requests in all or ``duration_s`` seconds;
+- open loop (``rate``): requests start at fixed intervals ``1 / rate`` whatever the answers do, for
+  ``requests`` requests or ``duration_s`` seconds; an overloaded server shows as its own 429/503/504.
+  ``concurrency`` (when given) caps the requests in flight: one that finds no free slot is counted
+  ``dropped_client_side`` and never sent.
+
+Every request is sent exactly once (no client retries), so the number sent equals the increase of
+the server's ``gssc_requests_total{route="/v1/complete"}``; the report checks it. Figures: latency
+p50/p95/p99 of the answered (200) requests, throughput, status counts, the per-stage mean latency
+from the increase of ``gssc_stage_latency_seconds_{sum,count}`` over the run, and DW-VRU-IoU
+(SPEC §5) from the refiner card's validated VRU IoUs at the measured throughput.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import AsyncGSSCClient, GSSCClient, GSSCError
+from models.metrics import dw_vru_iou
+
+log = logging.getLogger(__name__)
+
+ROUTE = "/v1/complete"
+OPEN_LOOP_MAX_IN_FLIGHT = 1024
+DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Prometheus
+
+
+def scrape(metrics_text: str) -> dict:
+    """The figures the bench needs from ``/metrics``: request counts per (route, status) and the
+    stage-latency ``sum`` / ``count`` per stage."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    requests: dict[tuple[str, str], float] = {}
+    stage_sum: dict[str, float] = {}
+    stage_count: dict[str, float] = {}
+    for family in text_string_to_metric_families(metrics_text):
+        for s in family.samples:
+            if s.name == "gssc_requests_total":
+                key = (s.labels.get("route", ""), s.labels.get("status", ""))
+                requests[key] = requests.get(key, 0.0) + s.value
+            elif s.name == "gssc_stage_latency_seconds_sum":
+                stage_sum[s.labels["stage"]] = s.value
+            elif s.name == "gssc_stage_latency_seconds_count":
+                stage_count[s.labels["stage"]] = s.value
+    return {"requests": requests, "stage_sum": stage_sum, "stage_count": stage_count}
+
+
+def scrape_delta(before: dict, after: dict) -> dict:
+    """Requests counted by the server during the run (by status) and the mean seconds per stage."""
+    by_status: dict[str, int] = {}
+    for (route, status), value in after["requests"].items():
+        if route == ROUTE:
+            delta = int(round(value - before["requests"].get((route, status), 0.0)))
+            if delta:
+                by_status[status] = delta
+    stages = {}
+    for stage, total in after["stage_sum"].items():
+        count = after["stage_count"].get(stage, 0.0) - before["stage_count"].get(stage, 0.0)
+        if count > 0:
+            stages[stage] = {"mean_s": (total - before["stage_sum"].get(stage, 0.0)) / count,
+                             "observations": int(round(count))}
+    return {"requests_by_status": by_status, "requests": sum(by_status.values()), "stages": stages}
+
+
+# ---------------------------------------------------------------------------------------------
+# Load
+
+
+@dataclasses.dataclass
+class Sample:
+    start_s: float
+    latency_s: float
+    status: int
+    error: str = ""
+
+
+@dataclasses.dataclass
+class BenchConfig:
+    server: str
+    concurrency: int | None = None  # closed loop: clients (default 1); open loop: in-flight cap (default none)
+    requests: int | None = None
+    duration_s: float | None = None
+    rate: float | None = None
+    steps: int | None = None
+    tta: str | None = None
+    model: str | None = None
+    token: str | None = None
+    timeout_s: float = 120.0
+
+    def validate(self) -> None:
+        if (self.requests is None) == (self.duration_s is None):
+            raise ValueError("give exactly one of --requests N or --duration S")
+        if self.requests is not None and self.requests < 1:
+            raise ValueError(f"--requests must be >= 1, got {self.requests}")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise ValueError(f"--duration must be > 0, got {self.duration_s}")
+        if self.concurrency is not None and self.concurrency < 1:
+            raise ValueError(f"--concurrency must be >= 1, got {self.concurrency}")
+        if self.rate is not None and self.rate <= 0:
+            raise ValueError(f"--rate must be > 0, got {self.rate}")
+
+
+async def _one(client: AsyncGSSCClient, cfg: BenchConfig, payload: dict, t_origin: float) -> Sample:
+    start = time.perf_counter()
+    try:
+        await client.complete(**payload, model=cfg.model, steps=cfg.steps, tta=cfg.tta, outputs=("labels",))
+        status, error = 200, ""
+    except GSSCError as exc:
+        status, error = exc.status, exc.message
+    except Exception as exc:  # noqa: BLE001 - a transport failure is a result of the run, recorded
+        status, error = 0, f"{type(exc).__name__}: {exc}"
+    return Sample(start - t_origin, time.perf_counter() - start, status, error)
+
+
+async def _run_load(cfg: BenchConfig, payloads: list[dict]) -> tuple[list[Sample], int, float]:
+    """Returns (samples, dropped, wall seconds)."""
+    samples: list[Sample] = []
+    dropped = 0
+    in_flight_cap = cfg.concurrency or (1 if cfg.rate is None else OPEN_LOOP_MAX_IN_FLIGHT)
+    async with AsyncGSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s, max_retries=0,
+                               max_connections=in_flight_cap) as client:
+        t0 = time.perf_counter()
+        deadline = t0 + cfg.duration_s if cfg.duration_s else None
+        counter = iter(range(10 ** 12))
+
+        def next_index() -> int | None:
+            if deadline is not None and time.perf_counter() >= deadline:
+                return None
+            i = next(counter)
+            return i if cfg.requests is None or i < cfg.requests else None
+
+        if cfg.rate is None:  # closed loop
+            async def worker():
+                while (i := next_index()) is not None:
+                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0))
+
+            await asyncio.gather(*(worker() for _ in range(in_flight_cap)))
+        else:  # open loop
+            slots = asyncio.Semaphore(in_flight_cap)
+            tasks = []
+
+            async def fire(i):
+                try:
+                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0))
+                finally:
+                    slots.release()
+
+            while (i := next_index()) is not None:
+                due = t0 + i / cfg.rate
+                if (wait := due - time.perf_counter()) > 0:
+                    await asyncio.sleep(wait)
+                if deadline is not None and time.perf_counter() >= deadline:
+                    break
+                if slots.locked():
+                    dropped += 1
+                    continue
+                await slots.acquire()
+                tasks.append(asyncio.create_task(fire(i)))
+            await asyncio.gather(*tasks)
+        wall = time.perf_counter() - t0
+    return samples, dropped, wall
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p95": None, "p99": None, "mean": None, "max": None}
+    arr = np.asarray(values)
+    return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95)),
+            "p99": float(np.percentile(arr, 99)), "mean": float(arr.mean()), "max": float(arr.max())}
+
+
+def _validated_vru(models: dict, refiner: str | None) -> tuple[str | None, list[float] | None]:
+    name = refiner or models.get("default_refiner")
+    for m in models.get("models", []):
+        if m.get("name") == name:
+            return name, m.get("validated_vru_iou")
+    return name, None
+
+
+def run_bench(cfg: BenchConfig, payloads: list[dict]) -> dict:
+    """Run the load and return the report (see the module docstring). ``payloads``: keyword
+    arguments of :meth:`GSSCClient.complete` (``occupancy`` / ``base_labels``), cycled through."""
+    cfg.validate()
+    if not payloads:
+        raise ValueError("no request payloads")
+    with GSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s) as sync:
+        sync.wait_ready(timeout_s=cfg.timeout_s)
+        models = sync.models()
+        before = scrape(sync.metrics())
+        samples, dropped, wall = asyncio.run(_run_load(cfg, payloads))
+        after = scrape(sync.metrics())
+    server = scrape_delta(before, after)
+    ok = [s.latency_s for s in samples if s.status == 200]
+    statuses: dict[str, int] = {}
+    for s in samples:
+        statuses[str(s.status)] = statuses.get(str(s.status), 0) + 1
+    throughput = len(ok) / wall if wall > 0 else 0.0
+    refiner, vru = _validated_vru(models, cfg.model)
+    dw = None
+    if vru is not None and throughput > 0:
+        dw = {f"{w:g}": dw_vru_iou(vru, throughput, w) for w in DW_WINDOWS_S}
+    errors = sorted({s.error for s in samples if s.error})[:10]
+    return {
+        "config": dataclasses.asdict(cfg) | {"token": None, "mode": "open-loop" if cfg.rate else "closed-loop"},
+        "refiner": refiner,
+        "sent": len(samples),
+        "dropped_client_side": dropped,
+        "status_counts": statuses,
+        "wall_s": wall,
+        "throughput_fps": throughput,
+        "latency_s": _percentiles(ok),
+        "server": server,
+        "server_count_matches": server["requests"] == len(samples),
+        "validated_vru_iou": vru,
+        "dw_vru_iou": dw,
+        "errors": errors,
+        "latencies_s": ok,
+    }
+
+
+def write_plot(report: dict, path: str | os.PathLike) -> Path:
+    """PNG: the latency CDF of answered requests and the per-stage mean latency bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    lat = np.sort(np.asarray(report["latencies_s"]))
+    if lat.size:
+        ax1.step(lat * 1000, np.arange(1, lat.size + 1) / lat.size, where="post")
+        for q in ("p50", "p95", "p99"):
+            ax1.axvline(report["latency_s"][q] * 1000, ls=":", c="grey")
+    ax1.set(xlabel="latency (ms)", ylabel="fraction of requests", ylim=(0, 1.02),
+            title=f"latency CDF ({report['config']['mode']}, {report['throughput_fps']:.2f} frames/s)")
+    stages = report["server"]["stages"]
+    names = [s for s in ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total") if s in stages]
+    ax2.bar(names, [stages[s]["mean_s"] * 1000 for s in names])
+    ax2.set(ylabel="mean latency (ms)", title="per stage (server /metrics)")
+    ax2.tick_params(axis="x", rotation=30)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def summary_lines(report: dict) -> list[str]:
+    lat = report["latency_s"]
+    ms = (lambda v: f"{v * 1000:.1f} ms" if v is not None else "n/a")
+    lines = [
+        f"{report['config']['mode']}: sent {report['sent']} requests in {report['wall_s']:.2f} s "
+        f"(concurrency {report['config']['concurrency'] or '-'}" + (f", rate {report['config']['rate']}/s" if report['config']['rate'] else "")
+        + f"), dropped client-side {report['dropped_client_side']}",
+        f"status: {report['status_counts']}; server counted {report['server']['requests']} "
+        f"({'matches' if report['server_count_matches'] else 'DOES NOT MATCH'})",
+        f"latency p50 {ms(lat['p50'])}  p95 {ms(lat['p95'])}  p99 {ms(lat['p99'])}  throughput {report['throughput_fps']:.3f} frames/s",
+        "stages (server mean): " + ", ".join(f"{k} {v['mean_s'] * 1000:.1f} ms" for k, v in report["server"]["stages"].items()),
+    ]
+    if report["dw_vru_iou"]:
+        lines.append(f"DW-VRU-IoU of {report['refiner']} at {report['throughput_fps']:.3f} frames/s: "
+                     + ", ".join(f"T_w={w} s: {100 * v:.1f}" for w, v in report["dw_vru_iou"].items()))
+    else:
+        lines.append(f"DW-VRU-IoU: n/a (the card of {report['refiner']} holds no validated VRU IoUs)")
+    if report["errors"]:
+        lines.append("errors: " + "; ".join(report["errors"]))
+    return lines
+
+
+def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "bench.json"
+    json_path.write_text(json.dumps(report, indent=2))
+    return json_path, write_plot(report, out_dir / "bench.png")
