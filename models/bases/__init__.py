@@ -18,6 +18,7 @@ from models.bases.lmscnet import (
     load_official_lmscnet,
 )
 from models.bases.precomputed import LAYOUTS as PREDICTION_LAYOUTS, PrecomputedBase, PredictionFolder, build_precomputed
+from models.bases.scpnet import OFFICIAL_PARAMETERS as _SCPNET_PARAMETERS, SCPNet, build_scpnet, load_official_scpnet
 from models.registry import ARCHITECTURES, Registry
 
 BASES: Registry[BaseSpec] = Registry("base")
@@ -40,6 +41,12 @@ _register(BaseSpec(
     description="LMSCNet-SS: LMSCNet with only the full-scale 3D head",
     official_parameter_count=_LMSCNET_PARAMETERS["lmscnet-ss"],
     import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=True),
+))
+_register(BaseSpec(
+    name="scpnet", builder=build_scpnet, needs_scan=True,
+    description="SCPNet (Xia et al. 2023): point MLP, dense multi-path completion block, asymmetric sparse U-Net",
+    official_parameter_count=_SCPNET_PARAMETERS,
+    import_official=load_official_scpnet,
 ))
 
 # Not an architecture (nothing to save in a model card): predictions computed elsewhere.
@@ -68,6 +75,6 @@ def import_official(name: str, path, config: dict | None = None) -> SSCBase:
 
 __all__ = [
     "BASES", "BaseSpec", "CheckpointError", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
-    "PredictionFolder", "SSCBase", "base_names", "check_occupancy",
-    "check_scans", "get_base", "import_official", "load_official_lmscnet",
+    "PredictionFolder", "SCPNet", "SSCBase", "base_names", "check_occupancy",
+    "check_scans", "get_base", "import_official", "load_official_lmscnet", "load_official_scpnet",
 ]
