@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "eval",
     "dwiou",
     "serve",
+    "train",
 )
 
 
