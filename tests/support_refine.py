@@ -6,12 +6,14 @@ The tiny refiner has random weights: it exercises the real pipeline end to end, 
 from __future__ import annotations
 
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from models.semkitti import GRID_SHAPE, TRAIN_TO_RAW, read_bits
 
+TEST_SEQUENCES = [f"{i:02d}" for i in range(11, 22)]
 REAL_SWEEPS = ("08/000000", "08/000005", "08/000010", "08/000015", "08/000020", "08/000025")
 
 
@@ -68,3 +70,25 @@ def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
         class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
         notes="random weights for tests; not a trained model"))
     return directory
+
+
+def validator_problems(zip_path: Path, expected: dict[str, list[str]]) -> list[str]:
+    """SPEC §2: explicit entries sequences/, sequences/11/..21/ and each predictions/; one
+    4,194,304-byte file per test frame; nothing else but an optional description.txt."""
+    problems = []
+    with zipfile.ZipFile(zip_path) as zf:
+        infos = {i.filename: i for i in zf.infolist()}
+    dirs = ["sequences/"] + [f"sequences/{s}/" for s in TEST_SEQUENCES] + [f"sequences/{s}/predictions/" for s in TEST_SEQUENCES]
+    for d in dirs:
+        if d not in infos or not infos[d].filename.endswith("/"):
+            problems.append(f"no directory entry {d}")
+    files = {f"sequences/{s}/predictions/{f}.label" for s, ids in expected.items() for f in ids}
+    for name in files:
+        if name not in infos:
+            problems.append(f"missing {name}")
+        elif infos[name].file_size != 4_194_304:
+            problems.append(f"size {name}")
+    for name in infos:
+        if name not in files and name not in dirs and name != "description.txt":
+            problems.append(f"extra {name}")
+    return problems

@@ -1,7 +1,7 @@
 """The leaderboard zip: written with explicit directory entries, checked against SPEC §2's rules.
 
-``validator_problems`` re-implements the validator's rules from SPEC §2 directly on ``zipfile``,
-independently of ``clients.submission``."""
+``support_refine.validator_problems`` re-implements the validator's rules from SPEC §2 directly on
+``zipfile``, independently of ``clients.submission``."""
 
 from __future__ import annotations
 
@@ -13,31 +13,7 @@ import pytest
 
 from clients.submission import SubmissionError, check_submission_zip, frames_by_sequence, write_submission_zip
 from models.semkitti import Frame
-
-TEST_SEQUENCES = [f"{i:02d}" for i in range(11, 22)]
-
-
-def validator_problems(zip_path: Path, expected: dict[str, list[str]]) -> list[str]:
-    """SPEC §2: explicit entries sequences/, sequences/11/..21/ and each predictions/; one
-    4,194,304-byte file per test frame; nothing else but an optional description.txt."""
-    problems = []
-    with zipfile.ZipFile(zip_path) as zf:
-        infos = {i.filename: i for i in zf.infolist()}
-    dirs = ["sequences/"] + [f"sequences/{s}/" for s in TEST_SEQUENCES] + [f"sequences/{s}/predictions/" for s in TEST_SEQUENCES]
-    for d in dirs:
-        if d not in infos or not infos[d].filename.endswith("/"):
-            problems.append(f"no directory entry {d}")
-    files = {f"sequences/{s}/predictions/{f}.label" for s, ids in expected.items() for f in ids}
-    for name in files:
-        if name not in infos:
-            problems.append(f"missing {name}")
-        elif infos[name].file_size != 4_194_304:
-            problems.append(f"size {name}")
-    for name in infos:
-        if name not in files and name not in dirs and name != "description.txt":
-            problems.append(f"extra {name}")
-    return problems
-
+from support_refine import TEST_SEQUENCES, validator_problems
 
 def _predictions(root: Path, keys: list[str]) -> list[Frame]:
     frames = []
