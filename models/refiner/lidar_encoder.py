@@ -235,6 +235,18 @@ class SpconvLiDAREncoder(_EncoderLayout):
         self._spconv = spconv
 
     def forward(self, lidar: torch.Tensor) -> list[torch.Tensor]:
+        if lidar.device.type != "cpu":
+            return self._forward(lidar)
+        # spconv 2.3.8's CPU Native kernels race when torch runs more than one intra-op thread (measured:
+        # ~0.5 errors on a few % of the sites with 2 threads, exact with 1), so run them single-threaded.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._forward(lidar)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _forward(self, lidar: torch.Tensor) -> list[torch.Tensor]:
         spconv = self._spconv
         _check_lidar(lidar, self.in_channels, self.num_levels)
         mask, occupied = lidar_active_mask(lidar)
