@@ -22,11 +22,16 @@ REFINER_NAME = "s2d2-test"
 # Table VIII of the paper (SPEC §5): S2D2 N=1 per-class VRU IoUs, percent.
 FIXTURE_VRU_IOU_PERCENT = {"person": 23.2, "bicyclist": 23.3, "motorcyclist": 12.4}
 RANDOM_WEIGHTS_NOTE = "random weights for tests; not a trained model"
+# The narrowest S2D2 the config allows (about 10k parameters): same topology, so the full grid stays
+# affordable on a shared 2-core CPU in the e2e tests.
+MINIMAL_REFINER = {"base_channels": 2, "channel_mult": [1, 1, 1, 1], "time_emb_dim": 4, "num_groups": 1,
+                   "num_mid_blocks": 0, "lidar_channels": [1, 1, 1, 1, 1], "lidar_out_channels": 1}
 
 
 def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *, seed: int = 0,
-                          refiner_preset: str = "s2d2-tiny") -> Path:
-    """Write a model repository (LMSCNet base + S2D2 refiner, random weights) under ``root``."""
+                          refiner_preset: str = "s2d2-tiny", refiner_overrides: dict | None = None) -> Path:
+    """Write a model repository (LMSCNet-SS base + S2D2 refiner of ``refiner_preset`` with
+    ``refiner_overrides``, random weights) under ``root``; ``deployment.json`` names both."""
     import torch
 
     import models.bases  # noqa: F401  registers the base architectures
@@ -41,7 +46,7 @@ def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *
     save_checkpoint(root / BASE_NAME, base, ModelCard(
         name=BASE_NAME, kind="base", architecture="lmscnet", config=base_config, grid=grid,
         class_names=list(CLASS_NAMES), notes=RANDOM_WEIGHTS_NOTE))
-    refiner_config = REFINER_CONFIGS.get(refiner_preset).to_dict()
+    refiner_config = REFINER_CONFIGS.get(refiner_preset).replace(**(refiner_overrides or {})).to_dict()
     refiner = build_architecture("s2d2", refiner_config)
     per_class = {name: 0.0 for name in CLASS_NAMES[1:]}
     per_class.update(FIXTURE_VRU_IOU_PERCENT)

@@ -9,8 +9,8 @@ Use them from any e2e test:
   with ``--config``; waits until ``/v2/health/ready`` answers 200 (``wait_ready=False`` returns as soon
   as the port answers). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
   ``LiveService.stop()`` stops one earlier and returns its exit code.
-- ``tiny_repository_full_grid``: a repository at the full 256 x 256 x 32 grid with a tiny base and a
-  tiny refiner (RANDOM weights, see ``tests/support_service.py``), built once per session.
+- ``tiny_repository_full_grid``: a repository at the full 256 x 256 x 32 grid with LMSCNet-SS and the
+  narrowest S2D2 (RANDOM weights, see ``tests/support_service.py``), built once per session.
 - ``tiny_repository_small_grid``: the same at 32 x 32 x 16 (for load tests; pass
   ``grid_shape=(32, 32, 16)`` to ``start_service``).
 - ``live_service``: one shared full-grid server on ``tiny_repository_full_grid`` (session scope).
@@ -34,7 +34,7 @@ import httpx
 import pytest
 import yaml
 
-from support_service import FULL_GRID, SMALL_GRID, build_tiny_repository
+from support_service import FULL_GRID, MINIMAL_REFINER, SMALL_GRID, build_tiny_repository
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 READY_TIMEOUT_S = float(os.environ.get("GSSC_TEST_READY_TIMEOUT_S", "240"))
@@ -119,7 +119,7 @@ def start_service(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_repository_full_grid(tmp_path_factory) -> Path:
-    return build_tiny_repository(tmp_path_factory.mktemp("repo-full"), FULL_GRID)
+    return build_tiny_repository(tmp_path_factory.mktemp("repo-full"), FULL_GRID, refiner_overrides=MINIMAL_REFINER)
 
 
 @pytest.fixture(scope="session")
