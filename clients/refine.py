@@ -88,27 +88,47 @@ def resolve_model_dir(model: str | None, repository: str | os.PathLike | None = 
     return candidate
 
 
+def check_refiner_card(card, model_dir) -> None:
+    """A refiner checkpoint at the SemanticKITTI grid, or a :class:`RefineError` naming what it is."""
+    if card.kind != "refiner":
+        raise RefineError(f"{model_dir}: model {card.name!r} is a {card.kind!r}, not a refiner")
+    if tuple(card.grid) != GRID_SHAPE:
+        raise RefineError(f"{model_dir}: model {card.name!r} works on grid {tuple(card.grid)}; "
+                          f"SemanticKITTI files need {GRID_SHAPE}")
+
+
+def refiner_identity(card, device: str, torch_threads: int | None) -> dict:
+    """What makes two runs' outputs comparable byte for byte: the weights, the device and, on CPU,
+    the torch thread count (oneDNN's summation order, hence a few argmax ties a frame, depends on it)."""
+    return {"model": card.name, "weights": dict(sorted(card.files.items())), "device": device,
+            "torch_threads": torch_threads if device == "cpu" else None}
+
+
 class LocalRefiner:
     """Runs the project's :class:`models.pipeline.RefinementPipeline` in this process on the
-    refiner checkpoint in ``model_dir`` (hashes verified on load, EMA weights)."""
+    refiner checkpoint in ``model_dir`` (hashes verified on load, EMA weights).
 
-    def __init__(self, model_dir: str | os.PathLike, device: str = "cpu"):
+    ``threads``: torch intra-op threads (process-wide; None keeps torch's default). It is part of the
+    job's identity (:func:`refiner_identity`): byte-identical outputs need the same thread count."""
+
+    def __init__(self, model_dir: str | os.PathLike, device: str = "cpu", threads: int | None = None):
+        import torch
+
         from models.backends import TorchBackend
         from models.checkpoints import load_checkpoint
         from models.pipeline import RefinementPipeline
         from models.schedulers import DiffusionSchedule
 
+        if threads is not None:
+            if threads < 1:
+                raise RefineError(f"--threads must be >= 1, got {threads}")
+            torch.set_num_threads(threads)
         module, card = load_checkpoint(Path(model_dir))
-        if card.kind != "refiner":
-            raise RefineError(f"{model_dir}: model {card.name!r} is a {card.kind!r}, not a refiner")
-        if tuple(card.grid) != GRID_SHAPE:
-            raise RefineError(f"{model_dir}: model {card.name!r} works on grid {tuple(card.grid)}; "
-                              f"SemanticKITTI files need {GRID_SHAPE}")
-        module.eval()
+        check_refiner_card(card, model_dir)
         self.card = card
         self.pipeline = RefinementPipeline(TorchBackend(module, device=device), None,
                                            DiffusionSchedule(**(card.schedule or {})), device=device)
-        self.identity = {"model": card.name, "weights": dict(sorted(card.files.items()))}
+        self.identity = refiner_identity(card, device, torch.get_num_threads())
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
         out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)

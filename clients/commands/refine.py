@@ -30,6 +30,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--steps", type=int, default=1, help="correction steps N (default 1)")
     p.add_argument("--tta", default="none", choices=("none", "d4"), help="test-time augmentation (default none)")
     p.add_argument("--device", default="cpu", help="torch device for in-process refinement (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (per Ray actor with --ray, default 1; else torch's default). "
+                   "Byte-identical outputs across runs need the same value")
     p.add_argument("--server", default=None, help="refine through a running gssc server at this URL instead")
     p.add_argument("--token", default=None, help="bearer token for --server")
     p.add_argument("--workers", type=int, default=1, help="frames in flight (threads, or Ray actors with --ray)")
@@ -61,12 +64,14 @@ def run(args: argparse.Namespace) -> int:
             from clients.ray_refine import run_refine_ray
 
             model_dir = resolve_model_dir(args.model, args.model_repo)
-            report = run_refine_ray(job, model_dir, address=args.ray, num_cpus=args.ray_cpus, device=args.device)
+            report = run_refine_ray(job, model_dir, address=args.ray, num_cpus=args.ray_cpus, device=args.device,
+                                    threads=args.threads)
         else:
             if args.server:
                 refiner = RemoteRefiner(args.server, model=args.model, token=args.token)
             else:
-                refiner = LocalRefiner(resolve_model_dir(args.model, args.model_repo), device=args.device)
+                refiner = LocalRefiner(resolve_model_dir(args.model, args.model_repo), device=args.device,
+                                       threads=args.threads)
             report = run_refine(job, refiner)
     except (RefineError, MissingFilesError, FormatError, FileNotFoundError, ValueError) as exc:
         print(f"gssc refine: error: {exc}", file=sys.stderr)
