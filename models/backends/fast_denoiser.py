@@ -1,0 +1,495 @@
+"""An exact reformulation of the S2D2 denoiser that does less arithmetic (same answers, fewer FLOPs).
+
+:class:`FastS2D2Denoiser` wraps a :class:`models.refiner.S2D2Denoiser` and computes the same logits
+(up to float rounding) with these identities, all of them exact in real arithmetic:
+
+(a) **BEV along z.** The BEV conditioning is one-hot ``[B, K, X, Y]`` broadcast along z, so
+    ``bev_embed`` (Conv3d k3, zero padding) is z-constant except the two boundary layers; the avg-pooled
+    levels are again z-constant except near the boundary, and so is every block's ``bev_proj`` of them.
+    Such a tensor is stored as a :class:`ZProfile`: a few distinct z-layers plus the index of the layer
+    each real z equals. A k3 conv of a ZProfile evaluates one output layer per distinct
+    ``(below, here, above)`` triple (5 at most), not Z layers.
+(b) **LiDAR: bias field + sparse part.** ``lidar_feat_k = proj_k(scatter(x_k))`` equals the proj bias
+    everywhere except at the active sites, so ``lidar_proj(lidar_feat_k) = lidar_proj(constant bias
+    field)`` (depends only on whether a voxel lies on a grid face: computed on a 3x3x3 grid and
+    expanded) ``+ conv(delta_k)`` with ``delta_k = W_proj x_k`` non-zero only at the active sites
+    (~0.6 % of L0). The sparse conv is evaluated in scatter form: ``[N, C] @ [C, 27*C_out]`` and an
+    index-add into the block's activations.
+(c) **Time.** The time embedding and every block's ``(scale, shift)`` are cached per timestep tuple, and
+    GroupNorm2's affine is folded into the time modulation:
+    ``w*(g*n + beta) + b = (w*g)*n + (w*beta + b)``.
+(d) **Per-request conditioning once.** Everything that depends only on ``(x_src, bev, lidar)`` (the BEV
+    ZProfiles and their projections, the LiDAR corrections, ``ssc_embed(x_src)``) is computed once per
+    request in :meth:`FastS2D2Denoiser.prepare` and reused across the N correction steps; on the first
+    step, where ``x_t == x_src`` (one-hot of the base), ``voxel_embed(x_t) + ssc_embed(x_src)`` is one
+    conv with the summed kernels.
+
+The dense convs run in ``compute_dtype`` (float32 or bfloat16) and channels-last 3D. In bfloat16 a
+stride-2 Conv3d whose output's last dimension is 1 runs in float32: oneDNN's AMX kernel returns garbage
+there (SPEC §10; see :func:`conv3d_guarded`).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.refiner.lidar_encoder import (
+    SparseLiDAREncoder, downsample_mask, gather_rows, lidar_active_mask, make_sites, sparse_conv,
+)
+from models.refiner.unet import S2D2Denoiser, timestep_embedding
+
+log = logging.getLogger(__name__)
+
+CHANNELS_LAST = torch.channels_last_3d
+
+
+# ---------------------------------------------------------------------------------------------------
+# the oneDNN bf16 stride-2 guard
+
+
+def onednn_bf16_hazard(dtype: torch.dtype, stride, out_last_dim: int) -> bool:
+    """True where oneDNN's bf16 AMX Conv3d kernel is known to return garbage: bfloat16, a stride > 1
+    and an output whose last spatial dimension is 1 (SPEC §10)."""
+    strided = any(s > 1 for s in (stride if isinstance(stride, (tuple, list)) else (stride,)))
+    return dtype == torch.bfloat16 and strided and out_last_dim == 1
+
+
+def conv3d_guarded(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride=1, padding=0,
+                   weight_fp32: torch.Tensor | None = None, bias_fp32: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.conv3d`` that runs in float32 (and casts back) where :func:`onednn_bf16_hazard` holds.
+
+    ``x`` ``[B, C, X, Y, Z]``; returns ``[B, C_out, X', Y', Z']`` in ``x.dtype``."""
+    s = stride if isinstance(stride, int) else stride[-1]
+    p = padding if isinstance(padding, int) else padding[-1]
+    out_last = (x.shape[-1] + 2 * p - weight.shape[-1]) // s + 1
+    if onednn_bf16_hazard(x.dtype, stride, out_last):
+        w32 = weight_fp32 if weight_fp32 is not None else weight.float()
+        b32 = bias_fp32 if bias_fp32 is not None else (None if bias is None else bias.float())
+        with torch.autocast("cpu", enabled=False):
+            return F.conv3d(x.float(), w32, b32, stride, padding).to(x.dtype)
+    return F.conv3d(x, weight, bias, stride, padding)
+
+
+# ---------------------------------------------------------------------------------------------------
+# z-structured tensors
+
+
+def _axis_index(n: int) -> list[int]:
+    """Which of (low face, interior, high face) each of n positions is: [0, 1, ..., 1, 2] (n >= 3)."""
+    return list(range(n)) if n < 3 else [0] + [1] * (n - 2) + [2]
+
+
+@dataclass
+class ZProfile:
+    """A ``[B, C, X, Y, Z]`` tensor whose z-layers take few distinct values.
+
+    ``values`` ``[B, C, X, Y, L]`` (B and X, Y may be 1 for broadcasting) holds the L distinct layers;
+    real layer ``z`` equals ``values[..., index[z]]``."""
+
+    values: torch.Tensor
+    index: tuple[int, ...]
+
+    @property
+    def depth(self) -> int:
+        return len(self.index)
+
+    def runs(self) -> list[tuple[int, int, int]]:
+        """Maximal runs ``(z_start, z_stop, layer)`` of equal layers."""
+        out, start = [], 0
+        for z in range(1, self.depth + 1):
+            if z == self.depth or self.index[z] != self.index[start]:
+                out.append((start, z, self.index[start]))
+                start = z
+        return out
+
+    def dense(self) -> torch.Tensor:
+        """The full ``[B, C, X, Y, Z]`` tensor."""
+        idx = torch.tensor(self.index, dtype=torch.long, device=self.values.device)
+        return self.values.index_select(-1, idx)
+
+    def add_into_(self, h: torch.Tensor) -> torch.Tensor:
+        """``h += self`` in place, one broadcast add per run (no full-size temporary)."""
+        for start, stop, layer in self.runs():
+            h[..., start:stop] += self.values[..., layer:layer + 1]
+        return h
+
+    def to(self, dtype: torch.dtype) -> "ZProfile":
+        return ZProfile(self.values.to(dtype), self.index)
+
+
+def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None) -> ZProfile:
+    """``Conv3d(k=3, stride 1, padding 1)`` of a ZProfile, exactly. Every run of equal layers longer
+    than 3 is shortened to 3 (first, one interior, last); a plain conv of that short stack meets the same
+    ``(z-1, z, z+1)`` triples as the full tensor, so each real z maps to one output layer.
+    ``p.values`` must be full in X, Y (the conv pads them)."""
+    keep, out_index = [], []
+    for start, stop, layer in p.runs():
+        first = len(keep)
+        length = stop - start
+        keep.extend([layer] * min(length, 3))
+        for j in range(length):
+            out_index.append(first if j == 0 else first + min(length, 3) - 1 if j == length - 1 else first + 1)
+    short = torch.cat([p.values[..., k:k + 1] for k in keep], dim=-1).contiguous(memory_format=CHANNELS_LAST)
+    return ZProfile(F.conv3d(short, weight, bias, padding=1), tuple(out_index))
+
+
+def zprofile_avg_pool2(p: ZProfile) -> ZProfile:
+    """``F.avg_pool3d(·, 2)`` of a ZProfile (exact up to the order of the 8-term sum)."""
+    xy = F.avg_pool3d(p.values, (2, 2, 1))
+    pairs: dict[tuple[int, int], int] = {}
+    out_index = [pairs.setdefault((p.index[2 * j], p.index[2 * j + 1]), len(pairs)) for j in range(p.depth // 2)]
+    layers = [(xy[..., a] + xy[..., b]) * 0.5 for a, b in pairs]
+    return ZProfile(torch.stack(layers, dim=-1), tuple(out_index))
+
+
+def zprofile_sum(p: ZProfile, q: ZProfile) -> ZProfile:
+    """``p + q`` (broadcasting over B, X, Y), one layer per distinct (p-layer, q-layer) pair."""
+    if p.depth != q.depth:
+        raise ValueError(f"ZProfile depths differ: {p.depth} vs {q.depth}")
+    pairs: dict[tuple[int, int], int] = {}
+    out_index = [pairs.setdefault((p.index[z], q.index[z]), len(pairs)) for z in range(p.depth)]
+    layers = [p.values[..., a] + q.values[..., b] for a, b in pairs]
+    return ZProfile(torch.stack(layers, dim=-1), tuple(out_index))
+
+
+def constant_field_conv3(value: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                         shape: tuple[int, int, int]) -> ZProfile:
+    """``Conv3d(k3, padding 1)`` of the constant field ``value`` ``[C]`` over a grid ``shape`` (X, Y, Z),
+    exactly: the result depends only on whether a voxel is on a low face, inside or on a high face
+    along each axis, so it is evaluated on a (<=3)^3 grid and expanded in X, Y.
+    Returns a ZProfile with values ``[1, C_out, X, Y, <=3]``."""
+    nx, ny, nz = shape
+    small = value.view(1, -1, 1, 1, 1).expand(1, value.numel(), min(nx, 3), min(ny, 3), min(nz, 3))
+    out = F.conv3d(small.contiguous(), weight, bias, padding=1)
+    ix = torch.tensor(_axis_index(nx), dtype=torch.long, device=out.device)
+    iy = torch.tensor(_axis_index(ny), dtype=torch.long, device=out.device)
+    out = out.index_select(2, ix).index_select(3, iy)
+    return ZProfile(out, tuple(_axis_index(nz)))
+
+
+# ---------------------------------------------------------------------------------------------------
+# the sparse LiDAR part
+
+
+@dataclass
+class SparseLevel:
+    """The non-bias part of one LiDAR level: ``delta`` ``[N, C_lidar]`` (``W_proj x`` at the sites where
+    it is non-zero), ``coords`` ``[N, 4]`` int64 (b, x, y, z), ``shape`` (B, X, Y, Z)."""
+
+    delta: torch.Tensor
+    coords: torch.Tensor
+    shape: tuple[int, int, int, int]
+    _plan: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+
+    def gather_plan(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(targets ``[M]``, rows ``[M, 27]``): the output voxels a k3 conv of ``delta`` can reach (the
+        3x3x3 dilation of the sites) as flat channels-last indices ``((b*X + x)*Y + y)*Z + z``, and for
+        each the rows (+1; 0 = none) of the sites under its window (output ``o`` reads ``o + k - 1``)."""
+        if self._plan is None:
+            b, nx, ny, nz = self.shape
+            mask = torch.zeros(self.shape, dtype=torch.bool, device=self.coords.device)
+            mask[tuple(self.coords.unbind(1))] = True
+            sites = make_sites(mask)  # rows follow torch.nonzero order, as self.coords does
+            reach = F.max_pool3d(mask[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
+            out = torch.nonzero(reach)
+            ob, ox, oy, oz = out.unbind(1)
+            self._plan = (((ob * nx + ox) * ny + oy) * nz + oz, gather_rows(sites, out, 1))
+        return self._plan
+
+    def dense(self, bias: torch.Tensor) -> torch.Tensor:
+        """The level's full feature grid ``[B, C_lidar, X, Y, Z]`` float32: ``bias`` everywhere plus
+        ``delta`` at the sites (what the encoder's dense projection produces)."""
+        b, nx, ny, nz = self.shape
+        grid = bias.view(1, 1, 1, 1, -1).repeat(b, nx, ny, nz, 1)
+        cb, cx, cy, cz = self.coords.unbind(1)
+        grid[cb, cx, cy, cz] += self.delta
+        return grid.permute(0, 4, 1, 2, 3)
+
+    def conv_contribution(self, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``conv(delta)`` of a bias-free Conv3d ``weight`` ``[C_out, C_lidar, 3, 3, 3]`` at the voxels it
+        reaches: (targets ``[M]`` int64, values ``[M, C_out]``) to index-add into ``h`` viewed
+        ``[B*X*Y*Z, C_out]`` (channels-last)."""
+        targets, rows = self.gather_plan()
+        return targets, sparse_conv(self.delta, rows, weight.permute(0, 2, 3, 4, 1))
+
+
+def sparse_lidar_levels(encoder: nn.Module, lidar: torch.Tensor) -> tuple[list[SparseLevel], list[torch.Tensor]]:
+    """The LiDAR encoder's levels split into ``proj bias`` + sparse part.
+
+    Returns (levels, biases): ``levels[k]`` a :class:`SparseLevel`, ``biases[k]`` the ``[C_lidar]`` proj
+    bias. For :class:`SparseLiDAREncoder` the active-site features are taken before the projection
+    (no dense scatter at all); for any other encoder (spconv) the dense outputs minus the bias."""
+    levels, biases = [], []
+    projs = [getattr(encoder, f"proj{i}") for i in range(encoder.num_levels)]
+    if isinstance(encoder, SparseLiDAREncoder):
+        for (features, coords, shape), proj in zip(_sparse_features(encoder, lidar), projs):
+            delta = features @ proj.weight.reshape(proj.out_channels, -1).t()
+            keep = (delta != 0).any(dim=1)
+            levels.append(SparseLevel(delta[keep], coords[keep], shape))
+            biases.append(proj.bias.detach())
+    else:
+        for dense, proj in zip(encoder(lidar), projs):
+            delta = dense - proj.bias.view(1, -1, 1, 1, 1)
+            coords = torch.nonzero((delta != 0).any(dim=1))
+            cb, cx, cy, cz = coords.unbind(1)
+            b, _, nx, ny, nz = dense.shape
+            levels.append(SparseLevel(delta.permute(0, 2, 3, 4, 1)[cb, cx, cy, cz], coords, (b, nx, ny, nz)))
+            biases.append(proj.bias.detach())
+    return levels, biases
+
+
+def _sparse_features(encoder: SparseLiDAREncoder, lidar: torch.Tensor):
+    """Active-site features ``[N, C_i]`` of each level of the gather-based encoder, before its 1x1x1
+    projection: list of (features, coords ``[N, 4]``, shape (B, X, Y, Z)). The same layer sequence as
+    ``SparseLiDAREncoder.forward``, stopping short of the dense scatter."""
+    mask, occupied = lidar_active_mask(lidar)
+    sites = make_sites(mask)
+    cb, cx, cy, cz = sites.coords.unbind(1)
+    features = lidar.permute(0, 2, 3, 4, 1)[cb, cx, cy, cz] * occupied[cb, cx, cy, cz].unsqueeze(1).to(lidar.dtype)
+    x = F.relu(encoder.stem_bn(sparse_conv(features, gather_rows(sites, sites.coords, 1), encoder.stem.weight)))
+    out = []
+    for i in range(encoder.num_levels):
+        level = getattr(encoder, f"level{i}")
+        rows = gather_rows(sites, sites.coords, 1)
+        h = F.relu(level.bn1(sparse_conv(x, rows, level.conv1.weight)))
+        x = F.relu(level.bn2(sparse_conv(h, rows, level.conv2.weight)) + x)
+        out.append((x, sites.coords, sites.shape))
+        if i < encoder.num_levels - 1:
+            mask = downsample_mask(mask)
+            new_sites = make_sites(mask)
+            down = sparse_conv(x, gather_rows(sites, new_sites.coords, 2), getattr(encoder, f"down{i}").weight)
+            x = F.relu(getattr(encoder, f"down{i}_bn")(down))
+            sites = new_sites
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# the element-wise parts of a block (eager or, with compile_tails, fused by torch.compile)
+
+
+def norm_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+    """``SiLU(GroupNorm(x))`` (a block's norm1 + activation)."""
+    return F.silu(F.group_norm(x, groups, weight, bias, eps))
+
+
+def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None,
+                           scale: torch.Tensor, shift: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+    """``SiLU(GroupNorm_noaffine(h + addend) * scale + shift)``: the conditioning addend (a ZProfile's
+    ``layers`` gathered along z by ``zindex``, or a full tensor when ``zindex`` is None), norm2 with its
+    affine folded into the time ``scale``/``shift``, and the activation before conv2."""
+    h = h + (layers if zindex is None else layers.index_select(-1, zindex))
+    return F.silu(torch.addcmul(shift, F.group_norm(h, groups, None, None, eps), scale))
+
+
+_COMPILED: dict[str, object] = {}
+
+
+def _compiled(fn):
+    """``torch.compile(fn, dynamic=False)``, once per function; the recompile limit is raised so every
+    block shape of the U-Net gets its own kernel instead of falling back to eager."""
+    if fn.__name__ not in _COMPILED:
+        import torch._dynamo
+
+        torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
+        torch._dynamo.config.accumulated_cache_size_limit = max(
+            torch._dynamo.config.accumulated_cache_size_limit, 512)
+        _COMPILED[fn.__name__] = torch.compile(fn, dynamic=False)
+    return _COMPILED[fn.__name__]
+
+
+# ---------------------------------------------------------------------------------------------------
+# the reformulated network
+
+
+@dataclass
+class Conditioning:
+    """Per-request conditioning (everything that does not depend on x_t or t), computed once.
+
+    ``addends[name]``: the block's ``bev_proj(bev_emb) + lidar_proj(bias field)`` as a ZProfile in the
+    compute dtype with ``sparse[name]`` (targets, values) its LiDAR correction, or, on small / densely
+    active levels, the block's full ``bev_proj(bev_emb) + lidar_proj(lidar_feat)`` tensor; ``x_src`` kept to detect
+    the first step; ``ssc`` = ``ssc_embed(x_src)``, computed on first need."""
+
+    x_src: torch.Tensor
+    addends: dict[str, "ZProfile | torch.Tensor"]
+    sparse: dict[str, tuple[torch.Tensor, torch.Tensor]]  # only for ZProfile addends
+    zindex: dict[tuple, torch.Tensor] = field(default_factory=dict)  # ZProfile.index -> long tensor
+    ssc: torch.Tensor | None = None
+
+
+class FastS2D2Denoiser(nn.Module):
+    """Same ``forward(x_t, t, x_src, bev, lidar) -> logits`` as :class:`S2D2Denoiser` (shapes and dtypes
+    identical: float32 logits ``[B, K, X, Y, Z]``), with less arithmetic (module docstring).
+
+    ``reference`` is not modified (its weights are copied). ``compute_dtype`` float32 or bfloat16 for
+    the dense convs and activations; conditioning is prepared in float32 and cast."""
+
+    def __init__(self, reference: S2D2Denoiser, compute_dtype: torch.dtype = torch.float32,
+                 compile_tails: bool = False):
+        super().__init__()
+        self.compile_tails = compile_tails
+        self._norm_silu = _compiled(norm_silu) if compile_tails else norm_silu
+        self._tail = _compiled(add_norm_modulate_silu) if compile_tails else add_norm_modulate_silu
+        if compute_dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"compute_dtype must be float32 or bfloat16, got {compute_dtype}")
+        self.config = reference.config
+        self.compute_dtype = compute_dtype
+        self.reference = reference  # float32 weights: conditioning, guarded convs, input checks
+        net = copy.deepcopy(reference)
+        del net.lidar_encoder  # stays in float32 on the reference
+        self.net = net.to(dtype=compute_dtype, memory_format=CHANNELS_LAST).eval()
+        with torch.no_grad():
+            w = reference.voxel_embed.weight + reference.ssc_embed.weight
+            b = reference.voxel_embed.bias + reference.ssc_embed.bias
+        self.register_buffer("first_step_weight", w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST), False)
+        self.register_buffer("first_step_bias", b.to(compute_dtype), False)
+        self._time_cache: dict[tuple, dict[str, tuple[torch.Tensor, torch.Tensor]]] = {}
+        self._cond_inputs: tuple | None = None  # strong references: ids cannot be reused while held
+        self._cond: Conditioning | None = None
+
+    # -- names --------------------------------------------------------------------------------------
+    def _block_names(self) -> list[tuple[str, int]]:
+        """(block name, level) in forward order; level = num_levels for the bottleneck."""
+        n = self.config.num_levels
+        names = [(f"enc{i}", i) for i in range(n)] + [(f"mid{j}", n) for j in range(self.config.num_mid_blocks)]
+        return names + [(f"dec{i}", i) for i in reversed(range(n))]
+
+    @staticmethod
+    def structured_level(grid: tuple[int, int, int], active_sites: int) -> bool:
+        """Whether a level's conditioning is worth the structured form: a grid of at least 16^3 = 4096 voxels
+        whose LiDAR part is active at under 10 % of them (else plain convs are as cheap)."""
+        voxels = grid[0] * grid[1] * grid[2]
+        return voxels >= 4096 and active_sites < 0.1 * voxels
+
+    # -- (d) per-request conditioning ---------------------------------------------------------------
+    @torch.no_grad()
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> Conditioning:
+        """Everything that depends only on the request: ``x_src`` ``[B, K, X, Y, Z]``, ``bev``
+        ``[B, K, X, Y]`` one-hot (or ``[B, X, Y]`` labels), ``lidar`` ``[B, 1, X, Y, Z]``, all float32."""
+        ref, cfg = self.reference, self.config
+        if bev.ndim == 3:
+            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(torch.float32)
+        nz = x_src.shape[-1]
+        # (a) bev_embed of the z-broadcast one-hot, and its avg-pooled levels, as ZProfiles
+        bev3 = bev.float().unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3))
+        emb = F.conv3d(bev3.contiguous(memory_format=CHANNELS_LAST), ref.bev_embed.weight, ref.bev_embed.bias, padding=1)
+        bev_levels = [ZProfile(emb, tuple(_axis_index(nz)))]
+        for _ in range(cfg.num_levels):
+            bev_levels.append(zprofile_avg_pool2(bev_levels[-1]))
+        # (b) LiDAR = proj bias field + sparse part
+        lidar_levels, lidar_bias = sparse_lidar_levels(ref.lidar_encoder, lidar)
+        addends, sparse = {}, {}
+        dt = self.compute_dtype
+        for name, level in self._block_names():
+            block = getattr(self.net, name)  # compute-dtype weights
+            ref_block = getattr(ref, name)
+            bev_k, lidar_k = bev_levels[level], lidar_levels[level]
+            grid = tuple(bev_k.values.shape[2:4]) + (bev_k.depth,)
+            if self.structured_level(grid, lidar_k.delta.shape[0]):
+                part_bev = zprofile_conv3(bev_k.to(dt), block.bev_proj.weight, block.bev_proj.bias)
+                part_lidar = constant_field_conv3(lidar_bias[level], ref_block.lidar_proj.weight,
+                                                  ref_block.lidar_proj.bias, grid)
+                addends[name] = zprofile_sum(part_bev, part_lidar.to(dt))
+                targets, values = lidar_k.conv_contribution(ref_block.lidar_proj.weight)
+                sparse[name] = (targets, values.to(dt))
+            else:  # a small or densely active level: plain convs, once per request
+                bev_dense = bev_k.dense().to(dt).contiguous(memory_format=CHANNELS_LAST)
+                lidar_dense = lidar_k.dense(lidar_bias[level]).to(dt).contiguous(memory_format=CHANNELS_LAST)
+                addends[name] = block.bev_proj(bev_dense) + block.lidar_proj(lidar_dense)
+        zindex = {a.index: torch.tensor(a.index, dtype=torch.long, device=x_src.device)
+                  for a in addends.values() if isinstance(a, ZProfile)}
+        return Conditioning(x_src=x_src, addends=addends, sparse=sparse, zindex=zindex)
+
+    # -- (c) time ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def time_modulation(self, t: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Per block ``(scale, shift)`` ``[B, C_out, 1, 1, 1]`` in the compute dtype with GroupNorm2's
+        affine folded in; cached per timestep tuple."""
+        key = tuple(int(v) for v in t.tolist())
+        if key not in self._time_cache:
+            ref = self.reference
+            t_emb = ref.time_mlp(timestep_embedding(t, self.config.base_channels, self.config.max_period))
+            mods = {}
+            for name, _ in self._block_names():
+                block = getattr(ref, name)
+                w, b = block.time_fc(t_emb).chunk(2, dim=-1)
+                scale = w * block.norm2.weight
+                shift = w * block.norm2.bias + b
+                mods[name] = tuple(v[:, :, None, None, None].to(self.compute_dtype) for v in (scale, shift))
+            if len(self._time_cache) > 256:
+                self._time_cache.clear()
+            self._time_cache[key] = mods
+        return self._time_cache[key]
+
+    # -- the network ---------------------------------------------------------------------------------
+    def _block(self, name: str, x: torch.Tensor, cond: Conditioning, mods) -> torch.Tensor:
+        block = getattr(self.net, name)
+        n1 = block.norm1
+        h = block.conv1(self._norm_silu(x, n1.weight, n1.bias, n1.num_groups, n1.eps))
+        h = h.contiguous(memory_format=CHANNELS_LAST)
+        addend = cond.addends[name]
+        if isinstance(addend, ZProfile):
+            targets, values = cond.sparse[name]
+            if targets.numel():
+                h.permute(0, 2, 3, 4, 1).view(-1, h.shape[1]).index_add_(0, targets, values)
+            layers, zindex = addend.values, cond.zindex[addend.index]
+        else:
+            layers, zindex = addend, None
+        scale, shift = mods[name]
+        h = self._tail(h, layers, zindex, scale, shift, block.norm2.num_groups, block.norm2.eps)
+        return block.conv2(h) + block.skip(x)
+
+    def _strided(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        conv = getattr(self.net, name)
+        ref = getattr(self.reference, name)
+        return conv3d_guarded(x, conv.weight, conv.bias, conv.stride, conv.padding, ref.weight, ref.bias)
+
+    @torch.no_grad()
+    def forward_prepared(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
+        """One denoiser evaluation with prepared conditioning: ``x_t`` ``[B, K, X, Y, Z]`` float32,
+        ``t`` ``[B]`` int64 -> logits ``[B, K, X, Y, Z]`` float32."""
+        net, n = self.net, self.config.num_levels
+        mods = self.time_modulation(t)
+        dt = self.compute_dtype
+        if x_t is cond.x_src or torch.equal(x_t, cond.x_src):
+            h = F.conv3d(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST), self.first_step_weight,
+                         self.first_step_bias, padding=1)
+        else:
+            if cond.ssc is None:
+                cond.ssc = net.ssc_embed(cond.x_src.to(dt).contiguous(memory_format=CHANNELS_LAST))
+            h = net.voxel_embed(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST)) + cond.ssc
+        skips = []
+        for i in range(n):
+            h = self._block(f"enc{i}", h, cond, mods)
+            skips.append(h)
+            h = self._strided(f"down{i}", h)
+        for j in range(self.config.num_mid_blocks):
+            h = self._block(f"mid{j}", h, cond, mods)
+        for i in reversed(range(n)):
+            h = getattr(net, f"up{i}")(h)
+            h = torch.cat([h, skips[i]], dim=1)
+            h = self._block(f"dec{i}", h, cond, mods)
+        return net.out_conv(h).float().contiguous()
+
+    @torch.no_grad()
+    def forward(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+        """``S2D2Denoiser.forward`` semantics; the conditioning is prepared once per request and reused
+        across correction steps. A request is the identity of the ``(x_src, bev, lidar)`` tensors (held
+        until the next request, so an id cannot be reused) plus, outside inference mode, their version
+        counters (an in-place change prepares again; inference tensors have no counter, so change them
+        only by passing new tensors)."""
+        self.reference._check_inputs(x_t, t, x_src, bev, lidar)
+        inputs = (x_src, bev, lidar)
+        versions = tuple(None if v.is_inference() else v._version for v in inputs)
+        held = self._cond_inputs
+        if held is None or any(a is not b for a, b in zip(held[0], inputs)) or held[1] != versions:
+            self._cond = self._cond_inputs = None  # free the previous request's tensors first
+            self._cond = self.prepare(x_src, bev, lidar)
+            self._cond_inputs = (inputs, versions)
+        return self.forward_prepared(x_t, t, self._cond)

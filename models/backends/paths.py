@@ -1,0 +1,376 @@
+"""Selectable execution paths of the S2D2 denoiser (the ``EXECUTION_PATHS`` registry), and the default
+choice per device.
+
+An execution path turns a float32 :class:`models.refiner.S2D2Denoiser` into a backend with the
+denoiser's call signature ``backend(x_t, t, x_src, bev, lidar) -> logits`` (inputs as the denoiser
+takes them, float32 ``[B, K, X, Y, Z]`` logits out) and a ``.name``. The service reads the path from
+the setting ``GSSC_EXECUTION_PATH`` (``auto`` = :func:`select_default_path`), the command line from
+``--path`` / ``--paths``; both go through :func:`build_backend`.
+
+CPU paths: ``eager`` (float32, the reference), ``channels_last``, ``bf16_autocast``, ``bf16`` and
+``compile`` (float32 ``torch.compile``) come from :mod:`models.backends.torch_backend`, ``onnxruntime``
+from :mod:`models.backends.onnx_backend`; this module adds ``compile_bf16`` (``torch.compile`` of the
+pure bf16 channels-last network, SPEC §10's fastest dense path), ``onnxruntime_tuned`` (onnxruntime
+with intra-op threads = cores, sequential execution, no spinning), ``fast`` (the exact reformulation of
+:mod:`models.backends.fast_denoiser`, float32), ``fast_bf16`` (the same in bfloat16) and
+``fast_bf16_compile`` (its element-wise tails compiled).
+GPU paths (only where CUDA is available): ``cuda_fp32``, ``cuda_fp16_graph``, ``cuda_bf16_graph``
+(half precision + a captured CUDA graph of the dense U-Net; the sparse LiDAR encoder runs before it,
+outside the graph), ``cuda_fast_bf16`` (the reformulation on the GPU), ``ort_cuda`` and ``ort_tensorrt``
+(onnxruntime providers, when the onnxruntime build has them).
+
+Every bfloat16 path guards oneDNN's stride-2 Conv3d bug (SPEC §10) by running such layers in float32.
+A path that is not exact float32 arithmetic is chosen by default only after it passed the fidelity gate
+(:mod:`models.fidelity`) for that model; :func:`select_default_path` reads the stored gate results.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from models.backends.fast_denoiser import FastS2D2Denoiser
+from models.registry import Registry
+
+log = logging.getLogger(__name__)
+
+# The service setting (ServiceSettings.execution_path) and its "choose for me" value.
+EXECUTION_PATH_SETTING = "GSSC_EXECUTION_PATH"
+AUTO = "auto"
+
+
+def _always() -> tuple[bool, str]:
+    return True, ""
+
+
+@dataclass(frozen=True)
+class ExecutionPath:
+    """One way to run the denoiser.
+
+    ``build(module, device="cpu", **options) -> backend``. ``reference``: the float32 eager reference of
+    its device. ``exact``: float32 arithmetic computing the same function (only summation order differs),
+    so the default selection may use it without a stored gate result. ``compute_dtype``: what its dense
+    convs compute in (the profile compares it with that dtype's machine peak). ``available() -> (ok, why)``.
+    ``compiles``: pays a compilation per grid shape on first use."""
+
+    name: str
+    build: Callable[..., Any]
+    description: str = ""
+    reference: bool = False
+    device: str = "cpu"
+    compute_dtype: torch.dtype = torch.float32
+    exact: bool = False
+    available: Callable[[], tuple[bool, str]] = field(default=_always)
+    compiles: bool = False
+
+
+EXECUTION_PATHS: Registry[ExecutionPath] = Registry("execution path")
+
+# Compute dtype / exactness of paths registered by other modules with the plain fields only.
+_TRAITS = {
+    "eager": (torch.float32, True), "channels_last": (torch.float32, True), "compile": (torch.float32, True),
+    "onnxruntime": (torch.float32, True), "bf16_autocast": (torch.bfloat16, False), "bf16": (torch.bfloat16, False),
+}
+
+
+def compute_dtype_of(name: str) -> torch.dtype:
+    path = EXECUTION_PATHS.get(name)
+    return _TRAITS.get(name, (path.compute_dtype, path.exact))[0]
+
+
+def is_exact(name: str) -> bool:
+    """Float32 arithmetic of the same function (eager, channels-last, fp32 compile, onnxruntime fp32,
+    the float32 reformulation)."""
+    path = EXECUTION_PATHS.get(name)
+    return path.reference or _TRAITS.get(name, (path.compute_dtype, path.exact))[1]
+
+
+def _cuda() -> tuple[bool, str]:
+    return (True, "") if torch.cuda.is_available() else (False, "no CUDA device")
+
+
+def _compile_ok() -> tuple[bool, str]:
+    try:
+        import torch._inductor  # noqa: F401
+    except Exception as exc:  # pragma: no cover - depends on the install
+        return False, f"torch.compile unavailable: {exc}"
+    return True, ""
+
+
+def _ort(provider: str) -> Callable[[], tuple[bool, str]]:
+    def check() -> tuple[bool, str]:
+        try:
+            import onnxruntime
+        except ImportError:
+            return False, "onnxruntime is not installed"
+        providers = onnxruntime.get_available_providers()
+        if provider not in providers:
+            return False, f"onnxruntime has no {provider} (has: {', '.join(providers)})"
+        if provider != "CPUExecutionProvider" and not torch.cuda.is_available():
+            return False, "no CUDA device"
+        return True, ""
+    return check
+
+
+def _cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _eval_copy(model: nn.Module, device: str) -> nn.Module:
+    m = copy.deepcopy(model).eval().to(device)
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return m
+
+
+# ---------------------------------------------------------------------------------------------------
+# paths added here
+
+
+def _build_compile_bf16(module, device="cpu", **_):
+    from models.backends.torch_backend import TorchBackend
+
+    backend = TorchBackend(copy.deepcopy(module), device, "bf16")
+    backend._runner = torch.compile(backend._runner, dynamic=False)
+    backend.name = "torch-compile_bf16"
+    return backend
+
+
+def _build_onnxruntime_tuned(module, device="cpu", grid=None, onnx_path=None, **_):
+    """onnxruntime with intra-op threads = cores, sequential execution and no spin-waiting (the CPU
+    is shared); same exported graph as ``onnxruntime``."""
+    from models.backends.onnx_backend import _build_onnx
+
+    backend = _build_onnx(module, device, grid=grid, onnx_path=onnx_path, threads=_cpu_count())
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.intra_op_num_threads = _cpu_count()
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    backend.session = ort.InferenceSession(str(backend.onnx_path), options, providers=["CPUExecutionProvider"])
+    backend.name = "onnxruntime_tuned"
+    return backend
+
+
+class FastBackend:
+    """Runs a :class:`FastS2D2Denoiser` (conditioning prepared once per request, reused across steps).
+    ``__call__(x_t, t, x_src, bev, lidar) -> logits`` ``[B, K, X, Y, Z]`` float32 on ``device``."""
+
+    def __init__(self, name: str, module: nn.Module, device: str = "cpu", dtype: torch.dtype = torch.float32,
+                 compile_tails: bool = False):
+        self.name, self.device = name, torch.device(device)
+        self.fast = FastS2D2Denoiser(_eval_copy(module, str(self.device)), dtype, compile_tails=compile_tails)
+        self.config = getattr(module, "config", None)
+
+    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+        d = self.device
+        with torch.inference_mode():
+            return self.fast(x_t.to(d), t.to(d), x_src.to(d), bev.to(d), lidar.to(d))
+
+    def __repr__(self) -> str:
+        return f"FastBackend(name={self.name!r}, dtype={self.fast.compute_dtype}, device={str(self.device)!r})"
+
+
+def _fast(name: str, dtype: torch.dtype, compile_tails: bool = False, cuda: bool = False):
+    def build(module, device="cpu", **_):
+        return FastBackend(name, module, "cuda" if cuda else device, dtype, compile_tails)
+    return build
+
+
+class _StaticLidar(nn.Module):
+    """Stands in for the LiDAR encoder inside a captured CUDA graph: returns the static buffers the
+    real encoder's outputs are copied into before each replay."""
+
+    def __init__(self, buffers: list[torch.Tensor]):
+        super().__init__()
+        self.static_outputs = buffers
+
+    def forward(self, lidar):
+        return self.static_outputs
+
+
+class CudaGraphBackend:
+    """Half-precision reference network with the dense U-Net captured in a CUDA graph per input shape.
+
+    The LiDAR encoder (data-dependent sparse sites) runs eagerly in float32 first; its outputs are copied
+    into static buffers that a :class:`_StaticLidar` hands to the captured network. Written for a GPU
+    machine; this development machine has none, so it is exercised only by ``deploy/gpu_bench.py``."""
+
+    def __init__(self, name: str, module: nn.Module, dtype: torch.dtype):
+        self.name, self.dtype = name, dtype
+        self.encoder = _eval_copy(module.lidar_encoder, "cuda")
+        self.net = _eval_copy(module, "cuda").to(dtype)
+        self._graphs: dict[tuple, tuple] = {}
+
+    def _capture(self, inputs, lidar_embs):
+        static_in = [v.clone() for v in inputs]
+        static_lidar = [e.clone() for e in lidar_embs]
+        self.net.lidar_encoder = _StaticLidar(static_lidar)
+        dummy = torch.zeros(static_in[0].shape[0], 1, *static_in[0].shape[2:], device="cuda", dtype=self.dtype)
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream), torch.inference_mode():
+            for _ in range(2):  # warm-up outside the graph (cuDNN autotuning, allocator pools)
+                self.net(*static_in, dummy)
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph), torch.inference_mode():
+            static_out = self.net(*static_in, dummy)
+        return graph, static_in, static_lidar, static_out
+
+    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+        with torch.inference_mode():
+            lidar_embs = [e.to(self.dtype) for e in self.encoder(lidar.to("cuda").float())]
+            inputs = (x_t.to("cuda", self.dtype), t.to("cuda"), x_src.to("cuda", self.dtype),
+                      bev.to("cuda", self.dtype))
+            key = tuple(tuple(v.shape) for v in inputs)
+            if key not in self._graphs:
+                self._graphs[key] = self._capture(inputs, lidar_embs)
+            graph, static_in, static_lidar, static_out = self._graphs[key]
+            for dst, src in zip(static_in, inputs):
+                dst.copy_(src)
+            for dst, src in zip(static_lidar, lidar_embs):
+                dst.copy_(src)
+            graph.replay()
+            return static_out.float()
+
+
+def _cuda_graph(name: str, dtype: torch.dtype):
+    def build(module, device="cuda", **_):
+        return CudaGraphBackend(name, module, dtype)
+    return build
+
+
+def _build_cuda_fp32(module, device="cuda", **_):
+    from models.backends.torch_backend import TorchBackend
+
+    return TorchBackend(copy.deepcopy(module), "cuda", "eager")
+
+
+def _ort_gpu(name: str, providers: list[str]):
+    def build(module, device="cuda", grid=None, onnx_path=None, **_):
+        from models.backends.onnx_backend import OnnxBackend
+        from models.checkpoints import export_onnx
+
+        if grid is None and onnx_path is None:
+            raise ValueError(f"the {name} path needs grid=(X, Y, Z) to export at (or onnx_path=)")
+        if onnx_path is None:
+            import tempfile
+
+            onnx_path = os.path.join(tempfile.mkdtemp(prefix="gssc-onnx-"), "refiner_step.onnx")
+            export_onnx(module, onnx_path, grid)
+        backend = OnnxBackend(onnx_path, providers=providers)
+        backend.name = name
+        return backend
+    return build
+
+
+_F32, _BF16, _F16 = torch.float32, torch.bfloat16, torch.float16
+for _path in (
+    ExecutionPath("compile_bf16", _build_compile_bf16, "torch.compile of the pure bfloat16 channels-last network",
+                  compute_dtype=_BF16, available=_compile_ok, compiles=True),
+    ExecutionPath("onnxruntime_tuned", _build_onnxruntime_tuned,
+                  "onnxruntime CPU, ORT_ENABLE_ALL, sequential, threads = cores, no spinning",
+                  exact=True, available=_ort("CPUExecutionProvider")),
+    ExecutionPath("fast", _fast("fast", _F32), "exact reformulation (z-profile BEV, sparse LiDAR, folded "
+                  "time, per-request conditioning), float32 channels-last", exact=True),
+    ExecutionPath("fast_bf16", _fast("fast_bf16", _BF16), "the reformulation in bfloat16, channels-last",
+                  compute_dtype=_BF16),
+    ExecutionPath("fast_bf16_compile", _fast("fast_bf16_compile", _BF16, compile_tails=True),
+                  "the reformulation in bfloat16, element-wise block tails compiled", compute_dtype=_BF16,
+                  available=_compile_ok, compiles=True),
+    ExecutionPath("cuda_fp32", _build_cuda_fp32, "CUDA float32 eager (the GPU reference)", reference=True,
+                  device="cuda", available=_cuda),
+    ExecutionPath("cuda_fp16_graph", _cuda_graph("cuda_fp16_graph", _F16),
+                  "CUDA float16 + CUDA graph of the dense U-Net", device="cuda", compute_dtype=_F16, available=_cuda),
+    ExecutionPath("cuda_bf16_graph", _cuda_graph("cuda_bf16_graph", _BF16),
+                  "CUDA bfloat16 + CUDA graph of the dense U-Net", device="cuda", compute_dtype=_BF16,
+                  available=_cuda),
+    ExecutionPath("cuda_fast_bf16", _fast("cuda_fast_bf16", _BF16, cuda=True),
+                  "the reformulation in bfloat16 on CUDA", device="cuda", compute_dtype=_BF16, available=_cuda),
+    ExecutionPath("ort_cuda", _ort_gpu("ort_cuda", ["CUDAExecutionProvider", "CPUExecutionProvider"]),
+                  "onnxruntime CUDA provider (float32)", device="cuda", exact=True,
+                  available=_ort("CUDAExecutionProvider")),
+    ExecutionPath("ort_tensorrt", _ort_gpu("ort_tensorrt", ["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                                            "CPUExecutionProvider"]),
+                  "onnxruntime TensorRT provider", device="cuda", available=_ort("TensorrtExecutionProvider")),
+):
+    EXECUTION_PATHS.register(_path.name, _path)
+
+REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
+
+# Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
+SPEED_ORDER = {
+    "cpu": ["fast_bf16_compile", "fast_bf16", "compile_bf16", "bf16", "bf16_autocast", "fast", "compile",
+            "channels_last", "onnxruntime_tuned", "onnxruntime", "eager"],
+    "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
+}
+
+
+def _ensure_registered() -> None:
+    """Import the modules that register the torch and onnxruntime paths (they import this module)."""
+    import models.backends.onnx_backend  # noqa: F401
+    import models.backends.torch_backend  # noqa: F401
+
+
+def paths_for(device: str) -> list[str]:
+    """Names of the registered paths for ``device`` ("cpu" or "cuda"), available or not."""
+    _ensure_registered()
+    kind = torch.device(device).type
+    return [n for n in EXECUTION_PATHS.names() if EXECUTION_PATHS.get(n).device == kind]
+
+
+def select_default_path(device: str = "cpu", model: str | None = None, gate_results: dict | None = None,
+                        speed_order: list[str] | None = None) -> str:
+    """The fastest path for ``device`` that is available and allowed for ``model``.
+
+    Allowed: an exact float32 path (:func:`is_exact`) unless a stored gate result says it failed; any
+    other path only if the fidelity gate's stored result for ``model`` says it passed
+    (``gate_results`` ``{path: {"passed": bool, ...}}``, read by :func:`models.fidelity.load_gate_results`
+    when not given). ``speed_order`` (fastest first) defaults to :data:`SPEED_ORDER` of the device kind.
+    Never returns a path that failed the gate or, unless exact, was never gated."""
+    _ensure_registered()
+    kind = torch.device(device).type
+    if gate_results is None:
+        from models.fidelity import load_gate_results
+
+        gate_results = load_gate_results(model) if model else {}
+    for name in speed_order or SPEED_ORDER.get(kind, []):
+        if name not in EXECUTION_PATHS:
+            continue
+        path = EXECUTION_PATHS.get(name)
+        if path.device != kind or not path.available()[0]:
+            continue
+        result = gate_results.get(name)
+        if result is not None:
+            if result.get("passed", False):
+                return name
+            continue  # failed the gate: never by default
+        if is_exact(name):
+            return name
+    return REFERENCE_PATH.get(kind, "eager")
+
+
+def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str | None = None, **options):
+    """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device`` and the model
+    card name ``model``) for the float32 ``module``; raises with the reason if it is unavailable."""
+    _ensure_registered()
+    if name == AUTO:
+        name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None))
+        log.info("execution path auto -> %s", name)
+    path = EXECUTION_PATHS.get(name)
+    kind = torch.device(device).type
+    if path.device != kind:
+        raise ValueError(f"execution path {name!r} runs on {path.device}, not on {device!r}")
+    ok, why = path.available()
+    if not ok:
+        raise RuntimeError(f"execution path {name!r} is not available here: {why}")
+    return path.build(module, device, **options)

@@ -1,0 +1,215 @@
+"""The fidelity gate of the denoiser's fast execution paths.
+
+A fast path is allowed as a default only if, on held-out scenes, its N = 1 labels agree with the
+float32 eager reference's on >= 99.9 % of the voxels and the mIoU it reaches differs from the
+reference's by at most 0.05 percentage points (where the scenes carry a target). Results are stored
+as JSON per model in ``models/configs/fidelity/<model>.json`` (``{"model", "weights", "scenes",
+"thresholds", "paths": {name: {"passed", "agreement", "miou_delta_pp", ...}}}``) and read back by
+:func:`load_gate_results`, which :func:`models.backends.paths.select_default_path` uses.
+
+N = 1 labels are ``argmax f(one-hot x_src, t = 99, x_src, BEV, LiDAR)`` (SPEC §6: the last step's
+``softmax`` keeps the argmax), so the gate calls each backend directly with those inputs.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.geometry import bev_topmost
+from models.metrics import SSCConfusion
+
+log = logging.getLogger(__name__)
+
+RESULTS_DIR = Path(__file__).resolve().parent / "configs" / "fidelity"
+MIN_AGREEMENT = 0.999
+MAX_MIOU_DELTA_PP = 0.05
+FIRST_STEP_T = 99  # N = 1: timesteps = [99] (SPEC §6)
+
+
+@dataclass
+class GateScene:
+    """One held-out scene: ``base_labels`` uint8 ``[X, Y, Z]`` (the base prediction, train ids),
+    ``occupancy`` bool ``[X, Y, Z]`` (the LiDAR sweep), ``target`` uint8 ``[X, Y, Z]`` train ids with
+    255 = not scored, or None; ``source`` says where each part came from."""
+
+    name: str
+    base_labels: np.ndarray
+    occupancy: np.ndarray
+    target: np.ndarray | None = None
+    source: str = ""
+
+
+@dataclass
+class PathResult:
+    """Gate figures of one path: voxel ``agreement`` with the reference (fraction), ``miou_pp`` /
+    ``reference_miou_pp`` (percent, on the scored voxels) and their difference, ``max_abs_logit_diff``,
+    ``passed``, and ``error`` when the path could not run."""
+
+    passed: bool
+    agreement: float | None = None
+    disagreeing_voxels: int | None = None
+    voxels: int | None = None
+    miou_pp: float | None = None
+    reference_miou_pp: float | None = None
+    miou_delta_pp: float | None = None
+    max_abs_logit_diff: float | None = None
+    seconds: float | None = None
+    error: str | None = None
+    per_scene_agreement: dict = field(default_factory=dict)
+
+
+def denoiser_inputs(base_labels: np.ndarray, occupancy: np.ndarray, num_classes: int = 20):
+    """The N = 1 inputs of one scene as batch-1 torch tensors: ``(x_t, t, x_src, bev, lidar)`` with
+    ``x_t = x_src`` the one-hot ``[1, K, X, Y, Z]`` float32 of the base labels, ``t = [99]``, ``bev``
+    the one-hot ``[1, K, X, Y]`` topmost-class map of the base labels, ``lidar`` ``[1, 1, X, Y, Z]``."""
+    labels = torch.from_numpy(np.ascontiguousarray(base_labels, dtype=np.uint8)).long()
+    if labels.ndim != 3 or tuple(occupancy.shape) != tuple(labels.shape):
+        raise ValueError(f"base labels {tuple(labels.shape)} and occupancy {tuple(occupancy.shape)} must be the same 3-D grid")
+    if int(labels.max()) >= num_classes:
+        raise ValueError(f"base labels hold class {int(labels.max())} >= {num_classes}")
+    x_src = F.one_hot(labels, num_classes).permute(3, 0, 1, 2).unsqueeze(0).float()
+    bev = F.one_hot(torch.as_tensor(bev_topmost(labels)).long(), num_classes).permute(2, 0, 1).unsqueeze(0).float()
+    lidar = torch.from_numpy(np.ascontiguousarray(occupancy, dtype=bool)).float()[None, None]
+    return x_src, torch.tensor([FIRST_STEP_T]), x_src, bev, lidar
+
+
+def real_scene(root, sequence: str, frame: str) -> tuple[np.ndarray, np.ndarray]:
+    """(labels uint8 ``[256, 256, 32]``, occupancy bool) of one real SemanticKITTI frame under ``root``:
+    the occupancy is ``voxels/<frame>.bin`` (the v1.0 input grid), the labels the frame's labelled
+    points voxelised with the same v1.0 convention (train ids; a voxel shared by several classes takes
+    the highest train id; voxels without a labelled point are 0). Raises FileNotFoundError if a file is
+    missing."""
+    from models.geometry import voxelize
+    from models.semkitti import Frame, raw_to_train, read_bits, read_point_labels, read_scan
+
+    f = Frame(Path(root), sequence, frame)
+    occupancy = read_bits(f.occupancy_path)
+    points = read_scan(f.scan_path)
+    semantic, _ = read_point_labels(f.point_label_path, num_points=points.shape[0])
+    train = raw_to_train(semantic)
+    labels = np.zeros(occupancy.shape, dtype=np.uint8)
+    for cls in range(1, 20):
+        labels[voxelize(points, train, version="v1.0", keep_label=lambda lab, c=cls: lab == c)] = cls
+    return labels, occupancy
+
+
+def heldout_scenes(root=None, sequence: str = "08", grid: tuple[int, int, int] = (256, 256, 32)) -> list[GateScene]:
+    """The held-out (validation sequence 08) real frames that have point labels, as gate scenes:
+    occupancy = the frame's sweep, base labels = its voxelised point labels (a stand-in for a base's
+    prediction), target = the same labels on the labelled voxels (255 elsewhere), so the mIoU is over
+    the voxels the sweep observed. Other grids than 256x256x32 are nearest-subsampled."""
+    from models.semkitti import GRID_SHAPE
+
+    root = Path(root) if root else Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    scenes = []
+    for label_file in sorted((root / "sequences" / sequence / "labels").glob("*.label")):
+        frame = label_file.stem
+        try:
+            labels, occupancy = real_scene(root, sequence, frame)
+        except FileNotFoundError:
+            continue
+        if tuple(grid) != tuple(GRID_SHAPE):
+            idx = np.ix_(*[np.linspace(0, full - 1, n).round().astype(int) for n, full in zip(grid, GRID_SHAPE)])
+            labels, occupancy = labels[idx], occupancy[idx]
+        target = np.where(labels > 0, labels, 255).astype(np.uint8)
+        scenes.append(GateScene(f"{sequence}/{frame}", labels, occupancy, target,
+                                source=f"real sweep {sequence}/{frame} (occupancy), its voxelised point labels "
+                                       f"as base labels and as target on the labelled voxels"))
+    if not scenes:
+        raise FileNotFoundError(f"no held-out frames with point labels under {root}/sequences/{sequence}")
+    return scenes
+
+
+def _miou_pp(pred: np.ndarray, target: np.ndarray) -> float:
+    conf = SSCConfusion()
+    conf.add_train(pred.astype(np.uint8), target.astype(np.uint8))
+    return 100.0 * float(conf.compute().miou)
+
+
+def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: int = 20,
+             min_agreement: float = MIN_AGREEMENT, max_miou_delta_pp: float = MAX_MIOU_DELTA_PP) -> dict[str, PathResult]:
+    """Gate every backend (``{path name: backend}``) against ``reference`` (the float32 eager backend)
+    on ``scenes``. Agreement is pooled over all voxels of all scenes; mIoU over the scenes with a target
+    (one confusion matrix each for the path and the reference). A path passes iff agreement >=
+    ``min_agreement`` and, where targets exist, ``|miou - reference_miou| <= max_miou_delta_pp``."""
+    if not scenes:
+        raise ValueError("the fidelity gate needs at least one held-out scene")
+    ref_labels, ref_logits = [], []
+    for scene in scenes:
+        with torch.inference_mode():
+            logits = reference(*denoiser_inputs(scene.base_labels, scene.occupancy, num_classes)).float()
+        ref_logits.append(logits)
+        ref_labels.append(logits.argmax(1)[0].numpy().astype(np.uint8))
+    scored = [i for i, s in enumerate(scenes) if s.target is not None]
+    ref_miou = _miou_pp(np.stack([ref_labels[i] for i in scored]), np.stack([scenes[i].target for i in scored])) if scored else None
+
+    results = {}
+    for name, backend in backends.items():
+        try:
+            labels, agree, total, max_diff, per_scene, seconds = [], 0, 0, 0.0, {}, 0.0
+            for scene, r_lab, r_log in zip(scenes, ref_labels, ref_logits):
+                start = time.perf_counter()
+                with torch.inference_mode():
+                    logits = backend(*denoiser_inputs(scene.base_labels, scene.occupancy, num_classes)).float()
+                seconds += time.perf_counter() - start
+                lab = logits.argmax(1)[0].numpy().astype(np.uint8)
+                same = int((lab == r_lab).sum())
+                agree, total = agree + same, total + lab.size
+                per_scene[scene.name] = same / lab.size
+                max_diff = max(max_diff, float((logits - r_log).abs().max()))
+                labels.append(lab)
+            agreement = agree / total
+            miou = _miou_pp(np.stack([labels[i] for i in scored]), np.stack([scenes[i].target for i in scored])) if scored else None
+            delta = None if miou is None else miou - ref_miou
+            passed = agreement >= min_agreement and (delta is None or abs(delta) <= max_miou_delta_pp)
+            results[name] = PathResult(passed, agreement, total - agree, total, miou, ref_miou, delta, max_diff,
+                                       seconds, per_scene_agreement=per_scene)
+        except Exception as exc:  # a path that cannot run fails the gate, with the reason
+            log.exception("path %s failed to run in the gate", name)
+            results[name] = PathResult(False, error=f"{type(exc).__name__}: {exc}")
+        log.info("gate %s: %s", name, results[name])
+    return results
+
+
+def save_gate_results(model: str, results: dict[str, PathResult], weights: str, scenes: list[GateScene],
+                      grid: tuple[int, int, int], directory: Path | None = None) -> Path:
+    """Write (merge into) ``<directory>/<model>.json``; ``weights`` names the weights gated (a sha256 of
+    the safetensors file, or e.g. ``"random-init seed 0"``). Returns the file path."""
+    directory = Path(directory or RESULTS_DIR)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{model}.json"
+    data = json.loads(path.read_text()) if path.is_file() else {}
+    if data.get("weights") != weights or tuple(data.get("grid", ())) != tuple(grid):
+        data = {}  # different weights or grid: old results do not apply
+    data.update({
+        "model": model, "weights": weights, "grid": list(grid),
+        "thresholds": {"min_agreement": MIN_AGREEMENT, "max_miou_delta_pp": MAX_MIOU_DELTA_PP},
+        "scenes": [{"name": s.name, "source": s.source, "scored": s.target is not None} for s in scenes],
+        "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    })
+    data.setdefault("paths", {}).update({name: asdict(r) for name, r in results.items()})
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def load_gate_results(model: str | None, directory: Path | None = None, weights: str | None = None) -> dict:
+    """``{path name: result dict}`` stored for ``model`` ({} if none). With ``weights`` given, results
+    recorded for other weights are ignored."""
+    if not model:
+        return {}
+    path = Path(directory or RESULTS_DIR) / f"{model}.json"
+    if not path.is_file():
+        return {}
+    data = json.loads(path.read_text())
+    if weights is not None and data.get("weights") != weights:
+        return {}
+    return dict(data.get("paths", {}))

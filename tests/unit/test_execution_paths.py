@@ -1,0 +1,295 @@
+"""Execution paths of the denoiser: every path against eager float32, the exact reformulation's
+identities against plain dense convolutions, the oneDNN bf16 stride-2 guard, and the default selection
+(never a path that failed the fidelity gate)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from models.backends.fast_denoiser import (
+    FastS2D2Denoiser, SparseLevel, ZProfile, constant_field_conv3, conv3d_guarded, onednn_bf16_hazard,
+    sparse_lidar_levels, zprofile_avg_pool2, zprofile_conv3, zprofile_sum,
+)
+from models.backends.paths import (
+    EXECUTION_PATHS, build_backend, is_exact, paths_for, select_default_path,
+)
+from models.fidelity import GateScene, denoiser_inputs, load_gate_results, run_gate, save_gate_results
+from models.refiner import S2D2Denoiser
+
+
+def trained_like(config: str = "s2d2-small", seed: int = 0) -> S2D2Denoiser:
+    """Random weights with the statistics training leaves behind: non-trivial norm affines, biases and
+    BatchNorm running statistics (default init has unit norms and zero BN means, which would hide
+    mistakes in how biases and norms are folded)."""
+    torch.manual_seed(seed)
+    model = S2D2Denoiser(config).eval()
+    gen = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.ndim == 1:
+                p.add_(0.2 * torch.randn(p.shape, generator=gen))
+        for name, b in model.named_buffers():
+            if name.endswith("running_mean"):
+                b.copy_(0.1 * torch.randn(b.shape, generator=gen))
+            elif name.endswith("running_var"):
+                b.copy_(0.5 + torch.rand(b.shape, generator=gen))
+    return model
+
+
+def scene(grid=(32, 32, 32), occupied=0.2, observed=0.02, seed=0):
+    """A seeded synthetic scene: base labels (``occupied`` fraction non-empty, random classes, a road
+    floor) and a sparse LiDAR occupancy (``observed`` fraction of the voxels)."""
+    rng = np.random.default_rng(seed)
+    base = np.where(rng.random(grid) < occupied, rng.integers(1, 20, grid), 0).astype(np.uint8)
+    base[:, :, 1] = 9
+    occupancy = rng.random(grid) < observed
+    return base, occupancy
+
+
+@pytest.fixture(scope="module")
+def small_model():
+    return trained_like("s2d2-small")
+
+
+@pytest.fixture(scope="module")
+def small_inputs():
+    return denoiser_inputs(*scene())
+
+
+@pytest.fixture(scope="module")
+def reference_logits(small_model, small_inputs):
+    with torch.inference_mode():
+        return small_model(*small_inputs)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the identities, each against a plain dense computation
+
+
+def _dense_profile(layers: torch.Tensor, index) -> torch.Tensor:
+    return torch.stack([layers[..., i] for i in index], dim=-1)
+
+
+@pytest.mark.parametrize("index", [(0, 1, 1, 1, 1, 1, 1, 2), (0, 1, 1, 2), (0, 1), (0, 0, 1, 2, 2, 2, 2, 3)])
+def test_zprofile_conv_equals_dense_conv(index):
+    gen = torch.Generator().manual_seed(0)
+    layers = torch.randn(2, 5, 9, 7, max(index) + 1, generator=gen)
+    weight, bias = torch.randn(6, 5, 3, 3, 3, generator=gen), torch.randn(6, generator=gen)
+    dense = _dense_profile(layers, index)
+    out = zprofile_conv3(ZProfile(layers, tuple(index)), weight, bias)
+    torch.testing.assert_close(out.dense(), F.conv3d(dense, weight, bias, padding=1), rtol=1e-5, atol=1e-5)
+    assert out.values.shape[-1] <= 2 * len(set(index)) + 3  # few layers, not Z
+
+
+def test_zprofile_pool_sum_and_add_into_equal_dense_ops():
+    gen = torch.Generator().manual_seed(1)
+    index = (0, 1, 1, 1, 1, 1, 1, 2)
+    p = ZProfile(torch.randn(1, 4, 8, 6, 3, generator=gen), index)
+    q = ZProfile(torch.randn(1, 4, 8, 6, 2, generator=gen), (0, 0, 0, 1, 1, 1, 1, 1))
+    torch.testing.assert_close(zprofile_avg_pool2(p).dense(), F.avg_pool3d(p.dense(), 2), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(zprofile_sum(p, q).dense(), p.dense() + q.dense())
+    h = torch.randn(1, 4, 8, 6, 8, generator=gen)
+    expected = h + p.dense()
+    torch.testing.assert_close(p.add_into_(h.clone()), expected)
+
+
+@pytest.mark.parametrize("shape", [(8, 7, 6), (2, 5, 3), (4, 4, 2)])
+def test_constant_field_conv_equals_conv_of_full_field(shape):
+    gen = torch.Generator().manual_seed(2)
+    value, weight, bias = torch.randn(5, generator=gen), torch.randn(3, 5, 3, 3, 3, generator=gen), torch.randn(3, generator=gen)
+    full = value.view(1, 5, 1, 1, 1).expand(1, 5, *shape)
+    out = constant_field_conv3(value, weight, bias, shape)
+    torch.testing.assert_close(out.dense(), F.conv3d(full, weight, bias, padding=1), rtol=1e-5, atol=1e-5)
+
+
+def test_sparse_correction_equals_dense_conv_of_the_sparse_field():
+    gen = torch.Generator().manual_seed(3)
+    shape = (2, 9, 8, 6)
+    mask = torch.rand(shape, generator=gen) < 0.05
+    mask[0, 0, 0, 0] = mask[1, -1, -1, -1] = True  # sites on the grid corners
+    coords = torch.nonzero(mask)
+    delta = torch.randn(coords.shape[0], 4, generator=gen)
+    weight = torch.randn(5, 4, 3, 3, 3, generator=gen)
+    field = torch.zeros(shape[0], *shape[1:], 4)
+    field[tuple(coords.unbind(1))] = delta
+    expected = F.conv3d(field.permute(0, 4, 1, 2, 3), weight, padding=1)
+    targets, values = SparseLevel(delta, coords, shape).conv_contribution(weight)
+    out = torch.zeros(shape[0], *shape[1:], 5)
+    out.view(-1, 5).index_add_(0, targets, values)
+    torch.testing.assert_close(out.permute(0, 4, 1, 2, 3), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_lidar_levels_are_bias_plus_sparse_part_of_the_encoder(small_model, small_inputs):
+    lidar = small_inputs[4]
+    with torch.inference_mode():
+        dense = small_model.lidar_encoder(lidar)
+        levels, biases = sparse_lidar_levels(small_model.lidar_encoder, lidar)
+    for level, bias, expected in zip(levels, biases, dense):
+        torch.testing.assert_close(level.dense(bias), expected, rtol=1e-5, atol=1e-5)
+    assert levels[0].delta.shape[0] <= int(lidar.sum())  # only active sites carry a sparse part
+
+
+# ---------------------------------------------------------------------------------------------------
+# the reformulated network against the eager reference
+
+
+def test_fast_fp32_equals_eager_on_first_and_later_steps(small_model, small_inputs, reference_logits):
+    fast = FastS2D2Denoiser(small_model, torch.float32)
+    out = fast(*small_inputs)
+    scale = reference_logits.abs().max()
+    torch.testing.assert_close(out, reference_logits, rtol=0, atol=1e-5 * float(scale))
+    # a later correction step: soft state, t = 33, same request -> conditioning reused
+    x_t = torch.softmax(torch.randn(small_inputs[0].shape, generator=torch.Generator().manual_seed(4)), dim=1)
+    t = torch.tensor([33])
+    cond = fast._cond
+    out2 = fast(x_t, t, *small_inputs[2:])
+    assert fast._cond is cond
+    with torch.inference_mode():
+        expected = small_model(x_t, t, *small_inputs[2:])
+    torch.testing.assert_close(out2, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
+
+
+def test_fast_prepares_again_for_a_new_request(small_model, small_inputs):
+    fast = FastS2D2Denoiser(small_model, torch.float32)
+    fast(*small_inputs)
+    other = denoiser_inputs(*scene(seed=7))
+    out = fast(*other)
+    with torch.inference_mode():
+        expected = small_model(*other)
+    torch.testing.assert_close(out, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
+
+
+def test_fast_rejects_bad_input_like_the_reference(small_model, small_inputs):
+    fast = FastS2D2Denoiser(small_model, torch.float32)
+    x_t, t, x_src, bev, lidar = small_inputs
+    with pytest.raises(ValueError, match="divisible"):
+        fast(x_t[..., :24], t, x_src[..., :24], bev, lidar[..., :24])
+    with pytest.raises(ValueError, match="compute_dtype"):
+        FastS2D2Denoiser(small_model, torch.float16)
+
+
+# ---------------------------------------------------------------------------------------------------
+# every path vs eager fp32
+
+CHEAP_CPU_PATHS = ["eager", "channels_last", "bf16_autocast", "bf16", "fast", "fast_bf16"]
+
+
+@pytest.mark.parametrize("name", CHEAP_CPU_PATHS)
+def test_path_matches_eager_fp32(name, small_model, small_inputs, reference_logits):
+    backend = build_backend(name, small_model, "cpu")
+    out = backend(*[v.clone() for v in small_inputs])
+    assert out.dtype == torch.float32 and out.shape == reference_logits.shape
+    assert torch.isfinite(out).all()
+    scale = float(reference_logits.abs().max())
+    err = float((out - reference_logits).abs().max())
+    agreement = float((out.argmax(1) == reference_logits.argmax(1)).float().mean())
+    if is_exact(name):
+        assert err <= 1e-5 * scale, (name, err)
+    else:  # bfloat16: 8-bit mantissa; random weights give small logit margins, so some labels flip
+        assert err <= 0.05 * scale, (name, err)
+        assert agreement >= 0.95, (name, agreement)
+
+
+@pytest.mark.slow
+def test_onnxruntime_path_matches_eager_fp32(small_model, reference_logits, tmp_path):
+    inputs = denoiser_inputs(*scene())
+    backend = build_backend("onnxruntime", small_model, "cpu", grid=(32, 32, 32), onnx_path=tmp_path / "step.onnx")
+    out = backend(*inputs)
+    assert float((out - reference_logits).abs().max()) <= 1e-4 * float(reference_logits.abs().max())
+
+
+# ---------------------------------------------------------------------------------------------------
+# the oneDNN bf16 stride-2 guard
+
+
+def test_hazard_predicate_matches_the_known_bug():
+    assert onednn_bf16_hazard(torch.bfloat16, (2, 2, 2), 1)
+    assert not onednn_bf16_hazard(torch.bfloat16, (2, 2, 2), 2)
+    assert not onednn_bf16_hazard(torch.float32, (2, 2, 2), 1)
+    assert not onednn_bf16_hazard(torch.bfloat16, (1, 1, 1), 1)
+
+
+@pytest.mark.parametrize("channels", [32, 64])
+def test_guarded_bf16_stride2_conv_with_output_z1_matches_fp32(channels):
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(1, channels, 8, 8, 2, generator=gen)
+    w = torch.randn(channels, channels, 3, 3, 3, generator=gen) / (27 * channels) ** 0.5
+    b = torch.randn(channels, generator=gen)
+    expected = F.conv3d(x, w, b, 2, 1)
+    xb = x.bfloat16().contiguous(memory_format=torch.channels_last_3d)
+    out = conv3d_guarded(xb, w.bfloat16(), b.bfloat16(), 2, 1, w, b)
+    assert out.dtype == torch.bfloat16 and out.shape[-1] == 1
+    torch.testing.assert_close(out.float(), expected, rtol=0.02, atol=0.02)
+
+
+def test_bf16_paths_are_finite_and_close_when_the_bottleneck_has_z1(small_model):
+    # Z = 16 -> the last stride-2 conv outputs Z = 1: the hazard case, guarded on every bf16 path
+    inputs = denoiser_inputs(*scene(grid=(32, 32, 16)))
+    with torch.inference_mode():
+        expected = small_model(*inputs)
+    for name in ("bf16", "bf16_autocast", "fast_bf16"):
+        out = build_backend(name, small_model, "cpu")(*[v.clone() for v in inputs])
+        assert torch.isfinite(out).all(), name
+        assert float((out - expected).abs().max()) <= 0.05 * float(expected.abs().max()), name
+
+
+# ---------------------------------------------------------------------------------------------------
+# default selection
+
+
+def test_default_never_picks_a_path_that_failed_the_gate():
+    cpu = [n for n in paths_for("cpu") if EXECUTION_PATHS.get(n).available()[0]]
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        results = {n: {"passed": bool(rng.random() < 0.5)} for n in cpu if rng.random() < 0.8}
+        chosen = select_default_path("cpu", gate_results=results)
+        assert results.get(chosen, {"passed": True})["passed"], (chosen, results)
+        assert chosen in results or is_exact(chosen), chosen  # ungated only if exact float32
+
+
+def test_default_takes_the_fastest_passing_path():
+    order = ["fast_bf16_compile", "fast_bf16", "fast", "eager"]
+    gates = {"fast_bf16_compile": {"passed": False}, "fast_bf16": {"passed": True}}
+    assert select_default_path("cpu", gate_results=gates, speed_order=order) == "fast_bf16"
+    assert select_default_path("cpu", gate_results={}, speed_order=order) == "fast"  # bf16 never gated
+    gates = {"fast_bf16": {"passed": False}, "fast": {"passed": False}}
+    assert select_default_path("cpu", gate_results=gates, speed_order=order) == "eager"
+
+
+def test_build_backend_rejects_unknown_and_wrong_device_paths(small_model):
+    with pytest.raises(KeyError, match="known"):
+        build_backend("warp_drive", small_model)
+    with pytest.raises(ValueError, match="cuda"):
+        build_backend("cuda_fp32", small_model, "cpu")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the fidelity gate itself
+
+
+def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_path):
+    scenes = [GateScene(f"s{i}", *scene(seed=i)) for i in range(2)]
+    target = scenes[0].base_labels.copy()
+    scenes[0].target = target
+    reference = build_backend("eager", small_model)
+    fast = build_backend("fast", small_model)
+
+    def noisy(*args):  # flips ~half the labels: must fail
+        out = reference(*args)
+        return out + 10.0 * torch.randn(out.shape, generator=torch.Generator().manual_seed(0))
+
+    results = run_gate({"fast": fast, "noisy": noisy}, reference, scenes)
+    assert results["fast"].passed and results["fast"].agreement >= 0.999
+    assert abs(results["fast"].miou_delta_pp) <= 0.05
+    assert not results["noisy"].passed and results["noisy"].agreement < 0.9
+    path = save_gate_results("unit-test-model", results, "random-init seed 0", scenes, (32, 32, 32), tmp_path)
+    loaded = load_gate_results("unit-test-model", tmp_path)
+    assert loaded["fast"]["passed"] and not loaded["noisy"]["passed"]
+    assert load_gate_results("unit-test-model", tmp_path, weights="other weights") == {}
+    assert path.is_file()
+    # stored as if "noisy" were the fast_bf16 path: the selection must skip it for the exact one
+    as_paths = {"fast_bf16": loaded["noisy"], "fast": loaded["fast"]}
+    assert select_default_path("cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"]) == "fast"
