@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dwiou",
     "serve",
     "train",
+    "profile",
 )
 
 
