@@ -1,0 +1,322 @@
+"""``gssc profile``: one refiner step per execution path, side by side in one process.
+
+``gssc profile --model NAME --grid XxYxZ [--json FILE] [--paths a,b,...] [--weights DIR] [--repeats N]``
+
+Runs the float32 eager reference and each candidate path on the same inputs, interleaved round by round
+(the shared machine's speed drifts, so every path sees the same drift), and prints per path the median
+``seconds``, the ``speedup`` over the reference (reference median / path median), the peak RSS growth
+during its calls, the achieved GFLOP/s (the dense network's nominal FLOPs / seconds, so a path that does
+less arithmetic shows its effective rate) and that rate's fraction of the measured machine peak of the
+path's compute dtype (a large matmul and a large Conv3d, measured in the same run), plus its label
+agreement with the reference. ``--json`` writes the same figures as ``{"default": NAME, "paths":
+[{"name", "seconds", "speedup", "peak_rss_mb", "gflops", ...}], ...}``; ``default`` names the path
+:func:`models.backends.paths.select_default_path` picks for this model on this device.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+DEFAULT_REAL_SWEEP = ("08", "000000")
+
+
+def parse_grid(text: str) -> tuple[int, int, int]:
+    try:
+        grid = tuple(int(v) for v in text.lower().split("x"))
+    except ValueError:
+        grid = ()
+    if len(grid) != 3 or min(grid) < 1:
+        raise ValueError(f"--grid must look like 256x256x32, got {text!r}")
+    return grid  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------------------------------------
+# memory
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class PeakRSS:
+    """Samples this process's resident set every ``interval_s`` in a thread; ``peak - start`` is the
+    growth during the ``with`` block (Linux /proc; a freed-and-reused allocation is not counted twice)."""
+
+    def __init__(self, interval_s: float = 0.002):
+        self.interval_s = interval_s
+        self.start = self.peak = 0
+        self._stop = threading.Event()
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _rss_bytes())
+            time.sleep(self.interval_s)
+
+    def __enter__(self):
+        self.start = self.peak = _rss_bytes()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+    @property
+    def growth_mb(self) -> float:
+        return (self.peak - self.start) / 2 ** 20
+
+
+# ---------------------------------------------------------------------------------------------------
+# FLOPs
+
+
+def nominal_gflop(model: torch.nn.Module, grid: tuple[int, int, int]) -> float:
+    """GFLOP of one dense forward of ``model`` at ``grid``: 2 x multiply-accumulates of every Conv3d,
+    ConvTranspose3d and Linear outside the sparse LiDAR encoder, plus the encoder's dense 1x1x1
+    projections (as the official network evaluates them). Counted by hooks on one forward at the
+    smallest valid grid and scaled by the voxel ratio (every level scales by the same factor)."""
+    from torch import nn
+
+    divisor = model.config.grid_divisor
+    small = (divisor, divisor, divisor)
+    macs = {"scaled": 0.0, "fixed": 0.0}
+
+    def hook(module, inputs, output):
+        if isinstance(module, nn.Linear):
+            macs["fixed"] += module.in_features * module.out_features * output.shape[0]
+            return
+        k = int(np.prod(module.kernel_size))
+        if isinstance(module, nn.ConvTranspose3d):
+            per_out = module.in_channels * k / int(np.prod(module.stride))  # taps landing on an output voxel
+        else:
+            per_out = module.in_channels * k / module.groups
+        macs["scaled"] += output.numel() * per_out
+
+    handles = [m.register_forward_hook(hook) for name, m in model.named_modules()
+               if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d, nn.Linear))
+               and (not name.startswith("lidar_encoder.") or name.split(".")[-1].startswith("proj"))]
+    try:
+        from models.fidelity import denoiser_inputs
+
+        base = np.zeros(small, dtype=np.uint8)
+        occupancy = np.zeros(small, dtype=bool)
+        occupancy[0, 0, 0] = True
+        with torch.inference_mode():
+            model(*denoiser_inputs(base, occupancy, model.config.num_classes))
+    finally:
+        for h in handles:
+            h.remove()
+    ratio = (grid[0] * grid[1] * grid[2]) / float(np.prod(small))
+    return 2.0 * (macs["scaled"] * ratio + macs["fixed"]) / 1e9
+
+
+# ---------------------------------------------------------------------------------------------------
+# inputs
+
+
+def profile_scene(grid: tuple[int, int, int], real_root: Path | None = None, seed: int = 0):
+    """(base_labels uint8, occupancy bool, source) for ``grid``. At 256x256x32 with the real data present:
+    a real seq-08 sweep (occupancy) and its voxelised point labels as the base prediction; otherwise
+    (or at other grids) that sweep subsampled to the grid, or a seeded synthetic scene when no real
+    data is found."""
+    from models.semkitti import GRID_SHAPE
+
+    root = real_root or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    seq, frame = DEFAULT_REAL_SWEEP
+    try:
+        from models.fidelity import real_scene
+
+        base, occupancy = real_scene(root, seq, frame)
+        source = f"real sweep {seq}/{frame}"
+    except (FileNotFoundError, OSError):
+        rng = np.random.default_rng(seed)
+        occupancy = rng.random(GRID_SHAPE) < 0.006
+        base = np.where(occupancy, rng.integers(1, 20, GRID_SHAPE), 0).astype(np.uint8)
+        source = f"synthetic (seed {seed}): 0.6 % occupied, random classes"
+    if tuple(grid) != tuple(GRID_SHAPE):
+        idx = [np.linspace(0, full - 1, n).round().astype(int) for n, full in zip(grid, GRID_SHAPE)]
+        base = base[np.ix_(*idx)]
+        occupancy = occupancy[np.ix_(*idx)]
+        source += f", nearest-subsampled to {'x'.join(map(str, grid))}"
+    return np.ascontiguousarray(base), np.ascontiguousarray(occupancy), source
+
+
+def load_model(name: str, weights: str | None):
+    """(float32 eval module, description) for a refiner config name or a checkpoint directory."""
+    if weights:
+        from models.checkpoints import load_checkpoint
+
+        module, card = load_checkpoint(weights)
+        return module.eval(), f"{card.name} ({weights})"
+    from models.refiner import S2D2Denoiser
+
+    torch.manual_seed(0)
+    return S2D2Denoiser(name).eval(), f"{name}, random-init weights (torch.manual_seed(0))"
+
+
+# ---------------------------------------------------------------------------------------------------
+# the run
+
+
+def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: str | None = None,
+                repeats: int = 3, measure_peaks: bool = True) -> dict:
+    """Measure and return the profile dict (the ``--json`` content)."""
+    from models.backends.paths import (
+        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, paths_for, select_default_path,
+    )
+    from models.backends.peak import measure_peaks as _measure_peaks
+    from models.fidelity import denoiser_inputs
+
+    model, model_desc = load_model(model_name, weights)
+    device = "cpu"
+    reference = REFERENCE_PATH[device]
+    candidates = paths or [p for p in paths_for(device) if EXECUTION_PATHS.get(p).available()[0]]
+    names = [reference] + [p for p in candidates if p != reference]
+    base, occupancy, source = profile_scene(grid)
+    inputs = denoiser_inputs(base, occupancy, model.config.num_classes)
+    flop = nominal_gflop(model, grid)
+    log.info("profile %s at %s: %.1f GFLOP nominal per forward; paths %s", model_desc, grid, flop, names)
+
+    peaks = _measure_peaks() if measure_peaks else None
+    backends, warmup, errors, rss, outputs = {}, {}, {}, {}, {}
+    for name in tqdm(names, desc="build + warm-up", leave=False):
+        try:
+            start = time.perf_counter()
+            with PeakRSS() as mem:
+                backends[name] = build_backend(name, model, device, grid=grid)
+                outputs[name] = backends[name](*inputs)
+            warmup[name] = time.perf_counter() - start
+            rss[name] = mem.growth_mb
+        except Exception as exc:
+            log.warning("path %s unavailable: %s: %s", name, type(exc).__name__, exc)
+            errors[name] = f"{type(exc).__name__}: {exc}"
+            backends.pop(name, None)
+    if reference not in backends:
+        raise RuntimeError(f"the reference path {reference!r} failed: {errors.get(reference)}")
+
+    times = {name: [] for name in backends}
+    for _ in tqdm(range(repeats), desc="rounds", leave=False):
+        for name, backend in backends.items():
+            with PeakRSS() as mem:
+                start = time.perf_counter()
+                out = backend(*inputs)
+                times[name].append(time.perf_counter() - start)
+            rss[name] = max(rss[name], mem.growth_mb)
+            del out
+
+    ref_seconds = statistics.median(times[reference])
+    ref_labels = outputs[reference].argmax(1)
+    rows = []
+    for name in names:
+        if name not in backends:
+            rows.append({"name": name, "error": errors[name]})
+            continue
+        seconds = statistics.median(times[name])
+        dtype = compute_dtype_of(name)
+        gflops = flop / seconds
+        peak = peaks.for_dtype(dtype) if peaks else None
+        rows.append({
+            "name": name, "seconds": seconds, "speedup": ref_seconds / seconds, "peak_rss_mb": rss[name],
+            "gflops": gflops, "peak_fraction": (gflops / peak) if peak else None,
+            "compute_dtype": str(dtype).replace("torch.", ""), "warmup_seconds": warmup[name],
+            "times": times[name],
+            "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
+            "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
+        })
+    return {
+        "default": select_default_path(device, model=model_name),
+        "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
+        "reference": reference, "repeats": repeats, "nominal_gflop": flop,
+        "peaks_gflops": peaks.to_dict() if peaks else None,
+        "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "loadavg_1min": os.getloadavg()[0]},
+        "command": "gssc " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("gssc") else None,
+        "paths": rows,
+    }
+
+
+def format_table(result: dict) -> str:
+    lines = [f"{result['model']} at {'x'.join(map(str, result['grid']))} ({result['scene']}); "
+             f"{result['nominal_gflop']:.0f} GFLOP nominal; reference {result['reference']}; "
+             f"median of {result['repeats']}; default: {result['default']}"]
+    if result.get("peaks_gflops"):
+        p = result["peaks_gflops"]
+        lines.append(f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "
+                     f"Conv3d fp32 {p['conv3d_fp32']:.0f}, bf16 {p['conv3d_bf16']:.0f}")
+    lines.append(f"{'path':<20}{'seconds':>9}{'speedup':>9}{'peak MB':>9}{'GFLOP/s':>9}{'of peak':>9}"
+                 f"{'agree':>9}{'warm-up s':>11}")
+    for row in result["paths"]:
+        if "error" in row:
+            lines.append(f"{row['name']:<20}  unavailable: {row['error']}")
+            continue
+        frac = f"{100 * row['peak_fraction']:.0f}%" if row.get("peak_fraction") is not None else "-"
+        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['speedup']:>8.2f}x{row['peak_rss_mb']:>9.0f}"
+                     f"{row['gflops']:>9.0f}{frac:>9}{100 * row['agreement']:>8.3f}%{row['warmup_seconds']:>11.1f}")
+    return "\n".join(lines)
+
+
+def _main(args) -> int:
+    try:
+        grid = parse_grid(args.grid)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    paths = [p.strip() for p in args.paths.split(",") if p.strip()] if args.paths else None
+    if paths:
+        from models.backends.paths import EXECUTION_PATHS, _ensure_registered
+
+        _ensure_registered()
+        unknown = [p for p in paths if p not in EXECUTION_PATHS]
+        if unknown:
+            print(f"error: unknown execution path(s) {', '.join(unknown)}; known: {', '.join(EXECUTION_PATHS.names())}",
+                  file=sys.stderr)
+            return 2
+    if args.repeats < 1:
+        print("error: --repeats must be >= 1", file=sys.stderr)
+        return 2
+    result = run_profile(args.model, grid, paths, args.weights, args.repeats, not args.no_peaks)
+    result["command"] = "gssc profile " + " ".join(args.argv_echo)
+    print(format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        log.info("wrote %s", args.json)
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("profile", help="time one refiner step per execution path, side by side",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default="s2d2-small", help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) "
+                   "or, with --weights, the name recorded in the results")
+    p.add_argument("--grid", default="64x64x8", help="XxYxZ, each divisible by 16 (default 64x64x8)")
+    p.add_argument("--paths", default=None, help="comma-separated execution paths (default: every available "
+                   "one for the CPU); the eager reference always runs")
+    p.add_argument("--weights", default=None, help="checkpoint directory (config.json + safetensors)")
+    p.add_argument("--repeats", type=int, default=3, help="timed rounds; the median is reported (default 3)")
+    p.add_argument("--json", default=None, help="write the figures to this file")
+    p.add_argument("--no-peaks", action="store_true", help="skip measuring the machine's matmul/Conv3d peaks")
+
+    def run(args):
+        args.argv_echo = [a for a in sys.argv[2:]] if len(sys.argv) > 2 else []
+        return _main(args)
+
+    p.set_defaults(func=run)
