@@ -48,7 +48,7 @@ class ServiceSettings(BaseSettings):
     max_batch_size: int = Field(1, ge=1, le=64, description="largest batch handed to the pipeline")
     max_wait_ms: float = Field(5.0, ge=0.0, description="how long the batcher waits to fill a batch")
     queue_size: int = Field(16, ge=1, description="requests that may wait in the queue; more get 429")
-    request_deadline_s: float = Field(60.0, gt=0.0, description="a request not answered by then gets 504")
+    request_deadline_s: float = Field(300.0, gt=0.0, description="a request not answered by then gets 504")
     drain_timeout_s: float = Field(30.0, ge=0.0, description="how long shutdown waits for queued work")
     max_body_bytes: int = Field(24 * MIB, ge=1024, description="largest request body on the wire; more get 413")
     max_decompressed_bytes: int = Field(
