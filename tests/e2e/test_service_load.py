@@ -103,3 +103,37 @@ def test_graceful_shutdown_drains_accepted_requests(start_service, tiny_reposito
     log = service.log()
     assert log.index("Shutting down") < log.rindex('"POST /v1/complete?steps=6 HTTP/1.1" 200')
     assert "Application shutdown complete" in log
+
+
+def test_disconnected_client_work_is_cancelled(start_service, tiny_repository_small_grid, body):
+    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=8,
+                            warmup_runs=0, torch_threads=1)
+    results: list[int] = []
+
+    def slow() -> None:
+        response = httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 8}, timeout=120)
+        results.append(response.status_code)
+
+    blocker = threading.Thread(target=slow)
+    blocker.start()
+    deadline = time.monotonic() + 60
+    while metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_batch_size_count") < 1:
+        assert time.monotonic() < deadline, "the first request never started"
+        time.sleep(0.02)
+    # a second request queues behind the running one; its client gives up and closes the connection
+    with pytest.raises(httpx.ReadTimeout):
+        httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 1}, timeout=0.5)
+    blocker.join(120)
+    assert results == [200]
+    deadline = time.monotonic() + 30
+    while True:
+        metrics = httpx.get(f"{service.url}/metrics", timeout=10).text
+        gone = metric_value(metrics, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="499")
+        if gone == 1 or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert gone == 1  # the abandoned request ended exactly once, as cancelled
+    time.sleep(0.5)  # give the worker the chance to (wrongly) run it
+    metrics = httpx.get(f"{service.url}/metrics", timeout=10).text
+    assert metric_value(metrics, "gssc_batch_size_count") == 1  # only the first request's batch ever ran
+    assert metric_value(metrics, "gssc_requests_in_flight") == 0
