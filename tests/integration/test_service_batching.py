@@ -85,48 +85,41 @@ def test_full_queue_answers_429_with_retry_after():
     assert results == [0, 2, 4]
 
 
-def test_request_past_its_deadline_gets_504_and_its_work_is_skipped():
-    async def main():
-        gate = threading.Event()
-        rec = Recorder(gate=gate)
-        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
-        batcher.start()
-        blocker = batcher.submit("a", 0, 5)
-        await asyncio.sleep(0.05)
-        late = batcher.submit("a", 1, 0.2)
-        with pytest.raises(DeadlineExceeded):
-            await batcher.wait(late)
-        gate.set()
-        assert await batcher.wait(blocker) == 0
-        await batcher.close()
-        return rec
+async def with_busy_worker(second_deadline_s: float, wait_second) -> Recorder:
+    """Occupy the worker with payload 0 (held on a gate), queue payload 1, let ``wait_second(batcher,
+    item)`` deal with it, release the gate; returns the recorder of the batches that actually ran."""
+    gate = threading.Event()
+    rec = Recorder(gate=gate)
+    batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
+    batcher.start()
+    blocker = batcher.submit("a", 0, 5)
+    await asyncio.sleep(0.05)  # the worker takes payload 0 and blocks on the gate
+    await wait_second(batcher, batcher.submit("a", 1, second_deadline_s))
+    gate.set()
+    assert await batcher.wait(blocker) == 0
+    await batcher.close()
+    return rec
 
-    rec = run(main())
+
+def test_request_past_its_deadline_gets_504_and_its_work_is_skipped():
+    async def expire(batcher, item):
+        with pytest.raises(DeadlineExceeded):
+            await batcher.wait(item)
+
+    rec = run(with_busy_worker(0.2, expire))
     assert [p for _, p in rec.batches] == [[0]]  # the expired request never ran
 
 
 def test_disconnected_client_is_cancelled_before_its_work_runs():
-    async def main():
-        gate = threading.Event()
-        rec = Recorder(gate=gate)
-        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
-        batcher.start()
-        blocker = batcher.submit("a", 0, 5)
-        await asyncio.sleep(0.05)
-        gone = batcher.submit("a", 1, 5)
+    async def disconnected() -> bool:
+        return True
 
-        async def disconnected() -> bool:
-            return True
-
+    async def leave(batcher, item):
         with pytest.raises(ClientGone):
-            await batcher.wait(gone, disconnected)
-        gate.set()
-        await batcher.wait(blocker)
-        await batcher.close()
-        return rec
+            await batcher.wait(item, disconnected)
 
-    rec = run(main())
-    assert [p for _, p in rec.batches] == [[0]]
+    rec = run(with_busy_worker(5, leave))
+    assert [p for _, p in rec.batches] == [[0]]  # the abandoned request never ran
 
 
 def test_close_drains_accepted_work_and_refuses_new_work():
