@@ -10,6 +10,7 @@ Every base is an :class:`SSCBase`: ``forward(occupancy [B,1,X,Y,Z] float32, scan
 from __future__ import annotations
 
 from models.bases.interface import BaseSpec, CheckpointError, SSCBase, check_occupancy, check_scans
+from models.bases.js3c import JS3CNet, build_js3c, load_official_js3c
 from models.bases.lmscnet import (
     OFFICIAL_PARAMETERS as _LMSCNET_PARAMETERS,
     LMSCNet,
@@ -48,6 +49,15 @@ _register(BaseSpec(
     official_parameter_count=_SCPNET_PARAMETERS,
     import_official=load_official_scpnet,
 ))
+# JS3C-Net's count for the shipped log/JS3C-Net-kitti/args.txt (residual SCN blocks); the default yaml's
+# VGG blocks give 3,199,121 (the "about 3.2 M" quoted for it). Derivation: docs/bases.md.
+JS3C_PARAMETERS = 4_843_953
+_register(BaseSpec(
+    name="js3c", builder=build_js3c, needs_scan=True,
+    description="JS3C-Net (Yan et al. 2021): SCN point U-Net, voxel pooling, SSCNet decoder with point-voxel kNN interaction",
+    official_parameter_count=JS3C_PARAMETERS,
+    import_official=load_official_js3c,
+))
 
 # Not an architecture (nothing to save in a model card): predictions computed elsewhere.
 _register(BaseSpec(
@@ -74,7 +84,8 @@ def import_official(name: str, path, config: dict | None = None) -> SSCBase:
 
 
 __all__ = [
-    "BASES", "BaseSpec", "CheckpointError", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
+    "BASES", "BaseSpec", "CheckpointError", "JS3CNet", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
     "PredictionFolder", "SCPNet", "SSCBase", "base_names", "check_occupancy",
-    "check_scans", "get_base", "import_official", "load_official_lmscnet", "load_official_scpnet",
+    "check_scans", "get_base", "import_official", "load_official_js3c", "load_official_lmscnet",
+    "load_official_scpnet",
 ]

@@ -120,3 +120,47 @@ def test_strided_sparse_conv_tap_lands_at_the_downsampled_offset():
     got = _responses(out)
     # 2 p + o - 1 = q  ->  p = (q - o + 1) / 2 = ((3-2+1)/2, (5-0+1)/2, (4-1+1)/2) = (1, 3, 2)
     assert got == [(2, 1, 3, 2)]
+
+
+# SparseConvNet (JS3C-Net) kernels are [filter_volume, groups, C_in, C_out]; SCN's RectangularRegion
+# offset is C order (last axis fastest). Submanifold: out[p] = sum_f W[f] in[p + k(f) - 1];
+# Convolution(size 2, stride 2): out[j] = sum_f W[f] in[2 j + k(f)]; Deconvolution: the transpose,
+# back onto the sites the Convolution read.
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("f", [0, 5, 13, 22])
+def test_scn_submanifold_tap_lands_at_the_scn_offset(f):
+    from models.bases.js3c import scn_to_spconv2
+
+    w = torch.zeros(27, 1, C_IN, C_OUT)
+    w[f, 0, 1, 2] = 1.0
+    conv = subm(C_IN, C_OUT, 3, "scn")
+    conv.weight.copy_(scn_to_spconv2(w))
+    k = (f // 9, (f // 3) % 3, f % 3)
+    q = (3, 3, 3)
+    assert _responses(conv(_block_input(q=q))) == [(2,) + tuple(qi - ki + 1 for qi, ki in zip(q, k))]
+
+
+@torch.no_grad()
+def test_scn_size2_stride2_conv_and_deconv_taps():
+    from models.bases.js3c import scn_to_spconv2
+    from models.bases.sparse import require_spconv
+
+    sp = require_spconv()
+    f = 6  # k = (1, 1, 0)
+    w = torch.zeros(8, 1, C_IN, C_OUT)
+    w[f, 0, 1, 2] = 1.0
+    down = sp.SparseConv3d(C_IN, C_OUT, 2, stride=2, bias=False, indice_key="scn_down")
+    down.weight.copy_(scn_to_spconv2(w))
+    q = (5, 3, 4)  # = 2 j + k with j = (2, 1, 2)
+    x = _block_input(shape=(8, 8, 8), q=q)
+    coarse = down(x)
+    assert _responses(coarse) == [(2, 2, 1, 2)]
+    wd = torch.zeros(8, 1, C_OUT, C_IN)
+    wd[f, 0, 2, 1] = 1.0
+    up = sp.SparseInverseConv3d(C_OUT, C_IN, 2, bias=False, indice_key="scn_down")
+    up.weight.copy_(scn_to_spconv2(wd))
+    back = up(coarse)
+    assert back.features.shape[0] == x.features.shape[0]  # the sites the convolution read
+    assert _responses(back) == [(1,) + q]  # out[2 j + k] = W[k] in[j]
