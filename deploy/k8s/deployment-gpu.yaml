@@ -1,0 +1,69 @@
+# gssc-serve on GPU nodes (image built with --build-arg VARIANT=cuda). One GPU per pod; the batcher
+# groups requests (GSSC_MAX_BATCH_SIZE) because a GPU pays for batching where a CPU does not.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: gssc-serve-gpu
+  labels: {app.kubernetes.io/name: gssc-serve, app.kubernetes.io/component: inference, gssc/accelerator: gpu}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: gssc-serve, gssc/accelerator: gpu}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: gssc-serve, app.kubernetes.io/component: inference, gssc/accelerator: gpu}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      terminationGracePeriodSeconds: 45
+      nodeSelector:
+        nvidia.com/gpu.present: "true"
+      tolerations:
+        - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
+      containers:
+        - name: gssc-serve
+          image: gssc-serve:cuda
+          imagePullPolicy: IfNotPresent
+          ports:
+            - {name: http, containerPort: 8000, protocol: TCP}
+          env:
+            - {name: GSSC_HOST, value: "0.0.0.0"}
+            - {name: GSSC_PORT, value: "8000"}
+            - {name: GSSC_DEVICE, value: cuda}
+            - {name: GSSC_MAX_BATCH_SIZE, value: "4"}
+            - {name: GSSC_MAX_WAIT_MS, value: "10"}
+            - {name: GSSC_QUEUE_SIZE, value: "32"}
+          resources:
+            requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: 1}
+            limits: {cpu: "8", memory: 24Gi, nvidia.com/gpu: 1}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}
+          startupProbe:
+            httpGet: {path: /v2/health/ready, port: http}
+            periodSeconds: 10
+            failureThreshold: 60
+          readinessProbe:
+            httpGet: {path: /v2/health/ready, port: http}
+            periodSeconds: 5
+            timeoutSeconds: 3
+            failureThreshold: 3
+          livenessProbe:
+            httpGet: {path: /v2/health/live, port: http}
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 6
+      volumes:
+        - name: tmp
+          emptyDir: {}

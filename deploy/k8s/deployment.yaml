@@ -1,0 +1,68 @@
+# gssc-serve on CPU nodes. Probes use the service's health routes (Open Inference Protocol v2):
+# liveness = the process answers, readiness = models loaded and warmed (503 until then).
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: gssc-serve
+  labels: {app.kubernetes.io/name: gssc-serve, app.kubernetes.io/component: inference}
+spec:
+  replicas: 2
+  selector:
+    matchLabels: {app.kubernetes.io/name: gssc-serve}
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxUnavailable: 0, maxSurge: 1}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: gssc-serve, app.kubernetes.io/component: inference}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      terminationGracePeriodSeconds: 45  # > the service's drain timeout (30 s): in-flight requests finish
+      containers:
+        - name: gssc-serve
+          image: gssc-serve:cpu
+          imagePullPolicy: IfNotPresent
+          ports:
+            - {name: http, containerPort: 8000, protocol: TCP}
+          env:
+            - {name: GSSC_HOST, value: "0.0.0.0"}
+            - {name: GSSC_PORT, value: "8000"}
+            - {name: GSSC_DEVICE, value: cpu}
+            - {name: GSSC_TORCH_THREADS, value: "4"}
+            - {name: GSSC_MAX_BATCH_SIZE, value: "1"}
+            - {name: GSSC_QUEUE_SIZE, value: "16"}
+          resources:
+            requests: {cpu: "4", memory: 8Gi}
+            limits: {cpu: "4", memory: 12Gi}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}
+          startupProbe:
+            httpGet: {path: /v2/health/ready, port: http}
+            periodSeconds: 10
+            failureThreshold: 60  # up to 10 minutes of model loading and warm-up
+          readinessProbe:
+            httpGet: {path: /v2/health/ready, port: http}
+            periodSeconds: 5
+            timeoutSeconds: 3
+            failureThreshold: 3
+          livenessProbe:
+            httpGet: {path: /v2/health/live, port: http}
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 6
+      volumes:
+        - name: tmp
+          emptyDir: {}
