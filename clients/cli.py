@@ -12,6 +12,7 @@ import sys
 COMMAND_MODULES: tuple[str, ...] = (
     "synth",
     "refine",
+    "export",
     "bench",
     "render",
     "eval",
