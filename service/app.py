@@ -59,17 +59,14 @@ class RequestCounter:
             self.telemetry.count_request(template, model, status["code"])
 
 
-async def _load_models(app: FastAPI, state: ServiceState) -> None:
+async def _load_models(state: ServiceState) -> None:
     """Load, warm up, start the batcher, then report ready (runs as a background task)."""
     settings = state.settings
     try:
         started = time.monotonic()
-        if settings.torch_threads:
-            import torch
-            torch.set_num_threads(settings.torch_threads)
         repository = ModelRepository(settings.model_repository, grid_shape=settings.grid_shape,
                                      device=settings.device, dtype=settings.dtype,
-                                     execution_path=settings.execution_path)
+                                     execution_path=settings.execution_path, torch_threads=settings.torch_threads)
         await asyncio.to_thread(repository.load)
         await asyncio.to_thread(repository.warm_up, settings.warmup_runs)
         if settings.warmup_delay_s:
@@ -103,7 +100,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        loader = asyncio.get_running_loop().create_task(_load_models(app, state), name="gssc-load-models")
+        loader = asyncio.get_running_loop().create_task(_load_models(state), name="gssc-load-models")
         try:
             yield
         finally:

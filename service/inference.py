@@ -72,6 +72,7 @@ def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: lis
     """Worker-thread side: one ``run_batch`` call for requests sharing ``key``."""
     from models.pipeline import PipelineRequest
 
+    repository.apply_threads()
     pipe = repository.pipeline(key.refiner, key.base)
     requests = [
         PipelineRequest(occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan,

@@ -91,7 +91,8 @@ class ModelRepository:
     """Loads and serves the models of one repository directory."""
 
     def __init__(self, root: Path | None, *, grid_shape: tuple[int, int, int], device: str = "cpu",
-                 dtype: str = "float32", execution_path: str = "eager"):
+                 dtype: str = "float32", execution_path: str = "eager", torch_threads: int | None = None):
+        self.torch_threads = torch_threads
         self.root = Path(root) if root is not None else BUNDLED_REPOSITORY
         self.grid_shape = tuple(grid_shape)
         self.device = device
@@ -193,12 +194,18 @@ class ModelRepository:
         base_module = None if base == CLIENT_BASE else self.models[base].module
         return RefinementPipeline(backend, base_module, schedule, device=self.device)
 
+    def apply_threads(self) -> None:
+        """Apply the torch thread setting in the calling thread (OpenMP settings are per thread)."""
+        if self.torch_threads and torch.get_num_threads() != self.torch_threads:
+            torch.set_num_threads(self.torch_threads)
+
     # --- warm-up
     def warm_up(self, runs: int = 1) -> None:
         """Run ``runs`` dummy requests through the default pipeline of every refiner (default base
         and client base), so the first real request pays no lazy initialisation."""
         if runs <= 0:
             return
+        self.apply_threads()
         occupancy = np.zeros(self.grid_shape, dtype=bool)
         occupancy[: self.grid_shape[0] // 4, :, : max(1, self.grid_shape[2] // 8)] = True  # a ground slab
         base_labels = np.where(occupancy, 9, 0).astype(np.uint8)  # road

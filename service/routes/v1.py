@@ -106,10 +106,10 @@ def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[
     return arrays
 
 
-async def _complete(request: Request, state, body: bytes, decode_started: float, query: dict,
+async def _complete(request: Request, state, body: bytes, started: float, query: dict,
                     binary_kind: str | None, binary_dtype: str | None) -> tuple:
-    """Decode, run and return (result, output names, encoding, is_json)."""
-    started = decode_started
+    """Decode, run and return (result, output names, encoding, is_json). The decode stage runs from
+    ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher."""
     is_json = (request.headers.get("content-type") or "").split(";")[0].strip().lower() == "application/json"
     if is_json:
         req = _validate(CompleteJSONRequest, parse_json_object(body, "/v1/complete"))
