@@ -1,0 +1,57 @@
+"""`gssc refine --server` through a real server process, and the Python client's two protocols:
+the server path writes the same bytes as the in-process run of the same refiner (batch of one,
+same thread count), and /v1/complete and the inference protocol return the same labels."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.client import GSSCClient
+from models.bases.precomputed import PredictionFolder
+from models.semkitti import RAW_TO_TRAIN, read_bits, read_labels
+from support_refine import make_base_predictions, make_dataset
+from support_service import REFINER_NAME
+
+pytestmark = pytest.mark.slow
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _refine(tmp: Path, output: str, *extra: str) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    cmd = [sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp / "kitti"), "--base-predictions",
+           str(tmp / "base"), "--output", str(tmp / output), "--split", "test", "--sequences", "11", *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, tmp_path, mini_root):
+    keys = make_dataset(mini_root, tmp_path / "kitti", {"11": 1})
+    make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys)
+    threads = str(live_service.settings["torch_threads"])
+    remote = _refine(tmp_path, "remote", "--server", live_service.url, "--model", REFINER_NAME)
+    local = _refine(tmp_path, "local", "--model", str(live_service.repository / REFINER_NAME), "--threads", threads)
+    assert remote["ok"] and local["ok"]
+    rel = Path("sequences/11/predictions") / f"{keys[0].split('/')[1]}.label"
+    assert (tmp_path / "remote" / rel).read_bytes() == (tmp_path / "local" / rel).read_bytes()
+
+    occupancy = read_bits(tmp_path / "kitti" / "sequences" / "11" / "voxels" / rel.name.replace(".label", ".bin"))
+    base = PredictionFolder(tmp_path / "base").read(keys[0])
+    with GSSCClient(live_service.url) as client:
+        v2 = client.complete_v2(REFINER_NAME, occupancy=occupancy, base_labels=base, outputs=("labels", "bev"))
+    expected = RAW_TO_TRAIN[read_labels(tmp_path / "remote" / rel)]
+    assert np.array_equal(v2.labels, expected)
+    # BEV: topmost class > 0 per column, recomputed here by brute force on a few columns
+    for x, y in [(0, 0), (40, 128), (100, 30), (255, 255)]:
+        column = expected[x, y]
+        nz = np.nonzero(column)[0]
+        assert v2.bev[x, y] == (column[nz[-1]] if nz.size else 0)
