@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import email.utils
+import itertools
 import json
 import logging
 import random
@@ -290,8 +291,17 @@ class _Base:
         self.timeout_s, self.max_retries = timeout_s, max_retries
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
 
-    def _should_retry(self, attempt: int, response: httpx.Response | None) -> bool:
-        return attempt < self.max_retries and (response is None or response.status_code in RETRY_STATUSES)
+    def _transport_failed(self, attempt: int, exc: Exception) -> None:
+        """A connection failure: re-raise when no retry is left, else log it (None = retry)."""
+        if attempt >= self.max_retries:
+            raise exc
+        log.debug("request failed (%s); retrying", exc)
+
+    def _finished(self, attempt: int, response: httpx.Response | None) -> bool:
+        """True when ``response`` is final: not 429/503, or no retry left."""
+        if response is None:
+            return False
+        return response.status_code not in RETRY_STATUSES or attempt >= self.max_retries
 
     @staticmethod
     def _raise_for(response: httpx.Response) -> None:
@@ -319,21 +329,15 @@ class GSSCClient(_Base):
 
     def request(self, method: str, path: str, **kw) -> tuple[httpx.Response, int]:
         """Send with retries on 429/503 and connection errors; returns (response, attempts)."""
-        attempt = 0
-        while True:
-            response = None
+        for attempt in itertools.count():
             try:
                 response = self._http.request(method, path, **kw)
-                if response.status_code not in RETRY_STATUSES:
-                    return response, attempt + 1
             except httpx.TransportError as exc:
-                if not self._should_retry(attempt, None):
-                    raise
-                log.debug("%s %s: %s; retrying", method, path, exc)
-            if response is not None and not self._should_retry(attempt, response):
+                response = self._transport_failed(attempt, exc)
+            if self._finished(attempt, response):
                 return response, attempt + 1
             time.sleep(retry_delay(attempt, response, self.backoff_s, self.max_backoff_s))
-            attempt += 1
+        raise AssertionError("unreachable")
 
     def complete(self, occupancy=None, base_labels=None, scan=None, *, model=None, base=None, steps=None, tta=None,
                  outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
@@ -410,21 +414,15 @@ class AsyncGSSCClient(_Base):
         await self.aclose()
 
     async def request(self, method: str, path: str, **kw) -> tuple[httpx.Response, int]:
-        attempt = 0
-        while True:
-            response = None
+        for attempt in itertools.count():
             try:
                 response = await self._http.request(method, path, **kw)
-                if response.status_code not in RETRY_STATUSES:
-                    return response, attempt + 1
             except httpx.TransportError as exc:
-                if not self._should_retry(attempt, None):
-                    raise
-                log.debug("%s %s: %s; retrying", method, path, exc)
-            if response is not None and not self._should_retry(attempt, response):
+                response = self._transport_failed(attempt, exc)
+            if self._finished(attempt, response):
                 return response, attempt + 1
             await asyncio.sleep(retry_delay(attempt, response, self.backoff_s, self.max_backoff_s))
-            attempt += 1
+        raise AssertionError("unreachable")
 
     async def complete(self, occupancy=None, base_labels=None, scan=None, *, model=None, base=None, steps=None,
                        tta=None, outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
