@@ -285,3 +285,38 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
         expected = np.mean([1 - (1 - v / 100) ** (rate * window) for v in FIXTURE_VRU_IOU_PERCENT.values()])
         got = metric_value(text, "gssc_dw_vru_iou", model=REFINER_NAME, window_s=f"{window:g}")
         assert got == pytest.approx(expected, rel=1e-9)
+
+
+def test_open_inference_protocol_binary_extension_with_two_frames(client, reference):
+    frames = [sparse_occupancy(SMALL_GRID, seed=s) for s in (21, 22)]
+    packed = np.stack([np.packbits(f) for f in frames])
+    rng = np.random.default_rng(4)
+    base_train = np.stack([np.where(f, rng.integers(1, 20, SMALL_GRID), 0) for f in frames]).astype(np.uint8)
+    inputs = [("occupancy", "UINT8", packed), ("base_labels", "UINT8", base_train)]
+    header = {"id": "req-7", "parameters": {"steps": 1, "encoding": "raw"},
+              "inputs": [{"name": n, "datatype": d, "shape": list(a.shape),
+                          "parameters": {"binary_data_size": a.nbytes}} for n, d, a in inputs],
+              "outputs": [{"name": "labels", "parameters": {"binary_data": True}}, {"name": "bev"}]}
+    head = json.dumps(header).encode()
+    response = client.post(f"/v2/models/{REFINER_NAME}/infer", content=head + b"".join(a.tobytes() for _, _, a in inputs),
+                           headers={"Inference-Header-Content-Length": str(len(head)),
+                                    "Content-Type": "application/octet-stream"})
+    assert response.status_code == 200, response.text
+    length = int(response.headers["inference-header-content-length"])
+    meta = json.loads(response.content[:length])
+    assert meta["id"] == "req-7" and meta["model_name"] == REFINER_NAME
+    labels_spec, bev_spec = meta["outputs"]
+    assert labels_spec["datatype"] == "UINT16" and labels_spec["shape"] == [2, *SMALL_GRID]
+    labels = np.frombuffer(response.content[length:], dtype="<u2").reshape(2, *SMALL_GRID)
+    assert labels_spec["parameters"]["binary_data_size"] == labels.nbytes == len(response.content) - length
+    bev = np.array(bev_spec["data"], dtype=np.uint16).reshape(2, *SMALL_GRID[:2])
+    # both frames were queued together, so they ran as one batch; compare with the same batch run
+    # directly (a batch of 2 and two batches of 1 may differ in the last float bits)
+    assert meta["parameters"]["batch_size"] == 2
+    from models.pipeline import PipelineRequest
+
+    batch = reference.run_batch([PipelineRequest(occupancy=f, base_labels=base_train[b], steps=1)
+                                 for b, f in enumerate(frames)])
+    for b, expected in enumerate(batch):
+        np.testing.assert_array_equal(labels[b], TRAIN_TO_RAW[expected.labels])
+        np.testing.assert_array_equal(bev[b], TRAIN_TO_RAW[expected.bev])
