@@ -106,3 +106,15 @@ def test_ema_state_with_other_keys_is_refused(tmp_path):
     ema.pop("out_conv.2.bias")
     with pytest.raises(CheckpointError, match="EMA state keys"):
         save_checkpoint(tmp_path, model, card(), ema_state_dict=ema)
+
+
+def test_describe_with_weights_shows_the_verified_card(saved, capsys):
+    from clients.cli import main
+
+    directory, model, _ = saved
+    assert main(["describe", "--weights", str(directory), "--json", "--grid", "32x32x16"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["model_card"]["files_verified"] is True
+    assert report["model_card"]["name"] == "tiny-test"
+    assert report["parameters"] == sum(p.numel() for p in model.parameters())
+    assert report["flops_at_grid"]["grid"] == [32, 32, 16]

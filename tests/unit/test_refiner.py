@@ -206,3 +206,59 @@ def test_denoiser_trains_end_to_end():
     assert model.lidar_encoder.stem.weight.grad is not None
     assert model.lidar_encoder.level0.conv1.weight.grad.abs().sum() > 0
     assert model.out_conv[2].weight.grad.abs().sum() > 0
+
+
+# --- gssc describe -------------------------------------------------------------------------------
+
+def test_describe_full_reports_the_official_counts(capsys):
+    import json
+
+    from clients.cli import main
+
+    assert main(["describe", "s2d2-full", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["parameters"] == 34_714_724
+    assert report["state_tensors"] == 278
+    assert report["buffer_tensors"] == 45
+    assert report["per_module"]["lidar_encoder"] == 2_807_024  # reference listing's per-module table
+    assert report["per_module"]["dec3"] == 5_950_720
+    flops = report["flops_at_grid"]
+    assert flops["grid"] == [256, 256, 32] and flops["flops"] > 2e12
+
+
+def test_describe_flops_scaling_equals_a_direct_count():
+    from clients.commands.describe import count_macs, refiner_flops
+    from models.checkpoints import example_inputs
+
+    model = S2D2Denoiser("s2d2-tiny").eval()
+    scaled = refiner_flops(model, (32, 32, 32), 0.01)
+    assert scaled["counted_at_grid"] == [16, 16, 16]
+    inputs = example_inputs((32, 32, 32))
+    direct = count_macs(model, lambda: model(*inputs))
+    for name, macs in direct.items():
+        if name != "lidar_encoder":
+            assert scaled["dense_flops_per_module"][name] == 2 * macs, name
+    # hand count of the first embedding conv: voxels x C_out x C_in x 27
+    assert direct["voxel_embed"] == 32 * 32 * 32 * 4 * 20 * 27
+
+
+def test_describe_registered_base_architecture(capsys):
+    import json
+
+    from clients.cli import main
+    from models.checkpoints import ensure_architectures
+
+    ensure_architectures()
+    if "lmscnet" not in ARCHITECTURES:
+        pytest.skip("the LMSCNet base is not registered in this checkout")
+    assert main(["describe", "lmscnet", "--json", "--no-flops"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["parameters"] == 393_128  # SPEC §9
+
+
+def test_describe_unknown_name_lists_known_ones(capsys):
+    from clients.cli import main
+
+    assert main(["describe", "no-such-model"]) == 2
+    err = capsys.readouterr().err
+    assert "no-such-model" in err and "s2d2-full" in err

@@ -1,0 +1,275 @@
+"""`gssc describe NAME [--json] [--grid XxYxZ] [--weights DIR]`: the architecture summary of a refiner
+configuration ("s2d2-full", "s2d2-small", ...) or of any architecture registered in
+``models.registry.ARCHITECTURES`` (built with its default config ``{}``): parameters, state tensors,
+parameters per top-level module, FLOPs at a grid, and the model card (hashes verified) with --weights.
+
+FLOPs are 2 x multiply-accumulates of every Conv/ConvTranspose/Linear, counted by forward hooks. For
+the refiner the dense network is counted at a small grid with the same level structure and scaled by
+the voxel ratio (exact: every level's size scales by the same factor); the sparse LiDAR encoder's cost
+depends on the sweep, so it is reported per active site and as an estimate at ``--occupancy``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+FULL_GRID = (256, 256, 32)
+
+
+def parse_grid(text: str) -> tuple[int, int, int]:
+    parts = text.lower().split("x")
+    if len(parts) != 3 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise argparse.ArgumentTypeError(f"grid must look like 256x256x32, got {text!r}")
+    return tuple(int(p) for p in parts)  # type: ignore[return-value]
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "describe", help="architecture summary: parameters, state tensors, FLOPs, model card",
+        description="Describe a refiner configuration or a registered architecture (built with its default config).")
+    p.add_argument("name", nargs="?", default=None,
+                   help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) or architecture name; "
+                        "optional with --weights (the card names it)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--grid", type=parse_grid, default=FULL_GRID, help="grid for FLOPs (default 256x256x32)")
+    p.add_argument("--weights", type=Path, default=None, metavar="DIR",
+                   help="checkpoint directory: show its model card (sha256 verified) and describe its config")
+    p.add_argument("--occupancy", type=float, default=0.01,
+                   help="fraction of active LiDAR voxels per level for the sparse-encoder estimate (default 0.01)")
+    p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    p.set_defaults(func=run)
+
+
+# --- building -------------------------------------------------------------------------------------
+
+def _registries():
+    import models.refiner  # noqa: F401  (registers "s2d2")
+    from models.checkpoints import ensure_architectures
+    from models.refiner import REFINER_CONFIGS
+    from models.registry import ARCHITECTURES
+
+    ensure_architectures()  # models.bases registers its architectures on import, when present
+    return REFINER_CONFIGS, ARCHITECTURES
+
+
+def build(name: str, config: dict | None = None) -> tuple[nn.Module, dict]:
+    """(module, info) for a refiner config name or an architecture name."""
+    refiner_configs, architectures = _registries()
+    from models.refiner import S2D2Denoiser
+
+    if config is None and name in refiner_configs:
+        cfg = refiner_configs.get(name)
+        return S2D2Denoiser(cfg), {"kind": "refiner", "architecture": "s2d2", "config": cfg.to_dict()}
+    if name in architectures:
+        module = architectures.get(name)(dict(config or {}))
+        kind = "refiner" if name == "s2d2" else "architecture"
+        cfg = module.config.to_dict() if hasattr(getattr(module, "config", None), "to_dict") else \
+            dict(getattr(module, "config", None) or config or {})
+        return module, {"kind": kind, "architecture": name, "config": cfg}
+    known = sorted(set(refiner_configs.names()) | set(architectures.names()))
+    raise ValueError(f"unknown model {name!r}; known: {', '.join(known)}")
+
+
+# --- counting -------------------------------------------------------------------------------------
+
+def parameter_summary(module: nn.Module) -> dict:
+    state = module.state_dict()
+    params = list(module.named_parameters())
+    buffers = list(module.named_buffers())
+    per_module: dict[str, int] = {}
+    for name, p in params:
+        top = name.split(".", 1)[0]
+        per_module[top] = per_module.get(top, 0) + p.numel()
+    return {
+        "parameters": int(sum(p.numel() for _, p in params)),
+        "trainable_parameters": int(sum(p.numel() for _, p in params if p.requires_grad)),
+        "state_tensors": len(state),
+        "parameter_tensors": len(params),
+        "buffer_tensors": len(buffers),
+        "buffer_elements": int(sum(b.numel() for _, b in buffers)),
+        "per_module": per_module,
+    }
+
+
+CONV_TYPES = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+
+
+def count_macs(module: nn.Module, run, layer_types: tuple = CONV_TYPES + (nn.Linear,)) -> dict[str, int]:
+    """Multiply-accumulates per top-level module of every layer of ``layer_types`` (Conv/ConvTranspose/
+    Linear) during ``run()``."""
+    macs: dict[str, int] = {}
+    handles = []
+
+    def hook_for(top: str):
+        def hook(layer, inputs, output):
+            x = inputs[0]
+            if isinstance(layer, nn.Linear):
+                n = output.numel() * layer.in_features
+            elif isinstance(layer, (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)):
+                kernel = int(torch.tensor(layer.kernel_size).prod())
+                n = x.numel() * (layer.out_channels // layer.groups) * kernel
+            else:
+                kernel = int(torch.tensor(layer.kernel_size).prod())
+                n = output.numel() * (layer.in_channels // layer.groups) * kernel
+            macs[top] = macs.get(top, 0) + int(n)
+        return hook
+
+    for name, layer in module.named_modules():
+        if isinstance(layer, layer_types):
+            handles.append(layer.register_forward_hook(hook_for(name.split(".", 1)[0] or name)))
+    try:
+        with torch.no_grad():
+            run()
+    finally:
+        for h in handles:
+            h.remove()
+    return macs
+
+
+def _small_grid(grid, divisor: int) -> tuple[int, int, int]:
+    """The smallest grid with every axis a multiple of ``divisor`` that divides ``grid`` evenly per axis."""
+    return tuple(divisor if g % divisor == 0 else g for g in grid)  # type: ignore[return-value]
+
+
+def refiner_flops(model, grid, occupancy: float) -> dict:
+    cfg = model.config
+    d = cfg.grid_divisor
+    if any(g % d for g in grid):
+        raise ValueError(f"grid {tuple(grid)} must be divisible by {d} on every axis for this refiner")
+    small = _small_grid(grid, d)
+    scale = (grid[0] * grid[1] * grid[2]) / (small[0] * small[1] * small[2])
+    from models.checkpoints import example_inputs
+
+    inputs = example_inputs(small, cfg.num_classes, 1, density=0.05)
+    model = model.eval()
+    conv_macs = count_macs(model, lambda: model(*inputs), CONV_TYPES)
+    linear_macs = count_macs(model, lambda: model(*inputs), (nn.Linear,))  # time MLP: independent of the grid
+    dense = {k: int(round(v * scale)) for k, v in conv_macs.items()}
+    for k, v in linear_macs.items():
+        dense[k] = dense.get(k, 0) + v
+    # the encoder's sparse convs and 1x1x1 projections run as gathers/matmuls (no hooks): projections
+    # are counted analytically as the official dense 1x1x1 convs, sparse convs estimated below
+    enc = model.lidar_encoder
+    ch = enc.channels
+    voxels = grid[0] * grid[1] * grid[2]
+    # proj_i: a dense 1x1x1 conv over level i (official); the gather encoder applies its weights directly
+    dense["lidar_encoder"] = dense.get("lidar_encoder", 0) + sum(
+        (voxels // 8 ** i) * c * enc.out_channels for i, c in enumerate(ch))
+    per_site = {}
+    per_site["stem"] = 27 * enc.in_channels * ch[0]
+    for i, c in enumerate(ch):
+        per_site[f"level{i}"] = 2 * 27 * c * c
+        if i < len(ch) - 1:
+            per_site[f"down{i}"] = 27 * c * ch[i + 1]
+    sparse_estimate = 0
+    for key, m in per_site.items():
+        level = 0 if key == "stem" else int(key[-1]) + (1 if key.startswith("down") else 0)
+        sites = occupancy * voxels / (8 ** level)
+        sparse_estimate += int(m * sites)
+    total_dense = sum(dense.values())
+    return {
+        "grid": list(grid),
+        "counted_at_grid": list(small),
+        "dense_flops": 2 * total_dense,
+        "dense_flops_per_module": {k: 2 * v for k, v in dense.items()},
+        "sparse_encoder_macs_per_active_site": per_site,
+        "sparse_encoder_flops_estimate": 2 * sparse_estimate,
+        "sparse_estimate_occupancy": occupancy,
+        "flops": 2 * total_dense + 2 * sparse_estimate,
+        "note": "FLOPs = 2 x MACs of conv/linear layers; sparse part is an estimate at the given occupancy",
+    }
+
+
+def architecture_flops(module: nn.Module, grid) -> dict:
+    occupancy = torch.zeros(1, 1, *grid)
+    occupancy[0, 0, ::7, ::5, ::3] = 1.0
+    scans = None
+    if getattr(module, "needs_scan", False):
+        g = torch.Generator().manual_seed(0)
+        points = torch.rand(2000, 4, generator=g)
+        points[:, 0] *= 51.2
+        points[:, 1] = points[:, 1] * 51.2 - 25.6
+        points[:, 2] = points[:, 2] * 6.4 - 2.0
+        scans = [points]
+    macs = count_macs(module.eval(), lambda: module(occupancy, scans))
+    return {"grid": list(grid), "counted_at_grid": list(grid), "flops": 2 * sum(macs.values()),
+            "dense_flops_per_module": {k: 2 * v for k, v in macs.items()},
+            "note": "2 x MACs of dense conv/linear layers run on a synthetic sweep; sparse-conv layers are not counted"}
+
+
+def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occupancy: float = 0.01,
+             flops: bool = True) -> dict:
+    card = None
+    config = None
+    if weights is not None:
+        from models.checkpoints import ModelCard, verify_files
+
+        card = ModelCard.read(weights)
+        verify_files(weights, card)
+        if name is not None and name not in (card.name, card.architecture) and name != card.config.get("preset"):
+            logger.warning("%s names %r (architecture %r), not %r: describing the card's model",
+                           weights, card.name, card.architecture, name)
+        name, config = card.architecture, card.config
+    if name is None:
+        raise ValueError("give a model name or --weights DIR")
+    module, info = build(name, config)
+    report = {"name": card.name if card else name, **info, **parameter_summary(module)}
+    if flops:
+        from models.refiner import S2D2Denoiser
+
+        try:
+            report["flops_at_grid"] = refiner_flops(module, grid, occupancy) if isinstance(module, S2D2Denoiser) \
+                else architecture_flops(module, grid)
+        except Exception as exc:  # a model that cannot run at this grid: say why, keep the rest
+            logger.warning("FLOPs not counted for %s at %s: %s", name, grid, exc)
+            report["flops_at_grid"] = {"grid": list(grid), "flops": None, "error": str(exc)}
+    if card is not None:
+        report["model_card"] = {**card.to_dict(), "files_verified": True}
+    return report
+
+
+def format_text(report: dict) -> str:
+    lines = [f"{report['name']}  ({report['kind']}, architecture {report['architecture']})",
+             f"  parameters         {report['parameters']:,}  (trainable {report['trainable_parameters']:,})",
+             f"  state tensors      {report['state_tensors']}  ({report['parameter_tensors']} parameters + "
+             f"{report['buffer_tensors']} buffers)"]
+    f = report.get("flops_at_grid")
+    if f:
+        grid = "x".join(map(str, f["grid"]))
+        lines.append(f"  FLOPs at {grid:<10} " + (f"{f['flops'] / 1e12:.3f} TFLOP" if f.get("flops") is not None
+                                                 else f"not counted ({f.get('error')})"))
+        if f.get("sparse_encoder_flops_estimate") is not None:
+            lines.append(f"    dense {f['dense_flops'] / 1e12:.3f} TFLOP + sparse LiDAR encoder ≈ "
+                         f"{f['sparse_encoder_flops_estimate'] / 1e9:.2f} GFLOP at {f['sparse_estimate_occupancy']:.1%} occupancy")
+    lines.append("  parameters per module:")
+    for k, v in report["per_module"].items():
+        lines.append(f"    {k:<16} {v:>12,}")
+    if "model_card" in report:
+        card = report["model_card"]
+        lines.append(f"  model card: {card['name']} ({card['kind']}), grid {card['grid']}, files verified")
+        for fname, digest in card["files"].items():
+            lines.append(f"    {fname}  sha256 {digest}")
+        if card.get("metrics"):
+            lines.append(f"    metrics: {json.dumps(card['metrics'])}")
+        if card.get("notes"):
+            lines.append(f"    notes: {card['notes']}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    try:
+        report = describe(args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops)
+    except (ValueError, KeyError) as exc:
+        print(f"gssc describe: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report, indent=2) if args.json else format_text(report))
+    return 0
