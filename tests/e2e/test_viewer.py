@@ -111,3 +111,34 @@ def test_viewer_renders_all_panels_in_the_palette(small_service, tmp_path):
     background = tuple(int(v) for v in view3d[0, 0])
     drawn = np.any(view3d != np.asarray(background), axis=-1).sum()
     assert renderer in ("webgl", "canvas2d") and drawn > 20, (renderer, drawn)
+
+
+def test_viewer_offers_samples_from_a_dataset_root(monkeypatch, tmp_path, mini_root):
+    """``GSSC_VIEWER_SAMPLES`` lists the sweeps of a SemanticKITTI root and serves their files
+    (in-process: these routes need no model)."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from support_refine import make_base_predictions, make_dataset
+
+    keys = make_dataset(mini_root, tmp_path / "kitti", {"08": 2})
+    make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys[:1])
+    (tmp_path / "kitti" / "sequences" / "08" / "voxels" / "000005.label").write_bytes(b"\0\0" * 2_097_152)
+    monkeypatch.setenv("GSSC_VIEWER_SAMPLES", str(tmp_path / "kitti"))
+    monkeypatch.setenv("GSSC_VIEWER_BASE_PREDICTIONS", str(tmp_path / "base"))
+    http = TestClient(create_app(ServiceSettings()))
+    listed = http.get("/viewer/samples").json()["samples"]
+    assert listed == [{"key": "08/000000", "ground_truth": False, "base": True},
+                      {"key": "08/000005", "ground_truth": True, "base": False}]
+    sweep = http.get("/viewer/samples/08/000000/sweep")
+    assert sweep.status_code == 200
+    assert sweep.content == (mini_root / "sequences" / "08" / "voxels" / "000000.bin").read_bytes()
+    assert http.get("/viewer/samples/08/000005/ground_truth").content == b"\0\0" * 2_097_152
+    missing = http.get("/viewer/samples/08/000000/ground_truth")
+    assert missing.status_code == 404 and "no ground_truth" in missing.json()["error"]
+    assert http.get("/viewer/samples/08/000000/passwd").status_code == 404
+    assert http.get("/viewer/samples/..%2F..%2Fetc/000000/sweep").status_code == 404
+    palette = http.get("/viewer/palette").json()
+    assert palette["colors_rgb"][1] == [100, 150, 245] and palette["raw_to_train"]["252"] == 1
+    assert palette["raw_to_train"]["1"] == 255
