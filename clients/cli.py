@@ -20,8 +20,6 @@ COMMAND_MODULES: tuple[str, ...] = (
     "serve",
     "train",
     "profile",
-    "dump_base",
-    "heldout",
     "describe",
 )
 
