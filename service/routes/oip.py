@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from typing import Any
 
@@ -123,7 +124,7 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
     if datatype not in DATATYPES:
         raise BadInput(f"input {name!r}: unsupported datatype {datatype!r}; known: {', '.join(DATATYPES)}")
     dtype = DATATYPES[datatype]
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)
     parameters = spec.get("parameters") or {}
     if not isinstance(parameters, dict):
         raise BadInput(f"input {name!r}: parameters must be an object")
@@ -272,6 +273,9 @@ async def infer(name: str, request: Request, state: State, version: str | None =
     key = resolve_key(state, name, parameters.get("base"), steps, parameters.get("tta"), "base_labels" in inputs)
     label_model(request, key.refiner)
     frames = _decode_inputs(state, inputs)
+    if len(frames) > state.settings.queue_size:
+        raise BadInput(f"{len(frames)} frames in one request exceed the queue size of {state.settings.queue_size}; "
+                       "split the batch")
     decode_s = time.monotonic() - started
     results = await asyncio.gather(*(run_inference(state, key, f, decode_s, request.is_disconnected) for f in frames))
 
