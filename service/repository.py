@@ -138,8 +138,17 @@ class ModelRepository:
             module.to(self.device).eval()
             self.models[card.name] = LoadedModel(card, module, directory)
             logger.info("loaded %s %s from %s", card.kind, card.name, directory)
-        self.default_base = deployment.get("base")
-        self.default_refiner = deployment.get("refiner")
+        by_directory = {m.directory.name: name for name, m in self.models.items()}
+
+        def default(kind: str) -> str | None:
+            # a model name or its folder name; {"name": ...} is accepted too
+            value = deployment.get(kind)
+            if isinstance(value, dict):
+                value = value.get("name")
+            return by_directory.get(value, value) if value not in self.models else value
+
+        self.default_base = default("base")
+        self.default_refiner = default("refiner")
         if self.default_refiner not in self.refiner_names():
             raise RepositoryError(f"{deployment_path}: default refiner {self.default_refiner!r} is not among the "
                                   f"loaded refiners {self.refiner_names()}")
