@@ -125,3 +125,20 @@ def test_workers_give_the_same_files_as_one_worker(dataset):
     one = {p.name: p.read_bytes() for p in (tmp / "out").rglob("*.label")}
     run_refine(_job(tmp, workers=3), ShiftRefiner())
     assert {p.name: p.read_bytes() for p in (tmp / "out").rglob("*.label")} == one
+
+
+def test_model_resolution_by_path_name_and_deployment(tmp_path):
+    from clients.refine import resolve_model_dir
+
+    repo = tmp_path / "repo"
+    for name in ("s2d2-a", "s2d2-b"):
+        (repo / name).mkdir(parents=True)
+        (repo / name / "config.json").write_text("{}")
+    assert resolve_model_dir(str(repo / "s2d2-a"), repo) == repo / "s2d2-a"
+    assert resolve_model_dir("s2d2-b", repo) == repo / "s2d2-b"
+    with pytest.raises(RefineError, match="no --model given and no .*deployment.json"):
+        resolve_model_dir(None, repo)
+    (repo / "deployment.json").write_text(json.dumps({"base": "lmscnet-x", "refiner": "s2d2-b"}))
+    assert resolve_model_dir(None, repo) == repo / "s2d2-b"
+    with pytest.raises(RefineError, match="unknown model 'nope'.*known: s2d2-a, s2d2-b"):
+        resolve_model_dir("nope", repo)
