@@ -170,15 +170,19 @@ class SparseLiDAREncoder(_EncoderLayout):
             in_channels, channels, out_channels)
 
     def _scatter_project(self, features: torch.Tensor, sites: SparseSites, proj: nn.Conv3d) -> torch.Tensor:
-        # proj(scatter(x)) computed at the active sites only; inactive voxels are exactly the bias
+        # proj(scatter(x)) computed at the active sites only; inactive voxels are exactly the bias.
+        # Built channels-first directly (a channels-last grid + permute costs a slow strided copy).
         b, nx, ny, nz = sites.shape
         cout = proj.out_channels
-        values = F.linear(features, proj.weight.reshape(cout, -1), proj.bias)
-        dense = proj.bias.to(features.dtype).view(1, cout).expand(b * nx * ny * nz, cout).clone()
+        voxels = nx * ny * nz
+        values = F.linear(features, proj.weight.reshape(cout, -1), proj.bias)  # [N, Cout]
+        dense = proj.bias.to(features.dtype).view(1, cout, 1).expand(b, cout, voxels).reshape(-1)  # fresh 1-D
         cb, cx, cy, cz = sites.coords.unbind(1)
-        flat = ((cb * nx + cx) * ny + cy) * nz + cz
-        dense = dense.index_copy(0, flat, values)
-        return dense.view(b, nx, ny, nz, cout).permute(0, 4, 1, 2, 3).contiguous()
+        site = (cx * ny + cy) * nz + cz
+        channel = torch.arange(cout, device=features.device, dtype=torch.int64)
+        flat = ((cb * cout).unsqueeze(1) + channel.unsqueeze(0)) * voxels + site.unsqueeze(1)  # [N, Cout]
+        dense.index_copy_(0, flat.reshape(-1), values.reshape(-1))  # in place on the tensor itself (exports)
+        return dense.view(b, cout, nx, ny, nz)
 
     def forward(self, lidar: torch.Tensor) -> list[torch.Tensor]:
         _check_lidar(lidar, self.in_channels, self.num_levels)
