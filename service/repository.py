@@ -36,6 +36,22 @@ class RepositoryError(RuntimeError):
     """The model repository cannot be served (missing files, wrong grid, unknown defaults)."""
 
 
+BF16_PATHS = ("bf16", "bf16_autocast")
+
+
+def resolve_execution_path(path: str, dtype: str) -> str:
+    """The refiner's execution path for the ``dtype`` setting: bfloat16 turns the default eager path
+    into bf16 autocast; an explicit path must agree with the dtype."""
+    if dtype == "bfloat16":
+        if path == "eager":
+            return "bf16_autocast"
+        if path not in BF16_PATHS:
+            raise RepositoryError(f"dtype bfloat16 needs execution path eager, bf16 or bf16_autocast, not {path!r}")
+    elif path in BF16_PATHS:
+        raise RepositoryError(f"execution path {path!r} computes in bfloat16; set dtype=bfloat16 as well")
+    return path
+
+
 @dataclass
 class LoadedModel:
     card: Any  # models.checkpoints.ModelCard
@@ -195,9 +211,7 @@ class ModelRepository:
         from models.schedulers import DiffusionSchedule
 
         card = self.models[refiner].card
-        path = self.execution_path
-        if self.dtype == "bfloat16" and path == "eager":
-            path = "bf16_autocast"
+        path = resolve_execution_path(self.execution_path, self.dtype)
         backend = build_backend(path, self.models[refiner].module, self.device)
         schedule = DiffusionSchedule.from_dict(card.schedule)
         base_module = None if base == CLIENT_BASE else self.models[base].module

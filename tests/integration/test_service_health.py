@@ -48,3 +48,14 @@ def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):
         assert response.status_code == 503 and "deployment.json is missing" in response.json()["error"]
         assert client.get("/livez").status_code == 200
         assert client.get("/v1/models").status_code == 503
+
+
+def test_conflicting_dtype_and_execution_path_is_reported_not_served(tmp_path):
+    repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
+    settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16")
+    with TestClient(create_app(settings)) as client:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
+            time.sleep(0.05)
+        response = client.get("/readyz")
+        assert response.status_code == 503 and "set dtype=bfloat16" in response.json()["error"]
