@@ -224,8 +224,12 @@ class ModelRepository:
 
     # --- warm-up
     def warm_up(self, runs: int = 1) -> None:
-        """Run ``runs`` dummy requests through the default pipeline of every refiner (default base
-        and client base), so the first real request pays no lazy initialisation."""
+        """Build the pipeline of every refiner with every base (and the client base), then run ``runs``
+        dummy requests through each refiner's default ones, so the first real request pays no lazy
+        initialisation and a backend that cannot be built fails here, before readiness."""
+        for refiner in self.refiner_names():
+            for base in self.base_names() + [CLIENT_BASE]:
+                self.pipeline(refiner, base)
         if runs <= 0:
             return
         self.apply_threads()

@@ -52,7 +52,7 @@ def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):
 
 def test_conflicting_dtype_and_execution_path_is_reported_not_served(tmp_path):
     repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
-    settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16")
+    settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16", warmup_runs=0)
     with TestClient(create_app(settings)) as client:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
