@@ -6,7 +6,7 @@ parameters per top-level module, FLOPs at a grid, and the model card (hashes ver
 FLOPs are 2 x multiply-accumulates of every Conv/ConvTranspose/Linear, counted by forward hooks. For
 the refiner the dense network is counted at a small grid with the same level structure and scaled by
 the voxel ratio (exact: every level's size scales by the same factor); the sparse LiDAR encoder's cost
-depends on the sweep, so it is reported per active site and as an estimate at ``--occupancy``.
+depends on the sweep: exact for ``--lidar BIN``, else estimated at ``--occupancy``.
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ def add_parser(subparsers) -> None:
                    help="checkpoint directory: show its model card (sha256 verified) and describe its config")
     p.add_argument("--occupancy", type=float, default=0.01,
                    help="fraction of active LiDAR voxels per level for the sparse-encoder estimate (default 0.01)")
+    p.add_argument("--lidar", type=Path, default=None, metavar="BIN",
+                   help="a SemanticKITTI voxels/*.bin sweep (256x256x32): count the sparse encoder's sites exactly")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     p.set_defaults(func=run)
 
@@ -140,7 +142,26 @@ def _small_grid(grid, divisor: int) -> tuple[int, int, int]:
     return tuple(divisor if g % divisor == 0 else g for g in grid)  # type: ignore[return-value]
 
 
-def refiner_flops(model, grid, occupancy: float) -> dict:
+def active_sites_per_level(grid, levels: int, occupancy: float, lidar: torch.Tensor | None = None) -> list[int]:
+    """Active sites per encoder level: exact for a given sweep ``[X, Y, Z]`` (stride-2 dilation as
+    spconv), else an estimate: occupancy x voxels at level 0 and no shrinking below that (capped by each
+    level's size; real sweeps shrink, e.g. 10,404 -> 9,393 -> 4,324 -> 1,537 -> 395 on 08/000040)."""
+    from models.refiner.lidar_encoder import downsample_mask, lidar_active_mask
+
+    if lidar is not None:
+        mask, _ = lidar_active_mask(lidar.reshape(1, 1, *lidar.shape[-3:]).float())
+        counts = []
+        for i in range(levels):
+            counts.append(int(mask.sum()))
+            if i < levels - 1:
+                mask = downsample_mask(mask)
+        return counts
+    voxels = grid[0] * grid[1] * grid[2]
+    first = max(1, int(round(occupancy * voxels)))
+    return [min(first, voxels // 8 ** i) for i in range(levels)]
+
+
+def refiner_flops(model, grid, occupancy: float, lidar: torch.Tensor | None = None) -> dict:
     cfg = model.config
     d = cfg.grid_divisor
     if any(g % d for g in grid):
@@ -164,17 +185,17 @@ def refiner_flops(model, grid, occupancy: float) -> dict:
     # proj_i: a dense 1x1x1 conv over level i (official); the gather encoder applies its weights directly
     dense["lidar_encoder"] = dense.get("lidar_encoder", 0) + sum(
         (voxels // 8 ** i) * c * enc.out_channels for i, c in enumerate(ch))
-    per_site = {}
-    per_site["stem"] = 27 * enc.in_channels * ch[0]
+    per_site = {"stem": 27 * enc.in_channels * ch[0]}
     for i, c in enumerate(ch):
         per_site[f"level{i}"] = 2 * 27 * c * c
         if i < len(ch) - 1:
-            per_site[f"down{i}"] = 27 * c * ch[i + 1]
-    sparse_estimate = 0
-    for key, m in per_site.items():
-        level = 0 if key == "stem" else int(key[-1]) + (1 if key.startswith("down") else 0)
-        sites = occupancy * voxels / (8 ** level)
-        sparse_estimate += int(m * sites)
+            per_site[f"down{i}"] = 27 * c * ch[i + 1]  # per OUTPUT site of level i+1
+    sites = active_sites_per_level(grid, len(ch), occupancy, lidar)
+    sparse = per_site["stem"] * sites[0]
+    for i in range(len(ch)):
+        sparse += per_site[f"level{i}"] * sites[i]
+        if i < len(ch) - 1:
+            sparse += per_site[f"down{i}"] * sites[i + 1]
     total_dense = sum(dense.values())
     return {
         "grid": list(grid),
@@ -182,10 +203,12 @@ def refiner_flops(model, grid, occupancy: float) -> dict:
         "dense_flops": 2 * total_dense,
         "dense_flops_per_module": {k: 2 * v for k, v in dense.items()},
         "sparse_encoder_macs_per_active_site": per_site,
-        "sparse_encoder_flops_estimate": 2 * sparse_estimate,
-        "sparse_estimate_occupancy": occupancy,
-        "flops": 2 * total_dense + 2 * sparse_estimate,
-        "note": "FLOPs = 2 x MACs of conv/linear layers; sparse part is an estimate at the given occupancy",
+        "sparse_encoder_active_sites": sites,
+        "sparse_encoder_flops": 2 * sparse,
+        "sparse_sites_source": "the given sweep" if lidar is not None else f"estimate at {occupancy:.2%} occupancy",
+        "flops": 2 * total_dense + 2 * sparse,
+        "note": "FLOPs = 2 x MACs of conv/linear layers; the sparse encoder as the gather emulation computes it "
+                "(27 taps per active site)",
     }
 
 
@@ -207,7 +230,7 @@ def architecture_flops(module: nn.Module, grid) -> dict:
 
 
 def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occupancy: float = 0.01,
-             flops: bool = True) -> dict:
+             flops: bool = True, lidar_path: Path | None = None) -> dict:
     card = None
     config = None
     if weights is not None:
@@ -227,8 +250,17 @@ def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occu
         from models.refiner import S2D2Denoiser
 
         try:
-            report["flops_at_grid"] = refiner_flops(module, grid, occupancy) if isinstance(module, S2D2Denoiser) \
-                else architecture_flops(module, grid)
+            if isinstance(module, S2D2Denoiser):
+                lidar = None
+                if lidar_path is not None:
+                    from models.semkitti import read_bits
+
+                    lidar = torch.from_numpy(read_bits(lidar_path).reshape(FULL_GRID))
+                    if tuple(grid) != FULL_GRID:
+                        raise ValueError(f"--lidar sweeps are {FULL_GRID}; use --grid 256x256x32")
+                report["flops_at_grid"] = refiner_flops(module, grid, occupancy, lidar)
+            else:
+                report["flops_at_grid"] = architecture_flops(module, grid)
         except Exception as exc:  # a model that cannot run at this grid: say why, keep the rest
             logger.warning("FLOPs not counted for %s at %s: %s", name, grid, exc)
             report["flops_at_grid"] = {"grid": list(grid), "flops": None, "error": str(exc)}
@@ -247,9 +279,10 @@ def format_text(report: dict) -> str:
         grid = "x".join(map(str, f["grid"]))
         lines.append(f"  FLOPs at {grid:<10} " + (f"{f['flops'] / 1e12:.3f} TFLOP" if f.get("flops") is not None
                                                  else f"not counted ({f.get('error')})"))
-        if f.get("sparse_encoder_flops_estimate") is not None:
-            lines.append(f"    dense {f['dense_flops'] / 1e12:.3f} TFLOP + sparse LiDAR encoder ≈ "
-                         f"{f['sparse_encoder_flops_estimate'] / 1e9:.2f} GFLOP at {f['sparse_estimate_occupancy']:.1%} occupancy")
+        if f.get("sparse_encoder_flops") is not None:
+            lines.append(f"    dense {f['dense_flops'] / 1e12:.3f} TFLOP + sparse LiDAR encoder "
+                         f"{f['sparse_encoder_flops'] / 1e9:.2f} GFLOP ({f['sparse_sites_source']}; sites per "
+                         f"level {f['sparse_encoder_active_sites']})")
     lines.append("  parameters per module:")
     for k, v in report["per_module"].items():
         lines.append(f"    {k:<16} {v:>12,}")
@@ -267,7 +300,8 @@ def format_text(report: dict) -> str:
 
 def run(args) -> int:
     try:
-        report = describe(args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops)
+        report = describe(args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops,
+                          lidar_path=args.lidar)
     except (ValueError, KeyError) as exc:
         print(f"gssc describe: {exc}", file=sys.stderr)
         return 2
