@@ -17,6 +17,7 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,28 +66,49 @@ class DecodedInput:
 
 
 def decode_content(body: bytes, content_encoding: str | None, max_decompressed_bytes: int) -> bytes:
-    """Undo ``Content-Encoding`` (identity or zstd); the decoded size may not exceed the bound."""
+    """Undo ``Content-Encoding`` (identity, zstd, or gzip/deflate as the Triton client sends them);
+    the decoded size may not exceed the bound (413)."""
     coding = (content_encoding or "identity").strip().lower()
     if coding in ("", "identity"):
         return body
-    if coding != "zstd":
-        raise UnsupportedMediaType(f"unsupported Content-Encoding {content_encoding!r}; use zstd or none")
+    if coding == "zstd":
+        out = _bounded_zstd(body, max_decompressed_bytes)
+    elif coding in ("gzip", "deflate"):
+        out = _bounded_zlib(body, coding, max_decompressed_bytes)
+    else:
+        raise UnsupportedMediaType(f"unsupported Content-Encoding {content_encoding!r}; use zstd, gzip, deflate or none")
+    if len(out) > max_decompressed_bytes:
+        raise PayloadTooLarge(
+            f"{coding} body decompresses to more than the limit of {max_decompressed_bytes:,} bytes")
+    if body and not out:
+        raise BadInput(f"{coding} body is corrupt or truncated: it decodes to nothing")
+    return out
+
+
+def _bounded_zstd(body: bytes, bound: int) -> bytes:
+    """Decode at most ``bound + 1`` bytes (one more than allowed tells a bomb from a fit)."""
     reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(body), read_across_frames=True)
     out = bytearray()
     try:
-        while len(out) <= max_decompressed_bytes:
-            chunk = reader.read(min(1 << 20, max_decompressed_bytes + 1 - len(out)))
+        while len(out) <= bound:
+            chunk = reader.read(min(1 << 20, bound + 1 - len(out)))
             if not chunk:
                 break
             out += chunk
     except zstandard.ZstdError as exc:
         raise BadInput(f"zstd body is corrupt or truncated: {exc}") from None
-    if len(out) > max_decompressed_bytes:
-        raise PayloadTooLarge(
-            f"zstd body decompresses to more than the limit of {max_decompressed_bytes:,} bytes")
-    if body and not out:
-        raise BadInput("zstd body is corrupt or truncated: it decodes to nothing")
     return bytes(out)
+
+
+def _bounded_zlib(body: bytes, coding: str, bound: int) -> bytes:
+    decoder = zlib.decompressobj(wbits=31 if coding == "gzip" else 15)
+    try:
+        out = decoder.decompress(body, bound + 1)
+    except zlib.error as exc:
+        raise BadInput(f"{coding} body is corrupt or truncated: {exc}") from None
+    if len(out) <= bound and not decoder.eof:
+        raise BadInput(f"{coding} body is corrupt or truncated: the stream does not end")
+    return out
 
 
 def encode_content(data: bytes, accept_encoding: str | None) -> tuple[bytes, str | None]:

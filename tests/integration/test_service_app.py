@@ -5,7 +5,9 @@ a 4xx that names the problem, and the metrics count what happened."""
 from __future__ import annotations
 
 import base64
+import gzip
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -127,9 +129,17 @@ def test_scan_is_voxelised_server_side(client, reference):
     np.testing.assert_array_equal(split_outputs(response)["labels"], reference(occupancy=occupancy, steps=1).labels)
 
 
-def test_zstd_request_body_is_decoded(client, reference, occupancy):
-    body = zstandard.ZstdCompressor().compress(np.packbits(occupancy).tobytes())
-    response = client.post("/v1/complete", content=body, headers={"Content-Encoding": "zstd"})
+COMPRESSORS = {
+    "zstd": lambda data: zstandard.ZstdCompressor(level=19).compress(data),
+    "gzip": lambda data: gzip.compress(data, 9),
+    "deflate": lambda data: zlib.compress(data, 9),
+}
+
+
+@pytest.mark.parametrize("coding", sorted(COMPRESSORS))
+def test_compressed_request_body_is_decoded(client, reference, occupancy, coding):
+    body = COMPRESSORS[coding](np.packbits(occupancy).tobytes())
+    response = client.post("/v1/complete", content=body, headers={"Content-Encoding": coding})
     assert response.status_code == 200, response.text
     np.testing.assert_array_equal(split_outputs(response)["labels"], reference(occupancy=occupancy, steps=1).labels)
 
@@ -221,11 +231,12 @@ def test_oversized_body_is_413(client):
     assert "limit" in message and "65,536" in message
 
 
-def test_zstd_bomb_is_413(client):
-    bomb = zstandard.ZstdCompressor(level=19).compress(bytes(256 << 20))  # 256 MiB of zeros
+@pytest.mark.parametrize("coding", ["zstd", "gzip"])
+def test_zstd_bomb_is_413(client, coding):
+    bomb = COMPRESSORS[coding](bytes(64 << 20))  # 64 MiB of zeros in a few kB
     assert len(bomb) < 64 * 1024
-    message = error_of(client.post("/v1/complete", content=bomb, headers={"Content-Encoding": "zstd"}), 413)
-    assert "decompresses" in message
+    message = error_of(client.post("/v1/complete", content=bomb, headers={"Content-Encoding": coding}), 413)
+    assert "decompresses to more than the limit of 65,536 bytes" in message
 
 
 def test_unknown_model_is_404_listing_the_known_names(client):
