@@ -22,6 +22,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+# One error type and one strict loader for every checkpoint in the project (defined beside the bases'
+# importers, which need them without importing this module).
+from models.bases.interface import CheckpointError, strict_load
 from models.registry import ARCHITECTURES
 
 log = logging.getLogger(__name__)
@@ -32,10 +35,6 @@ EMA_FILE = "model_ema.safetensors"
 CARD_KINDS = ("base", "refiner", "sgsc")
 # Packages whose import registers architectures (explicit list, no discovery).
 ARCHITECTURE_PACKAGES = ("models.refiner", "models.bases")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be trusted or loaded: missing file, hash mismatch, bad card, key mismatch."""
 
 
 def ensure_architectures() -> None:
@@ -156,21 +155,7 @@ def verify_files(directory, card: ModelCard) -> None:
 
 def load_state_strict(model: nn.Module, state: dict, source: str) -> None:
     """``load_state_dict`` that names missing / unexpected keys and shape mismatches in one error."""
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-              for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
-    if missing or unexpected or shapes:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} missing (e.g. {missing[:3]})")
-        if unexpected:
-            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
-        if shapes:
-            parts.append(f"{len(shapes)} shape mismatches (e.g. {shapes[:3]})")
-        raise CheckpointError(f"{source} does not fit the model: " + "; ".join(parts))
-    model.load_state_dict(state, strict=True)
+    strict_load(model, state, who=source)
 
 
 def load_checkpoint(directory, use_ema: bool = True, device: str | torch.device = "cpu") -> tuple[nn.Module, ModelCard]:
