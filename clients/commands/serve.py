@@ -30,11 +30,15 @@ def run(args) -> int:
     from service.app import create_app
     from service.settings import CONFIG_FILE_ENV, ServiceSettings, read_settings_file
 
-    if args.config is not None:
-        read_settings_file(args.config)  # fail now, naming the file, on a missing file or unknown keys
-        os.environ[CONFIG_FILE_ENV] = str(args.config.resolve())
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
-    settings = ServiceSettings(**overrides)
+    try:
+        if args.config is not None:
+            read_settings_file(args.config)  # fail now, naming the file, on a missing file or unknown keys
+            os.environ[CONFIG_FILE_ENV] = str(args.config.resolve())
+        overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+        settings = ServiceSettings(**overrides)
+    except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+        log.error("cannot start the service: %s", exc)
+        return 2
     log.info("serving on http://%s:%d (model repository: %s)", settings.host, settings.port,
              settings.model_repository or "bundled models/zoo")
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
