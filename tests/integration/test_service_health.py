@@ -37,25 +37,33 @@ def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
     assert readiness.index(200) == len(readiness) - 1  # once ready, it stays ready
 
 
-def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):
-    (tmp_path / "empty").mkdir()
-    settings = ServiceSettings(model_repository=tmp_path / "empty", grid_shape=SMALL_GRID)
-    with TestClient(create_app(settings)) as client:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
-            time.sleep(0.05)
-        response = client.get("/readyz")
-        assert response.status_code == 503 and "deployment.json is missing" in response.json()["error"]
-        assert client.get("/livez").status_code == 200
-        assert client.get("/v1/models").status_code == 503
-
-
-def test_conflicting_dtype_and_execution_path_is_reported_not_served(tmp_path):
-    repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
-    settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16", warmup_runs=0)
+def load_failure(settings: ServiceSettings) -> str:
+    """Start the app, wait until loading has failed, check liveness stays up; the readiness error."""
     with TestClient(create_app(settings)) as client:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
             time.sleep(0.05)
         response = client.get("/readyz")
-        assert response.status_code == 503 and "set dtype=bfloat16" in response.json()["error"]
+        assert response.status_code == 503
+        assert client.get("/livez").status_code == 200
+        assert client.get("/v1/models").status_code == 503
+        return response.json()["error"]
+
+
+def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):
+    (tmp_path / "empty").mkdir()
+    error = load_failure(ServiceSettings(model_repository=tmp_path / "empty", grid_shape=SMALL_GRID))
+    assert "deployment.json is missing" in error
+
+
+def test_conflicting_dtype_and_execution_path_is_reported_not_served(tmp_path):
+    repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
+    error = load_failure(ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16",
+                                         warmup_runs=0))
+    assert "set dtype=bfloat16" in error
+
+
+def test_grid_mismatch_between_models_and_setting_is_reported(tmp_path):
+    repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
+    error = load_failure(ServiceSettings(model_repository=repository, grid_shape=(64, 64, 16)))
+    assert "(32, 32, 16) differs from the served grid (64, 64, 16)" in error
