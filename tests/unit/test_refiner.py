@@ -200,7 +200,7 @@ def test_gather_encoder_never_runs_a_dense_conv_over_the_grid(monkeypatch):
 
 def test_denoiser_trains_end_to_end():
     model = S2D2Denoiser("s2d2-tiny").train()
-    x_t, t, x_src, bev, lidar = inputs(batch=2)
+    x_t, t, x_src, bev, lidar = inputs(batch=2, grid=(16, 16, 16), density=0.1)
     loss = model(x_t, t, x_src, bev, lidar).square().mean()
     loss.backward()
     assert model.lidar_encoder.stem.weight.grad is not None
