@@ -20,6 +20,7 @@ from models.bases.lmscnet import (
 )
 from models.bases.precomputed import LAYOUTS as PREDICTION_LAYOUTS, PrecomputedBase, PredictionFolder, build_precomputed
 from models.bases.scpnet import OFFICIAL_PARAMETERS as _SCPNET_PARAMETERS, SCPNet, build_scpnet, load_official_scpnet
+from models.bases.sgsc import SGSC, build_sgsc
 from models.registry import ARCHITECTURES, Registry
 
 BASES: Registry[BaseSpec] = Registry("base")
@@ -58,6 +59,11 @@ _register(BaseSpec(
     official_parameter_count=JS3C_PARAMETERS,
     import_official=load_official_js3c,
 ))
+_register(BaseSpec(
+    name="sgsc", builder=build_sgsc, needs_scan=False,
+    description="SGSC: multinomial diffusion from noise with the S2D2 denoiser, conditioned on the sweep "
+                "(sparse encoder) and a learned BEV head (deviation from the paper: no segmentation backbone)",
+))
 
 # Not an architecture (nothing to save in a model card): predictions computed elsewhere.
 _register(BaseSpec(
@@ -85,7 +91,7 @@ def import_official(name: str, path, config: dict | None = None) -> SSCBase:
 
 __all__ = [
     "BASES", "BaseSpec", "CheckpointError", "JS3CNet", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
-    "PredictionFolder", "SCPNet", "SSCBase", "base_names", "check_occupancy",
+    "PredictionFolder", "SCPNet", "SGSC", "SSCBase", "base_names", "check_occupancy",
     "check_scans", "get_base", "import_official", "load_official_js3c", "load_official_lmscnet",
     "load_official_scpnet",
 ]

@@ -39,7 +39,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.bases.interface import SSCBase, check_occupancy, check_scans, strict_load, torch_load_state_dict
-from models.bases.sparse import require_spconv, sparse_tensor, spconv1_to_spconv2, to_dense, with_features
+from models.bases.sparse import (
+    require_spconv,
+    sparse_tensor,
+    spconv1_to_spconv2,
+    spconv_threads,
+    to_dense,
+    with_features,
+)
 from models.semkitti import GRID_MIN_M, GRID_SHAPE, NUM_CLASSES, VOXEL_SIZE_M
 
 log = logging.getLogger(__name__)
@@ -197,8 +204,9 @@ class SparseModel(nn.Module):
         mean = mean.index_add_(0, inverse, features) / count[:, None]
         batch = torch.zeros(len(sites), 1, dtype=sites.dtype, device=sites.device)
         x = sparse_tensor(mean, torch.cat((batch, sites), 1), [SEG_FULL_SCALE] * 3, 1)
-        for name in ("1", "2", "3"):
-            x = getattr(self, name)(x)
+        with spconv_threads(features.device):
+            for name in ("1", "2", "3"):
+                x = getattr(self, name)(x)
         return x.features[inverse]
 
 

@@ -36,6 +36,7 @@ from models.bases.sparse import (
     scatter_max,
     shared_subm,
     sparse_tensor,
+    spconv_threads,
     to_dense,
     spconv1_to_spconv2,
     spconv_weight_keys,
@@ -205,8 +206,11 @@ class CompletionSegmentor(nn.Module):
         site = dense.abs().sum(1) != 0
         coords = torch.nonzero(site).int()
         feats = dense.permute(0, 2, 3, 4, 1)[site]
-        x = sparse_tensor(feats, coords, self.grid, batch_size)
+        with spconv_threads(dense.device):
+            return to_dense(self.segment(sparse_tensor(feats, coords, self.grid, batch_size)))
 
+    def segment(self, x):
+        """The asymmetric sparse U-Net on the completed sites: SparseConvTensor -> logits SparseConvTensor."""
         x = self.downCntx(x)
         down1c, down1b = self.resBlock2(x)
         down2c, down2b = self.resBlock3(down1c)
@@ -218,7 +222,7 @@ class CompletionSegmentor(nn.Module):
         up1e = self.upBlock3(up2e, down1b)
         up0e = self.ReconNet(up1e)
         up0e = with_features(up0e, torch.cat((up0e.features, up1e.features), 1))
-        return to_dense(self.logits(up0e))
+        return self.logits(up0e)
 
 
 class PointFeatureNet(nn.Module):

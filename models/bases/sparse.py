@@ -15,10 +15,15 @@ Three things spconv 1.x did that a faithful port on spconv 2.x must reproduce:
    between different kernels, so these layers run on the first layer's key with the first layer's
    kernel size: the same pairs spconv 1.x would have used.
 3. **Sparse tensor plumbing** (``.features`` assignment in 1.x): :func:`with_features`.
+
+spconv 2.3.8's CPU (Native) kernels race when torch runs more than one intra-op thread (measured
+here: errors up to 0.5 on a 64x64x32 subm/strided/inverse stack with 2 threads, exact with 1), so
+every sparse section runs inside :func:`spconv_threads`, which pins CPU work to one thread.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Sequence
 
@@ -32,6 +37,20 @@ except ImportError as exc:  # pragma: no cover - spconv is a declared dependency
     _SPCONV_ERROR = exc
 else:
     _SPCONV_ERROR = None
+
+
+@contextlib.contextmanager
+def spconv_threads(device: torch.device | str):
+    """Run spconv layers single-threaded on CPU (its Native kernels race otherwise); no-op on GPU."""
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def require_spconv():

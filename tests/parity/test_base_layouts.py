@@ -164,3 +164,27 @@ def test_scn_size2_stride2_conv_and_deconv_taps():
     back = up(coarse)
     assert back.features.shape[0] == x.features.shape[0]  # the sites the convolution read
     assert _responses(back) == [(1,) + q]  # out[2 j + k] = W[k] in[j]
+
+
+@torch.no_grad()
+def test_sparse_unet_is_exact_with_two_cpu_threads():
+    """spconv 2.3.8's CPU kernels race with > 1 torch thread; the bases pin their sparse sections to one
+    thread, so a 2-thread run must equal a 1-thread run (the unguarded kernels differ by ~0.1-0.5)."""
+    from models.bases.scpnet import CompletionSegmentor
+
+    torch.manual_seed(0)
+    seg = CompletionSegmentor(grid=(64, 64, 32), width=4).eval()
+    g = torch.Generator().manual_seed(1)
+    occ = torch.rand(64, 64, 32, generator=g) < 0.3
+    coords = torch.nonzero(occ)
+    coords = torch.cat([torch.zeros(len(coords), 1, dtype=torch.long), coords], 1)
+    feats = torch.rand(len(coords), 4, generator=g)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        reference = seg(feats, coords, 1)
+        torch.set_num_threads(2)
+        for _ in range(2):
+            torch.testing.assert_close(seg(feats, coords, 1), reference, rtol=1e-4, atol=1e-4)
+    finally:
+        torch.set_num_threads(threads)
