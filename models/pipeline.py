@@ -124,10 +124,9 @@ class RefinementPipeline:
             if occupancy.ndim != 3:
                 raise ValueError(f"{who}: occupancy must be [X, Y, Z], got shape {tuple(occupancy.shape)}")
             if occupancy.dtype != torch.bool:
-                if occupancy.is_floating_point() or occupancy.dtype in (torch.uint8, torch.int64, torch.int32):
-                    values = torch.unique(occupancy)
-                    if not bool(((values == 0) | (values == 1)).all()):
-                        raise ValueError(f"{who}: occupancy must be binary, found values {values[:5].tolist()}")
+                values = torch.unique(occupancy)
+                if not bool(((values == 0) | (values == 1)).all()):
+                    raise ValueError(f"{who}: occupancy must be binary, found values {values[:5].tolist()}")
                 occupancy = occupancy != 0
             grid = tuple(occupancy.shape)
         if req.base_labels is not None:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
+from models.schedulers.correction import correction_timesteps
 from models.schedulers.schedule import DiffusionSchedule, posterior_log, s2d2_posterior_log
 
 
@@ -39,8 +40,6 @@ class MultinomialScheduler:
         self.timesteps: list[int] = []
 
     def set_timesteps(self, num_steps: int | None = None) -> list[int]:
-        from models.schedulers.correction import correction_timesteps
-
         n = self.schedule.num_timesteps if num_steps is None else num_steps
         self.timesteps = correction_timesteps(n, self.schedule.num_timesteps)
         return self.timesteps
