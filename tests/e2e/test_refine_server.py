@@ -16,8 +16,10 @@ import pytest
 from clients.client import GSSCClient
 from models.bases.precomputed import PredictionFolder
 from models.semkitti import RAW_TO_TRAIN, read_bits, read_labels
-from support_refine import make_base_predictions, make_dataset
-from support_service import REFINER_NAME
+from support_refine import make_base_predictions, make_dataset, make_tiny_refiner
+from support_service import BASE_NAME, FULL_GRID, build_tiny_repository
+
+REFINER_NAME = "s2d2-refine-test"
 
 pytestmark = pytest.mark.slow
 
@@ -32,6 +34,15 @@ def _refine(tmp: Path, output: str, *extra: str) -> dict:
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def live_service(start_service, tmp_path_factory):
+    """A full-grid server whose refiner is the one the other refine tests use (random weights)."""
+    repo = build_tiny_repository(tmp_path_factory.mktemp("refine-repo"), FULL_GRID)
+    make_tiny_refiner(repo / REFINER_NAME)
+    (repo / "deployment.json").write_text(json.dumps({"base": BASE_NAME, "refiner": REFINER_NAME}))
+    return start_service(repo, warmup_runs=0, torch_threads=2)
 
 
 def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, tmp_path, mini_root):
