@@ -214,3 +214,24 @@ def test_multinomial_sampler_is_seeded_and_draws_from_the_posterior():
     p = a.log_probs.exp()[0, :, 0].double()
     freq = a.prev_sample[0].double().mean(1)
     assert torch.all((freq - p).abs() < 4 * torch.sqrt(p * (1 - p) / n) + 1e-9)
+
+
+def test_strided_multinomial_step_is_bayes_over_the_skipped_steps():
+    # timesteps [99, 66, 33, 0]: from t = 66 to 33 the sampler uses the 33-step jump posterior
+    k, t, t_next = 4, 66, 33
+    betas = [1e-4 + (0.1 - 1e-4) * i / (T - 1) for i in range(T)]
+    uniform = np.full(k, 1.0 / k)
+    jump = np.eye(k)
+    for s in range(t_next + 1, t + 1):
+        jump = jump @ _transition(1.0 - betas[s], uniform)
+    marginal = np.eye(k)
+    for s in range(t_next + 1):
+        marginal = marginal @ _transition(1.0 - betas[s], uniform)
+    x0 = np.array([0.1, 0.6, 0.2, 0.1])
+    scheduler = MultinomialScheduler(DiffusionSchedule())
+    assert scheduler.set_timesteps(4) == [99, 66, 33, 0]
+    for x_t in range(k):
+        out = scheduler.step(torch.log(torch.tensor(x0, dtype=torch.float32)).view(1, k), t,
+                             onehot(x_t, k).float(), torch.Generator().manual_seed(0))
+        expected = (jump[:, x_t] + 1e-10) * (x0 @ marginal + 1e-10)
+        np.testing.assert_allclose(out.log_probs.exp()[0].numpy(), expected / expected.sum(), atol=1e-6)
