@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     )
     log.info("refine: %s", {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"})
     try:
+        job.frames()  # every missing input listed before any model is loaded
         if args.ray is not None:
             if args.server:
                 raise RefineError("--ray and --server exclude each other (the Ray actors load the model themselves)")
