@@ -1,0 +1,271 @@
+"""``gssc heldout --scenes N --seed S [--json FILE]``: the held-out synthetic check of the default models.
+
+Generates N fresh scenes with ``models.synthesis.generate_pair(S, i)`` (i = 0..N-1; pick a seed never
+used for training data), runs the default base (``models/zoo/deployment.json``, EMA weights) and the
+default refiner through ``models.pipeline.RefinementPipeline`` with N = 1, N = 4 and N = 1 + D₄, and
+scores each with the official semantics (``SSCConfusion.add_raw`` on raw ids with the frame's
+``.invalid`` mask: what ``gssc eval`` computes on files). Prints and (``--json``) writes ``base``,
+``refined_n1``, ``refined_n4``, ``refined_n1_d4``, each with ``miou``, ``completion_iou`` and
+``per_class`` (percent), plus a paired bootstrap 95 % interval over scenes of
+(refined_n1 − base) mIoU and (``--plot``) a per-class bar chart.
+
+``--cache DIR`` keeps each generated scene and its base prediction (``.npz``, keyed by seed, index and
+the base's weights hash) so a second run, or a run after ``--prepare-only`` (generate + base, no
+refiner), only runs the refiner. ``--subset K`` runs N = 4 and N = 1 + D₄ (4 and 8 denoiser forwards a scene) on the first K scenes
+only, for machines where the whole set would take too long; the JSON records how many scenes each
+variant saw, and the bootstrap always uses every scene."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("gssc.heldout")
+
+VARIANTS = {  # name -> (steps, tta); "base" is the base alone
+    "refined_n1": (1, "none"),
+    "refined_n4": (4, "none"),
+    "refined_n1_d4": (1, "d4"),
+}
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("heldout", help="score the default base and refiner on fresh synthetic scenes")
+    p.add_argument("--scenes", type=int, required=True, help="number of held-out scenes")
+    p.add_argument("--seed", type=int, required=True, help="synthesis seed (never used for training data)")
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--plot", type=Path, default=None, help="write a per-class IoU bar chart (PNG) here")
+    p.add_argument("--base", default=None, help="base model directory (default: deployment.json's base)")
+    p.add_argument("--refiner", default=None, help="refiner model directory (default: deployment.json's refiner)")
+    p.add_argument("--subset", type=int, default=None,
+                   help="run N=4 and N=1+D4 on the first K scenes only (default: every scene; 0: none)")
+    p.add_argument("--cache", type=Path, default=None, help="directory caching scenes and base predictions")
+    p.add_argument("--prepare-only", action="store_true",
+                   help="with --cache: generate the scenes and run the base only, then stop")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (each single-threaded when > 1)")
+    p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+_STATE: dict = {}
+
+
+def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: str | None = None,
+                 prepare_only: bool = False) -> None:
+    import torch
+
+    from models.checkpoints import load_checkpoint
+    from models.pipeline import RefinementPipeline
+    from models.schedulers import DiffusionSchedule
+
+    if threads:
+        torch.set_num_threads(threads)
+    base, base_card = load_checkpoint(base_dir, use_ema=True)
+    _STATE["base"] = base
+    _STATE["base_hash"] = base_card.files.get("model_ema.safetensors", base_card.files.get("model.safetensors", ""))[:12]
+    _STATE["cache"] = Path(cache) if cache else None
+    _STATE["prepare_only"] = prepare_only
+    if not prepare_only:
+        refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
+        schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
+        _STATE["pipe"] = RefinementPipeline(refiner, base=base, schedule=schedule)
+
+
+def _scene_and_base(seed: int, index: int, timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(labels uint8, occupancy bool, invalid bool, base_labels uint8) of scene ``index``, from the
+    cache when present, else generated and run through the base (and cached)."""
+    import torch
+
+    from models.synthesis.pairs import generate_pair
+
+    cache: Path | None = _STATE["cache"]
+    path = cache / f"seed{seed}_{index:06d}_base{_STATE['base_hash']}.npz" if cache else None
+    if path is not None and path.exists():
+        with np.load(path) as z:
+            shape = tuple(z["shape"])
+            unpack = lambda a: np.unpackbits(a)[: int(np.prod(shape))].reshape(shape).astype(bool)  # noqa: E731
+            return z["labels"], unpack(z["occupancy"]), unpack(z["invalid"]), z["base_labels"]
+    t = time.perf_counter()
+    pair = generate_pair(seed, index)
+    timings["generate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    with torch.inference_mode():
+        occ = torch.from_numpy(pair.occupancy).float()[None, None]
+        base_labels = _STATE["base"](occ).argmax(dim=1)[0].to(torch.uint8).numpy()
+    timings["base"] = time.perf_counter() - t
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, labels=pair.labels, occupancy=np.packbits(pair.occupancy),
+                            invalid=np.packbits(pair.invalid), base_labels=base_labels,
+                            shape=np.array(pair.labels.shape))
+        os.replace(tmp, path)
+    return pair.labels, pair.occupancy, pair.invalid, base_labels
+
+
+def score_scene(job: tuple[int, int, bool]) -> dict:
+    """Generate scene ``index`` of ``seed``, run every variant, return per-variant confusion matrices."""
+    import torch
+
+    from models.metrics import SSCConfusion
+    from models.semkitti import train_to_raw
+
+    seed, index, all_variants = job
+    out: dict = {"index": index, "confusion": {}, "timings": {}}
+    labels, occupancy, invalid, base_labels = _scene_and_base(seed, index, out["timings"])
+    if _STATE["prepare_only"]:
+        return out
+    pipe = _STATE["pipe"]
+    target_raw = train_to_raw(labels)
+
+    def score(name: str, pred: np.ndarray) -> None:
+        conf = SSCConfusion()
+        conf.add_raw(train_to_raw(pred), target_raw, invalid, source=f"scene {index} ({name})")
+        out["confusion"][name] = conf.matrix
+
+    score("base", base_labels)
+    with torch.inference_mode():
+        for name, (steps, tta) in VARIANTS.items():
+            if name != "refined_n1" and not all_variants:
+                continue
+            t = time.perf_counter()
+            res = pipe(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+            out["timings"][name] = time.perf_counter() - t
+            score(name, res.labels)
+    return out
+
+
+def paired_bootstrap(base: np.ndarray, refined: np.ndarray, resamples: int, seed: int) -> dict:
+    """95 % percentile interval of mIoU(refined) − mIoU(base) over scenes resampled with replacement.
+
+    ``base``, ``refined``: per-scene confusion matrices ``[S, 20, 20]`` int64 (same scenes, same order).
+    Each resample sums the drawn scenes' matrices (the official global confusion) for both models."""
+    from models.metrics import SSCScores
+
+    def miou(conf: np.ndarray) -> float:
+        return SSCScores.from_confusion(conf).miou
+
+    n = base.shape[0]
+    rng = np.random.default_rng(seed)
+    deltas = np.empty(resamples)
+    for r in range(resamples):
+        idx = rng.integers(0, n, size=n)
+        deltas[r] = miou(refined[idx].sum(axis=0)) - miou(base[idx].sum(axis=0))
+    point = miou(refined.sum(axis=0)) - miou(base.sum(axis=0))
+    lo, hi = np.percentile(deltas, [2.5, 97.5])
+    return {"delta_miou": point * 100.0, "ci95": [lo * 100.0, hi * 100.0], "resamples": resamples,
+            "scenes": n, "excludes_zero": bool(lo > 0 or hi < 0)}
+
+
+def per_class_plot(results: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["base"]["per_class"])
+    variants = [v for v in ("base", "refined_n1", "refined_n4", "refined_n1_d4") if v in results]
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(14, 4.5))
+    x = np.arange(len(names))
+    for k, v in enumerate(variants):
+        vals = [results[v]["per_class"][n] or 0.0 for n in names]
+        label = f"{v} (mIoU {results[v]['miou']:.2f}, {results[v]['frames']} scenes)"
+        ax.bar(x + (k - (len(variants) - 1) / 2) * width, vals, width, label=label)
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=45, ha="right")
+    ax.set_ylabel("IoU (%)")
+    ax.set_title(f"Held-out synthetic scenes (seed {results['seed']}): per-class IoU, base vs S²D² refined")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from models.checkpoints import ModelCard
+    from models.metrics import SSCScores
+    from models.training.zoo import deployment_model_dir
+
+    if args.scenes < 1 or args.seed < 0:
+        raise SystemExit("--scenes must be >= 1 and --seed >= 0")
+    if args.subset is not None and not 0 <= args.subset <= args.scenes:
+        raise SystemExit("--subset must lie in 0..--scenes (0: N=1 only)")
+    if args.workers < 1:
+        raise SystemExit("--workers must be >= 1")
+    if args.prepare_only and args.cache is None:
+        raise SystemExit("--prepare-only needs --cache DIR")
+    base_dir = Path(args.base) if args.base else deployment_model_dir("base")
+    refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
+    base_card, refiner_card = ModelCard.read(base_dir), ModelCard.read(refiner_dir)
+    subset = args.scenes if args.subset is None else args.subset
+    log.info("heldout: %d scenes of seed %d; base %s, refiner %s; N=4 and N=1+D4 on %d scenes",
+             args.scenes, args.seed, base_card.name, refiner_card.name, subset)
+    jobs = [(args.seed, i, i < subset) for i in range(args.scenes)]
+    started = time.time()
+    results_per_scene: list[dict] = []
+    threads = 1 if args.workers > 1 else None
+    cache = str(args.cache) if args.cache else None
+    if args.workers == 1:
+        _init_worker(str(base_dir), str(refiner_dir), None, cache, args.prepare_only)
+        iterator = map(score_scene, jobs)
+        pool = None
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(args.workers, initializer=_init_worker,
+                                   initargs=(str(base_dir), str(refiner_dir), threads, cache, args.prepare_only))
+        iterator = pool.map(score_scene, jobs)
+    try:
+        for res in tqdm(iterator, total=len(jobs), desc="heldout", unit="scene"):
+            results_per_scene.append(res)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    results_per_scene.sort(key=lambda r: r["index"])
+    if args.prepare_only:
+        print(f"prepared {len(results_per_scene)} scenes and base predictions in {args.cache}")
+        return 0
+
+    out: dict = {"scenes": args.scenes, "seed": args.seed, "subset_n4_d4": subset,
+                 "base_model": base_card.name, "refiner_model": refiner_card.name,
+                 "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
+                         f"official scoring with each scene's .invalid mask"}
+    for name in ("base", "refined_n1", "refined_n4", "refined_n1_d4"):
+        mats = [r["confusion"][name] for r in results_per_scene if name in r["confusion"]]
+        if mats:
+            scores = SSCScores.from_confusion(np.sum(mats, axis=0), frames=len(mats)).to_dict()
+            out[name] = scores
+    base_mats = np.stack([r["confusion"]["base"] for r in results_per_scene])
+    n1_mats = np.stack([r["confusion"]["refined_n1"] for r in results_per_scene])
+    out["bootstrap_refined_n1_minus_base"] = paired_bootstrap(base_mats, n1_mats, args.bootstrap, args.bootstrap_seed)
+    timing_keys = sorted({k for r in results_per_scene for k in r["timings"]})
+    out["mean_seconds_per_scene"] = {k: float(np.mean([r["timings"][k] for r in results_per_scene if k in r["timings"]]))
+                                     for k in timing_keys}
+    out["wall_seconds"] = time.time() - started
+
+    for name in ("base", "refined_n1", "refined_n4", "refined_n1_d4"):
+        if name in out:
+            s = out[name]
+            print(f"{name:>14}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)")
+    b = out["bootstrap_refined_n1_minus_base"]
+    print(f"refined_n1 - base mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
+          f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot:
+        print(f"wrote {per_class_plot(out, args.plot)}")
+    return 0
