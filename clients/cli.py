@@ -20,6 +20,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "serve",
     "train",
     "profile",
+    "dump_base",
+    "heldout",
     "describe",
 )
 
