@@ -66,3 +66,23 @@ def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, tmp
         column = expected[x, y]
         nz = np.nonzero(column)[0]
         assert v2.bev[x, y] == (column[nz[-1]] if nz.size else 0)
+
+
+def test_render_through_the_server_draws_the_served_labels(live_service, tmp_path, mini_root):
+    """`gssc render --server` refines the sweep + base on the server; its refined panel equals the
+    panel drawn from the labels `gssc refine --server` wrote for the same frame."""
+    from clients.cli import main
+
+    keys = make_dataset(mini_root, tmp_path / "kitti", {"11": 1})
+    make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys)
+    _refine(tmp_path, "remote", "--server", live_service.url, "--model", REFINER_NAME)
+    seq, fid = keys[0].split("/")
+    sweep = tmp_path / "kitti" / "sequences" / seq / "voxels" / f"{fid}.bin"
+    base = tmp_path / "base" / "sequences" / seq / "predictions" / f"{fid}.label"
+    refined = tmp_path / "remote" / "sequences" / seq / "predictions" / f"{fid}.label"
+    assert main(["render", "--sweep", str(sweep), "--base", str(base), "--server", live_service.url,
+                 "--out", str(tmp_path / "served")]) == 0
+    assert main(["render", "--sweep", str(sweep), "--base", str(base), "--refined", str(refined),
+                 "--out", str(tmp_path / "files")]) == 0
+    for panel in ("sweep.png", "base.png", "refined.png"):
+        assert (tmp_path / "served" / panel).read_bytes() == (tmp_path / "files" / panel).read_bytes(), panel
