@@ -20,8 +20,8 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.refine import (
-    LocalRefiner, RefineError, RefineJob, RefineReport, _attempt, check_refiner_card, finish_zip, plan_frames,
-    refine_frame, refiner_identity,
+    LocalRefiner, RefineError, RefineJob, RefineReport, check_refiner_card, finish_zip, plan_frames, refine_frame,
+    refiner_identity, with_retries,
 )
 from models.checkpoints import ModelCard, verify_files
 from models.bases.precomputed import PredictionFolder
@@ -49,7 +49,7 @@ class RefineActor:
             frame = Frame(self.dataset, str(seq), str(fid))
             keys.append(frame.key)
             try:
-                sha = _attempt(lambda: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
+                sha = with_retries(lambda: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
                                self.retries, self.backoff_s, frame.key)
                 hashes.append(sha)
                 errors.append("")

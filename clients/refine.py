@@ -311,7 +311,8 @@ def plan_frames(job: RefineJob, frames: list[Frame], identity: dict) -> tuple[li
     return list(frames), 0, done_log
 
 
-def _attempt(fn: Callable[[], str], retries: int, backoff_s: float, key: str) -> str:
+def with_retries(fn: Callable[[], str], retries: int, backoff_s: float, key: str) -> str:
+    """``fn()`` with up to ``retries`` retries after ``backoff_s * 2**k`` seconds; the last error propagates."""
     for attempt in range(retries + 1):
         try:
             return fn()
@@ -355,7 +356,7 @@ def run_refine(job: RefineJob, refiner: FrameRefiner) -> RefineReport:
     base = job.base_folder()
 
     def work(frame: Frame) -> str:
-        return _attempt(lambda: refine_frame(frame, base, job.output, refiner, job.steps, job.tta),
+        return with_retries(lambda: refine_frame(frame, base, job.output, refiner, job.steps, job.tta),
                         job.retries, job.backoff_s, frame.key)
 
     with tqdm(total=len(frames), initial=verified, unit="frame", desc="refine") as bar, \
