@@ -5,7 +5,8 @@
 #                   docker run --gpus all -p 8000:8000 gssc-serve:cuda
 #
 # The torch wheel comes from the PyTorch index of the chosen variant; everything else from PyPI.
-# The service runs as an unprivileged user and binds 0.0.0.0 inside the container only.
+# The service runs as an unprivileged user and binds 0.0.0.0 inside the container only; the device
+# setting follows the variant (GSSC_DEVICE=cpu or cuda, the torch device names).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -40,13 +41,13 @@ COPY --from=build /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     GSSC_HOST=0.0.0.0 \
-    GSSC_PORT=8000
-# The CUDA image runs the models on the GPU; the CPU image keeps the settings' default (cpu).
-RUN if [ "${VARIANT}" = "cuda" ]; then echo "GSSC_DEVICE=cuda" > /etc/gssc.env; else : > /etc/gssc.env; fi
+    GSSC_PORT=8000 \
+    GSSC_DEVICE=${VARIANT}
 USER 10001:10001
 WORKDIR /home/gssc
 EXPOSE 8000
 # Ready (models loaded and warmed) is the container's health; warm-up gets a generous start period.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
   CMD ["python", "-c", "import os, sys, urllib.request; port = os.environ.get('GSSC_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(f'http://127.0.0.1:{port}/v2/health/ready', timeout=4).status == 200 else 1)"]
-ENTRYPOINT ["/bin/sh", "-c", "set -a; . /etc/gssc.env; set +a; exec gssc serve \"$@\"", "gssc"]
+# `docker run IMAGE --config /etc/gssc/settings.yaml` passes options on to `gssc serve`.
+ENTRYPOINT ["gssc", "serve"]

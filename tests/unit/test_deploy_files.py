@@ -161,7 +161,9 @@ def test_dockerfile_runs_unprivileged_with_a_health_check_on_a_real_route(get_ro
     assert paths and all(p in get_routes for p in paths)
     (expose,) = re.findall(r"^EXPOSE (\d+)$", text, re.M)
     assert int(expose) == ServiceSettings().port
-    assert "gssc serve" in text and "serve" in COMMAND_MODULES
+    (entry,) = re.findall(r"^ENTRYPOINT (\[.*\])$", text, re.M)
+    assert json.loads(entry) == ["gssc", "serve"] and "serve" in COMMAND_MODULES
+    assert re.search(r"GSSC_DEVICE=\$\{VARIANT\}", text)  # cpu / cuda: both torch device names
 
 
 def _pbtxt_tensors(text: str, section: str) -> list[dict]:
