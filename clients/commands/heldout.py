@@ -49,6 +49,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--prepare-only", action="store_true",
                    help="with --cache: generate the scenes and run the base only, then stop")
     p.add_argument("--workers", type=int, default=1, help="worker processes (each single-threaded when > 1)")
+    p.add_argument("--update-cards", action="store_true",
+                   help="write the measured metrics (and the data they were measured on) into both model cards")
     p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--bootstrap-seed", type=int, default=0)
     p.set_defaults(func=run)
@@ -207,11 +209,15 @@ def run(args: argparse.Namespace) -> int:
     if args.prepare_only and args.cache is None:
         raise SystemExit("--prepare-only needs --cache DIR")
     base_dir = Path(args.base) if args.base else deployment_model_dir("base")
-    refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
-    base_card, refiner_card = ModelCard.read(base_dir), ModelCard.read(refiner_dir)
+    base_card = ModelCard.read(base_dir)
+    if args.prepare_only:
+        refiner_dir, refiner_name = Path("."), None
+    else:
+        refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
+        refiner_name = ModelCard.read(refiner_dir).name
     subset = args.scenes if args.subset is None else args.subset
     log.info("heldout: %d scenes of seed %d; base %s, refiner %s; N=4 and N=1+D4 on %d scenes",
-             args.scenes, args.seed, base_card.name, refiner_card.name, subset)
+             args.scenes, args.seed, base_card.name, refiner_name, subset)
     jobs = [(args.seed, i, i < subset) for i in range(args.scenes)]
     started = time.time()
     results_per_scene: list[dict] = []
@@ -239,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     out: dict = {"scenes": args.scenes, "seed": args.seed, "subset_n4_d4": subset,
-                 "base_model": base_card.name, "refiner_model": refiner_card.name,
+                 "base_model": base_card.name, "refiner_model": refiner_name,
                  "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
                          f"official scoring with each scene's .invalid mask"}
     for name in ("base", "refined_n1", "refined_n4", "refined_n1_d4"):
@@ -268,4 +274,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     if args.plot:
         print(f"wrote {per_class_plot(out, args.plot)}")
+    if args.update_cards:
+        update_cards(out, base_dir, refiner_dir)
     return 0
+
+
+def _metrics_of(scores: dict) -> dict:
+    return {k: scores[k] for k in ("miou", "completion_iou", "precision", "recall", "per_class", "vru_iou", "frames")}
+
+
+def update_cards(out: dict, base_dir: Path, refiner_dir: Path) -> None:
+    """Record the held-out scores in the two model cards' ``metrics`` (the weights' sha256 in
+    ``files`` are untouched, so the checkpoints still verify)."""
+    from models.checkpoints import CARD_FILE, ModelCard
+
+    data = out["data"]
+    base = ModelCard.read(base_dir)
+    base.metrics = {**_metrics_of(out["base"]), "units": "percent", "data": data}
+    (base_dir / CARD_FILE).write_text(json.dumps(base.to_dict(), indent=2) + "\n")
+    refiner = ModelCard.read(refiner_dir)
+    refiner.metrics = {
+        **_metrics_of(out["refined_n1"]), "units": "percent", "steps": 1, "tta": "none",
+        "base": out["base_model"], "base_miou": out["base"]["miou"],
+        "refined_n1_minus_base": out["bootstrap_refined_n1_minus_base"],
+        "variants": {k: _metrics_of(out[k]) for k in ("refined_n4", "refined_n1_d4") if k in out},
+        "data": data,
+    }
+    (refiner_dir / CARD_FILE).write_text(json.dumps(refiner.to_dict(), indent=2) + "\n")
+    print(f"updated the model cards of {base_dir} and {refiner_dir}")

@@ -39,9 +39,14 @@ def apply_to_sample(sample: dict[str, np.ndarray], element: int) -> dict[str, np
 
 
 def random_crop_xy(
-    sample: dict[str, np.ndarray], crop_xy: tuple[int, int], rng: np.random.Generator
+    sample: dict[str, np.ndarray], crop_xy: tuple[int, int], rng: np.random.Generator, *,
+    around_occupied: bool = False,
 ) -> dict[str, np.ndarray]:
-    """Crop every grid to the same random ``crop_xy`` window in x and y (z is kept whole)."""
+    """Crop every grid to the same random ``crop_xy`` window in x and y (z is kept whole).
+
+    ``around_occupied``: centre the window on a random occupied voxel of ``sample["occupancy"]`` (the
+    sweep), clamped to the grid, instead of a uniformly random window: most of a 256x256 scene is far
+    from the sensor and holds no observation, so uniform crops waste most steps on empty space."""
     shapes = {v.shape[-3:-1] if not (k == "bev" or k.endswith("_bev")) else v.shape[-2:]
               for k, v in sample.items() if isinstance(v, np.ndarray)}
     if len(shapes) != 1:
@@ -50,8 +55,14 @@ def random_crop_xy(
     cx, cy = crop_xy
     if cx > size_x or cy > size_y:
         raise ValueError(f"crop {crop_xy} is larger than the grid's x/y size {(size_x, size_y)}")
-    x0 = int(rng.integers(0, size_x - cx + 1))
-    y0 = int(rng.integers(0, size_y - cy + 1))
+    occupied = np.argwhere(sample["occupancy"].any(axis=-1)) if around_occupied else np.empty((0, 2))
+    if len(occupied):
+        px, py = occupied[int(rng.integers(0, len(occupied)))]
+        x0 = int(np.clip(px - cx // 2, 0, size_x - cx))
+        y0 = int(np.clip(py - cy // 2, 0, size_y - cy))
+    else:
+        x0 = int(rng.integers(0, size_x - cx + 1))
+        y0 = int(rng.integers(0, size_y - cy + 1))
     out: dict[str, np.ndarray] = {}
     for key, value in sample.items():
         if not isinstance(value, np.ndarray):

@@ -35,6 +35,7 @@ class ModelSection:
 class DataSection:
     sources: list = dataclasses.field(default_factory=list)
     crop_xy: list | None = None
+    crop_around_occupied: bool = False  # centre crops on a random observed voxel
     flips: bool = True
     rot90: bool = True
     weighted: bool = False

@@ -187,6 +187,7 @@ class TrainingPool:
         rot90: bool = True,
         need_labels: bool = True,
         weighted: bool = False,
+        crop_around_occupied: bool = False,
     ):
         if not sources:
             raise ValueError("a training pool needs at least one data source")
@@ -198,6 +199,7 @@ class TrainingPool:
         if self.crop_xy is not None and rot90 and self.crop_xy[0] != self.crop_xy[1]:
             raise ValueError(f"rot90 augmentation needs a square crop, got {self.crop_xy}")
         self.flips, self.rot90 = flips, rot90
+        self.crop_around_occupied = crop_around_occupied
         log.info("training pool: %s frames from %d source(s)", [len(s) for s in self.sources], len(self.sources))
 
     def __len__(self) -> int:
@@ -208,7 +210,7 @@ class TrainingPool:
         sample = self.sources[source].load(index)
         rng = np.random.default_rng(_mix(self.seed, 11, int(position)))
         if self.crop_xy is not None:
-            sample = random_crop_xy(sample, self.crop_xy, rng)
+            sample = random_crop_xy(sample, self.crop_xy, rng, around_occupied=self.crop_around_occupied)
         element = random_d4_element(rng, flips=self.flips, rot90=self.rot90)
         if element:
             sample = apply_to_sample(sample, element)

@@ -85,7 +85,8 @@ class Trainer:
             raise ValueError("refiner training needs base_predictions on every data source (run `gssc dump-base`)")
         self.pool = TrainingPool(
             sources, seed=config.seed, crop_xy=tuple(config.data.crop_xy) if config.data.crop_xy else None,
-            flips=config.data.flips, rot90=config.data.rot90, weighted=config.data.weighted)
+            flips=config.data.flips, rot90=config.data.rot90, weighted=config.data.weighted,
+            crop_around_occupied=config.data.crop_around_occupied)
         self.model = build_model(config.model.architecture, config.model.config)
         self.train_module: nn.Module = MultiscaleForward(self.model) if config.task == "base" else self.model
         self.params = [p for p in self.model.parameters() if p.requires_grad]

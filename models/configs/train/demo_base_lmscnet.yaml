@@ -17,6 +17,7 @@ data:
       first: 0
       limit: 59   # frames 0..58 (seed 1000); the refiner trains on later frames the base never saw
   crop_xy: [64, 64]
+  crop_around_occupied: true
   flips: true
   rot90: true
 optim:
@@ -26,7 +27,7 @@ optim:
   lr_schedule: cosine
   min_lr: 1.0e-5
   grad_clip: 1.0
-  steps: 150
+  steps: 300
   batch_size: 2
   micro_batch: 2
   ema_decay: 0.99
@@ -37,4 +38,4 @@ output:
   checkpoint_every: 25
   export_dir: runs/base_demo/export
   onnx: false
-notes: "Demo base trained on synthetic PS3-style pairs (procedural scenes + HALO sweeps) only."
+notes: "Demo base trained on synthetic PS3-style pairs (procedural scenes + HALO sweeps) only. Two stages: steps 1-150 with uniformly random crops (cosine over 150 steps), then resumed with the cosine stretched to 300 steps and crops centred on observed voxels (after stage one the model still predicted empty almost everywhere)."

@@ -1,27 +1,27 @@
 # Demo S2D2 refiner for the bundled deployment, trained on a 2-core CPU shared with other jobs.
 # Conditioned on the frozen demo base (lmscnet-ps3-demo): its argmax predictions on PS³ frames the
-# base never trained on (frames 59.. of seed 1000; the base used frames 0..58), written by
+# base never trained on (frames 59..98 of seed 1000; the base used frames 0..58), written by
 #   gssc dump-base --model models/zoo/lmscnet-ps3-demo --root data/ps3_mine --sequences 00 \
-#       --first 59 --limit 80 --out runs/base_demo/predictions
+#       --first 59 --limit 40 --out runs/base_demo/predictions
 # The objective is the full SPEC §6 loss (defaults of DiffusionLossConfig). Deviations from the paper's
-# recipe (paper_refiner_s2d2.yaml), forced by the CPU budget: the s2d2-small width (8 channels at L0
-# instead of 32), random 64x64 x/y crops (the U-Net is fully convolutional; full z), a few hundred
+# recipe (paper_refiner_s2d2.yaml), forced by the CPU budget: the s2d2-tiny width (4 channels at L0
+# instead of 32), random 48x48 x/y crops (the U-Net is fully convolutional; full z), a few hundred
 # steps, lr 2e-3 instead of 1e-4 (cosine to 1e-6 over the short run), batch 2, and EMA decay 0.9
 # (0.9999 would average over ~10,000 steps, far more than the run has; deployment uses the EMA).
 task: refiner
-name: s2d2-small-ps3-demo
+name: s2d2-tiny-ps3-demo
 seed: 42
 model:
   architecture: s2d2
-  config: {preset: s2d2-small}
+  config: {preset: s2d2-tiny}
 data:
   sources:
     - root: data/ps3_mine
       sequences: ["00"]
       first: 59
-      limit: 80
+      limit: 40
       base_predictions: runs/base_demo/predictions
-  crop_xy: [64, 64]
+  crop_xy: [48, 48]
   flips: true
   rot90: true
 optim:
