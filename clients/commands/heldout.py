@@ -49,6 +49,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--prepare-only", action="store_true",
                    help="with --cache: generate the scenes and run the base only, then stop")
     p.add_argument("--workers", type=int, default=1, help="worker processes (each single-threaded when > 1)")
+    p.add_argument("--markdown", type=Path, default=None, help="write the result tables (Markdown) here")
     p.add_argument("--update-cards", action="store_true",
                    help="write the measured metrics (and the data they were measured on) into both model cards")
     p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
@@ -78,6 +79,8 @@ def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: st
         refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
         schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
         _STATE["pipe"] = RefinementPipeline(refiner, base=base, schedule=schedule)
+        _STATE["refiner_hash"] = refiner_card.files.get("model_ema.safetensors",
+                                                        refiner_card.files.get("model.safetensors", ""))[:12]
 
 
 def _scene_and_base(seed: int, index: int, timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -121,6 +124,17 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
 
     seed, index, all_variants = job
     out: dict = {"index": index, "confusion": {}, "timings": {}}
+    cache: Path | None = _STATE["cache"]
+    scores_path = None
+    if cache is not None and not _STATE["prepare_only"]:
+        # per-scene scores of this (base, refiner) pair, so an interrupted run loses nothing
+        scores_path = cache / f"scores_seed{seed}_{index:06d}_base{_STATE['base_hash']}_ref{_STATE['refiner_hash']}.json"
+        if scores_path.exists():
+            saved = json.loads(scores_path.read_text())
+            wanted = set(VARIANTS) | {"base"} if all_variants else {"base", "refined_n1"}
+            if wanted <= set(saved["confusion"]):
+                saved["confusion"] = {k: np.asarray(saved["confusion"][k], dtype=np.int64) for k in wanted}
+                return saved
     labels, occupancy, invalid, base_labels = _scene_and_base(seed, index, out["timings"])
     if _STATE["prepare_only"]:
         return out
@@ -141,6 +155,10 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
             res = pipe(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
             out["timings"][name] = time.perf_counter() - t
             score(name, res.labels)
+    if scores_path is not None:
+        tmp = scores_path.with_name(scores_path.name + ".tmp")
+        tmp.write_text(json.dumps({**out, "confusion": {k: v.tolist() for k, v in out["confusion"].items()}}))
+        os.replace(tmp, scores_path)
     return out
 
 
@@ -274,9 +292,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     if args.plot:
         print(f"wrote {per_class_plot(out, args.plot)}")
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(markdown_tables(out))
+        print(f"wrote {args.markdown}")
     if args.update_cards:
         update_cards(out, base_dir, refiner_dir)
     return 0
+
+
+def markdown_tables(out: dict) -> str:
+    """The summary and per-class tables of a result (percent, 2 decimals)."""
+    variants = [v for v in ("base", "refined_n1", "refined_n4", "refined_n1_d4") if v in out]
+    f = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    lines = ["| variant | scenes | mIoU | completion IoU | precision | recall |", "|---|---|---|---|---|---|"]
+    for v in variants:
+        s = out[v]
+        lines.append(f"| {v} | {s['frames']} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |")
+    b = out["bootstrap_refined_n1_minus_base"]
+    lines += ["", f"refined_n1 − base mIoU: **{b['delta_miou']:+.2f} pp**, paired bootstrap 95 % interval over "
+              f"{b['scenes']} scenes ({b['resamples']} resamples): [{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] pp", ""]
+    lines += ["| class | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+    for name in out["base"]["per_class"]:
+        lines.append(f"| {name} | " + " | ".join(f(out[v]["per_class"][name]) for v in variants) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _metrics_of(scores: dict) -> dict:
