@@ -31,6 +31,7 @@ GROUND_CLASSES: tuple[int, ...] = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAI
 DRIVABLE_CLASSES: tuple[int, ...] = (ROAD, PARKING)
 ROAD_Z: int = 0  # voxel layer of the road surface (v1.1 convention)
 SENSOR_Y: int = 128
+EGO_RADIUS_VOX: float = 14.0  # 2.8 m: the KITTI car around its roof-mounted LiDAR
 
 
 @dataclasses.dataclass
@@ -44,6 +45,7 @@ class SceneConfig:
     cross_street_prob: float = 0.35
     tree_row_prob: float = 0.8
     max_curvature_shift: int = 14  # lateral drift of the road centre over the 51.2 m, in voxels
+    max_rise: float = 4.0  # road grade: rise of the ground over the 51.2 m, in voxels
 
 
 class _Canvas:
@@ -53,15 +55,26 @@ class _Canvas:
         self.labels = np.zeros(GRID_SHAPE, dtype=np.uint8)
         self.top = np.full(GRID_SHAPE[:2], -1, dtype=np.int16)
         self.rng = rng
+        # the road grade: how many voxels the ground has risen at each x (0 at the sensor)
+        self.rise = np.zeros(GRID_SHAPE[0], dtype=np.int64)
+        # the recording car's own space (nothing stands within EGO_RADIUS_VOX of the sensor column)
+        gx, gy = np.meshgrid(np.arange(GRID_SHAPE[0]) + 0.5, np.arange(GRID_SHAPE[1]) + 0.5 - SENSOR_Y, indexing="ij")
+        self.ego_zone = np.hypot(gx, gy) < EGO_RADIUS_VOX
+
+    def base(self, x) -> int | np.ndarray:
+        """z of the ground layer at x (road level)."""
+        return ROAD_Z + self.rise[np.clip(np.asarray(x, dtype=np.int64), 0, GRID_SHAPE[0] - 1)]
 
     # -- ground --------------------------------------------------------------------------------
     def ground(self, mask: np.ndarray, cls: int, height: int = 0) -> None:
         """Lay ground ``cls`` on the 2D ``mask`` [X, Y]: layer ROAD_Z, plus ``height`` raised layers."""
         xs, ys = np.nonzero(mask)
-        self.labels[xs, ys, : ROAD_Z + 2] = EMPTY  # ground is at most two layers: replace what was there
+        z0 = self.base(xs)
+        for dz in range(int(self.rise.max()) + 2):  # ground is at most two layers: replace what was there
+            self.labels[xs, ys, dz] = np.where(np.isin(self.labels[xs, ys, dz], GROUND_CLASSES), EMPTY, self.labels[xs, ys, dz])
         for dz in range(height + 1):
-            self.labels[xs, ys, ROAD_Z + dz] = cls
-        self.top[xs, ys] = ROAD_Z + height
+            self.labels[xs, ys, z0 + dz] = cls
+        self.top[xs, ys] = z0 + height
 
     # -- solids --------------------------------------------------------------------------------
     def box(self, x0, x1, y0, y1, z0, z1, cls: int, *, overwrite: bool = False, keep: float = 1.0) -> None:
@@ -105,7 +118,7 @@ class _Canvas:
         if x < 0 or y < 0 or x + a > GRID_SHAPE[0] or y + b > GRID_SHAPE[1]:
             return False
         foot = self.top[x : x + a, y : y + b]
-        if (foot < 0).any():
+        if (foot < 0).any() or self.ego_zone[x : x + a, y : y + b].any():
             return False
         if allowed_ground is not None:
             ground_cls = self.labels[x : x + a, y : y + b][np.arange(a)[:, None], np.arange(b)[None, :], foot]
@@ -152,6 +165,7 @@ def truck_template(rng: np.random.Generator) -> np.ndarray:
     cab = 9
     t[length - cab :, :, 4 : height - 3] = TRUCK  # cab at the front (+x end)
     t[: length - cab - 1, :, 4:height] = TRUCK  # cargo box
+    t[2 : length - cab - 3, 2:-2, 5 : height - 2] = 0  # a box seen from outside: its inside is never observed
     return t
 
 
@@ -245,12 +259,16 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
     width = int(rng.integers(*cfg.road_width))
     shift = rng.uniform(-cfg.max_curvature_shift, cfg.max_curvature_shift)
     drift = np.round(shift * (xs / nx) ** 2).astype(int)
-    sensor_offset = int(rng.integers(-(width // 2) + 12, (width // 2) - 11))  # >= 2.4 m from the kerb
+    sensor_offset = int(rng.integers(-(width // 2) + 15, (width // 2) - 14))  # >= 3 m from the kerb
     centre = SENSOR_Y - sensor_offset + drift  # road centre per x
     road_lo, road_hi = centre - width // 2, centre + (width - width // 2)
     yy = np.arange(ny)[None, :]
     road = (yy >= road_lo[:, None]) & (yy < road_hi[:, None])
 
+    # a rising road grade (0..cfg.max_rise voxels over the 51.2 m, as in the real frames)
+    rise_end = rng.uniform(0.0, cfg.max_rise)
+    cv.rise = np.floor(rise_end * xs / nx + rng.uniform(0, 1)).astype(np.int64)
+    cv.rise -= cv.rise[0]
     # everything starts as terrain; street parts overwrite it
     cv.ground(np.ones((nx, ny), bool), TERRAIN)
     bumps = rng.random((nx // 8, ny // 8)) < 0.1
@@ -308,7 +326,7 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
         for x0, x1 in _segments(rng, nx, 30, 90):
             if in_cross(x0, x1):
                 continue
-            kind = rng.choice(["building", "yard", "park", "lot", "plaza"], p=[0.30, 0.30, 0.30, 0.06, 0.04])
+            kind = rng.choice(["building", "yard", "park", "lot", "plaza", "open"], p=[0.27, 0.25, 0.22, 0.05, 0.03, 0.18])
             setback = int(rng.integers(0, 25))
             sl = slice(x0, x1)
             mask = np.zeros((nx, ny), bool)
@@ -318,6 +336,14 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
                 for _ in range(int(rng.integers(1, 4))):
                     px, py = int(rng.integers(x0, x1)), int(info["edge"][x0] + side * (back + rng.integers(4, 30)))
                     cv.place(person_template(rng), px, py)
+                continue
+            if kind == "open":  # a field: terrain with a few low bushes
+                for _ in range(int(rng.integers(0, 4))):
+                    bx = int(rng.integers(x0, x1))
+                    by = int(info["edge"][bx] + side * (back + rng.integers(3, 60)))
+                    if 0 <= by < ny:
+                        r = rng.uniform(3, 7)
+                        cv.ellipsoid(bx, by, cv.base(bx) + 1, r, r * rng.uniform(0.7, 1.3), rng.uniform(2, 4), VEGETATION, keep=0.85)
                 continue
             if kind == "lot":
                 cv.ground(mask, PARKING)
@@ -331,21 +357,22 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
             if setback and rng.random() < 0.12:
                 cv.ground(front, OTHER_GROUND)  # driveway / forecourt
             if kind == "building":
-                height = int(rng.integers(15, 40))
+                height = int(rng.integers(10, 24))
                 depth = int(rng.integers(2, 4))
                 for x in range(x0, x1):
                     fy = int(info["edge"][x] + side * (back + setback))
                     ylo, yhi = (fy, fy + side * depth) if side > 0 else (fy + side * depth + 1, fy + 1)
                     ylo, yhi = min(ylo, yhi), max(ylo, yhi)
-                    cv.labels[x, max(ylo, 0) : max(yhi, 0), ROAD_Z : min(ROAD_Z + height, nz)] = BUILDING
+                    cv.labels[x, max(ylo, 0) : max(yhi, 0), cv.base(x) : min(cv.base(x) + height, nz)] = BUILDING
                     # the interior behind the facade is unobserved: no ground, no label
                     far = slice(yhi, ny) if side > 0 else slice(0, max(ylo, 0))
                     cv.labels[x, far, :] = EMPTY
                     cv.top[x, far] = -1
+                wall_depth = int(rng.integers(20, 50))  # houses are 4-10 m deep
                 for xe in (x0, x1 - 1):  # side walls
                     fy = int(info["edge"][xe] + side * (back + setback))
-                    far = slice(fy, ny) if side > 0 else slice(0, fy + 1)
-                    cv.labels[xe, far, ROAD_Z : min(ROAD_Z + height, nz)] = BUILDING
+                    far = slice(fy, fy + wall_depth) if side > 0 else slice(max(fy + 1 - wall_depth, 0), fy + 1)
+                    cv.labels[xe, far, cv.base(xe) : min(cv.base(xe) + height, nz)] = BUILDING
                 continue
             # yard / park: terrain with bushes, trees, often a fence at the front
             if kind == "yard" or rng.random() < 0.6:
@@ -355,29 +382,37 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
                     if 0 <= fy < ny:
                         z0 = int(cv.top[x, fy]) + 1
                         cv.labels[x, fy, z0 : z0 + fence_h] = FENCE
+                for xe in (x0, x1 - 1):  # side fences between plots
+                    fy = int(info["edge"][xe] + side * (back + setback))
+                    ylo, yhi = sorted((fy, fy + side * int(rng.integers(15, 45))))
+                    for yy_ in range(max(ylo, 0), min(yhi, ny)):
+                        if cv.top[xe, yy_] >= 0:
+                            z0 = int(cv.top[xe, yy_]) + 1
+                            sel = cv.labels[xe, yy_, z0 : z0 + fence_h] == EMPTY
+                            cv.labels[xe, yy_, z0 : z0 + fence_h][sel] = FENCE
             n_bush = int(rng.integers(3, 10 if kind == "park" else 6))
             for _ in range(n_bush):
                 bx = int(rng.integers(x0, x1))
-                by = int(info["edge"][bx] + side * (back + setback + rng.integers(2, 40)))
+                by = int(info["edge"][bx] + side * (back + setback + rng.integers(6, 60)))
                 if 0 <= by < ny:
                     r = rng.uniform(4, 10)
-                    cv.ellipsoid(bx, by, ROAD_Z + rng.uniform(1, 3), r, r * rng.uniform(0.7, 1.3), rng.uniform(3, 6), VEGETATION, keep=0.85)
-            if kind == "yard" and rng.random() < 0.6:  # a house behind the yard
+                    cv.ellipsoid(bx, by, cv.base(bx) + rng.uniform(1, 3), r, r * rng.uniform(0.7, 1.3), rng.uniform(3, 6), VEGETATION, keep=0.85)
+            if kind == "yard" and rng.random() < 0.35:  # a house behind the yard
                 hy = int(info["edge"][x0] + side * (back + setback + rng.integers(20, 40)))
                 hx0, hx1 = x0 + 3, x1 - 3
                 hh = int(rng.integers(14, 28))
                 if side > 0:
-                    cv.box(hx0, hx1, hy, hy + 2, ROAD_Z, ROAD_Z + hh, BUILDING, overwrite=True)
+                    cv.box(hx0, hx1, hy, hy + 2, cv.base(hx0), cv.base(hx0) + hh, BUILDING, overwrite=True)
                 else:
-                    cv.box(hx0, hx1, hy - 1, hy + 1, ROAD_Z, ROAD_Z + hh, BUILDING, overwrite=True)
+                    cv.box(hx0, hx1, hy - 1, hy + 1, cv.base(hx0), cv.base(hx0) + hh, BUILDING, overwrite=True)
             n_tree = int(rng.integers(0, 4 if kind == "park" else 2))
             for _ in range(n_tree):
                 tx = int(rng.integers(x0, x1))
                 ty = int(info["edge"][tx] + side * (back + setback + rng.integers(4, 40)))
                 _tree(cv, tx, ty)
             # hedge along the sidewalk edge
-            if rng.random() < 0.7:
-                hh = int(rng.integers(5, 10))
+            if rng.random() < 0.4:
+                hh = int(rng.integers(4, 8))
                 for x in range(x0, x1):
                     hy = int(info["edge"][x] + side * (back + setback + 1))
                     if 0 <= hy < ny and 0 <= hy + side * 3 < ny:
@@ -407,7 +442,7 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
     for side, info in side_info.items():
         p1 = info["parking"][1]
         x = int(rng.integers(0, 20))
-        parked_prob = 0.75 if p1 else 0.35
+        parked_prob = 0.85 if p1 else 0.6
         while x < nx - 20:
             tmpl = car_template(rng) if rng.random() > 0.03 else other_vehicle_template(rng)
             w = tmpl.shape[1]
@@ -418,17 +453,21 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
                 else:  # at the kerb, on the road
                     y = edge - w - 1 if side > 0 else edge + 2
                 cv.place(tmpl, x, y, allowed_ground=DRIVABLE_CLASSES)
-            x += tmpl.shape[0] + int(rng.integers(2, 18))
-    n_moving = int(rng.integers(1, 6))
+            x += tmpl.shape[0] + int(rng.integers(2, 12))
+    if rng.random() < 0.5:  # the car ahead in the ego lane
+        tmpl = car_template(rng)
+        x = int(rng.integers(35, 110))
+        cv.place(tmpl, x, int(centre[x] + sensor_offset + drift[x] * 0 - tmpl.shape[1] // 2), allowed_ground=DRIVABLE_CLASSES)
+    n_moving = int(rng.integers(0, 5))
     for _ in range(n_moving):
         r = rng.random()
-        tmpl = truck_template(rng) if r < 0.05 else other_vehicle_template(rng) if r < 0.09 else car_template(rng)
+        tmpl = truck_template(rng) if r < 0.03 else other_vehicle_template(rng) if r < 0.06 else car_template(rng)
         x = int(rng.integers(8, nx - tmpl.shape[0]))
         lane_c = int(centre[x] + rng.uniform(-width / 2 + 8, width / 2 - 8))
         if abs(lane_c - SENSOR_Y) < 8 and x < 30:
             continue  # keep the ego car's own space free
         cv.place(tmpl, x, lane_c - tmpl.shape[1] // 2, allowed_ground=DRIVABLE_CLASSES)
-    if rng.random() < 0.25:  # a parked truck at the kerb
+    if rng.random() < 0.2:  # a parked truck at the kerb
         tmpl = truck_template(rng)
         side = int(rng.choice([1, -1]))
         x = int(rng.integers(20, nx - tmpl.shape[0]))
@@ -481,23 +520,23 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
 def _tree(cv: _Canvas, x: int, y: int) -> None:
     rng = cv.rng
     nx, ny, nz = GRID_SHAPE
-    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0:
+    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0 or cv.ego_zone[max(x - 12, 0) : x + 14, max(y - 12, 0) : y + 14].any():
         return
     z0 = int(cv.top[x, y]) + 1
-    trunk_h = int(rng.integers(10, 18))
+    trunk_h = int(rng.integers(16, 24))
     thick = 2 if rng.random() < 0.65 else 1
     if cv.labels[x : x + thick, y : y + thick, z0 : z0 + trunk_h].any():
         return
     cv.box(x, x + thick, y, y + thick, z0, z0 + trunk_h + 3, TRUNK)
     r = rng.uniform(6, 12)
     rz = rng.uniform(5, 8)
-    cv.ellipsoid(x + thick / 2, y + thick / 2, z0 + trunk_h + rz * 0.8, r, r * rng.uniform(0.8, 1.2), rz, VEGETATION, keep=0.88)
+    cv.ellipsoid(x + thick / 2, y + thick / 2, z0 + trunk_h + rz * 0.6, r, r * rng.uniform(0.8, 1.2), rz, VEGETATION, keep=0.88)
 
 
 def _pole(cv: _Canvas, x: int, y: int, sign: bool) -> None:
     rng = cv.rng
     nx, ny, nz = GRID_SHAPE
-    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0:
+    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0 or cv.ego_zone[max(x - 3, 0) : x + 4, max(y - 3, 0) : y + 4].any():
         return
     z0 = int(cv.top[x, y]) + 1
     h = int(rng.integers(14, 28))
