@@ -213,3 +213,33 @@ def load_gate_results(model: str | None, directory: Path | None = None, weights:
     if weights is not None and data.get("weights") != weights:
         return {}
     return dict(data.get("paths", {}))
+
+
+def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, crop: int = 32, lr: float = 1e-3,
+                        seed: int = 0):
+    """A stand-in for trained weights when none exist (s2d2-full here): the network trained for ``steps``
+    Adam steps, batch 1, on random ``crop x crop x Z`` windows of ``scenes`` (training-split frames, never
+    the held-out ones), to reproduce its input: cross-entropy of ``f(one-hot x_src, t = 99, ...)`` against
+    the base labels. Not a useful refiner; it only puts the logits in the confident regime a trained
+    refiner is in (which decides how many labels a bf16 rounding can flip), so the fidelity of
+    reduced-precision paths can be measured on the full-size architecture. Returns the eval module."""
+    from models.refiner import S2D2Denoiser
+    from tqdm import tqdm
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = S2D2Denoiser(config).train()
+    optim = torch.optim.Adam(model.parameters(), lr=lr)
+    for _ in tqdm(range(steps), desc=f"copy-training {config}"):
+        s = scenes[int(rng.integers(len(scenes)))]
+        x0, y0 = (int(rng.integers(0, n - crop + 1)) for n in s.base_labels.shape[:2])
+        window = (slice(x0, x0 + crop), slice(y0, y0 + crop))
+        base, occ = s.base_labels[window], s.occupancy[window]
+        x_t, t, x_src, bev, lidar = denoiser_inputs(base, occ, model.config.num_classes)
+        logits = model(x_t, t, x_src, bev, lidar)
+        loss = F.cross_entropy(logits, torch.from_numpy(base.astype(np.int64))[None])
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    log.info("copy-trained %s for %d steps; last loss %.4f", config, steps, float(loss))
+    return model.eval()

@@ -165,7 +165,8 @@ def load_model(name: str, weights: str | None):
         from models.checkpoints import load_checkpoint
 
         module, card = load_checkpoint(weights)
-        return module.eval(), f"{card.name} ({weights})"
+        digest = card.files.get("model_ema.safetensors") or next(iter(card.files.values()), "?")
+        return module.eval(), f"{card.name} ({weights}, sha256 {str(digest)[:16]})"
     from models.refiner import S2D2Denoiser
 
     torch.manual_seed(0)
@@ -215,12 +216,13 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
     times = {name: [] for name in backends}
     for _ in tqdm(range(repeats), desc="rounds", leave=False):
         for name, backend in backends.items():
+            fresh = [v.clone() for v in inputs]  # a new request each call: no path may reuse conditioning
             with PeakRSS() as mem:
                 start = time.perf_counter()
-                out = backend(*inputs)
+                out = backend(*fresh)
                 times[name].append(time.perf_counter() - start)
             rss[name] = max(rss[name], mem.growth_mb)
-            del out
+            del out, fresh
 
     ref_seconds = statistics.median(times[reference])
     ref_labels = outputs[reference].argmax(1)
@@ -251,6 +253,45 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         "command": "gssc " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("gssc") else None,
         "paths": rows,
     }
+
+
+def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: str | None,
+                      stand_in_steps: int = 0) -> dict:
+    """Gate ``paths`` (default: every available non-reference CPU path) against eager float32 on the
+    held-out scenes (:func:`models.fidelity.heldout_scenes`) and store the results for the model.
+    ``stand_in_steps > 0``: gate a copy-trained stand-in (:func:`models.fidelity.train_copy_stand_in`,
+    trained on the training-split frames 00/000000 and 00/000005) instead, stored under
+    ``<model>-copy-trained``. Returns the stored JSON."""
+    import hashlib
+
+    from models.backends.paths import EXECUTION_PATHS, REFERENCE_PATH, build_backend, paths_for
+    from models.fidelity import (
+        GateScene, heldout_scenes, real_scene, run_gate, save_gate_results, train_copy_stand_in,
+    )
+
+    key = model_name
+    if stand_in_steps > 0:
+        root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+        train = [GateScene(f"00/{f}", *real_scene(root, "00", f)) for f in ("000000", "000005")]
+        model = train_copy_stand_in(model_name, train, steps=stand_in_steps)
+        digest = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in model.state_dict().values())).hexdigest()
+        weights_id = f"copy-trained stand-in, {stand_in_steps} Adam steps on 00/000000+00/000005, sha256 {digest[:16]}"
+        key = f"{model_name}-copy-trained"
+    else:
+        model, weights_id = load_model(model_name, weights)
+    reference = REFERENCE_PATH["cpu"]
+    names = paths or [p for p in paths_for("cpu") if p != reference and EXECUTION_PATHS.get(p).available()[0]]
+    scenes = heldout_scenes(grid=grid)
+    backends = {}
+    for name in names:
+        try:
+            backends[name] = build_backend(name, model, "cpu", grid=grid)
+        except Exception as exc:
+            log.warning("path %s unavailable for the gate: %s", name, exc)
+    results = run_gate(backends, build_backend(reference, model, "cpu"), scenes)
+    path = save_gate_results(key, results, weights_id, scenes, grid)
+    log.info("gate results for %s written to %s", key, path)
+    return json.loads(path.read_text())
 
 
 def format_table(result: dict) -> str:
@@ -292,6 +333,14 @@ def _main(args) -> int:
     if args.repeats < 1:
         print("error: --repeats must be >= 1", file=sys.stderr)
         return 2
+    if args.gate:
+        data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps)
+        print(f"fidelity gate for {data['model']} ({data['weights']}) at {'x'.join(map(str, grid))}:")
+        for name, r in sorted(data["paths"].items()):
+            figures = (f"agreement {100 * r['agreement']:.3f} %, d mIoU {r['miou_delta_pp']:+.3f} pp"
+                       if r.get("agreement") is not None else r.get("error"))
+            print(f"  {name:<20} {'PASS' if r['passed'] else 'FAIL'}  {figures}")
+        return 0
     result = run_profile(args.model, grid, paths, args.weights, args.repeats, not args.no_peaks)
     result["command"] = "gssc profile " + " ".join(args.argv_echo)
     print(format_table(result))
@@ -314,6 +363,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed rounds; the median is reported (default 3)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     p.add_argument("--no-peaks", action="store_true", help="skip measuring the machine's matmul/Conv3d peaks")
+    p.add_argument("--gate", action="store_true", help="run the fidelity gate on the held-out scenes instead "
+                   "and store its results (models/configs/fidelity/<model>.json) for the default selection")
+    p.add_argument("--stand-in-steps", type=int, default=0, help="with --gate: gate a copy-trained stand-in "
+                   "trained for this many steps (for configs without trained weights)")
 
     def run(args):
         args.argv_echo = [a for a in sys.argv[2:]] if len(sys.argv) > 2 else []

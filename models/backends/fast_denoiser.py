@@ -123,11 +123,13 @@ class ZProfile:
         return ZProfile(self.values.to(dtype), self.index)
 
 
-def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None) -> ZProfile:
-    """``Conv3d(k=3, stride 1, padding 1)`` of a ZProfile, exactly. Every run of equal layers longer
-    than 3 is shortened to 3 (first, one interior, last); a plain conv of that short stack meets the same
-    ``(z-1, z, z+1)`` triples as the full tensor, so each real z maps to one output layer.
-    ``p.values`` must be full in X, Y (the conv pads them)."""
+def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None,
+                   constant: torch.Tensor | None = None) -> ZProfile:
+    """``Conv3d(k=3, stride 1, padding 1)`` of a ZProfile, exactly, in ``weight.dtype``. Every run of
+    equal layers longer than 3 is shortened to 3 (first, one interior, last); a plain conv of that short
+    stack meets the same ``(z-1, z, z+1)`` triples as the full tensor, so each real z maps to one output
+    layer. ``constant`` ``[C_c]``: extra input channels holding that value everywhere (stacked after
+    ``p``'s channels; ``weight`` has ``C + C_c`` input channels). ``p.values`` must be full in X, Y."""
     keep, out_index = [], []
     for start, stop, layer in p.runs():
         first = len(keep)
@@ -135,42 +137,23 @@ def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None)
         keep.extend([layer] * min(length, 3))
         for j in range(length):
             out_index.append(first if j == 0 else first + min(length, 3) - 1 if j == length - 1 else first + 1)
-    short = torch.cat([p.values[..., k:k + 1] for k in keep], dim=-1).contiguous(memory_format=CHANNELS_LAST)
+    b, c, nx, ny, _ = p.values.shape
+    extra = 0 if constant is None else constant.numel()
+    short = torch.empty((b, c + extra, nx, ny, len(keep)), dtype=weight.dtype, device=p.values.device,
+                        memory_format=CHANNELS_LAST)
+    short[:, :c] = p.values.index_select(-1, torch.tensor(keep, dtype=torch.long, device=p.values.device))
+    if constant is not None:
+        short[:, c:] = constant.view(1, -1, 1, 1, 1)
     return ZProfile(F.conv3d(short, weight, bias, padding=1), tuple(out_index))
 
 
 def zprofile_avg_pool2(p: ZProfile) -> ZProfile:
-    """``F.avg_pool3d(·, 2)`` of a ZProfile (exact up to the order of the 8-term sum)."""
-    xy = F.avg_pool3d(p.values, (2, 2, 1))
+    """``F.avg_pool3d(·, 2)`` of a ZProfile, exactly: one pooled layer per distinct (z = 2j, z = 2j+1)
+    pair of input layers, from one avg_pool3d over the stacked pairs."""
     pairs: dict[tuple[int, int], int] = {}
     out_index = [pairs.setdefault((p.index[2 * j], p.index[2 * j + 1]), len(pairs)) for j in range(p.depth // 2)]
-    layers = [(xy[..., a] + xy[..., b]) * 0.5 for a, b in pairs]
-    return ZProfile(torch.stack(layers, dim=-1), tuple(out_index))
-
-
-def zprofile_sum(p: ZProfile, q: ZProfile) -> ZProfile:
-    """``p + q`` (broadcasting over B, X, Y), one layer per distinct (p-layer, q-layer) pair."""
-    if p.depth != q.depth:
-        raise ValueError(f"ZProfile depths differ: {p.depth} vs {q.depth}")
-    pairs: dict[tuple[int, int], int] = {}
-    out_index = [pairs.setdefault((p.index[z], q.index[z]), len(pairs)) for z in range(p.depth)]
-    layers = [p.values[..., a] + q.values[..., b] for a, b in pairs]
-    return ZProfile(torch.stack(layers, dim=-1), tuple(out_index))
-
-
-def constant_field_conv3(value: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
-                         shape: tuple[int, int, int]) -> ZProfile:
-    """``Conv3d(k3, padding 1)`` of the constant field ``value`` ``[C]`` over a grid ``shape`` (X, Y, Z),
-    exactly: the result depends only on whether a voxel is on a low face, inside or on a high face
-    along each axis, so it is evaluated on a (<=3)^3 grid and expanded in X, Y.
-    Returns a ZProfile with values ``[1, C_out, X, Y, <=3]``."""
-    nx, ny, nz = shape
-    small = value.view(1, -1, 1, 1, 1).expand(1, value.numel(), min(nx, 3), min(ny, 3), min(nz, 3))
-    out = F.conv3d(small.contiguous(), weight, bias, padding=1)
-    ix = torch.tensor(_axis_index(nx), dtype=torch.long, device=out.device)
-    iy = torch.tensor(_axis_index(ny), dtype=torch.long, device=out.device)
-    out = out.index_select(2, ix).index_select(3, iy)
-    return ZProfile(out, tuple(_axis_index(nz)))
+    order = torch.tensor([k for pair in pairs for k in pair], dtype=torch.long, device=p.values.device)
+    return ZProfile(F.avg_pool3d(p.values.index_select(-1, order), 2), tuple(out_index))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -187,19 +170,20 @@ class SparseLevel:
     shape: tuple[int, int, int, int]
     _plan: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
 
-    def gather_plan(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(targets ``[M]``, rows ``[M, 27]``): the output voxels a k3 conv of ``delta`` can reach (the
-        3x3x3 dilation of the sites) as flat channels-last indices ``((b*X + x)*Y + y)*Z + z``, and for
-        each the rows (+1; 0 = none) of the sites under its window (output ``o`` reads ``o + k - 1``)."""
+    def scatter_plan(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(rows, targets): every (site, tap) pair whose output voxel lies in the grid, as its row of the
+        ``[N*27, C_out]`` per-tap product and the flat channels-last index ``((b*X + x)*Y + y)*Z + z`` of
+        that output voxel. A k3 conv reads input ``o + k - 1`` at output ``o``, so site ``s`` feeds
+        output ``s - (k - 1)``."""
         if self._plan is None:
-            b, nx, ny, nz = self.shape
-            mask = torch.zeros(self.shape, dtype=torch.bool, device=self.coords.device)
-            mask[tuple(self.coords.unbind(1))] = True
-            sites = make_sites(mask)  # rows follow torch.nonzero order, as self.coords does
-            reach = F.max_pool3d(mask[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
-            out = torch.nonzero(reach)
-            ob, ox, oy, oz = out.unbind(1)
-            self._plan = (((ob * nx + ox) * ny + oy) * nz + oz, gather_rows(sites, out, 1))
+            _, nx, ny, nz = self.shape
+            k = torch.arange(3, device=self.coords.device)
+            off = torch.stack(torch.meshgrid(k, k, k, indexing="ij"), dim=-1).reshape(27, 3) - 1
+            xyz = self.coords[:, None, 1:] - off[None]  # [N, 27, 3]
+            inside = ((xyz >= 0) & (xyz < torch.tensor([nx, ny, nz], device=xyz.device))).all(-1).reshape(-1)
+            flat = (((self.coords[:, :1] * nx + xyz[..., 0]) * ny + xyz[..., 1]) * nz + xyz[..., 2]).reshape(-1)
+            rows = torch.nonzero(inside).squeeze(1)
+            self._plan = (rows, flat.index_select(0, rows))
         return self._plan
 
     def dense(self, bias: torch.Tensor) -> torch.Tensor:
@@ -212,11 +196,13 @@ class SparseLevel:
         return grid.permute(0, 4, 1, 2, 3)
 
     def conv_contribution(self, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``conv(delta)`` of a bias-free Conv3d ``weight`` ``[C_out, C_lidar, 3, 3, 3]`` at the voxels it
-        reaches: (targets ``[M]`` int64, values ``[M, C_out]``) to index-add into ``h`` viewed
-        ``[B*X*Y*Z, C_out]`` (channels-last)."""
-        targets, rows = self.gather_plan()
-        return targets, sparse_conv(self.delta, rows, weight.permute(0, 2, 3, 4, 1))
+        """``conv(delta)`` of a bias-free Conv3d ``weight`` ``[C_out, C_lidar, 3, 3, 3]`` in scatter form:
+        (targets ``[M]`` int64, values ``[M, C_out]`` in ``weight.dtype``) to index-add into ``h`` viewed
+        ``[B*X*Y*Z, C_out]`` (channels-last); one ``[N, C] @ [C, 27*C_out]`` product."""
+        rows, targets = self.scatter_plan()
+        cout, cin = weight.shape[:2]
+        per_tap = self.delta.to(weight.dtype) @ weight.permute(1, 2, 3, 4, 0).reshape(cin, 27 * cout)
+        return targets, per_tap.view(-1, cout).index_select(0, rows)
 
 
 def sparse_lidar_levels(encoder: nn.Module, lidar: torch.Tensor) -> tuple[list[SparseLevel], list[torch.Tensor]]:
@@ -273,9 +259,24 @@ def _sparse_features(encoder: SparseLiDAREncoder, lidar: torch.Tensor):
 # the element-wise parts of a block (eager or, with compile_tails, fused by torch.compile)
 
 
+def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None, bias: torch.Tensor | None,
+                      eps: float) -> torch.Tensor:
+    """``F.group_norm`` that stays accurate on channels-last input (same layout out).
+
+    torch's channels-last GroupNorm kernel accumulates its statistics in a way that loses accuracy
+    when a group's mean is large against its spread (a mostly empty scene): measured 0.04 max logit
+    error on s2d2-tiny at 64x64x16 against 3e-6 for the contiguous kernel (both vs float64), enough to
+    flip 0.3 % of the labels. So channels-last input goes through the contiguous kernel. (Under
+    ``compile_tails`` inductor generates its own Welford reduction instead.)"""
+    if x.is_contiguous() or not x.is_contiguous(memory_format=CHANNELS_LAST):
+        return F.group_norm(x, groups, weight, bias, eps)
+    out = F.group_norm(x.contiguous(), groups, weight, bias, eps)
+    return out.contiguous(memory_format=CHANNELS_LAST)
+
+
 def norm_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
     """``SiLU(GroupNorm(x))`` (a block's norm1 + activation)."""
-    return F.silu(F.group_norm(x, groups, weight, bias, eps))
+    return F.silu(stable_group_norm(x, groups, weight, bias, eps))
 
 
 def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None,
@@ -284,7 +285,7 @@ def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.
     ``layers`` gathered along z by ``zindex``, or a full tensor when ``zindex`` is None), norm2 with its
     affine folded into the time ``scale``/``shift``, and the activation before conv2."""
     h = h + (layers if zindex is None else layers.index_select(-1, zindex))
-    return F.silu(torch.addcmul(shift, F.group_norm(h, groups, None, None, eps), scale))
+    return F.silu(torch.addcmul(shift, stable_group_norm(h, groups, None, None, eps), scale))
 
 
 _COMPILED: dict[str, object] = {}
@@ -349,6 +350,13 @@ class FastS2D2Denoiser(nn.Module):
             b = reference.voxel_embed.bias + reference.ssc_embed.bias
         self.register_buffer("first_step_weight", w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST), False)
         self.register_buffer("first_step_bias", b.to(compute_dtype), False)
+        # per block: [bev_proj | lidar_proj] kernels stacked along input channels, summed biases
+        self._stacked_cond_weights = {}
+        for name, _ in self._block_names():
+            blk = getattr(reference, name)
+            w = torch.cat([blk.bev_proj.weight, blk.lidar_proj.weight], dim=1).detach()
+            self._stacked_cond_weights[name] = (w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST),
+                                                (blk.bev_proj.bias + blk.lidar_proj.bias).detach().to(compute_dtype))
         self._time_cache: dict[tuple, dict[str, tuple[torch.Tensor, torch.Tensor]]] = {}
         self._cond_inputs: tuple | None = None  # strong references: ids cannot be reused while held
         self._cond: Conditioning | None = None
@@ -388,16 +396,14 @@ class FastS2D2Denoiser(nn.Module):
         dt = self.compute_dtype
         for name, level in self._block_names():
             block = getattr(self.net, name)  # compute-dtype weights
-            ref_block = getattr(ref, name)
             bev_k, lidar_k = bev_levels[level], lidar_levels[level]
             grid = tuple(bev_k.values.shape[2:4]) + (bev_k.depth,)
             if self.structured_level(grid, lidar_k.delta.shape[0]):
-                part_bev = zprofile_conv3(bev_k.to(dt), block.bev_proj.weight, block.bev_proj.bias)
-                part_lidar = constant_field_conv3(lidar_bias[level], ref_block.lidar_proj.weight,
-                                                  ref_block.lidar_proj.bias, grid)
-                addends[name] = zprofile_sum(part_bev, part_lidar.to(dt))
-                targets, values = lidar_k.conv_contribution(ref_block.lidar_proj.weight)
-                sparse[name] = (targets, values.to(dt))
+                # bev_proj(bev_emb) + lidar_proj(bias field) as ONE conv: the proj bias stacked as
+                # constant input channels after the BEV channels
+                weight, bias = self._stacked_cond_weights[name]
+                addends[name] = zprofile_conv3(bev_k, weight, bias, constant=lidar_bias[level])
+                sparse[name] = lidar_k.conv_contribution(block.lidar_proj.weight)
             else:  # a small or densely active level: plain convs, once per request
                 bev_dense = bev_k.dense().to(dt).contiguous(memory_format=CHANNELS_LAST)
                 lidar_dense = lidar_k.dense(lidar_bias[level]).to(dt).contiguous(memory_format=CHANNELS_LAST)
@@ -475,7 +481,9 @@ class FastS2D2Denoiser(nn.Module):
             h = getattr(net, f"up{i}")(h)
             h = torch.cat([h, skips[i]], dim=1)
             h = self._block(f"dec{i}", h, cond, mods)
-        return net.out_conv(h).float().contiguous()
+        norm, act, conv = net.out_conv
+        h = act(stable_group_norm(h, norm.num_groups, norm.weight, norm.bias, norm.eps))
+        return conv(h).float().contiguous()
 
     @torch.no_grad()
     def forward(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:

@@ -13,7 +13,7 @@ from :mod:`models.backends.onnx_backend`; this module adds ``compile_bf16`` (``t
 pure bf16 channels-last network, SPEC §10's fastest dense path), ``onnxruntime_tuned`` (onnxruntime
 with intra-op threads = cores, sequential execution, no spinning), ``fast`` (the exact reformulation of
 :mod:`models.backends.fast_denoiser`, float32), ``fast_bf16`` (the same in bfloat16) and
-``fast_bf16_compile`` (its element-wise tails compiled).
+``fast_bf16_compile`` / ``fast_compile`` (its element-wise block tails compiled, bf16 / float32).
 GPU paths (only where CUDA is available): ``cuda_fp32``, ``cuda_fp16_graph``, ``cuda_bf16_graph``
 (half precision + a captured CUDA graph of the dense U-Net; the sparse LiDAR encoder runs before it,
 outside the graph), ``cuda_fast_bf16`` (the reformulation on the GPU), ``ort_cuda`` and ``ort_tensorrt``
@@ -137,6 +137,9 @@ def _build_compile_bf16(module, device="cpu", **_):
     from models.backends.torch_backend import TorchBackend
 
     backend = TorchBackend(copy.deepcopy(module), device, "bf16")
+    # the sparse LiDAR encoder has data-dependent sizes (a recompile per scene): keep it eager
+    encoder = backend._runner.lidar_encoder
+    encoder.forward = torch.compiler.disable(encoder.forward)
     backend._runner = torch.compile(backend._runner, dynamic=False)
     backend.name = "torch-compile_bf16"
     return backend
@@ -282,6 +285,9 @@ for _path in (
                   exact=True, available=_ort("CPUExecutionProvider")),
     ExecutionPath("fast", _fast("fast", _F32), "exact reformulation (z-profile BEV, sparse LiDAR, folded "
                   "time, per-request conditioning), float32 channels-last", exact=True),
+    ExecutionPath("fast_compile", _fast("fast_compile", _F32, compile_tails=True),
+                  "the exact reformulation in float32, element-wise block tails compiled", exact=True,
+                  available=_compile_ok, compiles=True),
     ExecutionPath("fast_bf16", _fast("fast_bf16", _BF16), "the reformulation in bfloat16, channels-last",
                   compute_dtype=_BF16),
     ExecutionPath("fast_bf16_compile", _fast("fast_bf16_compile", _BF16, compile_tails=True),
@@ -309,7 +315,7 @@ REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 
 # Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
 SPEED_ORDER = {
-    "cpu": ["fast_bf16_compile", "fast_bf16", "compile_bf16", "bf16", "bf16_autocast", "fast", "compile",
+    "cpu": ["fast_bf16_compile", "fast_bf16", "compile_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
             "channels_last", "onnxruntime_tuned", "onnxruntime", "eager"],
     "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
 }

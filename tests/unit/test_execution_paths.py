@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from models.backends.fast_denoiser import (
-    FastS2D2Denoiser, SparseLevel, ZProfile, constant_field_conv3, conv3d_guarded, onednn_bf16_hazard,
-    sparse_lidar_levels, zprofile_avg_pool2, zprofile_conv3, zprofile_sum,
+    FastS2D2Denoiser, SparseLevel, ZProfile, conv3d_guarded, onednn_bf16_hazard, sparse_lidar_levels,
+    zprofile_avg_pool2, zprofile_conv3,
 )
 from models.backends.paths import (
     EXECUTION_PATHS, build_backend, is_exact, paths_for, select_default_path,
@@ -84,25 +84,14 @@ def test_zprofile_conv_equals_dense_conv(index):
     assert out.values.shape[-1] <= 2 * len(set(index)) + 3  # few layers, not Z
 
 
-def test_zprofile_pool_sum_and_add_into_equal_dense_ops():
+@pytest.mark.parametrize("index", [(0, 1, 1, 1, 1, 1, 1, 2), (0, 0, 0, 1, 1, 1, 1, 1), (0, 1, 2, 3)])
+def test_zprofile_pool_and_add_into_equal_dense_ops(index):
     gen = torch.Generator().manual_seed(1)
-    index = (0, 1, 1, 1, 1, 1, 1, 2)
-    p = ZProfile(torch.randn(1, 4, 8, 6, 3, generator=gen), index)
-    q = ZProfile(torch.randn(1, 4, 8, 6, 2, generator=gen), (0, 0, 0, 1, 1, 1, 1, 1))
+    p = ZProfile(torch.randn(1, 4, 8, 6, max(index) + 1, generator=gen), index)
     torch.testing.assert_close(zprofile_avg_pool2(p).dense(), F.avg_pool3d(p.dense(), 2), rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(zprofile_sum(p, q).dense(), p.dense() + q.dense())
-    h = torch.randn(1, 4, 8, 6, 8, generator=gen)
+    h = torch.randn(1, 4, 8, 6, len(index), generator=gen)
     expected = h + p.dense()
     torch.testing.assert_close(p.add_into_(h.clone()), expected)
-
-
-@pytest.mark.parametrize("shape", [(8, 7, 6), (2, 5, 3), (4, 4, 2)])
-def test_constant_field_conv_equals_conv_of_full_field(shape):
-    gen = torch.Generator().manual_seed(2)
-    value, weight, bias = torch.randn(5, generator=gen), torch.randn(3, 5, 3, 3, 3, generator=gen), torch.randn(3, generator=gen)
-    full = value.view(1, 5, 1, 1, 1).expand(1, 5, *shape)
-    out = constant_field_conv3(value, weight, bias, shape)
-    torch.testing.assert_close(out.dense(), F.conv3d(full, weight, bias, padding=1), rtol=1e-5, atol=1e-5)
 
 
 def test_sparse_correction_equals_dense_conv_of_the_sparse_field():
@@ -270,6 +259,7 @@ def test_build_backend_rejects_unknown_and_wrong_device_paths(small_model):
 # the fidelity gate itself
 
 
+@pytest.mark.slow
 def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_path):
     scenes = [GateScene(f"s{i}", *scene(seed=i)) for i in range(2)]
     target = scenes[0].base_labels.copy()

@@ -1,0 +1,155 @@
+"""GPU benchmark of the S2D2 refiner (run by deploy/gpu_bench.sh on a fresh GPU machine, no network).
+
+Measures, in one run of under 10 minutes:
+- the refiner, N = 1, at full resolution (256x256x32), for every GPU execution path available
+  (``models.backends.paths``: cuda_fp32 reference, cuda_fp16_graph, cuda_bf16_graph, cuda_fast_bf16,
+  ort_cuda, ort_tensorrt): median milliseconds over ``--repeats`` timed calls after warm-up, speedup over
+  cuda_fp32 and label agreement with it;
+- the end-to-end base + refiner rate (frames per second) through ``models.pipeline.RefinementPipeline``
+  with the LMSCNet base and the fastest refiner path;
+and prints the card's name first. Weights: ``--weights DIR`` (a model card directory), else random
+initialisation (timing does not depend on the values; agreement with random weights is a lower bound,
+see docs/performance.md). Written on a machine without a GPU: never run there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+GPU_PATHS = ["cuda_fp32", "cuda_fp16_graph", "cuda_bf16_graph", "cuda_fast_bf16", "ort_cuda", "ort_tensorrt"]
+
+
+def _sync():
+    torch.cuda.synchronize()
+
+
+def time_calls(fn, repeats: int, budget_s: float) -> list[float]:
+    times, start = [], time.perf_counter()
+    for _ in range(repeats):
+        _sync()
+        t0 = time.perf_counter()
+        fn()
+        _sync()
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() - start > budget_s:
+            break
+    return times
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--grid", default="256x256x32")
+    parser.add_argument("--model", default="s2d2-full")
+    parser.add_argument("--weights", default=None, help="refiner checkpoint directory (default: random init)")
+    parser.add_argument("--base-weights", default=None, help="LMSCNet checkpoint directory (default: random init)")
+    parser.add_argument("--paths", default=",".join(GPU_PATHS))
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--budget-s", type=float, default=480.0, help="stop starting new measurements after this")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    t_start = time.perf_counter()
+    if not torch.cuda.is_available():
+        print("error: no CUDA device visible to torch", file=sys.stderr)
+        return 2
+    card = torch.cuda.get_device_name(0)
+    print(f"card: {card}; torch {torch.__version__}, CUDA {torch.version.cuda}, cuDNN {torch.backends.cudnn.version()}",
+          flush=True)
+    torch.backends.cudnn.benchmark = True
+    torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference stays IEEE fp32
+    torch.backends.cudnn.allow_tf32 = False
+
+    from clients.commands.profile import load_model, nominal_gflop, parse_grid, profile_scene
+    from models.backends.paths import EXECUTION_PATHS, build_backend
+    from models.fidelity import denoiser_inputs
+
+    grid = parse_grid(args.grid)
+    model, desc = load_model(args.model, args.weights)
+    base_labels, occupancy, source = profile_scene(grid)
+    inputs = [v.cuda() for v in denoiser_inputs(base_labels, occupancy, model.config.num_classes)]
+    flop = nominal_gflop(model, grid)
+    print(f"refiner {desc} at {args.grid} ({flop:.0f} GFLOP nominal), scene: {source}", flush=True)
+
+    rows, reference_out, fastest = [], None, None
+    for name in [p.strip() for p in args.paths.split(",") if p.strip()]:
+        if time.perf_counter() - t_start > args.budget_s:
+            rows.append({"name": name, "error": "skipped: time budget"})
+            continue
+        path = EXECUTION_PATHS.get(name)
+        ok, why = path.available()
+        if not ok:
+            rows.append({"name": name, "error": why})
+            print(f"{name:<18} unavailable: {why}", flush=True)
+            continue
+        try:
+            t0 = time.perf_counter()
+            backend = build_backend(name, model, "cuda", grid=grid)
+            out = backend(*inputs)
+            out = backend(*inputs)  # second warm-up (graph capture, autotuning)
+            _sync()
+            warm = time.perf_counter() - t0
+            times = time_calls(lambda: backend(*[v.clone() for v in inputs]), args.repeats, 60.0)
+        except Exception as exc:  # report and go on with the other paths
+            rows.append({"name": name, "error": f"{type(exc).__name__}: {exc}"})
+            print(f"{name:<18} failed: {type(exc).__name__}: {exc}", flush=True)
+            continue
+        out = out.float().cuda()
+        if reference_out is None and name == "cuda_fp32":
+            reference_out = out
+        ms = 1e3 * statistics.median(times)
+        row = {"name": name, "ms": ms, "warmup_s": warm, "gflops": flop / (ms / 1e3), "times_ms": [1e3 * t for t in times]}
+        if reference_out is not None:
+            row["agreement"] = float((out.argmax(1) == reference_out.argmax(1)).float().mean())
+            row["max_abs_logit_diff"] = float((out - reference_out).abs().max())
+        rows.append(row)
+        if fastest is None or ms < fastest[1]:
+            fastest = (name, ms, backend)
+        print(f"{name:<18} {ms:8.2f} ms  {row['gflops']:8.0f} GFLOP/s  agreement "
+              f"{100 * row.get('agreement', float('nan')):.3f} %  (warm-up {warm:.1f} s)", flush=True)
+    ref_ms = next((r["ms"] for r in rows if r["name"] == "cuda_fp32" and "ms" in r), None)
+    for r in rows:
+        if ref_ms and "ms" in r:
+            r["speedup"] = ref_ms / r["ms"]
+
+    e2e = None
+    if fastest is not None and time.perf_counter() - t_start < args.budget_s + 60:
+        from models.bases import get_base
+        from models.pipeline import RefinementPipeline
+
+        if args.base_weights:
+            from models.checkpoints import load_checkpoint
+
+            base, _ = load_checkpoint(args.base_weights)
+        else:
+            torch.manual_seed(0)
+            base = get_base("lmscnet")
+        pipe = RefinementPipeline(fastest[2], base.cuda().eval(), device="cuda")
+        pipe(occupancy=occupancy, steps=1)  # warm-up
+        _sync()
+        times = time_calls(lambda: pipe(occupancy=occupancy, steps=1), max(5, args.repeats // 2), 60.0)
+        e2e = {"refiner_path": fastest[0], "seconds_per_frame": statistics.median(times),
+               "fps": 1.0 / statistics.median(times), "base": "lmscnet"}
+        print(f"end to end (LMSCNet base + refiner N=1 via {fastest[0]}): "
+              f"{1e3 * e2e['seconds_per_frame']:.1f} ms per frame = {e2e['fps']:.2f} FPS", flush=True)
+
+    result = {"card": card, "torch": torch.__version__, "cuda": torch.version.cuda, "grid": list(grid),
+              "model": desc, "nominal_gflop": flop, "paths": rows, "end_to_end": e2e,
+              "wall_s": time.perf_counter() - t_start}
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"done in {result['wall_s']:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Service overhead at full resolution: everything but the model, against the model time.
+
+Starts ``gssc serve`` (a real uvicorn process on loopback) on a model repository (default: the bundled
+``models/zoo`` with its ``deployment.json``), waits until ``/readyz`` answers 200, sends ``--requests``
+full-resolution requests (a real sweep, 08/000000, 256x256x32) one at a time through the Python client
+and reports, per request, the client's wall time, the server's own stage timings (queue, decode,
+base, bev, refiner, tta, encode) and the overhead = wall time - (base + bev + refiner + tta), as a
+fraction of the wall time. The server process is stopped at the end.
+
+    .venv/bin/python deploy/service_overhead.py [--repository DIR] [--execution-path auto] [--requests 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+MODEL_STAGES = ("base", "bev", "refiner", "tta")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repository", default=None, help="model repository (default: bundled models/zoo)")
+    parser.add_argument("--execution-path", default=None, help="GSSC_EXECUTION_PATH for the server (default: its setting)")
+    parser.add_argument("--requests", type=int, default=5)
+    parser.add_argument("--ready-timeout-s", type=float, default=900.0)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+
+    import httpx
+
+    from clients.client import GSSCClient
+    from models.fidelity import real_scene
+
+    root = REPO.parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    _, occupancy = real_scene(root, "08", "000000")
+    port = _free_port()
+    env = dict(os.environ, GSSC_PORT=str(port), GSSC_HOST="127.0.0.1")
+    if args.repository:
+        env["GSSC_MODEL_REPOSITORY"] = str(Path(args.repository).resolve())
+    if args.execution_path:
+        env["GSSC_EXECUTION_PATH"] = args.execution_path
+    log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"gssc-overhead-{port}.log"
+    with open(log_path, "w") as log_file:
+        server = subprocess.Popen([sys.executable, "-m", "clients.cli", "serve"], cwd=REPO, env=env,
+                                  stdout=log_file, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + args.ready_timeout_s
+        while True:
+            if server.poll() is not None:
+                print(f"error: the server exited with {server.returncode}; log: {log_path}", file=sys.stderr)
+                return 1
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                print(f"error: not ready after {args.ready_timeout_s:.0f} s; log: {log_path}", file=sys.stderr)
+                return 1
+            time.sleep(1.0)
+        rows = []
+        with GSSCClient(url, max_retries=0, timeout_s=900.0) as client:
+            for i in range(args.requests):
+                result = client.complete(occupancy=occupancy, steps=1)
+                stages = {k: float(v) for k, v in (result.timings_s or {}).items()}
+                model_s = sum(stages.get(k, 0.0) for k in MODEL_STAGES)
+                overhead = result.latency_s - model_s
+                rows.append({"wall_s": result.latency_s, "model_s": model_s, "overhead_s": overhead,
+                             "overhead_fraction": overhead / result.latency_s, "stages_s": stages,
+                             "model": result.model, "base": result.base})
+                print(f"request {i}: wall {result.latency_s:.3f} s, model {model_s:.3f} s, overhead "
+                      f"{overhead:.3f} s ({100 * overhead / result.latency_s:.2f} %), stages {stages}", flush=True)
+        summary = {k: statistics.median(r[k] for r in rows) for k in ("wall_s", "model_s", "overhead_s", "overhead_fraction")}
+        print(f"median over {len(rows)}: wall {summary['wall_s']:.3f} s, model {summary['model_s']:.3f} s, overhead "
+              f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request")
+        if args.json:
+            Path(args.json).write_text(json.dumps({"summary": summary, "requests": rows, "grid": [256, 256, 32],
+                                                   "execution_path": args.execution_path}, indent=2) + "\n")
+        return 0
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
