@@ -29,7 +29,6 @@ ties are broken by scipy's cKDTree instead of nanoflann.
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 
@@ -38,8 +37,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.bases.interface import SSCBase, check_occupancy, check_scans, strict_load, torch_load_state_dict
+from models.bases.interface import SSCBase, check_occupancy, check_scans
 from models.bases.sparse import (
+    load_official_sparse,
     require_spconv,
     sparse_tensor,
     spconv1_to_spconv2,
@@ -49,7 +49,6 @@ from models.bases.sparse import (
 )
 from models.semkitti import GRID_MIN_M, GRID_SHAPE, NUM_CLASSES, VOXEL_SIZE_M
 
-log = logging.getLogger(__name__)
 
 SEG_CLASSES = 19
 SEG_SCALE = 20  # segmentation voxels per metre (5 cm)
@@ -515,21 +514,7 @@ def scn_to_spconv2(weight: torch.Tensor) -> torch.Tensor:
     return spconv1_to_spconv2(weight.reshape(k, k, k, c_in, c_out))
 
 
-def convert_official_js3c(state: dict[str, torch.Tensor], model: JS3CNet) -> dict[str, torch.Tensor]:
-    """Official state dict -> ours: SCN kernels (4-D under ``seg_head.sparseModel``) are converted;
-    everything else is taken as is."""
-    sparse_keys = {f"{name}.weight" for name, mod in model.named_modules()
-                   if isinstance(mod, require_spconv().conv.SparseConvolution)}
-    out = {}
-    for key, value in state.items():
-        out[key] = scn_to_spconv2(value) if key in sparse_keys and value.dim() == 4 else value
-    return out
-
-
 def load_official_js3c(path: str | os.PathLike, config: dict | None = None) -> JS3CNet:
-    """Load the official JS3C-Net checkpoint (a plain state dict, SCN kernel layout), strictly."""
-    state = torch_load_state_dict(path, entry=None, who="JS3C-Net")
-    model = JS3CNet(**(config or {}))
-    strict_load(model, convert_official_js3c(state, model), who="JS3C-Net")
-    log.info("loaded official JS3C-Net checkpoint %s (%d tensors)", path, len(state))
-    return model.eval()
+    """Load the official JS3C-Net checkpoint (a plain state dict, SCN kernel layout), strictly: the SCN
+    kernels ``[k^3, 1, Cin, Cout]`` become ``[Cout, k, k, k, Cin]``, everything else is taken as is."""
+    return load_official_sparse(path, JS3CNet(**(config or {})), convert=scn_to_spconv2, ndim=4, who="JS3C-Net")

@@ -26,21 +26,20 @@ from __future__ import annotations
 import logging
 import os
 
-import numpy as np
 import torch
 from torch import nn
 
-from models.bases.interface import SSCBase, check_occupancy, check_scans, strict_load, torch_load_state_dict
+from models.bases.interface import SSCBase, check_occupancy, check_scans
 from models.bases.sparse import (
+    load_official_sparse,
     require_spconv,
     scatter_max,
     shared_subm,
     sparse_tensor,
-    spconv_threads,
-    to_dense,
     spconv1_to_spconv2,
-    spconv_weight_keys,
+    spconv_threads,
     subm,
+    to_dense,
     with_features,
 )
 from models.semkitti import GRID_SHAPE, NUM_CLASSES
@@ -59,18 +58,22 @@ def _act_bn(x, act: nn.Module, bn: nn.Module):
 
 
 class ResContextBlock(nn.Module):
-    """Cylinder3D's context block; key ``<key>bef`` first used by ``conv1`` (1x3x3)."""
+    """Cylinder3D's context block: a shortcut pair (``conv1`` kernel ``first``, ``conv1_2`` ``second``) and
+    a residual pair (``conv2`` ``second``, ``conv3`` ``first``), each conv followed by LeakyReLU then
+    BatchNorm, summed. All four run on key ``<key>bef``, first used by ``conv1``: 1x3x3 here."""
+
+    first, second = K133, K313
 
     def __init__(self, c_in: int, c_out: int, key: str):
         super().__init__()
-        k = key + "bef"
-        self.conv1 = shared_subm(c_in, c_out, K133, owner_kernel=K133, key=k)
+        k, first, second = key + "bef", self.first, self.second
+        self.conv1 = shared_subm(c_in, c_out, first, owner_kernel=first, key=k)
         self.bn0, self.act1 = nn.BatchNorm1d(c_out), nn.LeakyReLU()
-        self.conv1_2 = shared_subm(c_out, c_out, K313, owner_kernel=K133, key=k)
+        self.conv1_2 = shared_subm(c_out, c_out, second, owner_kernel=first, key=k)
         self.bn0_2, self.act1_2 = nn.BatchNorm1d(c_out), nn.LeakyReLU()
-        self.conv2 = shared_subm(c_in, c_out, K313, owner_kernel=K133, key=k)
+        self.conv2 = shared_subm(c_in, c_out, second, owner_kernel=first, key=k)
         self.act2, self.bn1 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
-        self.conv3 = shared_subm(c_out, c_out, K133, owner_kernel=K133, key=k)
+        self.conv3 = shared_subm(c_out, c_out, first, owner_kernel=first, key=k)
         self.act3, self.bn2 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
 
     def forward(self, x):
@@ -81,31 +84,21 @@ class ResContextBlock(nn.Module):
         return with_features(res, res.features + shortcut.features)
 
 
-class ResBlock(nn.Module):
-    """Cylinder3D's down block; key ``<key>bef`` first used by ``conv1`` (3x1x3); ``pool`` is a strided
-    sparse conv on key ``<key>`` (stride 2, or (2, 2, 1) without height pooling)."""
+class ResBlock(ResContextBlock):
+    """Cylinder3D's down block: the context block with the kernels swapped (``conv1`` 3x1x3 first on
+    ``<key>bef``), then ``pool``, a strided sparse conv on key ``<key>`` (stride 2, or (2, 2, 1)
+    without height pooling). Returns (pooled, pre-pool)."""
+
+    first, second = K313, K133
 
     def __init__(self, c_in: int, c_out: int, key: str, height_pooling: bool):
-        super().__init__()
-        sp = require_spconv()
-        k = key + "bef"
-        self.conv1 = shared_subm(c_in, c_out, K313, owner_kernel=K313, key=k)
-        self.act1, self.bn0 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
-        self.conv1_2 = shared_subm(c_out, c_out, K133, owner_kernel=K313, key=k)
-        self.act1_2, self.bn0_2 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
-        self.conv2 = shared_subm(c_in, c_out, K133, owner_kernel=K313, key=k)
-        self.act2, self.bn1 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
-        self.conv3 = shared_subm(c_out, c_out, K313, owner_kernel=K313, key=k)
-        self.act3, self.bn2 = nn.LeakyReLU(), nn.BatchNorm1d(c_out)
+        super().__init__(c_in, c_out, key)
         stride = 2 if height_pooling else (2, 2, 1)
-        self.pool = sp.SparseConv3d(c_out, c_out, 3, stride=stride, padding=1, bias=False, indice_key=key)
+        self.pool = require_spconv().SparseConv3d(c_out, c_out, 3, stride=stride, padding=1, bias=False,
+                                                  indice_key=key)
 
     def forward(self, x):
-        shortcut = _act_bn(self.conv1(x), self.act1, self.bn0)
-        shortcut = _act_bn(self.conv1_2(shortcut), self.act1_2, self.bn0_2)
-        res = _act_bn(self.conv2(x), self.act2, self.bn1)
-        res = _act_bn(self.conv3(res), self.act3, self.bn2)
-        res = with_features(res, res.features + shortcut.features)
+        res = super().forward(x)
         return self.pool(res), res
 
 
@@ -206,6 +199,9 @@ class CompletionSegmentor(nn.Module):
         site = dense.abs().sum(1) != 0
         coords = torch.nonzero(site).int()
         feats = dense.permute(0, 2, 3, 4, 1)[site]
+        if len(coords) == 0:  # every feature is exactly zero: nothing for the sparse U-Net to run on
+            log.warning("SCPNet: the completion block left no non-zero voxel; returning all-zero logits")
+            return dense.new_zeros(batch_size, self.logits.weight.shape[0], *self.grid)
         with spconv_threads(dense.device):
             return to_dense(self.segment(sparse_tensor(feats, coords, self.grid, batch_size)))
 
@@ -308,19 +304,7 @@ def build_scpnet(config: dict) -> SCPNet:
     return SCPNet(**config)
 
 
-def convert_official_scpnet(state: dict[str, torch.Tensor], model: SCPNet) -> dict[str, torch.Tensor]:
-    """Official (spconv 1.x) state dict -> ours: permute the sparse-conv kernels ONLY."""
-    sparse_keys = spconv_weight_keys(model)
-    out = {}
-    for key, value in state.items():
-        out[key] = spconv1_to_spconv2(value) if key in sparse_keys and value.dim() == 5 else value
-    return out
-
-
 def load_official_scpnet(path: str | os.PathLike, config: dict | None = None) -> SCPNet:
-    """Load the official SCPNet checkpoint (a plain state dict, spconv 1.x layout), strictly."""
-    state = torch_load_state_dict(path, entry=None, who="SCPNet")
-    model = SCPNet(**(config or {}))
-    strict_load(model, convert_official_scpnet(state, model), who="SCPNet")
-    log.info("loaded official SCPNet checkpoint %s (%d tensors)", path, len(state))
-    return model.eval()
+    """Load the official SCPNet checkpoint (a plain state dict, spconv 1.x layout), strictly:
+    only the sparse-conv kernels are permuted ``[k0,k1,k2,Cin,Cout] -> [Cout,k0,k1,k2,Cin]``."""
+    return load_official_sparse(path, SCPNet(**(config or {})), convert=spconv1_to_spconv2, ndim=5, who="SCPNet")

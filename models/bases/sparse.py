@@ -24,6 +24,7 @@ every sparse section runs inside :func:`spconv_threads`, which pins CPU work to 
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 from typing import Sequence
 
@@ -159,6 +160,23 @@ def is_spconv_layer(module: nn.Module) -> bool:
 def spconv_weight_keys(model: nn.Module) -> set[str]:
     """State-dict keys of every spconv kernel in ``model`` (the ones whose layout differs across versions)."""
     return {f"{name}.weight" if name else "weight" for name, m in model.named_modules() if is_spconv_layer(m)}
+
+
+def convert_sparse_kernels(state: dict[str, torch.Tensor], model: nn.Module, convert, ndim: int) -> dict:
+    """``state`` with ``convert`` applied to the ``ndim``-D kernels of ``model``'s spconv layers ONLY
+    (dense Conv3d, Linear and BatchNorm tensors pass through unchanged)."""
+    keys = spconv_weight_keys(model)
+    return {k: convert(v) if k in keys and v.dim() == ndim else v for k, v in state.items()}
+
+
+def load_official_sparse(path, model: nn.Module, *, convert, ndim: int, who: str):
+    """Read a plain official state dict (``weights_only=True``), convert its sparse kernels, load strictly."""
+    from models.bases.interface import strict_load, torch_load_state_dict
+
+    state = torch_load_state_dict(path, entry=None, who=who)
+    strict_load(model, convert_sparse_kernels(state, model, convert, ndim), who=who)
+    logging.getLogger(__name__).info("loaded official %s checkpoint %s (%d tensors)", who, path, len(state))
+    return model.eval()
 
 
 def with_features(x, features: torch.Tensor):

@@ -166,6 +166,7 @@ def test_scn_size2_stride2_conv_and_deconv_taps():
     assert _responses(back) == [(1,) + q]  # out[2 j + k] = W[k] in[j]
 
 
+@pytest.mark.slow
 @torch.no_grad()
 def test_sparse_unet_is_exact_with_two_cpu_threads():
     """spconv 2.3.8's CPU kernels race with > 1 torch thread; the bases pin their sparse sections to one

@@ -51,6 +51,7 @@ def test_state_dict_is_the_official_one_up_to_the_spconv_permute(official_layout
         assert own[key] == expected, key
 
 
+@pytest.mark.slow
 def test_importer_permutes_only_the_sparse_kernels(tmp_path, official_layout):
     g = torch.Generator().manual_seed(0)
     state = {}
@@ -102,6 +103,12 @@ def test_shared_indice_keys_follow_the_first_layer_of_each_key():
     assert [acts_as(getattr(seg.ReconNet, n)) for n in ("conv1", "conv1_2", "conv1_3")] == [(3, 1, 1)] * 3
 
 
+def _keep_features_alive(model: SCPNet) -> None:
+    """At width 2 a random init can zero both compressed channels (ReLU) for every voxel; a positive
+    bias keeps the scanned voxels non-zero so the sparse path runs."""
+    torch.nn.init.constant_(model.cylinder_3d_generator.fea_compression[0].bias, 0.5)
+
+
 def _cylinder_voxel(points: np.ndarray, grid) -> np.ndarray:
     """The official voxel_dataset index: x shifted by -25.6, intervals = range / (grid - 1)."""
     lo = np.array([-25.6, -25.6, -2.0])
@@ -113,7 +120,9 @@ def _cylinder_voxel(points: np.ndarray, grid) -> np.ndarray:
 @torch.no_grad()
 def test_forward_from_a_scan_stays_near_the_scanned_voxels():
     grid = (32, 32, 16)
+    torch.manual_seed(0)
     model = SCPNet(grid=grid, width=2).eval()
+    _keep_features_alive(model)
     g = torch.Generator().manual_seed(0)
     # points in a small box near the sensor, plus some outside the volume (behind it and too high)
     pts = torch.rand(300, 4, generator=g) * torch.tensor([6.0, 6.0, 2.0, 1.0]) + torch.tensor([2.0, -3.0, -1.5, 0.0])
@@ -130,6 +139,15 @@ def test_forward_from_a_scan_stays_near_the_scanned_voxels():
 
     reach = binary_dilation(occupied, structure=np.ones((3, 3, 3), bool), iterations=7)
     assert not (active & ~reach).any()
+
+
+@torch.no_grad()
+def test_all_zero_features_give_all_zero_logits():
+    model = SCPNet(grid=(32, 32, 16), width=2).eval()
+    torch.nn.init.zeros_(model.cylinder_3d_generator.fea_compression[0].weight)
+    torch.nn.init.zeros_(model.cylinder_3d_generator.fea_compression[0].bias)
+    out = model(torch.zeros(1, 1, 32, 32, 16), [torch.tensor([[3.0, 0.0, 0.0, 0.5]])])
+    assert out.shape == (1, 20, 32, 32, 16) and not out.any()
 
 
 def test_scan_errors_are_clear():
@@ -151,7 +169,9 @@ def test_runs_on_a_real_velodyne_scan_at_full_resolution(mini_root):
     width (2 instead of 32, to keep the 2-core CI run near 30 s): this pins shapes, the scan preprocessing and the sparse plumbing, not
     accuracy; the official width runs the same code."""
     scan = torch.from_numpy(read_scan(mini_root / "sequences" / "08" / "velodyne" / "000000.bin"))
+    torch.manual_seed(0)
     model = SCPNet(width=2).eval()
+    _keep_features_alive(model)
     out = model(torch.zeros(1, 1, 256, 256, 32), [scan])
     assert out.shape == (1, 20, 256, 256, 32)
     assert torch.isfinite(out).all()

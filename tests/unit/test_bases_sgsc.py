@@ -91,9 +91,10 @@ def test_official_configuration_and_registry():
 
 @pytest.mark.slow
 def test_runs_on_a_real_sweep_at_full_resolution(mini_root):
-    """Random weights (shape and order only): one jump step of the tiny preset at 256x256x32."""
+    """Random weights (shape and order only): one jump step of a one-level denoiser at 256x256x32."""
     occ = torch.from_numpy(read_bits(mini_root / "sequences" / "08" / "voxels" / "000000.bin")).float()[None, None]
-    model = get_base("sgsc", {"denoiser": "s2d2-tiny", "bev_width": 8}).eval()
+    torch.manual_seed(0)
+    model = get_base("sgsc", {"denoiser": TINY, "bev_width": 4}).eval()
     scores = model(occ, seed=0, num_steps=1)
     assert scores.shape == (1, 20, 256, 256, 32)
     assert torch.equal(scores.sum(1), torch.ones(1, 256, 256, 32))
