@@ -84,6 +84,14 @@ def check_scans(scans, batch: int, who: str) -> list[torch.Tensor]:
     return out
 
 
+def check_scan_inputs(occupancy: torch.Tensor, scans, grid: Sequence[int], who: str) -> list[torch.Tensor]:
+    """The inputs of a scan-based base: occupancy ``[B,1,*grid]`` (fixes batch and grid) and ``B`` scans."""
+    check_occupancy(occupancy, who=who)
+    if tuple(occupancy.shape[2:]) != tuple(grid):
+        raise ValueError(f"{who} was built for grid {tuple(grid)}, got {tuple(occupancy.shape[2:])}")
+    return check_scans(scans, occupancy.shape[0], who)
+
+
 # ---------------------------------------------------------------------------------------------
 # Loading official state dicts
 

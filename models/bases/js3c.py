@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.bases.interface import SSCBase, check_occupancy, check_scans
+from models.bases.interface import SSCBase, check_scan_inputs
 from models.bases.sparse import (
     load_official_sparse,
     require_spconv,
@@ -478,10 +478,7 @@ class JS3CNet(SSCBase):
         self.complet_sigma = nn.Parameter(torch.ones(1))
 
     def forward(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor:
-        check_occupancy(occupancy, who="JS3C-Net")
-        if tuple(occupancy.shape[2:]) != self.grid:
-            raise ValueError(f"JS3C-Net was built for grid {self.grid}, got {tuple(occupancy.shape[2:])}")
-        scans = check_scans(scans, occupancy.shape[0], "JS3C-Net")
+        scans = check_scan_inputs(occupancy, scans, self.grid, "JS3C-Net")
         device = next(self.parameters()).device
         voxel_feats, voxel_coords = [], []
         for b, scan in enumerate(scans):

@@ -29,7 +29,7 @@ import os
 import torch
 from torch import nn
 
-from models.bases.interface import SSCBase, check_occupancy, check_scans
+from models.bases.interface import SSCBase, check_scan_inputs
 from models.bases.sparse import (
     load_official_sparse,
     require_spconv,
@@ -283,10 +283,7 @@ class SCPNet(SSCBase):
         self.cylinder_3d_spconv_seg = CompletionSegmentor(grid, width, num_classes)
 
     def forward(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor:
-        check_occupancy(occupancy, who="SCPNet")
-        if tuple(occupancy.shape[2:]) != self.grid:
-            raise ValueError(f"SCPNet was built for grid {self.grid}, got {tuple(occupancy.shape[2:])}")
-        scans = check_scans(scans, occupancy.shape[0], "SCPNet")
+        scans = check_scan_inputs(occupancy, scans, self.grid, "SCPNet")
         device = next(self.parameters()).device
         feats, index = [], []
         for b, scan in enumerate(scans):
