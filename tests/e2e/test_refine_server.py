@@ -45,13 +45,21 @@ def live_service(start_service, tmp_path_factory):
     return start_service(repo, warmup_runs=0, torch_threads=2)
 
 
-def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, tmp_path, mini_root):
+@pytest.fixture(scope="module")
+def served(live_service, tmp_path_factory, mini_root):
+    """One frame refined through the server: (folder, frame keys)."""
+    tmp_path = tmp_path_factory.mktemp("served")
     keys = make_dataset(mini_root, tmp_path / "kitti", {"11": 1})
     make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys)
+    assert _refine(tmp_path, "remote", "--server", live_service.url, "--model", REFINER_NAME)["ok"]
+    return tmp_path, keys
+
+
+def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, served):
+    tmp_path, keys = served
     threads = str(live_service.settings["torch_threads"])
-    remote = _refine(tmp_path, "remote", "--server", live_service.url, "--model", REFINER_NAME)
     local = _refine(tmp_path, "local", "--model", str(live_service.repository / REFINER_NAME), "--threads", threads)
-    assert remote["ok"] and local["ok"]
+    assert local["ok"]
     rel = Path("sequences/11/predictions") / f"{keys[0].split('/')[1]}.label"
     assert (tmp_path / "remote" / rel).read_bytes() == (tmp_path / "local" / rel).read_bytes()
 
@@ -68,14 +76,12 @@ def test_server_path_matches_the_local_run_and_v2_matches_rest(live_service, tmp
         assert v2.bev[x, y] == (column[nz[-1]] if nz.size else 0)
 
 
-def test_render_through_the_server_draws_the_served_labels(live_service, tmp_path, mini_root):
+def test_render_through_the_server_draws_the_served_labels(live_service, served):
     """`gssc render --server` refines the sweep + base on the server; its refined panel equals the
     panel drawn from the labels `gssc refine --server` wrote for the same frame."""
     from clients.cli import main
 
-    keys = make_dataset(mini_root, tmp_path / "kitti", {"11": 1})
-    make_base_predictions(tmp_path / "kitti", tmp_path / "base", keys)
-    _refine(tmp_path, "remote", "--server", live_service.url, "--model", REFINER_NAME)
+    tmp_path, keys = served
     seq, fid = keys[0].split("/")
     sweep = tmp_path / "kitti" / "sequences" / seq / "voxels" / f"{fid}.bin"
     base = tmp_path / "base" / "sequences" / seq / "predictions" / f"{fid}.label"
