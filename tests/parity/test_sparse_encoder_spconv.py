@@ -11,19 +11,9 @@ pytest.importorskip("spconv.pytorch", reason="spconv 2.x is the optional 'sparse
 
 from models.refiner import RefinerConfig, S2D2Denoiser  # noqa: E402
 from models.refiner.lidar_encoder import SparseLiDAREncoder, SpconvLiDAREncoder  # noqa: E402
+from support_refiner import randomise_batchnorm as randomise  # noqa: E402
 
 GRID = (32, 32, 16)
-
-
-def randomise(module: torch.nn.Module, seed: int) -> None:
-    g = torch.Generator().manual_seed(seed)
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm1d):
-            c = m.num_features
-            m.running_mean.copy_(torch.rand(c, generator=g) - 0.5)
-            m.running_var.copy_(torch.rand(c, generator=g) + 0.5)
-            m.weight.data.copy_(torch.rand(c, generator=g) + 0.5)
-            m.bias.data.copy_(torch.rand(c, generator=g) - 0.5)
 
 
 def sweep(batch: int, density: float, seed: int) -> torch.Tensor:

@@ -11,16 +11,13 @@ import torch.nn.functional as F
 from models.geometry import bev_topmost
 from models.pipeline import PipelineRequest, RefinementPipeline
 from models.refiner import S2D2Denoiser
+from support_refiner import small_scene
 
 GRID = (16, 16, 16)  # small: the CPU is shared; the pipeline is generic over grids
 
 
 def scene(seed=0, grid=GRID):
-    rng = np.random.default_rng(seed)
-    labels = rng.integers(0, 20, grid).astype(np.uint8)
-    labels[rng.random(grid) < 0.6] = 0
-    occupancy = rng.random(grid) < 0.05
-    return occupancy, labels
+    return small_scene(seed, grid)
 
 
 class Recorder:

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from models.refiner import REFINER_CONFIGS, RefinerConfig, S2D2Denoiser, SparseLiDAREncoder, timestep_embedding
 from models.registry import ARCHITECTURES
+from support_refiner import randomise_batchnorm
 
 GRID = (32, 32, 16)
 
@@ -26,17 +27,6 @@ def inputs(batch=2, grid=GRID, seed=0, density=0.03):
     bev = F.one_hot(torch.randint(0, 20, (batch, grid[0], grid[1]), generator=g), 20).permute(0, 3, 1, 2).float()
     lidar = (torch.rand(batch, 1, *grid, generator=g) < density).float()
     return x_src, torch.tensor([99, 3][:batch]), x_src, bev, lidar
-
-
-def randomise_batchnorm(module: torch.nn.Module, seed: int = 0) -> None:
-    g = torch.Generator().manual_seed(seed)
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm1d):
-            c = m.num_features
-            m.running_mean.copy_(torch.rand(c, generator=g) - 0.5)
-            m.running_var.copy_(torch.rand(c, generator=g) + 0.5)
-            m.weight.data.copy_(torch.rand(c, generator=g) + 0.5)
-            m.bias.data.copy_(torch.rand(c, generator=g) - 0.5)
 
 
 def test_registered_configs_and_architecture():
