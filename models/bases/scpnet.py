@@ -248,19 +248,21 @@ class PointFeatureNet(nn.Module):
 def scpnet_point_features(scan: torch.Tensor, grid=GRID_SHAPE) -> tuple[torch.Tensor, torch.Tensor]:
     """One scan ``[N, 4]`` float32 -> (features ``[M, 7]`` float32, voxel index ``[M, 3]`` int64), the
     official ``voxel_dataset`` preprocessing (see the module docstring). Points outside the volume are cut."""
-    xyz, sig = scan[:, :3].double(), scan[:, 3:4]
+    # the dtypes follow upstream's numpy: float32 points, float64 bounds and intervals
+    xyz, sig = scan[:, :3].float(), scan[:, 3:4].float()
     lo = torch.tensor(MIN_BOUND_M, dtype=torch.float64)
     hi = torch.tensor(MAX_BOUND_M, dtype=torch.float64)
-    keep = ((xyz >= lo) & (xyz <= hi)).all(1)
-    xyz, sig = xyz[keep], sig[keep]
+    keep = ((xyz.double() >= lo) & (xyz.double() <= hi)).all(1)
+    xyz, sig = xyz[keep].clone(), sig[keep]
     x_bias = (MAX_BOUND_M[0] - MIN_BOUND_M[0]) / 2
+    xyz[:, 0] -= x_bias  # in float32, as upstream's in-place shift
     shift = torch.tensor([x_bias, 0.0, 0.0], dtype=torch.float64)
-    xyz, lo, hi = xyz - shift, lo - shift, hi - shift
+    lo, hi = lo - shift, hi - shift
+    xyz64 = xyz.double()
     intervals = (hi - lo) / (torch.tensor(grid, dtype=torch.float64) - 1)
-    index = torch.floor((torch.minimum(torch.maximum(xyz, lo), hi) - lo) / intervals).long()
-    centres = (index.float() + 0.5) * intervals.float() + lo.float()
-    xyz32 = xyz.float()
-    features = torch.cat((xyz32 - centres, xyz32, sig.float()), 1)
+    index = torch.floor((torch.minimum(torch.maximum(xyz64, lo), hi) - lo) / intervals).long()
+    centres = (index.float().double() + 0.5) * intervals + lo
+    features = torch.cat((xyz64 - centres, xyz64, sig.double()), 1).float()
     return features, index
 
 

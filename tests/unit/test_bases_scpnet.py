@@ -177,3 +177,25 @@ def test_runs_on_a_real_velodyne_scan_at_full_resolution(mini_root):
     assert torch.isfinite(out).all()
     active = (out[0] != 0).any(0)
     assert 10_000 < int(active.sum()) < 256 * 256 * 32
+
+
+def test_point_features_follow_the_official_voxel_dataset():
+    from models.bases.scpnet import scpnet_point_features
+
+    pts = np.array([[0.0, -25.0, -2.0, 0.1], [51.1, 25.5, 4.3, 0.2], [10.05, 0.33, 1.0, 0.3],
+                    [60.0, 0.0, 0.0, 0.4], [5.0, 0.0, -2.5, 0.5], [51.2, 0.0, 0.0, 0.6]], dtype=np.float32)
+    feats, index = scpnet_point_features(torch.from_numpy(pts))
+    # cut: outside [0, 51.2] x [-25.6, 25.6] x [-2, 4.4], compared (as upstream's numpy does) in float64,
+    # so float32(51.2) = 51.2000008 is outside too
+    kept = pts[:3]
+    grid = np.array([256, 256, 32])
+    lo, hi = np.array([-25.6, -25.6, -2.0]), np.array([25.6, 25.6, 4.4])
+    shifted = kept[:, :3] - np.array([25.6, 0, 0], np.float32)
+    interval = (hi - lo) / (grid - 1)
+    expected_index = np.floor((np.clip(shifted, lo, hi) - lo) / interval).astype(int)
+    assert index.tolist() == expected_index.tolist()
+    assert expected_index[0].tolist() == [0, 2, 0] and expected_index[1].tolist() == [254, 254, 30]
+    centres = (expected_index + 0.5) * interval + lo
+    np.testing.assert_allclose(feats[:, :3].numpy(), shifted - centres, atol=1e-6)
+    np.testing.assert_allclose(feats[:, 3:6].numpy(), shifted, atol=1e-6)
+    np.testing.assert_allclose(feats[:, 6].numpy(), kept[:, 3])
