@@ -457,19 +457,21 @@ def js3c_inputs(scan: np.ndarray, grid=GRID_SHAPE, z_shift: int = 1):
 
 class JS3CNet(SSCBase):
     """JS3C-Net from the raw scan: ``forward(occupancy [B,1,X,Y,Z], scans: list of [N,4]) -> [B,20,X,Y,Z]``
-    float32 logits. ``occupancy`` only fixes batch and grid; the network sees the scans."""
+    float32 logits. ``occupancy`` only fixes batch and grid; the network sees the scans.
+    ``z_shift`` (1, upstream's v1.0 alignment) lifts the completion voxels; 0 for v1.1-trained weights."""
 
     needs_scan = True
 
     def __init__(self, num_classes: int = NUM_CLASSES, grid=GRID_SHAPE, m: int = 16, levels: int = 7,
-                 fuse_k: int = 5, search_k: int = 8, block_residual: bool = True):
+                 fuse_k: int = 5, search_k: int = 8, block_residual: bool = True, z_shift: int = 1):
         super().__init__()
         grid = tuple(int(g) for g in grid)
         if len(grid) != 3 or any(g % 2 for g in grid):
             raise ValueError(f"JS3C-Net grid must have even sizes, got {grid}")
         self.config = {"num_classes": int(num_classes), "grid": list(grid), "m": int(m), "levels": int(levels),
                        "fuse_k": int(fuse_k), "search_k": int(search_k),
-                       "block_residual": bool(block_residual)}
+                       "block_residual": bool(block_residual), "z_shift": int(z_shift)}
+        self.z_shift = int(z_shift)
         self.num_classes, self.grid = int(num_classes), grid
         self.seg_head = SegmentationHead(m, levels, SEG_CLASSES, block_residual)
         self.complet_head = CompletionHead(m, SEG_CLASSES, num_classes, search_k)
@@ -482,7 +484,7 @@ class JS3CNet(SSCBase):
         device = next(self.parameters()).device
         voxel_feats, voxel_coords = [], []
         for b, scan in enumerate(scans):
-            seg_coords, remission, voxels, table = js3c_inputs(scan.cpu().numpy(), self.grid)
+            seg_coords, remission, voxels, table = js3c_inputs(scan.cpu().numpy(), self.grid, self.z_shift)
             if len(voxels) == 0:
                 raise ValueError(f"JS3C-Net: scan {b} has no point inside the completion volume")
             logits, embedding = self.seg_head(torch.from_numpy(seg_coords).to(device),
