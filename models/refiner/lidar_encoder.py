@@ -176,7 +176,7 @@ class SparseLiDAREncoder(_EncoderLayout):
         cout = proj.out_channels
         voxels = nx * ny * nz
         values = F.linear(features, proj.weight.reshape(cout, -1), proj.bias)  # [N, Cout]
-        dense = proj.bias.to(features.dtype).view(1, cout, 1).expand(b, cout, voxels).reshape(-1)  # fresh 1-D
+        dense = proj.bias.to(features.dtype).view(1, cout, 1).repeat(b, 1, voxels).reshape(-1)  # a fresh copy (expand could alias at b=cout=1)
         cb, cx, cy, cz = sites.coords.unbind(1)
         site = (cx * ny + cy) * nz + cz
         channel = torch.arange(cout, device=features.device, dtype=torch.int64)
