@@ -102,7 +102,9 @@ def resolve_key(state: ServiceState, model: str | None, base: str | None, steps:
 async def run_inference(state: ServiceState, key: BatchKey, decoded: DecodedInput, decode_s: float,
                         is_disconnected: Callable[[], Awaitable[bool]] | None) -> InferenceResult:
     """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
-    _, batcher = state.require_ready()
+    repository, batcher = state.require_ready()
+    if key.base != CLIENT_BASE and decoded.scan is None and getattr(repository.models[key.base].module, "needs_scan", False):
+        raise UnprocessableInput(f"base {key.base} works on the raw scan: send input=scan (float32 N x 4)")
     if decoded.occupancy is None and key.base != CLIENT_BASE:
         raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
     if decoded.occupancy is None and key.steps >= 1:
