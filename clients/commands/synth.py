@@ -37,6 +37,45 @@ def add_parser(subparsers) -> None:
     p.add_argument("--ready-file", action="store_true", help="write <out>/READY when every scene is written")
     p.set_defaults(func=run)
 
+    r = subparsers.add_parser(
+        "synth-realism",
+        help="compare synthetic HALO sweeps with real sweeps: occupied fraction and voxels per 2 m ring",
+        description=(
+            "Profiles every real voxels/*.bin under --real (SSC v1.0, shifted to v1.1) and --scenes "
+            "synthetic sweeps of --seed; prints a markdown table, writes --png and --json."
+        ),
+    )
+    r.add_argument("--scenes", type=int, default=48, help="synthetic scenes (default 48)")
+    r.add_argument("--seed", type=int, default=2, help="synthetic seed (default 2, not a training seed)")
+    r.add_argument("--real", type=Path, default=None,
+                   help="real SemanticKITTI root (default ../shared/data/real/semantickitti_mini_v1.0)")
+    r.add_argument("--png", type=Path, default=None, help="write the plot here (e.g. docs/img/realism.png)")
+    r.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    r.set_defaults(func=run_realism)
+
+
+def run_realism(args: argparse.Namespace) -> int:
+    import json
+
+    from models.synthesis.realism import CRITERION_FACTOR, CRITERION_RANGE_M, compare, plot
+
+    real = args.real or Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    if not Path(real).is_dir():
+        raise SystemExit(f"real data root not found: {real} (pass --real)")
+    report = compare(real, args.scenes, args.seed)
+    print(report.markdown())
+    bad = report.failing_rings()
+    print(f"\nrings up to {CRITERION_RANGE_M:.0f} m outside a factor of {CRITERION_FACTOR:.0f}: "
+          + (", ".join(f"{2 * r}-{2 * r + 2} m" for r in bad) if bad else "none"))
+    if args.png:
+        plot(report, args.png)
+        log.info("wrote %s", args.png)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        log.info("wrote %s", args.json)
+    return 0 if not bad else 1
+
 
 def _git_commit() -> str | None:
     try:

@@ -176,6 +176,7 @@ def other_vehicle_template(rng: np.random.Generator) -> np.ndarray:
         length, width, height = int(rng.integers(24, 32)), int(rng.integers(9, 11)), int(rng.integers(10, 13))
     t = np.zeros((length, width, height), np.uint8)
     t[:, :, 1:] = OTHER_VEHICLE
+    t[2:-2, 2:-2, 3:-2] = 0  # seen from outside only: the inside is never observed
     for wx in (3, length - 6):
         t[wx : wx + 3, 0, 0] = OTHER_VEHICLE
         t[wx : wx + 3, -1, 0] = OTHER_VEHICLE
@@ -281,7 +282,7 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
         off = 0
         parking_w = int(rng.integers(10, 14)) if rng.random() < cfg.parking_strip_prob else 0
         walk_w = int(rng.integers(*cfg.sidewalk_width))
-        def band(a, b):
+        def band(a, b, edge=edge, side=side):  # bind this side (no late binding)
             lo = np.minimum(edge + side * a, edge + side * (b - 1))
             hi = np.maximum(edge + side * a, edge + side * (b - 1))
             return (yy >= lo[:, None]) & (yy <= hi[:, None])
@@ -294,10 +295,10 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
     cv.ground(road, ROAD)
 
     # -- median island of other-ground, sometimes with a hedge -------------------------------
-    if rng.random() < cfg.median_prob and width >= 40:
-        mw = int(rng.integers(4, 9))
+    mw = int(rng.integers(4, 9))
+    # a median only where it leaves the ego lane free (the car follows the road: y = 128 + drift)
+    if rng.random() < cfg.median_prob and width >= 40 and abs(sensor_offset) >= mw // 2 + 9:
         median = (yy >= (centre - mw // 2)[:, None]) & (yy < (centre + mw - mw // 2)[:, None])
-        median &= np.abs(yy - SENSOR_Y) > 4
         x0 = int(rng.integers(0, 60))
         median[:x0] = False
         cv.ground(median, OTHER_GROUND, height=1)
@@ -368,7 +369,7 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
                     far = slice(yhi, ny) if side > 0 else slice(0, max(ylo, 0))
                     cv.labels[x, far, :] = EMPTY
                     cv.top[x, far] = -1
-                wall_depth = int(rng.integers(20, 50))  # houses are 4-10 m deep
+                wall_depth = int(rng.integers(12, 30))  # the observed part of a side wall: 2.4-6 m
                 for xe in (x0, x1 - 1):  # side walls
                     fy = int(info["edge"][xe] + side * (back + setback))
                     far = slice(fy, fy + wall_depth) if side > 0 else slice(max(fy + 1 - wall_depth, 0), fy + 1)
