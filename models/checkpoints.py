@@ -268,13 +268,51 @@ def example_inputs(grid, num_classes: int = 20, batch: int = 1, density: float =
     return x_src.clone(), t, x_src, bev, lidar
 
 
+class ExportGroupNorm(nn.Module):
+    """GroupNorm with a two-level mean/variance reduction, used only in the exported graph.
+
+    onnxruntime's InstanceNormalization / ReduceMean accumulate a whole group (millions of voxels at
+    full resolution) in one float32 sum: measured 1.35e-3 max error on a [1, 32, 256, 256, 32] input
+    of mean 3 (torch: 8e-7). Reducing over the last two spatial axes first, then the rest, brings it to
+    4e-6. Same parameters (``weight``, ``bias``), same function."""
+
+    def __init__(self, norm: nn.GroupNorm):
+        super().__init__()
+        self.num_groups, self.eps = norm.num_groups, norm.eps
+        self.weight, self.bias = norm.weight, norm.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c = x.shape[0], x.shape[1]
+        inner = x.shape[-1] * x.shape[-2]
+        h = x.reshape(b, self.num_groups, -1, inner)
+        mean = h.mean(-1, keepdim=True).mean(-2, keepdim=True)
+        centred = h - mean
+        var = (centred * centred).mean(-1, keepdim=True).mean(-2, keepdim=True)
+        y = (centred / torch.sqrt(var + self.eps)).reshape(x.shape)
+        shape = (1, c) + (1,) * (x.ndim - 2)
+        return y * self.weight.view(shape) + self.bias.view(shape)
+
+
+def _with_export_group_norms(model: nn.Module) -> nn.Module:
+    """A deep copy of ``model`` whose nn.GroupNorm layers (affine, >= 2 spatial dims) are ExportGroupNorm."""
+    import copy
+
+    clone = copy.deepcopy(model)
+    for parent in clone.modules():
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.GroupNorm) and child.affine:
+                setattr(parent, name, ExportGroupNorm(child))
+    return clone
+
+
 def export_onnx(model: nn.Module, path, grid, batch: int = 1, opset: int = 17) -> Path:
     """Export one denoiser step ``(x_t, t, x_src, bev, lidar) -> logits`` at a fixed grid.
 
     The number of active LiDAR sites is dynamic (the gather-based encoder uses NonZero / Gather /
     ScatterND), so one file serves any sweep at that grid; the batch axis is dynamic too. The grid is
     fixed at export (index arithmetic is specialised to it): export once per grid. Needs the dense
-    (gather-based) LiDAR encoder; spconv does not export."""
+    (gather-based) LiDAR encoder; spconv does not export. GroupNorms are exported as
+    :class:`ExportGroupNorm` (onnxruntime's one-pass float32 reductions are inaccurate over large groups)."""
     from models.refiner.lidar_encoder import SpconvLiDAREncoder
 
     if isinstance(getattr(model, "lidar_encoder", None), SpconvLiDAREncoder):
@@ -283,7 +321,7 @@ def export_onnx(model: nn.Module, path, grid, batch: int = 1, opset: int = 17) -
     path.parent.mkdir(parents=True, exist_ok=True)
     num_classes = getattr(getattr(model, "config", None), "num_classes", 20)
     inputs = example_inputs(grid, num_classes, batch)
-    model = model.eval()
+    model = _with_export_group_norms(model.eval())
     dynamic = {name: {0: "batch"} for name in ONNX_INPUTS}
     dynamic[ONNX_OUTPUT] = {0: "batch"}
     import warnings
