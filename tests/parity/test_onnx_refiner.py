@@ -57,3 +57,28 @@ def test_export_refuses_the_spconv_encoder(tmp_path):
     model = S2D2Denoiser({"preset": "s2d2-tiny", "sparse_backend": "spconv"})
     with pytest.raises(ValueError, match="dense"):
         export_onnx(model, tmp_path / "x.onnx", GRID)
+
+
+def test_exported_group_norm_is_accurate_over_large_groups(tmp_path):
+    import warnings
+
+    import onnxruntime as ort
+
+    from models.checkpoints import ExportGroupNorm
+
+    norm = torch.nn.GroupNorm(4, 8).eval()
+    torch.nn.init.uniform_(norm.weight, 0.5, 1.5)
+    x = torch.randn(1, 8, 128, 128, 32, generator=torch.Generator().manual_seed(0)) * 0.5 + 3.0
+    with torch.no_grad():
+        torch.testing.assert_close(ExportGroupNorm(norm)(x), norm(x), atol=1e-5, rtol=0)
+    path = tmp_path / "gn.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(ExportGroupNorm(norm), (x,), str(path), dynamo=False, opset_version=17)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run(None, {session.get_inputs()[0].name: x.numpy()})[0]
+    h = x.double().reshape(1, 4, -1)
+    exact = ((h - h.mean(-1, keepdim=True)) / torch.sqrt(h.var(-1, unbiased=False, keepdim=True) + 1e-5))
+    w, b = norm.weight.detach().double().view(1, 8, 1, 1, 1), norm.bias.detach().double().view(1, 8, 1, 1, 1)
+    exact = exact.reshape(x.shape) * w + b
+    assert np.abs(got - exact.numpy()).max() <= 1e-5
