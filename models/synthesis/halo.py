@@ -65,13 +65,15 @@ KITTI_EGO_BOX_M = ((0.0, 2.5), (-0.6, 0.6), (-2.0, -0.75))
 class HaloResult:
     """One rendered sweep. Grids are bool ``grid_shape``; ``points`` float32 [N, 4] (x, y, z in metres
     in the LiDAR frame, remission 0) are the jittered samples that marked an occupied voxel;
-    ``returns`` float32 [R, 3] (beam elevation rad, azimuth rad, range m) the returns before jitter."""
+    ``returns`` float32 [R, 3] (beam elevation rad, azimuth rad, range m) the returns before jitter,
+    ``return_beam`` int64 [R] the index of each return's beam in :func:`beam_directions` order."""
 
     observed: np.ndarray
     invalid: np.ndarray
     occluded: np.ndarray
     points: np.ndarray
     returns: np.ndarray
+    return_beam: np.ndarray
 
 
 def beam_directions(config: HaloConfig = HaloConfig()) -> tuple[np.ndarray, np.ndarray]:
@@ -206,4 +208,6 @@ def render_sweep(
     invalid = occupancy & ~observed
     occluded = ~free_seen.reshape(occupancy.shape)
     returns = np.stack([el[beams], az[beams], ranges], axis=1).astype(np.float32)
-    return HaloResult(observed=observed, invalid=invalid, occluded=occluded, points=points, returns=returns)
+    return HaloResult(
+        observed=observed, invalid=invalid, occluded=occluded, points=points, returns=returns, return_beam=beams
+    )
