@@ -77,6 +77,12 @@ class _Canvas:
         self.top[xs, ys] = z0 + height
 
     # -- solids --------------------------------------------------------------------------------
+    def _above_ground(self, x0, x1, y0, y1, z0, z1) -> np.ndarray:
+        """bool [x1-x0, y1-y0, z1-z0]: voxels above their column's ground (nothing is drawn into or
+        under the ground, nor where there is no ground: building interiors are never observed)."""
+        top = self.top[x0:x1, y0:y1, None]
+        return (np.arange(z0, z1)[None, None, :] > top) & (top >= 0)
+
     def box(self, x0, x1, y0, y1, z0, z1, cls: int, *, overwrite: bool = False, keep: float = 1.0) -> None:
         """Fill [x0,x1) x [y0,y1) x [z0,z1) (clipped to the grid) with ``cls``; only empty voxels
         unless ``overwrite``; ``keep`` < 1 drops voxels at random (foliage)."""
@@ -87,6 +93,7 @@ class _Canvas:
             return
         view = self.labels[x0:x1, y0:y1, z0:z1]
         sel = np.ones(view.shape, dtype=bool) if overwrite else view == EMPTY
+        sel &= self._above_ground(x0, x1, y0, y1, z0, z1)
         if keep < 1.0:
             sel &= self.rng.random(view.shape) < keep
         view[sel] = cls
@@ -105,7 +112,7 @@ class _Canvas:
         )
         inside = (gx / rx) ** 2 + (gy / ry) ** 2 + (gz / rz) ** 2 <= 1.0
         view = self.labels[x0c:x1c, y0c:y1c, z0c:z1c]
-        sel = inside & (view == EMPTY)
+        sel = inside & (view == EMPTY) & self._above_ground(x0c, x1c, y0c, y1c, z0c, z1c)
         if keep < 1.0:
             sel &= self.rng.random(view.shape) < keep
         view[sel] = cls
@@ -195,7 +202,9 @@ def _two_wheeler(length: int, height: int, width: int, cls: int, full: bool) -> 
                     t[x, mid, z] = cls
     t[r : length - r, mid, r : r + 2] = cls  # frame
     t[length - r - 1, :, height - 1] = cls  # handlebar
+    t[length - r - 1, mid, r : height] = cls  # stem
     t[r + 1 : r + 3, mid, height - 1] = cls  # saddle
+    t[r + 1, mid, r : height] = cls  # seat post
     return t
 
 
@@ -364,7 +373,14 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
                     fy = int(info["edge"][x] + side * (back + setback))
                     ylo, yhi = (fy, fy + side * depth) if side > 0 else (fy + side * depth + 1, fy + 1)
                     ylo, yhi = min(ylo, yhi), max(ylo, yhi)
-                    cv.labels[x, max(ylo, 0) : max(yhi, 0), cv.base(x) : min(cv.base(x) + height, nz)] = BUILDING
+                    ys_ = np.arange(max(ylo, 0), max(yhi, 0))
+                    if ys_.size:  # the facade stands on the ground of each column
+                        t = cv.top[x, ys_].astype(np.int64)
+                        z_lo = np.where(t >= 0, t + 1, cv.base(x))[:, None]
+                        zz = np.arange(nz)[None, :]
+                        wall = (zz >= z_lo) & (zz < cv.base(x) + height)
+                        yi, zi = np.nonzero(wall)
+                        cv.labels[x, ys_[yi], zi] = BUILDING
                     # the interior behind the facade is unobserved: no ground, no label
                     far = slice(yhi, ny) if side > 0 else slice(0, max(ylo, 0))
                     cv.labels[x, far, :] = EMPTY
