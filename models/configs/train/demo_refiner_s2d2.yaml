@@ -1,11 +1,11 @@
 # Demo S2D2 refiner for the bundled deployment, trained on a 2-core CPU shared with other jobs.
 # Conditioned on the frozen demo base (lmscnet-ps3-demo): its argmax predictions on PS³ frames the
-# base never trained on (frames 59..98 of seed 1000; the base used frames 0..58), written by
+# base never trained on (frames 59..74 and 79..94 of seed 1000; the base used frames 0..58), written by
 #   gssc dump-base --model models/zoo/lmscnet-ps3-demo --root data/ps3_mine --sequences 00 \
-#       --first 59 --limit 40 --out runs/base_demo/predictions
+#       --first 59 --limit 20 --out runs/base_demo/predictions  (and --first 79)
 # The objective is the full SPEC §6 loss (defaults of DiffusionLossConfig). Deviations from the paper's
 # recipe (paper_refiner_s2d2.yaml), forced by the CPU budget: the s2d2-tiny width (4 channels at L0
-# instead of 32), random 48x48 x/y crops (the U-Net is fully convolutional; full z), a few hundred
+# instead of 32), random 48x48 x/y crops centred on observed voxels (the U-Net is fully convolutional; full z), a few hundred
 # steps, lr 2e-3 instead of 1e-4 (cosine to 1e-6 over the short run), batch 2, and EMA decay 0.9
 # (0.9999 would average over ~10,000 steps, far more than the run has; deployment uses the EMA).
 task: refiner
@@ -19,9 +19,15 @@ data:
     - root: data/ps3_mine
       sequences: ["00"]
       first: 59
-      limit: 40
+      limit: 16
+      base_predictions: runs/base_demo/predictions
+    - root: data/ps3_mine
+      sequences: ["00"]
+      first: 79
+      limit: 16
       base_predictions: runs/base_demo/predictions
   crop_xy: [48, 48]
+  crop_around_occupied: true
   flips: true
   rot90: true
 optim:
@@ -31,11 +37,11 @@ optim:
   lr_schedule: cosine
   min_lr: 1.0e-6
   grad_clip: 1.0
-  steps: 200
+  steps: 80
   batch_size: 2
   micro_batch: 1
   ema_decay: 0.9
-  time_limit_s: 2400
+  time_limit_s: 1260
 loss: {}
 schedule: {num_timesteps: 100, beta_start: 1.0e-4, beta_end: 0.1}
 output:
@@ -44,4 +50,4 @@ output:
   checkpoint_every: 10
   export_dir: runs/refiner_demo/export
   onnx: false
-notes: "Demo refiner trained on synthetic PS3-style pairs only, conditioned on lmscnet-ps3-demo's predictions."
+notes: "Demo refiner trained on synthetic PS3-style pairs only, conditioned on lmscnet-ps3-demo predictions. Started with a 150-step cosine; at step 10 resumed with the cosine shortened to 80 steps once the CPU speed (~18 s a step) was known."
