@@ -34,9 +34,39 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def temporary_repository(refiner_config: str, base: str) -> Path:
+    """A repository in a temporary directory: the bundled ``base`` (copied) and a random-init refiner of
+    ``refiner_config`` whose card says so; ``deployment.json`` names both."""
+    import shutil
+    import tempfile
+
+    import torch
+
+    from models.checkpoints import ModelCard, save_checkpoint
+    from models.refiner import S2D2Denoiser
+    from models.schedulers import DiffusionSchedule
+    from models.semkitti import CLASS_NAMES
+
+    root = Path(tempfile.mkdtemp(prefix="gssc-overhead-repo-"))
+    shutil.copytree(REPO / "models" / "zoo" / base, root / base)
+    torch.manual_seed(0)
+    model = S2D2Denoiser(refiner_config)
+    name = f"{refiner_config}-random-init"
+    card = ModelCard(name=name, kind="refiner", architecture="s2d2", config={"preset": refiner_config},
+                     grid=(256, 256, 32), num_classes=20, class_names=list(CLASS_NAMES),
+                     schedule=DiffusionSchedule().to_dict(),
+                     notes="RANDOM-INIT weights (torch.manual_seed(0)), never trained: only for timing the service")
+    save_checkpoint(root / name, model, card)
+    (root / "deployment.json").write_text(json.dumps({"base": base, "refiner": name}) + "\n")
+    return root
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repository", default=None, help="model repository (default: bundled models/zoo)")
+    parser.add_argument("--refiner-config", default=None, help="build a temporary repository instead: the bundled "
+                        "base named by --base plus a RANDOM-INIT refiner of this config (for timing only)")
+    parser.add_argument("--base", default="lmscnet-ps3-demo", help="bundled base for --refiner-config")
     parser.add_argument("--execution-path", default=None, help="GSSC_EXECUTION_PATH for the server (default: its setting)")
     parser.add_argument("--requests", type=int, default=5)
     parser.add_argument("--ready-timeout-s", type=float, default=900.0)
@@ -52,6 +82,8 @@ def main(argv=None) -> int:
     _, occupancy = real_scene(root, "08", "000000")
     port = _free_port()
     env = dict(os.environ, GSSC_PORT=str(port), GSSC_HOST="127.0.0.1")
+    if args.refiner_config:
+        args.repository = str(temporary_repository(args.refiner_config, args.base))
     if args.repository:
         env["GSSC_MODEL_REPOSITORY"] = str(Path(args.repository).resolve())
     if args.execution_path:
@@ -92,6 +124,7 @@ def main(argv=None) -> int:
         print(f"median over {len(rows)}: wall {summary['wall_s']:.3f} s, model {summary['model_s']:.3f} s, overhead "
               f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request")
         if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps({"summary": summary, "requests": rows, "grid": [256, 256, 32],
                                                    "execution_path": args.execution_path}, indent=2) + "\n")
         return 0

@@ -225,6 +225,7 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             del out, fresh
 
     ref_seconds = statistics.median(times[reference])
+    ref_best = min(times[reference])
     ref_labels = outputs[reference].argmax(1)
     rows = []
     for name in names:
@@ -237,6 +238,8 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         peak = peaks.for_dtype(dtype) if peaks else None
         rows.append({
             "name": name, "seconds": seconds, "speedup": ref_seconds / seconds, "peak_rss_mb": rss[name],
+            # best of the rounds: on a shared machine, contention only ever adds time
+            "best_seconds": min(times[name]), "best_speedup": ref_best / min(times[name]),
             "gflops": gflops, "peak_fraction": (gflops / peak) if peak else None,
             "compute_dtype": str(dtype).replace("torch.", ""), "warmup_seconds": warmup[name],
             "times": times[name],
@@ -302,14 +305,15 @@ def format_table(result: dict) -> str:
         p = result["peaks_gflops"]
         lines.append(f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "
                      f"Conv3d fp32 {p['conv3d_fp32']:.0f}, bf16 {p['conv3d_bf16']:.0f}")
-    lines.append(f"{'path':<20}{'seconds':>9}{'speedup':>9}{'peak MB':>9}{'GFLOP/s':>9}{'of peak':>9}"
-                 f"{'agree':>9}{'warm-up s':>11}")
+    lines.append(f"{'path':<20}{'seconds':>9}{'speedup':>9}{'best s':>9}{'best x':>9}{'peak MB':>9}{'GFLOP/s':>9}"
+                 f"{'of peak':>9}{'agree':>9}{'warm-up s':>11}")
     for row in result["paths"]:
         if "error" in row:
             lines.append(f"{row['name']:<20}  unavailable: {row['error']}")
             continue
         frac = f"{100 * row['peak_fraction']:.0f}%" if row.get("peak_fraction") is not None else "-"
-        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['speedup']:>8.2f}x{row['peak_rss_mb']:>9.0f}"
+        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['speedup']:>8.2f}x{row['best_seconds']:>9.3f}"
+                     f"{row['best_speedup']:>8.2f}x{row['peak_rss_mb']:>9.0f}"
                      f"{row['gflops']:>9.0f}{frac:>9}{100 * row['agreement']:>8.3f}%{row['warmup_seconds']:>11.1f}")
     return "\n".join(lines)
 

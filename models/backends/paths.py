@@ -10,8 +10,7 @@ the setting ``GSSC_EXECUTION_PATH`` (``auto`` = :func:`select_default_path`), th
 CPU paths: ``eager`` (float32, the reference), ``channels_last``, ``bf16_autocast``, ``bf16`` and
 ``compile`` (float32 ``torch.compile``) come from :mod:`models.backends.torch_backend`, ``onnxruntime``
 from :mod:`models.backends.onnx_backend`; this module adds ``compile_bf16`` (``torch.compile`` of the
-pure bf16 channels-last network, SPEC §10's fastest dense path), ``onnxruntime_tuned`` (onnxruntime
-with intra-op threads = cores, sequential execution, no spinning), ``fast`` (the exact reformulation of
+pure bf16 channels-last network, SPEC §10's fastest dense path), ``fast`` (the exact reformulation of
 :mod:`models.backends.fast_denoiser`, float32), ``fast_bf16`` (the same in bfloat16) and
 ``fast_bf16_compile`` / ``fast_compile`` (its element-wise block tails compiled, bf16 / float32).
 GPU paths (only where CUDA is available): ``cuda_fp32``, ``cuda_fp16_graph``, ``cuda_bf16_graph``
@@ -118,10 +117,6 @@ def _ort(provider: str) -> Callable[[], tuple[bool, str]]:
     return check
 
 
-def _cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def _eval_copy(model: nn.Module, device: str) -> nn.Module:
     m = copy.deepcopy(model).eval().to(device)
     for p in m.parameters():
@@ -142,24 +137,6 @@ def _build_compile_bf16(module, device="cpu", **_):
     encoder.forward = torch.compiler.disable(encoder.forward)
     backend._runner = torch.compile(backend._runner, dynamic=False)
     backend.name = "torch-compile_bf16"
-    return backend
-
-
-def _build_onnxruntime_tuned(module, device="cpu", grid=None, onnx_path=None, **_):
-    """onnxruntime with intra-op threads = cores, sequential execution and no spin-waiting (the CPU
-    is shared); same exported graph as ``onnxruntime``."""
-    from models.backends.onnx_backend import _build_onnx
-
-    backend = _build_onnx(module, device, grid=grid, onnx_path=onnx_path, threads=_cpu_count())
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.intra_op_num_threads = _cpu_count()
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    backend.session = ort.InferenceSession(str(backend.onnx_path), options, providers=["CPUExecutionProvider"])
-    backend.name = "onnxruntime_tuned"
     return backend
 
 
@@ -280,9 +257,6 @@ _F32, _BF16, _F16 = torch.float32, torch.bfloat16, torch.float16
 for _path in (
     ExecutionPath("compile_bf16", _build_compile_bf16, "torch.compile of the pure bfloat16 channels-last network",
                   compute_dtype=_BF16, available=_compile_ok, compiles=True),
-    ExecutionPath("onnxruntime_tuned", _build_onnxruntime_tuned,
-                  "onnxruntime CPU, ORT_ENABLE_ALL, sequential, threads = cores, no spinning",
-                  exact=True, available=_ort("CPUExecutionProvider")),
     ExecutionPath("fast", _fast("fast", _F32), "exact reformulation (z-profile BEV, sparse LiDAR, folded "
                   "time, per-request conditioning), float32 channels-last", exact=True),
     ExecutionPath("fast_compile", _fast("fast_compile", _F32, compile_tails=True),
@@ -316,7 +290,7 @@ REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 # Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
 SPEED_ORDER = {
     "cpu": ["fast_bf16_compile", "fast_bf16", "compile_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
-            "channels_last", "onnxruntime_tuned", "onnxruntime", "eager"],
+            "channels_last", "onnxruntime", "eager"],
     "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
 }
 
@@ -379,4 +353,16 @@ def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str 
     ok, why = path.available()
     if not ok:
         raise RuntimeError(f"execution path {name!r} is not available here: {why}")
-    return path.build(module, device, **options)
+    return path.build(module, device, **_accepted(path.build, options))
+
+
+def _accepted(build: Callable, options: dict) -> dict:
+    """The ``options`` a builder takes (all of them if it has ``**kwargs``): callers may pass options
+    such as ``grid`` that only some paths use."""
+    import inspect
+
+    params = inspect.signature(build).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return options
+    names = {p.name for p in params}
+    return {k: v for k, v in options.items() if k in names}
