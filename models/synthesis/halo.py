@@ -66,7 +66,8 @@ class HaloResult:
     """One rendered sweep. Grids are bool ``grid_shape``; ``points`` float32 [N, 4] (x, y, z in metres
     in the LiDAR frame, remission 0) are the jittered samples that marked an occupied voxel;
     ``returns`` float32 [R, 3] (beam elevation rad, azimuth rad, range m) the returns before jitter,
-    ``return_beam`` int64 [R] the index of each return's beam in :func:`beam_directions` order."""
+    ``return_beam`` int64 [R] the index of each return's beam in :func:`beam_directions` order,
+    ``point_voxel`` int64 [N] the flat index of the voxel each point marked."""
 
     observed: np.ndarray
     invalid: np.ndarray
@@ -74,6 +75,7 @@ class HaloResult:
     points: np.ndarray
     returns: np.ndarray
     return_beam: np.ndarray
+    point_voxel: np.ndarray
 
 
 def beam_directions(config: HaloConfig = HaloConfig()) -> tuple[np.ndarray, np.ndarray]:
@@ -209,5 +211,6 @@ def render_sweep(
     occluded = ~free_seen.reshape(occupancy.shape)
     returns = np.stack([el[beams], az[beams], ranges], axis=1).astype(np.float32)
     return HaloResult(
-        observed=observed, invalid=invalid, occluded=occluded, points=points, returns=returns, return_beam=beams
+        observed=observed, invalid=invalid, occluded=occluded, points=points, returns=returns, return_beam=beams,
+        point_voxel=svid[hit],
     )

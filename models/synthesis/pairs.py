@@ -20,13 +20,15 @@ from models.synthesis.scenes import SceneConfig, generate_scene
 class ScenePair:
     """One synthetic frame. ``labels`` uint8 train ids [256, 256, 32] (the complete scene);
     ``occupancy`` bool [256, 256, 32] (the sweep, the ``voxels/*.bin`` input); ``invalid`` and
-    ``occluded`` bool [256, 256, 32]; ``points`` float32 [N, 4] (the sweep's points, remission 0)."""
+    ``occluded`` bool [256, 256, 32]; ``points`` float32 [N, 4] (the sweep's points, remission 0);
+    ``point_labels`` uint8 [N] the train id of the voxel each point marked."""
 
     labels: np.ndarray
     occupancy: np.ndarray
     invalid: np.ndarray
     occluded: np.ndarray
     points: np.ndarray
+    point_labels: np.ndarray
     seed: int
     index: int
 
@@ -56,6 +58,7 @@ def generate_pair(
         invalid=sweep.invalid,
         occluded=sweep.occluded,
         points=sweep.points,
+        point_labels=labels.reshape(-1)[sweep.point_voxel],
         seed=int(seed),
         index=int(index),
     )

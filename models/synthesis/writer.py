@@ -1,8 +1,8 @@
 """Write synthetic pairs as a SemanticKITTI root that `gssc eval` and the trainers read directly.
 
 Layout: ``<root>/sequences/XX/voxels/NNNNNN.{bin,label,invalid,occluded}`` (labels as uint16 raw ids),
-``<root>/sequences/XX/velodyne/NNNNNN.bin`` and ``labels/NNNNNN.label`` (the sweep's points and their
-voxel's raw label), and ``<root>/synth.json`` (what generated the root).
+``<root>/sequences/XX/velodyne/NNNNNN.bin`` and ``labels/NNNNNN.label`` (the sweep's points and the
+raw label of the voxel each one marked), and ``<root>/synth.json`` (what generated the root).
 
 Split names map to sequence ids with the official splits (``models.semkitti.SPLITS``): ``train`` ->
 00..07, 09, 10; ``valid`` -> 08; ``test`` -> 11..21; or an explicit comma-separated list of sequence
@@ -64,17 +64,9 @@ def write_pair(frame: Frame, pair: ScenePair) -> None:
     atomic(frame.occluded_path, lambda p: write_bits(p, pair.occluded))
     pts = np.ascontiguousarray(pair.points, dtype=np.float32)
     atomic(frame.scan_path, lambda p: pts.tofile(p))
-    atomic(frame.point_label_path, lambda p: _point_labels(pts, raw).tofile(p))
+    point_raw = train_to_raw(pair.point_labels).astype(np.uint32)  # semantic in the low 16 bits, instance 0
+    atomic(frame.point_label_path, lambda p: point_raw.tofile(p))
     atomic(frame.occupancy_path, lambda p: write_bits(p, pair.occupancy))
-
-
-def _point_labels(points: np.ndarray, raw: np.ndarray) -> np.ndarray:
-    """uint32 per point: the raw label of the voxel the point lies in (instance 0)."""
-    from models.semkitti import GRID_MIN_M, VOXEL_SIZE_M
-
-    idx = np.floor((points[:, :3] - np.asarray(GRID_MIN_M, np.float32)) / np.float32(VOXEL_SIZE_M)).astype(np.int64)
-    idx = np.clip(idx, 0, np.asarray(raw.shape) - 1)
-    return raw[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.uint32)
 
 
 def write_manifest(root: str | os.PathLike, info: dict) -> None:
