@@ -29,6 +29,16 @@ from models.bases.sparse import (  # noqa: E402
 C_IN, C_OUT = 2, 3
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # These tests call spconv layers directly, outside the bases' spconv_threads guard; spconv 2.3.8's
+    # CPU kernels race with more than one torch thread (see models.bases.sparse), so pin one here too.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _block_input(shape=(7, 7, 7), q=(3, 3, 3), channel=1):
     """Every voxel of a small block is a site; one site carries a unit feature on ``channel``."""
     coords = torch.tensor(np.indices(shape).reshape(3, -1).T, dtype=torch.int32)
