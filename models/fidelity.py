@@ -229,6 +229,7 @@ def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = S2D2Denoiser(config).train()
+    model.lidar_encoder.eval()  # BatchNorm on a crop's few active sites: keep the running statistics
     optim = torch.optim.Adam(model.parameters(), lr=lr)
     for _ in tqdm(range(steps), desc=f"copy-training {config}"):
         s = scenes[int(rng.integers(len(scenes)))]
@@ -241,5 +242,5 @@ def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, 
         optim.zero_grad()
         loss.backward()
         optim.step()
-    log.info("copy-trained %s for %d steps; last loss %.4f", config, steps, float(loss))
+    log.info("copy-trained %s for %d steps; last loss %.4f", config, steps, float(loss.detach()))
     return model.eval()
