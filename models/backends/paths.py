@@ -289,7 +289,7 @@ REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 
 # Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
 SPEED_ORDER = {
-    "cpu": ["fast_bf16_compile", "fast_bf16", "compile_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
+    "cpu": ["compile_bf16", "fast_bf16_compile", "fast_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
             "channels_last", "onnxruntime", "eager"],
     "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
 }
