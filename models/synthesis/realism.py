@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from models.semkitti import GRID_MIN_M, GRID_SHAPE, SENSOR_VOXEL, VOXEL_SIZE_M, read_bits
+from models.semkitti import CLASS_NAMES, GRID_SHAPE, SENSOR_VOXEL, VOXEL_SIZE_M, read_bits
+from models.synthesis.filters import SEMANTIC_KITTI_PRIOR, js_divergence
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +76,7 @@ class RealismReport:
     synthetic_scene_fraction: np.ndarray  # [n_synthetic] occupied fraction of the complete scenes
     real_keys: list[str]
     synthetic_seed: int
+    synthetic_class_counts: np.ndarray  # [20] voxel counts of the complete synthetic scenes
 
     @property
     def ratio(self) -> np.ndarray:
@@ -120,7 +122,21 @@ class RealismReport:
             },
             "rings": rings,
             "failing_rings_up_to_40m": self.failing_rings(),
+            "class_frequency_percent_of_occupied": {
+                name: {"synthetic": float(s), "spec": float(p)}
+                for name, s, p in zip(CLASS_NAMES[1:], *self.class_shares())
+            },
+            "class_js_divergence": self.class_divergence(),
         }
+
+    def class_shares(self) -> tuple[np.ndarray, np.ndarray]:
+        """(synthetic, SPEC §3) percent of the occupied voxels per class 1..19."""
+        syn = self.synthetic_class_counts[1:] / self.synthetic_class_counts[1:].sum()
+        spec = SEMANTIC_KITTI_PRIOR[1:] / SEMANTIC_KITTI_PRIOR[1:].sum()
+        return 100 * syn, 100 * spec
+
+    def class_divergence(self) -> float:
+        return js_divergence(self.synthetic_class_counts, SEMANTIC_KITTI_PRIOR)
 
     def markdown(self) -> str:
         lines = [
@@ -140,6 +156,17 @@ class RealismReport:
                 f"{self.synthetic_min[r]:.0f}–{self.synthetic_max[r]:.0f} | "
                 f"{'–' if np.isnan(ratio) else f'{ratio:.2f}'} |"
             )
+        syn, spec = self.class_shares()
+        lines += [
+            "",
+            f"Class shares of the occupied voxels of the complete synthetic scenes vs SPEC §3 (Jensen–Shannon "
+            f"divergence {self.class_divergence():.3f}):",
+            "",
+            "| class | synthetic % | SPEC % | ratio |",
+            "|---|---:|---:|---:|",
+        ]
+        for name, a, b in zip(CLASS_NAMES[1:], syn, spec):
+            lines.append(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.2f} |")
         return "\n".join(lines)
 
 
@@ -153,11 +180,13 @@ def compare(real_root: str | Path, scenes: int, seed: int, progress: bool = True
     real_prof = np.stack([ring_profile(g) for _, g in real])
     real_frac = np.array([g.mean() for _, g in real])
     syn_prof, syn_frac, scene_frac = [], [], []
+    class_counts = np.zeros(20, dtype=np.float64)
     for i in tqdm(range(scenes), desc="realism", unit="scene", disable=not progress):
         pair = generate_pair(seed, i)
         syn_prof.append(ring_profile(pair.occupancy))
         syn_frac.append(pair.occupancy.mean())
         scene_frac.append((pair.labels > 0).mean())
+        class_counts += np.bincount(pair.labels.ravel(), minlength=20)[:20]
     syn_prof = np.stack(syn_prof)
     n_rings = real_prof.shape[1]
     return RealismReport(
@@ -166,6 +195,7 @@ def compare(real_root: str | Path, scenes: int, seed: int, progress: bool = True
         synthetic_mean=syn_prof.mean(0), synthetic_min=syn_prof.min(0), synthetic_max=syn_prof.max(0),
         real_fraction=real_frac, synthetic_fraction=np.asarray(syn_frac),
         synthetic_scene_fraction=np.asarray(scene_frac), real_keys=[k for k, _ in real], synthetic_seed=seed,
+        synthetic_class_counts=class_counts,
     )
 
 
