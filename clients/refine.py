@@ -127,7 +127,7 @@ class LocalRefiner:
         check_refiner_card(card, model_dir)
         self.card = card
         self.pipeline = RefinementPipeline(TorchBackend(module, device=device), None,
-                                           DiffusionSchedule(**(card.schedule or {})), device=device)
+                                           DiffusionSchedule.from_dict(card.schedule), device=device)
         self.identity = refiner_identity(card, device, torch.get_num_threads())
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
@@ -261,6 +261,7 @@ class RefineJob:
     retries: int = 2
     backoff_s: float = 0.5
     description: str | None = None
+    base_layout: str | None = None  # None: detect; "semantickitti" or "refiner" when a root holds both
 
     def frames(self) -> list[Frame]:
         """Every frame of the job; raises one :class:`MissingFilesError` listing every missing
@@ -274,7 +275,7 @@ class RefineJob:
 
     def base_folder(self) -> PredictionFolder:
         """The base predictions (SemanticKITTI layout, or the official refiner's ``XX/NNNNNN_pred.npy``)."""
-        return PredictionFolder(self.base_predictions)
+        return PredictionFolder(self.base_predictions, layout=self.base_layout)
 
     def job_spec(self, refiner_identity: dict) -> dict:
         return {"refiner": refiner_identity, "steps": self.steps, "tta": self.tta}

@@ -59,6 +59,7 @@ def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
     import torch
 
     from models.checkpoints import ModelCard, build_architecture, save_checkpoint
+    from models.schedulers import DiffusionSchedule
     from models.semkitti import CLASS_NAMES
 
     torch.manual_seed(seed)
@@ -67,7 +68,7 @@ def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
     module = build_architecture("s2d2", config)
     save_checkpoint(directory, module, ModelCard(
         name=directory.name, kind="refiner", architecture="s2d2", config=config, grid=GRID_SHAPE,
-        class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
+        class_names=list(CLASS_NAMES), schedule=DiffusionSchedule().to_dict(),  # as the trainer writes it
         notes="random weights for tests; not a trained model"))
     return directory
 

@@ -93,7 +93,7 @@ class SGSC(SSCBase):
             raise ValueError(f"SGSC grid {grid} must be divisible by {cfg.grid_divisor} (the denoiser's levels)")
         self.grid = grid
         self.num_classes = cfg.num_classes
-        self.schedule = DiffusionSchedule(**(schedule or {}))
+        self.schedule = DiffusionSchedule.from_dict(schedule)
         self.config = {"denoiser": cfg.to_dict(), "bev_width": int(bev_width), "grid": list(grid),
                        "schedule": dict(schedule or {})}
         self.denoiser = S2D2Denoiser(cfg)

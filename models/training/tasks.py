@@ -86,7 +86,7 @@ class DiffusionTask:
         self.source = source
         self.needs_base_predictions = source == "base"
         self.config = DiffusionLossConfig.from_dict(loss_config)
-        self.schedule = DiffusionSchedule(**schedule_config)
+        self.schedule = DiffusionSchedule.from_dict(schedule_config)
         self.class_weights = class_balanced_weights(
             beta=self.config.cb_beta, total=self.config.cb_total, cap=self.config.cb_cap,
             empty_weight=self.config.cb_empty_weight)
