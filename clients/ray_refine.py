@@ -37,10 +37,11 @@ class RefineActor:
     ``{"frame": [..], "sha256": [..], "error": [..]}`` (an empty string where there is none)."""
 
     def __init__(self, model_dir: str, dataset: str, base_predictions: str, output: str, steps: int, tta: str,
-                 retries: int, backoff_s: float, device: str = "cpu", threads: int = 1):
+                 retries: int, backoff_s: float, device: str = "cpu", threads: int = 1,
+                 base_layout: str | None = None):
         self.refiner = LocalRefiner(model_dir, device=device, threads=threads)
         self.dataset, self.output = Path(dataset), Path(output)
-        self.base = PredictionFolder(base_predictions)
+        self.base = PredictionFolder(base_predictions, layout=base_layout)
         self.steps, self.tta, self.retries, self.backoff_s = steps, tta, retries, backoff_s
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -103,7 +104,7 @@ def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str
                     model_dir=str(model_dir), dataset=str(job.dataset.resolve()),
                     base_predictions=str(job.base_predictions.resolve()), output=str(job.output.resolve()),
                     steps=job.steps, tta=job.tta, retries=job.retries, backoff_s=job.backoff_s, device=device,
-                    threads=threads,
+                    threads=threads, base_layout=job.base_layout,
                 ),
                 batch_size=1,
                 concurrency=max(1, min(job.workers, len(todo))),

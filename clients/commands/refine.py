@@ -24,6 +24,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--output", required=True, type=Path, help="root the refined predictions are written under")
     p.add_argument("--split", default="valid", choices=("train", "valid", "test"), help="split to refine (default valid)")
     p.add_argument("--sequences", nargs="+", default=None, help="only these sequences (e.g. 11 12)")
+    p.add_argument("--base-layout", default=None, choices=("semantickitti", "refiner"),
+                   help="layout of --base-predictions when the root holds both (as `gssc dump-base` writes): "
+                   "sequences/XX/predictions/NNNNNN.label (semantickitti) or XX/NNNNNN_pred.npy (refiner); "
+                   "default: detected")
     p.add_argument("--model", default=None,
                    help="refiner: a checkpoint directory or a name in --model-repo (default: deployment.json's refiner)")
     p.add_argument("--model-repo", type=Path, default=None, help="model repository (default: the bundled models/zoo)")
@@ -55,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         dataset=args.dataset, base_predictions=args.base_predictions, output=args.output, split=args.split,
         sequences=args.sequences, steps=args.steps, tta=args.tta, workers=args.workers, resume=args.resume,
         zip_path=args.zip_path, retries=args.retries, description=args.description,
+        base_layout=args.base_layout,
     )
     log.info("refine: %s", {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"})
     try:

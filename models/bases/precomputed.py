@@ -99,7 +99,7 @@ class PredictionFolder:
                     "sequences/XX/predictions/NNNNNN.label (uint16 raw ids) or XX/NNNNNN_pred.npy (uint8 train ids)")
             if len(present) > 1:
                 raise FormatError(f"{self.root}: holds predictions in both layouts ({', '.join(present)}); "
-                                  "pass layout= to choose one")
+                                  "choose one (layout=, or --base-layout on the command line)")
             layout = present[0]
         elif not found[layout]:
             raise FormatError(f"{self.root}: no predictions in the {layout!r} layout")

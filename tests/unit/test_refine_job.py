@@ -142,3 +142,21 @@ def test_model_resolution_by_path_name_and_deployment(tmp_path):
     assert resolve_model_dir(None, repo) == repo / "s2d2-b"
     with pytest.raises(RefineError, match="unknown model 'nope'.*known: s2d2-a, s2d2-b"):
         resolve_model_dir("nope", repo)
+
+
+def test_a_root_holding_both_layouts_needs_base_layout(dataset):
+    """`gssc dump-base` writes both layouts into one root: the job refuses to guess and names the
+    option, and with base_layout it reads the chosen one."""
+    tmp, keys = dataset
+    for key in keys:  # add the official refiner's layout beside the SemanticKITTI one
+        seq, fid = key.split("/")
+        raw = read_labels(tmp / "base" / "sequences" / seq / "predictions" / f"{fid}.label")
+        (tmp / "base" / seq).mkdir(exist_ok=True)
+        np.save(tmp / "base" / seq / f"{fid}_pred.npy", RAW_TO_TRAIN[raw])
+    with pytest.raises(ValueError, match="--base-layout"):
+        _job(tmp).frames()
+    for layout in ("semantickitti", "refiner"):
+        job = _job(tmp, base_layout=layout)
+        assert job.base_folder().layout == layout
+        report = run_refine(job, ShiftRefiner())
+        assert report.ok and report.refined + report.resumed == 3
