@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from models.bases.precomputed import PredictionFolder
+from models.deployment import ZOO_DIR, deployment_model_dir
 from models.semkitti import GRID_SHAPE, LABEL_BYTES, FormatError, Frame, list_frames, read_bits, train_to_raw
 
 log = logging.getLogger(__name__)
@@ -58,29 +59,17 @@ class FrameRefiner(Protocol):
 # Model resolution and the two refiners (in-process, through a server)
 
 
-def default_model_repository() -> Path:
-    """The bundled model repository (``models/zoo``) of this installation."""
-    import models
-
-    return Path(models.__file__).resolve().parent / "zoo"
-
-
 def resolve_model_dir(model: str | None, repository: str | os.PathLike | None = None) -> Path:
     """A checkpoint directory from ``model``: an existing directory path, or a name inside the
     model repository, or (``None``) the refiner named by the repository's ``deployment.json``."""
-    repo = Path(repository) if repository else default_model_repository()
+    repo = Path(repository) if repository else ZOO_DIR
     if model and Path(model).is_dir():
         return Path(model)
     if model is None:
-        deployment = repo / "deployment.json"
-        if not deployment.is_file():
-            raise RefineError(f"no --model given and no {deployment} naming a default refiner")
-        spec = json.loads(deployment.read_text())
-        model = spec.get("refiner")
-        if isinstance(model, dict):
-            model = model.get("name")
-        if not model:
-            raise RefineError(f"{deployment} names no 'refiner'")
+        try:
+            return deployment_model_dir("refiner", repo)
+        except (FileNotFoundError, ValueError) as exc:
+            raise RefineError(f"no --model given and no usable default refiner: {exc}") from None
     candidate = repo / model
     if not (candidate / "config.json").is_file():
         known = sorted(p.name for p in repo.iterdir() if (p / "config.json").is_file()) if repo.is_dir() else []

@@ -22,13 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from models.deployment import DEPLOYMENT_FILE, ZOO_DIR as BUNDLED_REPOSITORY
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
 from service.errors import BadInput, NotFound
 
 logger = logging.getLogger(__name__)
 
-BUNDLED_REPOSITORY = Path(__file__).resolve().parents[1] / "models" / "zoo"
-DEPLOYMENT_FILE = "deployment.json"
 CLIENT_BASE = "client"  # the base name meaning "the client sent its own base prediction"
 
 

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from models.checkpoints import load_checkpoint
     from models.semkitti import list_frames, read_bits, train_to_raw, write_labels
     from models.training.datasets import base_prediction_paths
-    from models.training.zoo import deployment_model_dir
+    from models.deployment import deployment_model_dir
 
     if args.first < 0 or (args.limit is not None and args.limit < 1):
         raise SystemExit("--first must be >= 0 and --limit >= 1")

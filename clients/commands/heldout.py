@@ -216,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
 
     from models.checkpoints import ModelCard
     from models.metrics import SSCScores
-    from models.training.zoo import deployment_model_dir
+    from models.deployment import deployment_model_dir
 
     if args.scenes < 1 or args.seed < 0:
         raise SystemExit("--scenes must be >= 1 and --seed >= 0")

@@ -10,7 +10,7 @@ import torch
 
 from models.checkpoints import load_checkpoint
 from models.training.tasks import build_model
-from models.training.zoo import DEPLOYMENT_FILE, ZOO_DIR, deployment_model_dir
+from models.deployment import DEPLOYMENT_FILE, ZOO_DIR, deployment_model_dir
 
 
 def test_deployment_names_loadable_trained_models():

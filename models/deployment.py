@@ -1,13 +1,14 @@
 """The bundled model repository ``models/zoo/``: one directory per model (``config.json`` model card,
 ``model.safetensors``, ``model_ema.safetensors``) and ``deployment.json`` naming the default base and
-refiner the service loads (``{"base": NAME, "refiner": NAME}``)."""
+refiner the service loads (``{"base": NAME, "refiner": NAME}``). The command line (dump-base, heldout, refine) resolves its
+default models here; the service's ModelRepository reads the same file from these constants."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-ZOO_DIR = Path(__file__).resolve().parents[1] / "zoo"
+ZOO_DIR = Path(__file__).resolve().parent / "zoo"
 DEPLOYMENT_FILE = "deployment.json"
 
 
