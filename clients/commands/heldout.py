@@ -9,8 +9,9 @@ scores each with the official semantics (``SSCConfusion.add_raw`` on raw ids wit
 ``per_class`` (percent), plus a paired bootstrap 95 % interval over scenes of
 (refined_n1 − base) mIoU and (``--plot``) a per-class bar chart.
 
-``--cache DIR`` keeps each generated scene and its base prediction (``.npz``, keyed by seed, index and
-the base's weights hash) so a second run, or a run after ``--prepare-only`` (generate + base, no
+``--cache DIR`` keeps each generated scene and its base prediction (``.npz``, keyed by seed, index,
+a fingerprint of the generator's source (``models/synthesis/*.py``, so a changed generator never reuses
+stale scenes) and the base's weights hash) so a second run, or a run after ``--prepare-only`` (generate + base, no
 refiner), only runs the refiner. ``--subset K`` runs N = 4 and N = 1 + D₄ (4 and 8 denoiser forwards a scene) on the first K scenes
 only, for machines where the whole set would take too long; the JSON records how many scenes each
 variant saw, and the bootstrap always uses every scene."""
@@ -75,12 +76,25 @@ def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: st
     _STATE["base_hash"] = base_card.files.get("model_ema.safetensors", base_card.files.get("model.safetensors", ""))[:12]
     _STATE["cache"] = Path(cache) if cache else None
     _STATE["prepare_only"] = prepare_only
+    _STATE["generator_hash"] = generator_fingerprint()
     if not prepare_only:
         refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
         schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
         _STATE["pipe"] = RefinementPipeline(refiner, base=base, schedule=schedule)
         _STATE["refiner_hash"] = refiner_card.files.get("model_ema.safetensors",
                                                         refiner_card.files.get("model.safetensors", ""))[:12]
+
+
+def generator_fingerprint() -> str:
+    """12 hex digits of the sha256 over the sources of ``models/synthesis`` (sorted by name)."""
+    import hashlib
+
+    import models.synthesis
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(models.synthesis.__file__).parent.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:12]
 
 
 def _scene_and_base(seed: int, index: int, timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -91,7 +105,8 @@ def _scene_and_base(seed: int, index: int, timings: dict) -> tuple[np.ndarray, n
     from models.synthesis.pairs import generate_pair
 
     cache: Path | None = _STATE["cache"]
-    path = cache / f"seed{seed}_{index:06d}_base{_STATE['base_hash']}.npz" if cache else None
+    key = f"seed{seed}_{index:06d}_gen{_STATE['generator_hash']}_base{_STATE['base_hash']}"
+    path = cache / f"{key}.npz" if cache else None
     if path is not None and path.exists():
         with np.load(path) as z:
             shape = tuple(z["shape"])
@@ -128,7 +143,8 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
     scores_path = None
     if cache is not None and not _STATE["prepare_only"]:
         # per-scene scores of this (base, refiner) pair, so an interrupted run loses nothing
-        scores_path = cache / f"scores_seed{seed}_{index:06d}_base{_STATE['base_hash']}_ref{_STATE['refiner_hash']}.json"
+        scores_path = cache / (f"scores_seed{seed}_{index:06d}_gen{_STATE['generator_hash']}"
+                               f"_base{_STATE['base_hash']}_ref{_STATE['refiner_hash']}.json")
         if scores_path.exists():
             saved = json.loads(scores_path.read_text())
             wanted = set(VARIANTS) | {"base"} if all_variants else {"base", "refined_n1"}

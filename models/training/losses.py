@@ -171,6 +171,13 @@ class DiffusionLossConfig:
     lovasz_all_weight: float = 0.3
     lovasz_occupied_weight: float = 0.3
     ce_weight: float = 0.0005
+    # Not a loss weight but the timestep draw of the same objective: the probability of training at
+    # t = T − 1 (the N = 1 correction step) instead of t ~ uniform(0..T−1). SPEC §6: 0 (uniform).
+    t_final_fraction: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.t_final_fraction <= 1.0:
+            raise ValueError(f"t_final_fraction must lie in [0, 1], got {self.t_final_fraction}")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "DiffusionLossConfig":

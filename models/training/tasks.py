@@ -120,6 +120,8 @@ class DiffusionTask:
         for i, p in enumerate(positions):
             g = torch.Generator().manual_seed(sample_seed(seed, 13, int(p)))
             t = int(torch.randint(0, int(self.schedule.num_timesteps), (1,), generator=g))
+            if self.config.t_final_fraction > 0.0 and float(torch.rand((), generator=g)) < self.config.t_final_fraction:
+                t = int(self.schedule.num_timesteps) - 1
             ts.append(t)
             a = alpha_bars[t:t + 1].to(torch.float32)
             states.append(draw_training_state(x0[i:i + 1], x_src[i:i + 1], a, g))

@@ -184,3 +184,26 @@ def test_training_state_draw_follows_alpha_bar():
     half = draw_training_state(x0, src, torch.tensor([0.25]), g)
     frac = float(half[0, 3].mean())
     assert 0.2 < frac < 0.3  # 1024 voxels drawn with P(x_0) = 0.25
+
+
+def _task_timesteps(fraction: float, n: int = 64) -> list[int]:
+    from models.training.tasks import make_task
+
+    task = make_task("refiner", {"t_final_fraction": fraction}, {})
+    labels = np.zeros((n, 4, 4, 2), dtype=np.uint8)
+    batch = {"labels": labels, "occupancy": np.zeros_like(labels, dtype=bool), "base_labels": labels}
+    _, t, *_ = task.inputs(batch, list(range(n)), seed=42)
+    return t.tolist()
+
+
+def test_timestep_draw_spec_default_is_uniform_and_final_fraction_pins_t99():
+    uniform = _task_timesteps(0.0)
+    assert all(0 <= t <= 99 for t in uniform) and len(set(uniform)) > 20
+    assert _task_timesteps(1.0) == [99] * 64
+    # half the samples at t = 99: the others keep their uniform draw (each position's own generator)
+    mixed = _task_timesteps(0.5)
+    pinned = [m == 99 and u != 99 for m, u in zip(mixed, uniform)]
+    assert 16 <= sum(pinned) <= 48
+    assert all(m == u for m, u in zip(mixed, uniform) if m != 99)
+    with pytest.raises(ValueError, match="t_final_fraction"):
+        DiffusionLossConfig(t_final_fraction=1.5)
