@@ -57,6 +57,30 @@ class PipelineOutput:
     timings: dict = field(default_factory=dict)
 
 
+def labels_and_confidence(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``probs`` ``[B, K, X, Y, Z]`` float -> (``labels`` ``[B, X, Y, Z]`` uint8 when K <= 256 (else int64),
+    ``confidence`` ``[B, X, Y, Z]`` same float dtype), equal to ``probs.argmax(dim=1)`` (the first maximal
+    class where several tie) and ``probs.amax(dim=1)``.
+
+    ``argmax`` over the class axis of a full grid costs about 0.6 s on this CPU (its index-tracking
+    reduction over a strided axis is not vectorised), ``amax`` about 20 ms; so the labels come from the
+    maximum: for k = K-1 .. 0, label = k where ``probs[:, k] == confidence``, so the last write is the
+    smallest tying k. A grid holding NaN falls back to ``argmax`` (NaN counts as the
+    maximum there and compares unequal here)."""
+    probs = probs.detach().cpu()
+    confidence = probs.amax(dim=1)
+    num_classes = probs.shape[1]
+    if num_classes > 256 or probs.dtype not in (torch.float32, torch.float64) or bool(torch.isnan(confidence).any()):
+        return probs.argmax(dim=1), confidence
+    values, top = probs.numpy(), confidence.numpy()
+    labels = np.zeros(top.shape, dtype=np.uint8)
+    hit = np.empty(top.shape, dtype=bool)
+    for k in range(num_classes - 1, -1, -1):
+        np.equal(values[:, k], top, out=hit)
+        np.copyto(labels, k, where=hit)
+    return torch.from_numpy(labels), confidence
+
+
 def _as_tensor(value, name: str) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
         return value.detach().cpu()
@@ -212,19 +236,18 @@ class RefinementPipeline:
                 return probs_v.cpu()
 
             probs = fuse_views(run_view, base_labels, lidar, tta, timings)
-            labels = probs.argmax(dim=1)
+            labels, confidence = labels_and_confidence(probs)
         refined_bev = bev_topmost(labels)
         elapsed = time.perf_counter() - total_start
         outputs = []
         for b, req in enumerate(reqs):
-            confidence = None if probs is None else probs[b].amax(dim=0).numpy().astype(np.float32)
             out_timings = dict(timings, total=elapsed, refiner_steps=list(step_times), batch_size=len(reqs))
             outputs.append(PipelineOutput(
                 labels=labels[b].to(torch.uint8).numpy(),
                 base_labels=base_labels[b].to(torch.uint8).numpy(),
                 bev=refined_bev[b].to(torch.uint8).numpy(),
                 probs=probs[b].numpy().astype(np.float32) if (req.return_probs and probs is not None) else None,
-                confidence=confidence,
+                confidence=None if probs is None else confidence[b].numpy().astype(np.float32, copy=False),
                 timings=out_timings,
             ))
         return outputs

@@ -60,7 +60,7 @@ def fuse_views(run_view: Callable[[View], torch.Tensor], base_labels: torch.Tens
     """Average over the views of ``mode`` of ``invert(run_view(view))``.
 
     ``run_view(view) -> [B, K, X', Y', Z]`` float32 probabilities in the view's frame. Returns the fused
-    ``[B, K, X, Y, Z]`` float32. ``timings`` (optional) accumulates ``"tta"`` (transforming, inverting,
+    ``[B, K, X, Y, Z]`` float32 (with one view, the inverted ``run_view`` result itself, not a copy). ``timings`` (optional) accumulates ``"tta"`` (transforming, inverting,
     averaging) and ``"bev"`` (deriving each view's BEV); time inside ``run_view`` is not counted."""
     elements = tta_elements(mode, base_labels.shape[1:3])
     timings = {} if timings is None else timings
@@ -70,7 +70,10 @@ def fuse_views(run_view: Callable[[View], torch.Tensor], base_labels: torch.Tens
         probs = run_view(view)
         start = time.perf_counter()
         back = invert_probs(probs, element)
-        fused = back.clone() if fused is None else fused.add_(back)
+        if fused is None:  # one view: its probabilities are the result; several: sum into a copy
+            fused = back if len(elements) == 1 else back.clone()
+        else:
+            fused = fused.add_(back)
         timings["tta"] = timings.get("tta", 0.0) + (time.perf_counter() - start)
     start = time.perf_counter()
     if len(elements) > 1:
