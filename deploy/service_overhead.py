@@ -109,6 +109,7 @@ def main(argv=None) -> int:
                 return 1
             time.sleep(1.0)
         rows = []
+        load_before = os.getloadavg()
         with GSSCClient(url, max_retries=0, timeout_s=900.0) as client:
             for i in range(args.requests):
                 result = client.complete(occupancy=occupancy, steps=1)
@@ -120,13 +121,20 @@ def main(argv=None) -> int:
                              "model": result.model, "base": result.base})
                 print(f"request {i}: wall {result.latency_s:.3f} s, model {model_s:.3f} s, overhead "
                       f"{overhead:.3f} s ({100 * overhead / result.latency_s:.2f} %), stages {stages}", flush=True)
+        load_after = os.getloadavg()
         summary = {k: statistics.median(r[k] for r in rows) for k in ("wall_s", "model_s", "overhead_s", "overhead_fraction")}
+        summary["max_overhead_fraction"] = max(r["overhead_fraction"] for r in rows)
+        summary["requests_above_5_percent"] = sum(r["overhead_fraction"] > 0.05 for r in rows)
         print(f"median over {len(rows)}: wall {summary['wall_s']:.3f} s, model {summary['model_s']:.3f} s, overhead "
-              f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request")
+              f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request (max "
+              f"{100 * summary['max_overhead_fraction']:.2f} %, {summary['requests_above_5_percent']} above 5 %); "
+              f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps({"summary": summary, "requests": rows, "grid": [256, 256, 32],
-                                                   "execution_path": args.execution_path}, indent=2) + "\n")
+                                                   "execution_path": args.execution_path,
+                                                   "load_average_1min": {"before": load_before[0], "after": load_after[0]},
+                                                   "cpu_count": os.cpu_count()}, indent=2) + "\n")
         return 0
     finally:
         server.terminate()

@@ -43,7 +43,7 @@ def make_view(element: int, base_labels: torch.Tensor, lidar: torch.Tensor, timi
     labels_v = d4_apply(base_labels, element, "3d").contiguous()
     lidar_v = d4_apply(lidar, element, "3d").contiguous()
     middle = time.perf_counter()
-    bev = bev_topmost(labels_v)
+    bev = torch.from_numpy(bev_topmost(labels_v.cpu().numpy())).to(labels_v.device)  # numpy: ~10x faster on CPU
     if timings is not None:
         timings["tta"] = timings.get("tta", 0.0) + (middle - start)
         timings["bev"] = timings.get("bev", 0.0) + (time.perf_counter() - middle)

@@ -1,7 +1,8 @@
 """The pipeline's labels and confidence from the fused probabilities: ``labels_and_confidence`` (the
 fast path: the maximum, then the first class equal to it) gives exactly ``torch.argmax`` (first maximal
 class on ties) and ``torch.amax`` over the class axis, including ties, batches, float64 and NaN; and
-the pipeline's outputs equal that plain reference computed from its own returned probabilities."""
+the pipeline's outputs equal that plain reference computed from its own returned probabilities;
+``one_hot_channels`` equals ``F.one_hot`` moved to the channel axis."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from models.geometry import bev_topmost
-from models.pipeline import PipelineRequest, RefinementPipeline, labels_and_confidence
+from models.pipeline import PipelineRequest, RefinementPipeline, labels_and_confidence, one_hot_channels
 from support_refiner import small_scene
 
 GRID = (16, 16, 16)
@@ -82,3 +83,33 @@ def test_pipeline_outputs_equal_the_reference_from_its_probabilities(steps, tta)
         assert out.labels.dtype == np.uint8 and np.array_equal(out.labels, ref_labels[0].numpy())
         assert out.confidence.dtype == np.float32 and np.array_equal(out.confidence, ref_confidence[0].numpy())
         assert np.array_equal(out.bev, bev_topmost(ref_labels[0].numpy()).astype(np.uint8))
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 4, 3), (1, 6, 6)])
+def test_one_hot_channels_equals_torch_one_hot(shape):
+    g = torch.Generator().manual_seed(len(shape))
+    labels = torch.randint(0, 20, shape, generator=g)
+    expected = torch.nn.functional.one_hot(labels, 20).movedim(-1, 1).to(torch.float32)
+    for dtype in (torch.int64, torch.uint8):
+        out = one_hot_channels(labels.to(dtype), 20)
+        assert out.dtype == torch.float32 and torch.equal(out, expected) and out.stride() == expected.stride()
+    with pytest.raises(ValueError, match="0..19"):
+        one_hot_channels(labels + 1, 20)
+
+
+class TiedLogitsBase(torch.nn.Module):
+    """A stand-in SSCBase whose logits take four levels, so classes tie at the maximum almost everywhere."""
+
+    needs_scan = False
+
+    def forward(self, occupancy, scans=None):
+        g = torch.Generator().manual_seed(7)
+        self.logits = torch.randint(0, 4, (occupancy.shape[0], 20, *occupancy.shape[2:]), generator=g).float()
+        return self.logits
+
+
+def test_base_labels_are_the_first_maximal_class_of_the_base_logits():
+    occupancy, _ = small_scene(3, GRID)
+    base = TiedLogitsBase()
+    out = RefinementPipeline(RandomLogits(), base=base)(occupancy=occupancy, steps=1)
+    assert np.array_equal(out.base_labels, base.logits.argmax(dim=1)[0].numpy())
