@@ -67,6 +67,12 @@ def labels_and_confidence(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     smallest tying k. A grid holding NaN falls back to ``argmax`` (NaN counts as the
     maximum there and compares unequal here)."""
     probs = probs.detach().cpu()
+    spatial = list(range(2, probs.ndim))
+    order = sorted(spatial, key=lambda d: -probs.stride(d))
+    if order != spatial:  # walk the grid in its memory order (a base may return permuted logits), then put it back
+        labels, confidence = labels_and_confidence(probs.permute(0, 1, *order))
+        back = [0] + [1 + order.index(d) for d in spatial]
+        return labels.permute(*back).contiguous(), confidence.permute(*back).contiguous()
     confidence = probs.amax(dim=1)
     num_classes = probs.shape[1]
     if num_classes > 256 or probs.dtype not in (torch.float32, torch.float64) or bool(torch.isnan(confidence).any()):

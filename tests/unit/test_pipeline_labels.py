@@ -53,6 +53,14 @@ def test_ties_give_the_first_maximal_class():
     assert labels.max() < 20
 
 
+def test_permuted_layouts_give_the_same_labels():
+    g = torch.Generator().manual_seed(2)
+    stored = torch.randint(0, 3, (2, 20, 5, 7, 6), generator=g).float()  # [B, K, Z, X, Y] in memory, ties
+    probs = stored.permute(0, 1, 3, 4, 2)  # seen as [B, K, X, Y, Z], as a 2D-BEV base returns its logits
+    labels = assert_same(probs)
+    assert labels.shape == (2, 7, 6, 5) and labels.is_contiguous()
+
+
 def test_float64_and_nan_and_many_classes_follow_the_reference():
     g = torch.Generator().manual_seed(1)
     assert_same(torch.softmax(torch.randn(1, 20, 4, 4, 4, generator=g, dtype=torch.float64), dim=1))
