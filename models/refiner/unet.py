@@ -141,10 +141,15 @@ class S2D2Denoiser(nn.Module):
         levels = cfg.num_levels
         if bev.ndim == 3:
             bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(x_t.dtype)
+        # Callers build the one-hot grids as F.one_hot(...).permute(...), i.e. classes innermost in memory;
+        # a conv on such strides hands channels-last activations to every later layer, and torch's CPU
+        # GroupNorm in that layout loses precision on large grids (logit errors ~1 at 256x256x32 against
+        # ~4e-6 contiguous). The network always runs in the contiguous (NCDHW) layout.
+        x_t, x_src, bev, lidar = (v.contiguous() for v in (x_t, x_src, bev, lidar))
         nz = x_t.shape[-1]
         t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(self.time_mlp[0].weight.dtype))
 
-        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz)
+        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz).contiguous()
         bev_embs = [self.bev_embed(bev_3d)]
         for _ in range(levels):
             bev_embs.append(_avg_pool2(bev_embs[-1]))

@@ -252,3 +252,27 @@ def test_describe_unknown_name_lists_known_ones(capsys):
     assert main(["describe", "no-such-model"]) == 2
     err = capsys.readouterr().err
     assert "no-such-model" in err and "s2d2-full" in err
+
+
+def test_network_runs_contiguous_whatever_the_input_strides():
+    """Callers pass one-hot grids as F.one_hot(...).permute(...) (classes innermost in memory). Torch's
+    CPU GroupNorm loses precision on channels-last activations of large grids, so every GroupNorm must
+    see a contiguous (NCDHW) tensor, and the logits must not depend on the input strides."""
+    torch.manual_seed(0)
+    model = S2D2Denoiser("s2d2-tiny").eval()
+    layouts = []
+    for module in model.modules():
+        if isinstance(module, torch.nn.GroupNorm):
+            module.register_forward_hook(lambda mod, inp, out: layouts.append(inp[0].is_contiguous()))
+    g = torch.Generator().manual_seed(0)
+    # 64x64x16: large enough that oneDNN picks the channels-last layout for a channels-last input
+    labels = torch.randint(0, 20, (1, 64, 64, 16), generator=g)
+    x = F.one_hot(labels, 20).permute(0, 4, 1, 2, 3).float()
+    assert not x.is_contiguous()
+    bev = F.one_hot(labels[..., 0], 20).permute(0, 3, 1, 2).float()
+    lidar = (labels > 10).float()[:, None]
+    with torch.no_grad():
+        strided = model(x, torch.tensor([99]), x, bev, lidar)
+        assert layouts and all(layouts)
+        plain = model(x.contiguous(), torch.tensor([99]), x.contiguous(), bev.contiguous(), lidar)
+    assert torch.equal(strided, plain)
