@@ -65,6 +65,7 @@ class TorchBackend:
             if runner is self.module:
                 runner = copy.deepcopy(self.module)
             runner = runner.to(memory_format=torch.channels_last_3d)
+            runner.activation_memory_format = torch.channels_last_3d  # the denoiser keeps this layout
         if path == "compile":
             runner = torch.compile(runner)
         self._runner = runner

@@ -80,6 +80,7 @@ class S2D2Denoiser(nn.Module):
         super().__init__()
         cfg = resolve_config(config)
         self.config = cfg
+        self.activation_memory_format = torch.contiguous_format  # see forward()
         k, c0, temb = cfg.num_classes, cfg.base_channels, cfg.time_emb_dim
         ch = cfg.level_channels
         levels = cfg.num_levels
@@ -144,12 +145,15 @@ class S2D2Denoiser(nn.Module):
         # Callers build the one-hot grids as F.one_hot(...).permute(...), i.e. classes innermost in memory;
         # a conv on such strides hands channels-last activations to every later layer, and torch's CPU
         # GroupNorm in that layout loses precision on large grids (logit errors ~1 at 256x256x32 against
-        # ~4e-6 contiguous). The network always runs in the contiguous (NCDHW) layout.
-        x_t, x_src, bev, lidar = (v.contiguous() for v in (x_t, x_src, bev, lidar))
+        # ~4e-6 contiguous). So the network runs in ``activation_memory_format``: contiguous (NCDHW)
+        # unless an execution path asks for channels-last on purpose (models.backends.torch_backend).
+        fmt = self.activation_memory_format
+        x_t, x_src, lidar = (v.contiguous(memory_format=fmt) for v in (x_t, x_src, lidar))
+        bev = bev.contiguous()
         nz = x_t.shape[-1]
         t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(self.time_mlp[0].weight.dtype))
 
-        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz).contiguous()
+        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz).contiguous(memory_format=fmt)
         bev_embs = [self.bev_embed(bev_3d)]
         for _ in range(levels):
             bev_embs.append(_avg_pool2(bev_embs[-1]))
