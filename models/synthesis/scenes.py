@@ -46,12 +46,19 @@ class SceneConfig:
     tree_row_prob: float = 0.8
     max_curvature_shift: int = 14  # lateral drift of the road centre over the 51.2 m, in voxels
     max_rise: float = 4.0  # road grade: rise of the ground over the 51.2 m, in voxels
+    # Trees: bare trunk above its ground [lo, hi) and the crown's vertical semi-axis (voxels). A crown
+    # starts 0.4 semi-axes below the trunk top, so crown bases lie 3.5-5.4 m above the ground (street
+    # trees are pruned for traffic clearance). Until commit "realism: higher, flatter tree crowns" the
+    # defaults were (16, 24) and (5, 8): crowns from 2.6 m (see docs/synthesis.md, Realism).
+    trunk_height: tuple[int, int] = (20, 28)
+    crown_half_height: tuple[float, float] = (3.0, 6.0)
 
 
 class _Canvas:
     """The label grid plus a ground-top height map ``top`` [X, Y] int (z of the top ground voxel, -1 if none)."""
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, config: SceneConfig):
+        self.config = config
         self.labels = np.zeros(GRID_SHAPE, dtype=np.uint8)
         self.top = np.full(GRID_SHAPE[:2], -1, dtype=np.int16)
         self.rng = rng
@@ -138,9 +145,12 @@ class _Canvas:
         solid = template > 0
         if (view[solid] != EMPTY).any():
             return False
+        # the object rests on the highest ground of its footprint; where the footprint spans a kerb or
+        # a step of the road grade, that ground must lie under the object's lowest layer (its wheels,
+        # feet), else it would float (the gravity filter's rule: some voxel rests on the ground)
+        if not (solid[:, :, 0] & (foot == z - 1)).any():
+            return False
         view[solid] = template[solid]
-        # fill the gap between a sloped footprint and the object's lowest layer is not needed: ground
-        # inside a footprint differs by at most one curb layer, and wheels stand on the highest part.
         return True
 
 
@@ -261,7 +271,7 @@ def _segments(rng: np.random.Generator, length: int, lo: int, hi: int) -> list[t
 def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) -> np.ndarray:
     """Draw one street scene -> uint8 train ids ``[256, 256, 32]`` (v1.1 z convention)."""
     cfg = config or SceneConfig()
-    cv = _Canvas(rng)
+    cv = _Canvas(rng, cfg)
     nx, ny, nz = GRID_SHAPE
     xs = np.arange(nx)
 
@@ -540,13 +550,13 @@ def _tree(cv: _Canvas, x: int, y: int) -> None:
     if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0 or cv.ego_zone[max(x - 12, 0) : x + 14, max(y - 12, 0) : y + 14].any():
         return
     z0 = int(cv.top[x, y]) + 1
-    trunk_h = int(rng.integers(16, 24))
+    trunk_h = int(rng.integers(*cv.config.trunk_height))
     thick = 2 if rng.random() < 0.65 else 1
     if cv.labels[x : x + thick, y : y + thick, z0 : z0 + trunk_h].any():
         return
     cv.box(x, x + thick, y, y + thick, z0, z0 + trunk_h + 3, TRUNK)
     r = rng.uniform(6, 12)
-    rz = rng.uniform(5, 8)
+    rz = rng.uniform(*cv.config.crown_half_height)
     cv.ellipsoid(x + thick / 2, y + thick / 2, z0 + trunk_h + rz * 0.6, r, r * rng.uniform(0.8, 1.2), rz, VEGETATION, keep=0.88)
 
 

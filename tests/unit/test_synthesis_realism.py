@@ -32,12 +32,13 @@ def test_v10_grids_shift_down_one_voxel():
 
 
 @pytest.mark.slow
-def test_synthetic_sweeps_are_within_a_factor_2_of_real_up_to_38m(mini_root):
+def test_synthetic_sweeps_are_within_a_factor_2_of_real_up_to_40m(mini_root):
     report = compare(mini_root, scenes=16, seed=2, progress=False)
     assert len(report.real_keys) == 12
     # occupied fraction of one sweep: both around 0.5-0.7 % of the grid, within a factor of 2
     assert 0.5 <= report.synthetic_fraction.mean() / report.real_fraction.mean() <= 2.0
-    rings = report.ring_edges_m[1:] <= 38.0
+    # the training issue's criterion: every 2 m ring up to 40 m within a factor of 2 of the real mean
+    rings = report.ring_edges_m[1:] <= 40.0
     ratio = report.ratio[rings][1:]  # ring 0-2 m is empty on both sides (the ego vehicle)
     assert report.real_mean[0] == 0 and report.synthetic_mean[0] == 0
     assert np.all((ratio >= 0.5) & (ratio <= 2.0)), np.round(report.ratio, 2)

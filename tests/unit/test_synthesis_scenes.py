@@ -82,3 +82,20 @@ def test_generate_pair_is_deterministic_and_index_addressed():
 def test_bad_seed_is_rejected():
     with pytest.raises(ValueError, match="non-negative"):
         generate_pair(-1)
+
+
+@pytest.mark.parametrize("trunk_height", [(12, 13), (20, 28)])
+def test_tree_trunks_follow_the_configured_height_and_stand_on_the_ground(trunk_height):
+    from models.synthesis.scenes import TRUNK, SceneConfig
+
+    lo, hi = trunk_height
+    labels = generate_scene(np.random.default_rng(scene_seed_sequence(11, 0)), SceneConfig(trunk_height=trunk_height))
+    xs, ys = np.nonzero((labels == TRUNK).any(axis=2))
+    assert xs.size > 0
+    for x, y in zip(xs.tolist(), ys.tolist()):
+        zs = np.nonzero(labels[x, y] == TRUNK)[0]
+        z0 = int(zs[0])
+        assert labels[x, y, z0 - 1] in GROUND_CLASSES, f"trunk at ({x}, {y}) does not stand on the ground"
+        assert np.array_equal(zs, np.arange(z0, z0 + zs.size)), f"trunk at ({x}, {y}) has a gap"
+        # the bare trunk is [lo, hi) voxels long and reaches up to 3 voxels into its crown (or the grid top)
+        assert lo <= zs.size <= hi + 2 or z0 + zs.size == GRID_SHAPE[2], (x, y, zs.size)
