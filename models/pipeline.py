@@ -88,9 +88,9 @@ def labels_and_confidence(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
 
 def one_hot_channels(labels: torch.Tensor, num_classes: int, device=None) -> torch.Tensor:
     """``labels`` ``[B, *S]`` integer -> ``[B, K, *S]`` float32 one-hot on ``device``, equal to
-    ``F.one_hot(labels, K).movedim(-1, 1).float()`` in values and in memory layout (classes innermost,
-    the strides the refiner has always been given: its GroupNorm rounds differently on a contiguous
-    tensor), built by a scatter into zeros: no int64 one-hot temporary (~4x cheaper at 256x256x32)."""
+    ``F.one_hot(labels, K).movedim(-1, 1).float()`` in values and in memory layout (classes innermost;
+    the denoiser makes its inputs contiguous itself, see ``S2D2Denoiser.forward``), built by a scatter
+    into zeros: no int64 one-hot temporary (~4x cheaper at 256x256x32)."""
     labels = labels.to(device=device, dtype=torch.int64)
     if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= num_classes):
         raise ValueError(f"labels must lie in 0..{num_classes - 1}, found {int(labels.min())}..{int(labels.max())}")
