@@ -159,8 +159,19 @@ def profile_scene(grid: tuple[int, int, int], real_root: Path | None = None, see
     return np.ascontiguousarray(base), np.ascontiguousarray(occupancy), source
 
 
-def load_model(name: str, weights: str | None):
-    """(float32 eval module, description) for a refiner config name or a checkpoint directory."""
+def load_model(name: str, weights: str | None, widen_from: str | None = None):
+    """(float32 eval module, description) for a refiner config name or a checkpoint directory;
+    ``widen_from``: a trained (narrower) refiner checkpoint widened to config ``name`` by
+    :func:`models.refiner.widen.widen_denoiser` (same function, the full-size cost)."""
+    if widen_from:
+        from models.checkpoints import load_checkpoint
+        from models.refiner.widen import widen_denoiser
+
+        narrow, card = load_checkpoint(widen_from)
+        digest = card.files.get("model_ema.safetensors") or next(iter(card.files.values()), "?")
+        return widen_denoiser(narrow, name).eval(), (
+            f"{name} widened from {card.name} ({widen_from}, sha256 {str(digest)[:16]}; Net2Net, "
+            f"function-preserving: a stand-in with trained logits, not an independently trained {name})")
     if weights:
         from models.checkpoints import load_checkpoint
 
@@ -178,7 +189,7 @@ def load_model(name: str, weights: str | None):
 
 
 def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: str | None = None,
-                repeats: int = 3, measure_peaks: bool = True) -> dict:
+                repeats: int = 3, measure_peaks: bool = True, widen_from: str | None = None) -> dict:
     """Measure and return the profile dict (the ``--json`` content)."""
     from models.backends.paths import (
         EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, paths_for, select_default_path,
@@ -186,7 +197,7 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
     from models.backends.peak import measure_peaks as _measure_peaks
     from models.fidelity import denoiser_inputs
 
-    model, model_desc = load_model(model_name, weights)
+    model, model_desc = load_model(model_name, weights, widen_from)
     device = "cpu"
     reference = REFERENCE_PATH[device]
     candidates = paths or [p for p in paths_for(device) if EXECUTION_PATHS.get(p).available()[0]]
@@ -259,7 +270,7 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
 
 
 def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: str | None,
-                      stand_in_steps: int = 0) -> dict:
+                      stand_in_steps: int = 0, widen_from: str | None = None) -> dict:
     """Gate ``paths`` (default: every available non-reference CPU path) against eager float32 on the
     held-out scenes (:func:`models.fidelity.heldout_scenes`) and store the results for the model.
     ``stand_in_steps > 0``: gate a copy-trained stand-in (:func:`models.fidelity.train_copy_stand_in`,
@@ -281,7 +292,7 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
         weights_id = f"copy-trained stand-in, {stand_in_steps} Adam steps on 00/000000+00/000005, sha256 {digest[:16]}"
         key = f"{model_name}-copy-trained"
     else:
-        model, weights_id = load_model(model_name, weights)
+        model, weights_id = load_model(model_name, weights, widen_from)
     reference = REFERENCE_PATH["cpu"]
     names = paths or [p for p in paths_for("cpu") if p != reference and EXECUTION_PATHS.get(p).available()[0]]
     scenes = heldout_scenes(grid=grid)
@@ -337,15 +348,18 @@ def _main(args) -> int:
     if args.repeats < 1:
         print("error: --repeats must be >= 1", file=sys.stderr)
         return 2
+    if args.widen_from and (args.weights or args.stand_in_steps):
+        print("error: --widen-from builds the weights itself; drop --weights / --stand-in-steps", file=sys.stderr)
+        return 2
     if args.gate:
-        data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps)
+        data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps, args.widen_from)
         print(f"fidelity gate for {data['model']} ({data['weights']}) at {'x'.join(map(str, grid))}:")
         for name, r in sorted(data["paths"].items()):
             figures = (f"agreement {100 * r['agreement']:.3f} %, d mIoU {r['miou_delta_pp']:+.3f} pp"
                        if r.get("agreement") is not None else r.get("error"))
             print(f"  {name:<20} {'PASS' if r['passed'] else 'FAIL'}  {figures}")
         return 0
-    result = run_profile(args.model, grid, paths, args.weights, args.repeats, not args.no_peaks)
+    result = run_profile(args.model, grid, paths, args.weights, args.repeats, not args.no_peaks, args.widen_from)
     result["command"] = "gssc profile " + " ".join(args.argv_echo)
     print(format_table(result))
     if args.json:
@@ -364,6 +378,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--paths", default=None, help="comma-separated execution paths (default: every available "
                    "one for the CPU); the eager reference always runs")
     p.add_argument("--weights", default=None, help="checkpoint directory (config.json + safetensors)")
+    p.add_argument("--widen-from", default=None, metavar="DIR",
+                   help="a trained refiner checkpoint (e.g. models/zoo/s2d2-tiny-ps3-demo) widened to --model's "
+                   "config, function-preserving: the full-size cost with trained logits (for configs without "
+                   "trained weights)")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds; the median is reported (default 3)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     p.add_argument("--no-peaks", action="store_true", help="skip measuring the machine's matmul/Conv3d peaks")

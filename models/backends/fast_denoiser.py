@@ -80,6 +80,14 @@ def conv3d_guarded(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
 # z-structured tensors
 
 
+def z_gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values.index_select(-1, index)`` for ``[B, C, X, Y, L]`` tensors, channels-last out. Gathers
+    along the channels-last order's second-innermost axis (whole ``C``-vectors at a time): on
+    channels-last input twice as fast as ``index_select`` on the last dim, which also returns a
+    contiguous (not channels-last) tensor."""
+    return values.permute(0, 2, 3, 4, 1).index_select(3, index).permute(0, 4, 1, 2, 3)
+
+
 def _axis_index(n: int) -> list[int]:
     """Which of (low face, interior, high face) each of n positions is: [0, 1, ..., 1, 2] (n >= 3)."""
     return list(range(n)) if n < 3 else [0] + [1] * (n - 2) + [2]
@@ -111,7 +119,7 @@ class ZProfile:
     def dense(self) -> torch.Tensor:
         """The full ``[B, C, X, Y, Z]`` tensor."""
         idx = torch.tensor(self.index, dtype=torch.long, device=self.values.device)
-        return self.values.index_select(-1, idx)
+        return z_gather(self.values, idx)
 
     def add_into_(self, h: torch.Tensor) -> torch.Tensor:
         """``h += self`` in place, one broadcast add per run (no full-size temporary)."""
@@ -141,7 +149,7 @@ def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None,
     extra = 0 if constant is None else constant.numel()
     short = torch.empty((b, c + extra, nx, ny, len(keep)), dtype=weight.dtype, device=p.values.device,
                         memory_format=CHANNELS_LAST)
-    short[:, :c] = p.values.index_select(-1, torch.tensor(keep, dtype=torch.long, device=p.values.device))
+    short[:, :c] = z_gather(p.values, torch.tensor(keep, dtype=torch.long, device=p.values.device))
     if constant is not None:
         short[:, c:] = constant.view(1, -1, 1, 1, 1)
     return ZProfile(F.conv3d(short, weight, bias, padding=1), tuple(out_index))
@@ -153,7 +161,7 @@ def zprofile_avg_pool2(p: ZProfile) -> ZProfile:
     pairs: dict[tuple[int, int], int] = {}
     out_index = [pairs.setdefault((p.index[2 * j], p.index[2 * j + 1]), len(pairs)) for j in range(p.depth // 2)]
     order = torch.tensor([k for pair in pairs for k in pair], dtype=torch.long, device=p.values.device)
-    return ZProfile(F.avg_pool3d(p.values.index_select(-1, order), 2), tuple(out_index))
+    return ZProfile(F.avg_pool3d(z_gather(p.values, order), 2), tuple(out_index))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -274,6 +282,89 @@ def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
     return out.contiguous(memory_format=CHANNELS_LAST)
 
 
+def _channel_sums(x: torch.Tensor) -> torch.Tensor:
+    return x.float().sum(dim=tuple(range(2, x.ndim)))
+
+
+def _channel_m2(x: torch.Tensor, mean_c: torch.Tensor) -> torch.Tensor:
+    ones = (1,) * (x.ndim - 2)
+    return (x.float() - mean_c.view(*mean_c.shape, *ones)).square().sum(dim=tuple(range(2, x.ndim)))
+
+
+# below this many elements the statistics run eagerly (no compilation for tests and tiny levels)
+_COMPILED_STATS_MIN_NUMEL = 1 << 20
+
+
+@torch.library.custom_op("gssc::group_norm_stats", mutates_args=())
+def group_norm_stats(x: torch.Tensor, groups: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mean, inv_std)``, each ``[B, C]`` float32: the GroupNorm mean and ``1/sqrt(var + eps)`` of the
+    group of every channel of ``x`` ``[B, C, *spatial]`` (biased variance, as GroupNorm).
+
+    Two passes over ``x`` in float32: per-channel sums, then per-channel sums of squared deviations from
+    the channel mean; the group figures follow exactly from those ``[B, C]`` partials (the
+    parallel-variance combination, no ``E[x^2] - E[x]^2`` cancellation). A custom op so that inductor
+    treats it as one opaque kernel: left to itself it fuses these reductions with each other and with
+    the surrounding element-wise code into one slow loop nest (measured 1.8 s per L0 block), whereas each
+    pass on its own is a reduction over the spatial dims with the channels innermost (channels-last),
+    vectorised across channels (16 ms at 1x32x256x256x32 bf16)."""
+    b, c = x.shape[:2]
+    if c % groups:
+        raise ValueError(f"{c} channels cannot be split into {groups} groups")
+    n = x[0, 0].numel()
+    big = x.numel() >= _COMPILED_STATS_MIN_NUMEL
+    sums = (_compiled(_channel_sums) if big else _channel_sums)(x)
+    mean_c = sums / n
+    m2_c = (_compiled(_channel_m2) if big else _channel_m2)(x, mean_c)
+    mean_cg = mean_c.view(b, groups, c // groups)
+    mean_g = mean_cg.mean(-1, keepdim=True)
+    m2_g = (m2_c.view(b, groups, c // groups) + n * (mean_cg - mean_g).square()).sum(-1, keepdim=True)
+    inv = torch.rsqrt(m2_g / (n * (c // groups)) + eps)
+    shape = (b, groups, c // groups)
+    return mean_g.expand(shape).reshape(b, c).contiguous(), inv.expand(shape).reshape(b, c).contiguous()
+
+
+@group_norm_stats.register_fake
+def _(x, groups, eps):
+    b, c = x.shape[:2]
+    return x.new_empty((b, c), dtype=torch.float32), x.new_empty((b, c), dtype=torch.float32)
+
+
+def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
+                             bias: torch.Tensor | None, eps: float) -> torch.Tensor:
+    """``F.group_norm`` through :func:`group_norm_stats`, for compiled (inductor) code: the statistics
+    are one opaque op, the normalisation ``(x - mean) * (w * inv_std) + b`` is element-wise and fuses
+    with its neighbours. Same function as GroupNorm (``x.dtype`` and layout out); inductor's own
+    GroupNorm reduces each group of C/G channels with a strided Welford loop instead (at
+    1x32x256x256x32 bf16 the whole norm + SiLU takes 0.35 s that way against 0.18 s this way, with the
+    same errors against float64)."""
+    b, c = x.shape[:2]
+    ones = (1,) * (x.ndim - 2)
+    mean, inv = group_norm_stats(x, groups, eps)
+    scale = inv if weight is None else inv * weight.float()
+    out = (x.float() - mean.view(b, c, *ones)) * scale.view(b, c, *ones)
+    if bias is not None:
+        out = out + bias.float().view(1, c, *ones)
+    return out.to(x.dtype)
+
+
+class ChannelStatsGroupNorm(nn.GroupNorm):
+    """An ``nn.GroupNorm`` (same parameters, same state_dict) that normalises through
+    :func:`channel_stats_group_norm`; swapped in where a network is compiled (``compile_bf16``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return channel_stats_group_norm(x, self.num_groups, self.weight, self.bias, self.eps)
+
+    @classmethod
+    def swap_into(cls, module: nn.Module) -> int:
+        """Turn every ``nn.GroupNorm`` under ``module`` into this class in place; returns how many."""
+        count = 0
+        for sub in module.modules():
+            if type(sub) is nn.GroupNorm:
+                sub.__class__ = cls
+                count += 1
+        return count
+
+
 def norm_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
     """``SiLU(GroupNorm(x))`` (a block's norm1 + activation)."""
     return F.silu(stable_group_norm(x, groups, weight, bias, eps))
@@ -286,6 +377,20 @@ def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.
     affine folded into the time ``scale``/``shift``, and the activation before conv2."""
     h = h + (layers if zindex is None else layers.index_select(-1, zindex))
     return F.silu(torch.addcmul(shift, stable_group_norm(h, groups, None, None, eps), scale))
+
+
+def norm_silu_compiled(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int,
+                       eps: float) -> torch.Tensor:
+    """:func:`norm_silu` for ``compile_tails``: the GroupNorm through :func:`channel_stats_group_norm`."""
+    return F.silu(channel_stats_group_norm(x, groups, weight, bias, eps))
+
+
+def add_norm_modulate_silu_compiled(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None,
+                                    scale: torch.Tensor, shift: torch.Tensor, groups: int,
+                                    eps: float) -> torch.Tensor:
+    """:func:`add_norm_modulate_silu` for ``compile_tails`` (GroupNorm from per-channel statistics)."""
+    h = h + (layers if zindex is None else layers.index_select(-1, zindex))
+    return F.silu(torch.addcmul(shift, channel_stats_group_norm(h, groups, None, None, eps), scale))
 
 
 _COMPILED: dict[str, object] = {}
@@ -335,8 +440,8 @@ class FastS2D2Denoiser(nn.Module):
                  compile_tails: bool = False):
         super().__init__()
         self.compile_tails = compile_tails
-        self._norm_silu = _compiled(norm_silu) if compile_tails else norm_silu
-        self._tail = _compiled(add_norm_modulate_silu) if compile_tails else add_norm_modulate_silu
+        self._norm_silu = _compiled(norm_silu_compiled) if compile_tails else norm_silu
+        self._tail = _compiled(add_norm_modulate_silu_compiled) if compile_tails else add_norm_modulate_silu
         if compute_dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"compute_dtype must be float32 or bfloat16, got {compute_dtype}")
         self.config = reference.config
@@ -449,7 +554,8 @@ class FastS2D2Denoiser(nn.Module):
             layers, zindex = addend, None
         scale, shift = mods[name]
         h = self._tail(h, layers, zindex, scale, shift, block.norm2.num_groups, block.norm2.eps)
-        return block.conv2(h) + block.skip(x)
+        out = block.conv2(h)
+        return out.add_(block.skip(x))  # in place: no new full-size buffer (page faults) per block
 
     def _strided(self, name: str, x: torch.Tensor) -> torch.Tensor:
         conv = getattr(self.net, name)
@@ -481,9 +587,9 @@ class FastS2D2Denoiser(nn.Module):
             h = getattr(net, f"up{i}")(h)
             h = torch.cat([h, skips[i]], dim=1)
             h = self._block(f"dec{i}", h, cond, mods)
-        norm, act, conv = net.out_conv
-        h = act(stable_group_norm(h, norm.num_groups, norm.weight, norm.bias, norm.eps))
-        return conv(h).float().contiguous()
+        norm, _, conv = net.out_conv
+        h = self._norm_silu(h, norm.weight, norm.bias, norm.num_groups, norm.eps)  # act is SiLU
+        return conv(h).to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     @torch.no_grad()
     def forward(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:

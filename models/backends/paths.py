@@ -34,7 +34,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from models.backends.fast_denoiser import FastS2D2Denoiser
+from models.backends.fast_denoiser import ChannelStatsGroupNorm, FastS2D2Denoiser
 from models.registry import Registry
 
 log = logging.getLogger(__name__)
@@ -128,14 +128,32 @@ def _eval_copy(model: nn.Module, device: str) -> nn.Module:
 # paths added here
 
 
+class _FirstStepDispatch:
+    """Calls a :class:`~models.backends.compiled_dense.DenseCompileRunner` with ``first_step`` decided
+    outside the compiled graph (``x_t`` is, or equals, ``x_src``)."""
+
+    def __init__(self, runner):
+        self.runner = runner
+
+    def __call__(self, x_t, t, x_src, bev, lidar):
+        first = x_t is x_src or (x_t.shape == x_src.shape and bool(torch.equal(x_t, x_src)))
+        return self.runner(x_t, t, x_src, bev, lidar, first)
+
+
 def _build_compile_bf16(module, device="cpu", **_):
+    from models.backends.compiled_dense import DenseCompileRunner
     from models.backends.torch_backend import TorchBackend
 
     backend = TorchBackend(copy.deepcopy(module), device, "bf16")
+    # GroupNorm through per-channel statistics (an opaque op + fusable element-wise code): inductor's
+    # own GroupNorm kernels took as long as all the convolutions (fast_denoiser.group_norm_stats)
+    ChannelStatsGroupNorm.swap_into(backend._runner)
+    # BEV along z and the merged first-step embedding (compiled_dense), same function
+    runner = DenseCompileRunner(backend._runner, reference=module)
     # the sparse LiDAR encoder has data-dependent sizes (a recompile per scene): keep it eager
-    encoder = backend._runner.lidar_encoder
+    encoder = runner.lidar_encoder
     encoder.forward = torch.compiler.disable(encoder.forward)
-    backend._runner = torch.compile(backend._runner, dynamic=False)
+    backend._runner = _FirstStepDispatch(torch.compile(runner, dynamic=False))
     backend.name = "torch-compile_bf16"
     return backend
 

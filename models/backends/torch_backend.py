@@ -79,7 +79,9 @@ class TorchBackend:
         return x
 
     def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
-        inputs = (self._prepare(x_t), self._prepare(t, floating=False), self._prepare(x_src),
+        src = self._prepare(x_src)
+        state = src if x_t is x_src else self._prepare(x_t)  # the first step passes one tensor twice
+        inputs = (state, self._prepare(t, floating=False), src,
                   self._prepare(bev, floating=bev.is_floating_point()), self._prepare(lidar))
         with torch.inference_mode():
             if self._autocast:
@@ -87,7 +89,7 @@ class TorchBackend:
                     logits = self._runner(*inputs)
             else:
                 logits = self._runner(*inputs)
-        return logits.float().contiguous()
+        return logits.to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     def __repr__(self) -> str:
         return f"TorchBackend(path={self.path!r}, device={str(self.device)!r})"

@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from models.backends.fast_denoiser import (
-    FastS2D2Denoiser, SparseLevel, ZProfile, conv3d_guarded, onednn_bf16_hazard, sparse_lidar_levels,
-    zprofile_avg_pool2, zprofile_conv3,
+    ChannelStatsGroupNorm, FastS2D2Denoiser, SparseLevel, ZProfile, channel_stats_group_norm, conv3d_guarded,
+    onednn_bf16_hazard, sparse_lidar_levels, zprofile_avg_pool2, zprofile_conv3,
 )
 from models.backends.paths import (
     EXECUTION_PATHS, build_backend, is_exact, paths_for, select_default_path,
@@ -182,6 +182,68 @@ def test_path_matches_eager_fp32(name, small_model, small_inputs, reference_logi
         assert agreement >= 0.95, (name, agreement)
 
 
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
+def test_channel_stats_group_norm_equals_float64_group_norm(layout):
+    # a mostly empty scene's activations: a large common offset against a small spread (the case where
+    # torch's channels-last GroupNorm kernel loses accuracy), plus per-channel offsets within each group
+    gen = torch.Generator().manual_seed(0)
+    x = 40.0 + 0.05 * torch.randn(2, 16, 12, 10, 8, generator=gen) + torch.randn(1, 16, 1, 1, 1, generator=gen)
+    weight, bias = torch.randn(16, generator=gen), torch.randn(16, generator=gen)
+    ref = F.group_norm(x.double(), 4, weight.double(), bias.double(), 1e-5)
+    x = x.contiguous(memory_format=layout)
+    out = channel_stats_group_norm(x, 4, weight, bias, 1e-5)
+    assert out.dtype == torch.float32 and out.is_contiguous(memory_format=layout)
+    assert float((out.double() - ref).abs().max()) < 2e-4
+    no_affine = channel_stats_group_norm(x, 4, None, None, 1e-5)
+    assert float((no_affine.double() - F.group_norm(x.double(), 4, eps=1e-5)).abs().max()) < 2e-4
+    module = torch.nn.GroupNorm(4, 16)
+    with torch.no_grad():
+        module.weight.copy_(weight)
+        module.bias.copy_(bias)
+    holder = torch.nn.Sequential(module)
+    assert ChannelStatsGroupNorm.swap_into(holder) == 1 and isinstance(holder[0], ChannelStatsGroupNorm)
+    assert set(holder.state_dict()) == {"0.weight", "0.bias"}
+    torch.testing.assert_close(holder(x), out)
+
+
+@pytest.mark.parametrize("first_step", [True, False])
+def test_dense_compile_runner_is_the_same_function_in_float32(small_model, small_inputs, reference_logits, first_step):
+    import copy
+
+    from models.backends.compiled_dense import DenseCompileRunner
+
+    net = copy.deepcopy(small_model)
+    assert ChannelStatsGroupNorm.swap_into(net) == 21
+    runner = DenseCompileRunner(net, reference=small_model)
+    x_t, t, x_src, bev, lidar = small_inputs
+    with torch.inference_mode():
+        if first_step:
+            out = runner(x_t, t, x_src, bev, lidar, first_step=True)
+            expected = reference_logits
+        else:  # a later step: another state and timestep
+            state = F.one_hot(torch.roll(x_t.argmax(1), 3, dims=1), 20).permute(0, 4, 1, 2, 3).float()
+            out = runner(state, torch.tensor([33]), x_src, bev, lidar)
+            expected = small_model(state, torch.tensor([33]), x_src, bev, lidar)
+    assert float((out - expected).abs().max()) <= 1e-5 * float(expected.abs().max())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fast_compile", "compile_bf16"])
+def test_compiled_paths_match_eager_fp32(name):
+    model = trained_like("s2d2-tiny")
+    inputs = denoiser_inputs(*scene(grid=(32, 32, 16)))
+    with torch.inference_mode():
+        reference = model(*inputs)
+    out = build_backend(name, model, "cpu")(*[v.clone() for v in inputs])
+    scale = float(reference.abs().max())
+    err = float((out - reference).abs().max())
+    if is_exact(name):
+        assert err <= 1e-5 * scale, (name, err)
+    else:
+        assert err <= 0.05 * scale, (name, err)
+        assert float((out.argmax(1) == reference.argmax(1)).float().mean()) >= 0.95
+
+
 @pytest.mark.slow
 def test_onnxruntime_path_matches_eager_fp32(small_model, reference_logits, tmp_path):
     inputs = denoiser_inputs(*scene())
@@ -283,3 +345,32 @@ def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_pa
     # stored as if "noisy" were the fast_bf16 path: the selection must skip it for the exact one
     as_paths = {"fast_bf16": loaded["noisy"], "fast": loaded["fast"]}
     assert select_default_path("cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"]) == "fast"
+
+
+# ---------------------------------------------------------------------------------------------------
+# the profile command
+
+
+@pytest.mark.slow
+def test_profile_command_writes_the_documented_json(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from clients.cli import main
+
+    zoo = Path(__file__).resolve().parents[2] / "models" / "zoo" / "s2d2-tiny-ps3-demo"
+    out = tmp_path / "profile.json"
+    # the bundled (s2d2-tiny) refiner widened to s2d2-small: a trained function at twice the width
+    assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--grid", "32x32x16",
+                 "--paths", "fast", "--repeats", "1", "--no-peaks", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["default"] in EXECUTION_PATHS.names() and data["grid"] == [32, 32, 16]
+    assert "widened from s2d2-tiny-ps3-demo" in data["model"]
+    rows = {row["name"]: row for row in data["paths"]}
+    assert set(rows) == {"eager", "fast"}
+    for row in rows.values():
+        assert {"seconds", "speedup", "peak_rss_mb", "gflops"} <= set(row) and row["seconds"] > 0
+    assert rows["eager"]["speedup"] == 1.0 and rows["fast"]["agreement"] == 1.0
+    assert "eager" in capsys.readouterr().out
+    assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--weights", str(zoo),
+                 "--grid", "32x32x16"]) == 2
