@@ -211,7 +211,7 @@ class ModelRepository:
 
         card = self.models[refiner].card
         path = resolve_execution_path(self.execution_path, self.dtype)
-        backend = build_backend(path, self.models[refiner].module, self.device)
+        backend = build_backend(path, self.models[refiner].module, self.device, model=card.name)  # auto: its gate
         schedule = DiffusionSchedule.from_dict(card.schedule)
         base_module = None if base == CLIENT_BASE else self.models[base].module
         return RefinementPipeline(backend, base_module, schedule, device=self.device)

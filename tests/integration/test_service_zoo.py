@@ -26,3 +26,16 @@ def test_bundled_deployment_loads_with_its_named_defaults():
         assert model.card.notes, f"{name}: the card must say what the weights are"
         summary = card_summary(model, default=name in (repository.default_base, repository.default_refiner))
         assert summary["name"] == name and summary["files"]
+
+
+def test_auto_execution_path_uses_the_refiners_own_gate():
+    # GSSC_EXECUTION_PATH=auto: the bundled refiner gets the path its stored fidelity gate allows
+    # (models/configs/fidelity/<card name>.json), not the gate-less default of its config
+    from models.backends.paths import select_default_path
+
+    repository = ModelRepository(None, grid_shape=GRID_SHAPE, execution_path="auto")
+    repository.load()
+    refiner = repository.default_refiner
+    expected = select_default_path("cpu", model=repository.models[refiner].card.name)
+    backend = repository.pipeline(refiner, repository.default_base).refiner  # compiled lazily, not run here
+    assert expected != "eager" and backend.name.endswith(expected), (expected, backend.name)
