@@ -282,13 +282,23 @@ def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
     return out.contiguous(memory_format=CHANNELS_LAST)
 
 
-def _channel_sums(x: torch.Tensor) -> torch.Tensor:
-    return x.float().sum(dim=tuple(range(2, x.ndim)))
+def _spatial_sum(y: torch.Tensor) -> torch.Tensor:
+    """``[B, C, *spatial]`` -> ``[B, C]`` float32, one spatial axis at a time (innermost first): every
+    partial sum runs over at most one axis (<= 256 terms here), so the rounding error grows like that of
+    a short sum, not like that of a 2-million-term running sum."""
+    for dim in reversed(range(2, y.ndim)):
+        y = y.sum(dim=dim)
+    return y
+
+
+def _channel_sums(x: torch.Tensor, pilot: torch.Tensor) -> torch.Tensor:
+    ones = (1,) * (x.ndim - 2)
+    return _spatial_sum(x.float() - pilot.view(*pilot.shape, *ones))
 
 
 def _channel_m2(x: torch.Tensor, mean_c: torch.Tensor) -> torch.Tensor:
     ones = (1,) * (x.ndim - 2)
-    return (x.float() - mean_c.view(*mean_c.shape, *ones)).square().sum(dim=tuple(range(2, x.ndim)))
+    return _spatial_sum((x.float() - mean_c.view(*mean_c.shape, *ones)).square())
 
 
 # below this many elements the statistics run eagerly (no compilation for tests and tiny levels)
@@ -300,9 +310,10 @@ def group_norm_stats(x: torch.Tensor, groups: int, eps: float) -> tuple[torch.Te
     """``(mean, inv_std)``, each ``[B, C]`` float32: the GroupNorm mean and ``1/sqrt(var + eps)`` of the
     group of every channel of ``x`` ``[B, C, *spatial]`` (biased variance, as GroupNorm).
 
-    Two passes over ``x`` in float32: per-channel sums, then per-channel sums of squared deviations from
-    the channel mean; the group figures follow exactly from those ``[B, C]`` partials (the
-    parallel-variance combination, no ``E[x^2] - E[x]^2`` cancellation). A custom op so that inductor
+    Two passes over ``x`` in float32: per-channel sums of ``x - pilot`` (shifted data), then per-channel
+    sums of squared deviations from the channel mean, each summed one spatial axis at a time; the group
+    figures follow exactly from those ``[B, C]`` partials (the parallel-variance combination, no
+    ``E[x^2] - E[x]^2`` cancellation). A custom op so that inductor
     treats it as one opaque kernel: left to itself it fuses these reductions with each other and with
     the surrounding element-wise code into one slow loop nest (measured 1.8 s per L0 block), whereas each
     pass on its own is a reduction over the spatial dims with the channels innermost (channels-last),
@@ -312,8 +323,12 @@ def group_norm_stats(x: torch.Tensor, groups: int, eps: float) -> tuple[torch.Te
         raise ValueError(f"{c} channels cannot be split into {groups} groups")
     n = x[0, 0].numel()
     big = x.numel() >= _COMPILED_STATS_MIN_NUMEL
-    sums = (_compiled(_channel_sums) if big else _channel_sums)(x)
-    mean_c = sums / n
+    # shifted data: sum x - pilot (one interior voxel's value per channel), so that on a mostly empty
+    # scene, where most voxels carry nearly the same large activation, the summands are small
+    centre = tuple(size // 2 for size in x.shape[2:])
+    pilot = x[(slice(None), slice(None)) + centre].float()
+    sums = (_compiled(_channel_sums) if big else _channel_sums)(x, pilot)
+    mean_c = pilot + sums / n
     m2_c = (_compiled(_channel_m2) if big else _channel_m2)(x, mean_c)
     mean_cg = mean_c.view(b, groups, c // groups)
     mean_g = mean_cg.mean(-1, keepdim=True)
