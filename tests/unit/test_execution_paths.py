@@ -206,6 +206,21 @@ def test_channel_stats_group_norm_equals_float64_group_norm(layout):
     torch.testing.assert_close(holder(x), out)
 
 
+@pytest.mark.slow
+def test_channel_stats_group_norm_stays_accurate_on_a_large_mostly_constant_grid():
+    # above the size where the statistics are compiled: 2 M voxels of nearly one large value (an empty
+    # scene's activation) with a few outliers; a running float32 sum loses ~1e-5 on such a mean
+    gen = torch.Generator().manual_seed(1)
+    x = 40.0 + 0.05 * torch.randn(1, 8, 128, 128, 128, generator=gen)
+    x[0, :, 10:14, 20:30, 5:9] += 3.0
+    x = x.contiguous(memory_format=torch.channels_last_3d)
+    out = channel_stats_group_norm(x, 2, None, None, 1e-5)
+    ref = F.group_norm(x.double().contiguous(), 2, eps=1e-5)
+    eager = F.group_norm(x.contiguous(), 2, eps=1e-5)  # torch's contiguous float32 kernel: the bar
+    err, eager_err = (float((v.double() - ref).abs().max()) for v in (out, eager))
+    assert err <= eager_err, (err, eager_err)  # measured: 2.9e-5 against 6.0e-5 (channels-last kernel: 954)
+
+
 @pytest.mark.parametrize("first_step", [True, False])
 def test_dense_compile_runner_is_the_same_function_in_float32(small_model, small_inputs, reference_logits, first_step):
     import copy
