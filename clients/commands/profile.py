@@ -257,8 +257,16 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
             "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
         })
+    from models.backends.paths import is_exact
+    from models.fidelity import load_gate_results
+
+    gates = load_gate_results(model_name)
+    allowed = [r for r in rows if "error" not in r and (
+        gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))]
     return {
         "default": select_default_path(device, model=model_name),
+        # what this run's times say the default should be (SPEED_ORDER is kept in line with it)
+        "fastest_allowed": min(allowed, key=lambda r: r["seconds"])["name"] if allowed else None,
         "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
         "reference": reference, "repeats": repeats, "nominal_gflop": flop,
         "peaks_gflops": peaks.to_dict() if peaks else None,
@@ -311,7 +319,8 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
 def format_table(result: dict) -> str:
     lines = [f"{result['model']} at {'x'.join(map(str, result['grid']))} ({result['scene']}); "
              f"{result['nominal_gflop']:.0f} GFLOP nominal; reference {result['reference']}; "
-             f"median of {result['repeats']}; default: {result['default']}"]
+             f"median of {result['repeats']}; default: {result['default']}; fastest allowed in this run: "
+             f"{result.get('fastest_allowed')}"]
     if result.get("peaks_gflops"):
         p = result["peaks_gflops"]
         lines.append(f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "

@@ -380,6 +380,7 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
                  "--paths", "fast", "--repeats", "1", "--no-peaks", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["default"] in EXECUTION_PATHS.names() and data["grid"] == [32, 32, 16]
+    assert data["fastest_allowed"] in ("eager", "fast")  # both exact, both allowed
     assert "widened from s2d2-tiny-ps3-demo" in data["model"]
     rows = {row["name"]: row for row in data["paths"]}
     assert set(rows) == {"eager", "fast"}
