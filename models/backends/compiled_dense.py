@@ -11,7 +11,7 @@ the float summation order differs) with three changes that inductor cannot find 
   is one conv with the summed kernels (decided outside the graph: ``first_step`` is a Python bool, one
   graph per value).
 - **GroupNorm** through :func:`~models.backends.fast_denoiser.channel_stats_group_norm` (the module's
-  GroupNorms are swapped by the path builder), whose statistics are one opaque op.
+  GroupNorms are swapped by the path builder): per-channel sums that inductor vectorises.
 
 The LiDAR encoder stays as it is (its sparse sizes change per scene; the builder keeps it out of the graph).
 """

@@ -282,79 +282,46 @@ def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
     return out.contiguous(memory_format=CHANNELS_LAST)
 
 
-def _spatial_sum(y: torch.Tensor) -> torch.Tensor:
-    """``[B, C, *spatial]`` -> ``[B, C]`` float32, one spatial axis at a time (innermost first): every
-    partial sum runs over at most one axis (<= 256 terms here), so the rounding error grows like that of
-    a short sum, not like that of a 2-million-term running sum."""
-    for dim in reversed(range(2, y.ndim)):
-        y = y.sum(dim=dim)
-    return y
+def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
+                             bias: torch.Tensor | None, eps: float) -> torch.Tensor:
+    """``F.group_norm`` computed from per-channel statistics, written for inductor (compiled paths).
 
+    One pass over ``x`` ``[B, C, *spatial]`` in float32 takes two independent per-channel sums of shifted
+    data, ``S1 = Σ(x - p)`` and ``S2 = Σ(x - p)²``, with ``p`` each channel's mean over a strided 1/256
+    subsample (close to its mean, so ``S2 - S1²/n`` does not cancel); per channel
+    ``mean = p + S1/n`` and ``M2 = S2 - S1²/n``, and the group mean and (biased) variance follow exactly
+    (the parallel-variance combination). The output ``(x - mean_g) * (w * rsqrt(var_g + eps)) + b`` is
+    element-wise and fuses with its neighbours; ``x.dtype`` and layout out.
 
-def _channel_sums(x: torch.Tensor, pilot: torch.Tensor) -> torch.Tensor:
-    ones = (1,) * (x.ndim - 2)
-    return _spatial_sum(x.float() - pilot.view(*pilot.shape, *ones))
-
-
-def _channel_m2(x: torch.Tensor, mean_c: torch.Tensor) -> torch.Tensor:
-    ones = (1,) * (x.ndim - 2)
-    return _spatial_sum((x.float() - mean_c.view(*mean_c.shape, *ones)).square())
-
-
-# below this many elements the statistics run eagerly (no compilation for tests and tiny levels)
-_COMPILED_STATS_MIN_NUMEL = 1 << 20
-
-
-@torch.library.custom_op("gssc::group_norm_stats", mutates_args=())
-def group_norm_stats(x: torch.Tensor, groups: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(mean, inv_std)``, each ``[B, C]`` float32: the GroupNorm mean and ``1/sqrt(var + eps)`` of the
-    group of every channel of ``x`` ``[B, C, *spatial]`` (biased variance, as GroupNorm).
-
-    Two passes over ``x`` in float32: per-channel sums of ``x - pilot`` (shifted data), then per-channel
-    sums of squared deviations from the channel mean, each summed one spatial axis at a time; the group
-    figures follow exactly from those ``[B, C]`` partials (the parallel-variance combination, no
-    ``E[x^2] - E[x]^2`` cancellation). A custom op so that inductor
-    treats it as one opaque kernel: left to itself it fuses these reductions with each other and with
-    the surrounding element-wise code into one slow loop nest (measured 1.8 s per L0 block), whereas each
-    pass on its own is a reduction over the spatial dims with the channels innermost (channels-last),
-    vectorised across channels (16 ms at 1x32x256x256x32 bf16)."""
+    Why: a reduction over the spatial axes with the channels innermost (channels-last) vectorises
+    across channels, which inductor does well, whereas its own GroupNorm reduces each group of C/G
+    channels with a strided Welford loop (each L0 norm of the full-size refiner took 0.3-0.6 s, as long
+    as all its convolutions). The two sums are independent on purpose: a second reduction that depends
+    on the first (a two-pass variance) was fused by inductor into one slow loop nest (1.8 s per L0
+    block); hiding it in a custom op that calls separately compiled reductions was fast on the main
+    thread but ~40x slower on a worker thread (the service's), docs/performance.md."""
     b, c = x.shape[:2]
     if c % groups:
         raise ValueError(f"{c} channels cannot be split into {groups} groups")
-    n = x[0, 0].numel()
-    big = x.numel() >= _COMPILED_STATS_MIN_NUMEL
-    # shifted data: sum x - pilot (one interior voxel's value per channel), so that on a mostly empty
-    # scene, where most voxels carry nearly the same large activation, the summands are small
-    centre = tuple(size // 2 for size in x.shape[2:])
-    pilot = x[(slice(None), slice(None)) + centre].float()
-    sums = (_compiled(_channel_sums) if big else _channel_sums)(x, pilot)
-    mean_c = pilot + sums / n
-    m2_c = (_compiled(_channel_m2) if big else _channel_m2)(x, mean_c)
+    dims = tuple(range(2, x.ndim))
+    ones = (1,) * len(dims)
+    n = 1
+    for size in x.shape[2:]:
+        n *= int(size)
+    steps = (8, 8, 4)[-len(dims):] if len(dims) <= 3 else (1,) * len(dims)
+    sub = x[(slice(None), slice(None)) + tuple(slice(None, None, st) for st in steps)]
+    pilot = sub.float().mean(dim=dims)  # [B, C]
+    d = x.float() - pilot.view(b, c, *ones)
+    s1 = d.sum(dim=dims)
+    s2 = (d * d).sum(dim=dims)
+    mean_c = pilot + s1 / n
+    m2_c = (s2 - s1 * s1 / n).clamp_min(0)
     mean_cg = mean_c.view(b, groups, c // groups)
     mean_g = mean_cg.mean(-1, keepdim=True)
     m2_g = (m2_c.view(b, groups, c // groups) + n * (mean_cg - mean_g).square()).sum(-1, keepdim=True)
-    inv = torch.rsqrt(m2_g / (n * (c // groups)) + eps)
     shape = (b, groups, c // groups)
-    return mean_g.expand(shape).reshape(b, c).contiguous(), inv.expand(shape).reshape(b, c).contiguous()
-
-
-@group_norm_stats.register_fake
-def _(x, groups, eps):
-    b, c = x.shape[:2]
-    return x.new_empty((b, c), dtype=torch.float32), x.new_empty((b, c), dtype=torch.float32)
-
-
-def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
-                             bias: torch.Tensor | None, eps: float) -> torch.Tensor:
-    """``F.group_norm`` through :func:`group_norm_stats`, for compiled (inductor) code: the statistics
-    are one opaque op, the normalisation ``(x - mean) * (w * inv_std) + b`` is element-wise and fuses
-    with its neighbours. Same function as GroupNorm (``x.dtype`` and layout out); inductor's own
-    GroupNorm reduces each group of C/G channels with a strided Welford loop instead (at
-    1x32x256x256x32 bf16 the whole norm + SiLU takes 0.35 s that way against 0.18 s this way, with the
-    same errors against float64)."""
-    b, c = x.shape[:2]
-    ones = (1,) * (x.ndim - 2)
-    mean, inv = group_norm_stats(x, groups, eps)
+    inv = torch.rsqrt(m2_g / (n * (c // groups)) + eps).expand(shape).reshape(b, c)
+    mean = mean_g.expand(shape).reshape(b, c)
     scale = inv if weight is None else inv * weight.float()
     out = (x.float() - mean.view(b, c, *ones)) * scale.view(b, c, *ones)
     if bias is not None:

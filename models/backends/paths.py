@@ -145,8 +145,8 @@ def _build_compile_bf16(module, device="cpu", **_):
     from models.backends.torch_backend import TorchBackend
 
     backend = TorchBackend(copy.deepcopy(module), device, "bf16")
-    # GroupNorm through per-channel statistics (an opaque op + fusable element-wise code): inductor's
-    # own GroupNorm kernels took as long as all the convolutions (fast_denoiser.group_norm_stats)
+    # GroupNorm through per-channel statistics (independent sums + fusable element-wise code): inductor's
+    # own GroupNorm kernels took as long as all the convolutions (fast_denoiser.channel_stats_group_norm)
     ChannelStatsGroupNorm.swap_into(backend._runner)
     # BEV along z and the merged first-step embedding (compiled_dense), same function
     runner = DenseCompileRunner(backend._runner, reference=module)

@@ -218,7 +218,7 @@ def test_channel_stats_group_norm_stays_accurate_on_a_large_mostly_constant_grid
     ref = F.group_norm(x.double().contiguous(), 2, eps=1e-5)
     eager = F.group_norm(x.contiguous(), 2, eps=1e-5)  # torch's contiguous float32 kernel: the bar
     err, eager_err = (float((v.double() - ref).abs().max()) for v in (out, eager))
-    assert err <= eager_err, (err, eager_err)  # measured: 2.9e-5 against 6.0e-5 (channels-last kernel: 954)
+    assert err <= eager_err, (err, eager_err)  # the contiguous kernel: 6.0e-5 (channels-last kernel: 954)
 
 
 @pytest.mark.parametrize("first_step", [True, False])
