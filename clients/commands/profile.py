@@ -192,10 +192,10 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
                 repeats: int = 3, measure_peaks: bool = True, widen_from: str | None = None) -> dict:
     """Measure and return the profile dict (the ``--json`` content)."""
     from models.backends.paths import (
-        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, paths_for, select_default_path,
+        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, is_exact, paths_for, select_default_path,
     )
     from models.backends.peak import measure_peaks as _measure_peaks
-    from models.fidelity import denoiser_inputs
+    from models.fidelity import denoiser_inputs, load_gate_results
 
     model, model_desc = load_model(model_name, weights, widen_from)
     device = "cpu"
@@ -257,9 +257,6 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
             "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
         })
-    from models.backends.paths import is_exact
-    from models.fidelity import load_gate_results
-
     gates = load_gate_results(model_name)
     allowed = [r for r in rows if "error" not in r and (
         gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))]

@@ -35,9 +35,6 @@ class _Space:
     def __init__(self, index: torch.Tensor, copies: int):
         self.index, self.copies = index.long(), int(copies)
 
-    def __len__(self) -> int:
-        return int(self.index.numel())
-
     def cat(self, other: "_Space", offset: int) -> "_Space":
         if self.copies != other.copies:
             raise ValueError("concatenated spaces must have the same number of copies")
