@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from clients.refine import (
     LocalRefiner, RefineError, RefineJob, RefineReport, check_refiner_card, finish_zip, plan_frames, refine_frame,
-    refiner_identity, with_retries,
+    refiner_identity, resolve_execution_path, with_retries,
 )
 from models.checkpoints import ModelCard, verify_files
 from models.bases.precomputed import PredictionFolder
@@ -38,8 +38,8 @@ class RefineActor:
 
     def __init__(self, model_dir: str, dataset: str, base_predictions: str, output: str, steps: int, tta: str,
                  retries: int, backoff_s: float, device: str = "cpu", threads: int = 1,
-                 base_layout: str | None = None):
-        self.refiner = LocalRefiner(model_dir, device=device, threads=threads)
+                 base_layout: str | None = None, execution_path: str = "eager"):
+        self.refiner = LocalRefiner(model_dir, device=device, threads=threads, execution_path=execution_path)
         self.dataset, self.output = Path(dataset), Path(output)
         self.base = PredictionFolder(base_predictions, layout=base_layout)
         self.steps, self.tta, self.retries, self.backoff_s = steps, tta, retries, backoff_s
@@ -74,9 +74,11 @@ def _init_ray(address: str | None, num_cpus: int | None):
 
 
 def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str | None = "local",
-                   num_cpus: int | None = None, device: str = "cpu", threads: int | None = None) -> RefineReport:
-    """Run ``job`` on Ray: ``job.workers`` actors, each holding the refiner from ``model_dir`` and
-    reserving ``threads`` CPUs (default 1) for as many torch threads.
+                   num_cpus: int | None = None, device: str = "cpu", threads: int | None = None,
+                   execution_path: str | None = None) -> RefineReport:
+    """Run ``job`` on Ray: ``job.workers`` actors, each holding the refiner from ``model_dir`` on
+    ``execution_path`` (``auto`` / None resolved here, on the driver, so every actor runs the same path)
+    and reserving ``threads`` CPUs (default 1) for as many torch threads.
 
     ``address``: ``"local"`` (start a local Ray instance with ``num_cpus`` CPUs), ``"auto"`` (the
     cluster this process runs on) or a ``ray://`` / ``host:port`` address. Outputs equal a local run
@@ -89,7 +91,8 @@ def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str
     card = ModelCard.read(model_dir)
     verify_files(model_dir, card)
     check_refiner_card(card, model_dir)
-    identity = refiner_identity(card, device, threads)
+    execution_path = resolve_execution_path(execution_path, card, device)
+    identity = refiner_identity(card, device, threads, execution_path)
     frames = job.frames()
     todo, verified, done_log = plan_frames(job, frames, identity)
     report = RefineReport(total=len(frames), resumed=verified)
@@ -104,7 +107,7 @@ def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str
                     model_dir=str(model_dir), dataset=str(job.dataset.resolve()),
                     base_predictions=str(job.base_predictions.resolve()), output=str(job.output.resolve()),
                     steps=job.steps, tta=job.tta, retries=job.retries, backoff_s=job.backoff_s, device=device,
-                    threads=threads, base_layout=job.base_layout,
+                    threads=threads, base_layout=job.base_layout, execution_path=execution_path,
                 ),
                 batch_size=1,
                 concurrency=max(1, min(job.workers, len(todo))),

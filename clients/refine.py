@@ -86,24 +86,50 @@ def check_refiner_card(card, model_dir) -> None:
                           f"SemanticKITTI files need {GRID_SHAPE}")
 
 
-def refiner_identity(card, device: str, torch_threads: int | None) -> dict:
-    """What makes two runs' outputs comparable byte for byte: the weights, the device and, on CPU,
-    the torch thread count (oneDNN's summation order, hence a few argmax ties a frame, depends on it)."""
+EXECUTION_PATH_ENV = "GSSC_EXECUTION_PATH"  # the same setting as the service's
+
+
+def default_execution_path() -> str:
+    """``$GSSC_EXECUTION_PATH`` or ``auto`` (the fastest path the refiner's stored fidelity gate allows)."""
+    return os.environ.get(EXECUTION_PATH_ENV) or "auto"
+
+
+def resolve_execution_path(name: str | None, card, device: str) -> str:
+    """The concrete execution path ``name`` means for this refiner (``auto``: by its card's stored gate)."""
+    from models.backends.paths import AUTO, EXECUTION_PATHS, select_default_path
+
+    name = name or default_execution_path()
+    if name == AUTO:
+        return select_default_path(device, model=card.name)
+    if name not in EXECUTION_PATHS:
+        raise RefineError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or auto")
+    return name
+
+
+def refiner_identity(card, device: str, torch_threads: int | None, execution_path: str = "eager") -> dict:
+    """What makes two runs' outputs comparable byte for byte: the weights, the device, the execution
+    path and, on CPU, the torch thread count (oneDNN's summation order, hence a few argmax ties a frame,
+    depends on it)."""
     return {"model": card.name, "weights": dict(sorted(card.files.items())), "device": device,
-            "torch_threads": torch_threads if device == "cpu" else None}
+            "execution_path": execution_path, "torch_threads": torch_threads if device == "cpu" else None}
 
 
 class LocalRefiner:
     """Runs the project's :class:`models.pipeline.RefinementPipeline` in this process on the
     refiner checkpoint in ``model_dir`` (hashes verified on load, EMA weights).
 
-    ``threads``: torch intra-op threads (process-wide; None keeps torch's default). It is part of the
-    job's identity (:func:`refiner_identity`): byte-identical outputs need the same thread count."""
+    ``threads``: torch intra-op threads (process-wide; None keeps torch's default). ``execution_path``:
+    a name of ``models.backends.EXECUTION_PATHS`` or ``auto`` (None: :func:`default_execution_path`).
+    Both are part of the job's identity (:func:`refiner_identity`): byte-identical outputs need the
+    same thread count and path. A compiling path runs one frame at a time (``--workers`` then only
+    overlaps reading and writing)."""
 
-    def __init__(self, model_dir: str | os.PathLike, device: str = "cpu", threads: int | None = None):
+    def __init__(self, model_dir: str | os.PathLike, device: str = "cpu", threads: int | None = None,
+                 execution_path: str | None = None):
         import torch
 
-        from models.backends import TorchBackend
+        from models.backends import build_backend
+        from models.backends.paths import EXECUTION_PATHS
         from models.checkpoints import load_checkpoint
         from models.pipeline import RefinementPipeline
         from models.schedulers import DiffusionSchedule
@@ -115,12 +141,22 @@ class LocalRefiner:
         module, card = load_checkpoint(Path(model_dir))
         check_refiner_card(card, model_dir)
         self.card = card
-        self.pipeline = RefinementPipeline(TorchBackend(module, device=device), None,
-                                           DiffusionSchedule.from_dict(card.schedule), device=device)
-        self.identity = refiner_identity(card, device, torch.get_num_threads())
+        self.execution_path = resolve_execution_path(execution_path, card, device)
+        log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
+        try:
+            backend = build_backend(self.execution_path, module, device, model=card.name)
+        except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
+            raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
+        self.pipeline = RefinementPipeline(backend, None, DiffusionSchedule.from_dict(card.schedule), device=device)
+        self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
+        self.identity = refiner_identity(card, device, torch.get_num_threads(), self.execution_path)
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
-        out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+        if self._serial is not None:
+            with self._serial:  # compiled graphs: one caller at a time (and one compilation)
+                out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+        else:
+            out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
         return np.asarray(out.labels, dtype=np.uint8)
 
 

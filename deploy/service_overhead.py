@@ -93,8 +93,9 @@ def main(argv=None) -> int:
         server = subprocess.Popen([sys.executable, "-m", "clients.cli", "serve"], cwd=REPO, env=env,
                                   stdout=log_file, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
+    started = time.monotonic()
     try:
-        deadline = time.monotonic() + args.ready_timeout_s
+        deadline = started + args.ready_timeout_s
         while True:
             if server.poll() is not None:
                 print(f"error: the server exited with {server.returncode}; log: {log_path}", file=sys.stderr)
@@ -108,6 +109,10 @@ def main(argv=None) -> int:
                 print(f"error: not ready after {args.ready_timeout_s:.0f} s; log: {log_path}", file=sys.stderr)
                 return 1
             time.sleep(1.0)
+        ready_s = time.monotonic() - started  # load + warm-up (a compiling path compiles here)
+        described = httpx.get(f"{url}/v1/models", timeout=30).json()["models"]
+        served_paths = {m["name"]: m.get("execution_path") for m in described if m.get("kind") == "refiner"}
+        print(f"ready after {ready_s:.1f} s; refiner execution paths {served_paths}", flush=True)
         rows = []
         load_before = os.getloadavg()
         with GSSCClient(url, max_retries=0, timeout_s=900.0) as client:
@@ -132,7 +137,8 @@ def main(argv=None) -> int:
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps({"summary": summary, "requests": rows, "grid": [256, 256, 32],
-                                                   "execution_path": args.execution_path,
+                                                   "execution_path_setting": args.execution_path or "(default)",
+                                                   "served_execution_paths": served_paths, "ready_s": ready_s,
                                                    "load_average_1min": {"before": load_before[0], "after": load_after[0]},
                                                    "cpu_count": os.cpu_count()}, indent=2) + "\n")
         return 0

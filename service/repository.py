@@ -5,8 +5,10 @@
     {"base": "lmscnet-zoo", "refiner": "s2d2-zoo"}
 
 Every model is loaded (sha256 verified by ``load_checkpoint``) and checked against the served grid;
-pipelines are built per (refiner, base) pair on first use and cached. Owns no math: the
-composition is ``models.pipeline.RefinementPipeline``.
+pipelines are built per (refiner, base) pair on first use and cached; the pairs of one refiner share
+its execution backend (``execution_path``; ``auto`` = the fastest path the refiner's stored fidelity
+gate allows, compiled once at warm-up). Owns no math: the composition is
+``models.pipeline.RefinementPipeline``.
 """
 
 from __future__ import annotations
@@ -39,10 +41,11 @@ BF16_PATHS = ("bf16", "bf16_autocast")
 
 
 def resolve_execution_path(path: str, dtype: str) -> str:
-    """The refiner's execution path for the ``dtype`` setting: bfloat16 turns the default eager path
-    into bf16 autocast; an explicit path must agree with the dtype."""
+    """The refiner's execution path for the ``dtype`` setting: bfloat16 turns eager and the default
+    ``auto`` into bf16 autocast (the dtype setting is the older, explicit choice); an explicit path
+    must agree with the dtype."""
     if dtype == "bfloat16":
-        if path == "eager":
+        if path in ("eager", "auto"):
             return "bf16_autocast"
         if path not in BF16_PATHS:
             raise RepositoryError(f"dtype bfloat16 needs execution path eager, bf16 or bf16_autocast, not {path!r}")
@@ -93,10 +96,13 @@ def validated_vru_iou(card: Any) -> tuple[float, float, float] | None:
     return tuple(values)  # type: ignore[return-value]
 
 
-def card_summary(model: LoadedModel, default: bool) -> dict:
-    """The public description of a model (``GET /v1/models``): its card, plus where it serves."""
+def card_summary(model: LoadedModel, default: bool, execution_path: str | None = None) -> dict:
+    """The public description of a model (``GET /v1/models``): its card, plus where it serves and, for
+    a refiner, the execution path it runs on (``None`` until its backend is built)."""
     card = dataclasses.asdict(model.card) if dataclasses.is_dataclass(model.card) else dict(vars(model.card))
     card["default"] = default
+    if model.kind == "refiner":
+        card["execution_path"] = execution_path
     vru = validated_vru_iou(model.card)
     card["validated_vru_iou"] = list(vru) if vru is not None else None
     return json.loads(json.dumps(card, default=str))
@@ -117,6 +123,7 @@ class ModelRepository:
         self.default_base: str | None = None
         self.default_refiner: str | None = None
         self._pipelines: dict[tuple[str, str], Any] = {}
+        self._backends: dict[str, tuple[str, Any]] = {}  # refiner -> (resolved path name, backend)
         self._lock = threading.Lock()
 
     # --- loading
@@ -204,14 +211,40 @@ class ModelRepository:
                 self._pipelines[key] = self._build_pipeline(refiner, base)
             return self._pipelines[key]
 
+    def execution_path_of(self, refiner: str) -> str | None:
+        """The path ``refiner`` runs on (``auto`` resolved), or None before its backend is built."""
+        entry = self._backends.get(refiner)
+        return entry[0] if entry else None
+
+    def _backend(self, refiner: str):
+        """The refiner's backend, built once and shared by all its pipelines (one compilation); the
+        pipelines run one at a time (the batcher's single worker, or warm-up before it starts)."""
+        if refiner not in self._backends:
+            from models.backends import build_backend
+            from models.backends.paths import AUTO, select_default_path
+
+            card = self.models[refiner].card
+            path = resolve_execution_path(self.execution_path, self.dtype)
+            if path == AUTO:  # the fastest path this refiner's stored fidelity gate allows
+                path = select_default_path(self.device, model=card.name)
+            backend = build_backend(path, self.models[refiner].module, self.device, model=card.name)
+            logger.info("refiner %s runs on execution path %s", refiner, path)
+            self._backends[refiner] = (path, backend)
+        return self._backends[refiner][1]
+
+    def compiles(self, refiner: str) -> bool:
+        """Whether the refiner's path compiles per input signature on first use."""
+        from models.backends.paths import EXECUTION_PATHS
+
+        path = self.execution_path_of(refiner)
+        return bool(path and path in EXECUTION_PATHS and EXECUTION_PATHS.get(path).compiles)
+
     def _build_pipeline(self, refiner: str, base: str):
-        from models.backends import build_backend
         from models.pipeline import RefinementPipeline
         from models.schedulers import DiffusionSchedule
 
         card = self.models[refiner].card
-        path = resolve_execution_path(self.execution_path, self.dtype)
-        backend = build_backend(path, self.models[refiner].module, self.device, model=card.name)  # auto: its gate
+        backend = self._backend(refiner)
         schedule = DiffusionSchedule.from_dict(card.schedule)
         base_module = None if base == CLIENT_BASE else self.models[base].module
         return RefinementPipeline(backend, base_module, schedule, device=self.device)
@@ -225,7 +258,8 @@ class ModelRepository:
     def warm_up(self, runs: int = 1) -> None:
         """Build the pipeline of every refiner with every base (and the client base), then run ``runs``
         dummy requests through each refiner's default ones, so the first real request pays no lazy
-        initialisation and a backend that cannot be built fails here, before readiness."""
+        initialisation and a backend that cannot be built fails here, before readiness. A compiling
+        path runs N = 2 there: the first step and the later steps are two compiled graphs."""
         for refiner in self.refiner_names():
             for base in self.base_names() + [CLIENT_BASE]:
                 self.pipeline(refiner, base)
@@ -238,9 +272,10 @@ class ModelRepository:
         for refiner in self.refiner_names():
             for base in ([self.default_base] if self.default_base else []) + [CLIENT_BASE]:
                 pipe = self.pipeline(refiner, base)
+                steps = 2 if self.compiles(refiner) else 1
                 for _ in range(runs):
                     if base == CLIENT_BASE:
-                        pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
+                        pipe(occupancy=occupancy, base_labels=base_labels, steps=steps)
                     else:
-                        pipe(occupancy=occupancy, steps=1)
+                        pipe(occupancy=occupancy, steps=steps)
                 logger.info("warmed up %s with base %s", refiner, base)

@@ -34,7 +34,9 @@ class ServiceSettings(BaseSettings):
         "None = the bundled models/zoo")
     device: str = Field("cpu", description="torch device the models run on")
     dtype: Literal["float32", "bfloat16"] = Field("float32", description="compute dtype of the refiner")
-    execution_path: str = Field("eager", description="refiner execution path (models.backends.EXECUTION_PATHS)")
+    execution_path: str = Field(
+        "auto", description="refiner execution path (models.backends.EXECUTION_PATHS); auto = the fastest "
+        "path the refiner's stored fidelity gate allows (exact float32 paths need no gate)")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch default")
     grid_shape: tuple[int, int, int] = Field(
         (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share")

@@ -7,6 +7,12 @@ from pathlib import Path
 
 import pytest
 
+# In-process services (ServiceSettings read in the test process) run the eager reference unless a test
+# names a path: the default `auto` compiles at warm-up, a cost these random-weight test repositories
+# would pay in every test for nothing. The e2e servers pin it in their settings file (e2e/conftest.py);
+# tests of the default itself pass execution_path explicitly or clear this.
+os.environ.setdefault("GSSC_EXECUTION_PATH", "eager")
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("GSSC_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
 MINI_ROOT = REAL_DATA / "semantickitti_mini_v1.0"

@@ -34,6 +34,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--steps", type=int, default=1, help="correction steps N (default 1)")
     p.add_argument("--tta", default="none", choices=("none", "d4"), help="test-time augmentation (default none)")
     p.add_argument("--device", default="cpu", help="torch device for in-process refinement (default cpu)")
+    p.add_argument("--execution-path", default=None,
+                   help="refiner execution path (gssc profile lists them) or auto = the fastest path the "
+                   "refiner's stored fidelity gate allows; default: $GSSC_EXECUTION_PATH, else auto")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (per Ray actor with --ray, default 1; else torch's default). "
                    "Byte-identical outputs across runs need the same value")
@@ -71,13 +74,16 @@ def run(args: argparse.Namespace) -> int:
 
             model_dir = resolve_model_dir(args.model, args.model_repo)
             report = run_refine_ray(job, model_dir, address=args.ray, num_cpus=args.ray_cpus, device=args.device,
-                                    threads=args.threads)
+                                    threads=args.threads, execution_path=args.execution_path)
         else:
             if args.server:
+                if args.execution_path:
+                    raise RefineError("--execution-path applies to in-process refinement; with --server the "
+                                      "server's own setting (GSSC_EXECUTION_PATH) decides")
                 refiner = RemoteRefiner(args.server, model=args.model, token=args.token)
             else:
                 refiner = LocalRefiner(resolve_model_dir(args.model, args.model_repo), device=args.device,
-                                       threads=args.threads)
+                                       threads=args.threads, execution_path=args.execution_path)
             report = run_refine(job, refiner)
     except (RefineError, MissingFilesError, FormatError, FileNotFoundError, ValueError) as exc:
         print(f"gssc refine: error: {exc}", file=sys.stderr)

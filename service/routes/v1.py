@@ -181,7 +181,8 @@ async def list_models(state: State) -> dict:
         "default_refiner": repository.default_refiner,
         "default_base": repository.default_base,
         "grid": list(state.grid.shape),
-        "models": [card_summary(m, m.name in defaults) for _, m in sorted(repository.models.items())],
+        "models": [card_summary(m, m.name in defaults, repository.execution_path_of(m.name))
+                   for _, m in sorted(repository.models.items())],
     }
 
 

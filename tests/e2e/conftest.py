@@ -6,7 +6,8 @@ Use them from any e2e test:
 - ``start_service(repository, **settings) -> LiveService``: start a server process with these
   settings (names as in ``service.settings.ServiceSettings``, e.g. ``max_batch_size=2``,
   ``grid_shape=(32, 32, 16)``, ``api_token="secret"``), written to a YAML settings file and passed
-  with ``--config``; waits until ``/v2/health/ready`` answers 200 (``wait_ready=False`` returns as soon
+  with ``--config``; ``execution_path`` is ``eager`` unless given (``None``: the service's default),
+  ``repository=None`` serves the bundled models/zoo; waits until ``/v2/health/ready`` answers 200 (``wait_ready=False`` returns as soon
   as the port answers). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
   ``LiveService.stop()`` stops one earlier and returns its exit code.
 - ``tiny_repository_full_grid``: a repository at the full 256 x 256 x 32 grid with LMSCNet-SS and the
@@ -50,7 +51,7 @@ def free_port() -> int:
 class LiveService:
     url: str
     port: int
-    repository: Path
+    repository: Path | None
     settings: dict
     log_path: Path
     process: subprocess.Popen = field(repr=False)
@@ -91,10 +92,15 @@ class LiveService:
 def start_service(tmp_path_factory):
     started: list[LiveService] = []
 
-    def start(repository: Path, *, wait_ready: bool = True, **settings) -> LiveService:
+    def start(repository: Path | None, *, wait_ready: bool = True, **settings) -> LiveService:
         port = free_port()
         workdir = tmp_path_factory.mktemp("service")
-        values = {"model_repository": str(repository), "log_level": "info", **settings}
+        # eager unless a test asks otherwise: the service's default (auto) compiles at warm-up, which
+        # these random-weight repositories would pay for nothing; a setting passed as None is left out
+        # (the service's own default applies), and so is repository=None (the bundled models/zoo)
+        values = {"model_repository": None if repository is None else str(repository), "log_level": "info",
+                  "execution_path": "eager", **settings}
+        values = {k: v for k, v in values.items() if v is not None}
         if "grid_shape" in values:
             values["grid_shape"] = list(values["grid_shape"])
         config = workdir / "settings.yaml"
@@ -107,7 +113,8 @@ def start_service(tmp_path_factory):
                 [sys.executable, "-m", "clients.cli", "serve", "--config", str(config),
                  "--host", "127.0.0.1", "--port", str(port)],
                 cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        service = LiveService(f"http://127.0.0.1:{port}", port, Path(repository), values, log_path, process)
+        service = LiveService(f"http://127.0.0.1:{port}", port, None if repository is None else Path(repository),
+                              values, log_path, process)
         started.append(service)
         service.wait_ready(require_ready=wait_ready)
         return service

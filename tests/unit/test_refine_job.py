@@ -160,3 +160,35 @@ def test_a_root_holding_both_layouts_needs_base_layout(dataset):
         assert job.base_folder().layout == layout
         report = run_refine(job, ShiftRefiner())
         assert report.ok and report.refined + report.resumed == 3
+
+
+def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
+    """`--execution-path auto` resolves per refiner: the bundled refiner gets a path its stored gate
+    file (read here directly) says passed; a refiner with no gate result gets an exact float32 path;
+    an unknown name is refused with the known ones; the environment setting is the default."""
+    from types import SimpleNamespace
+
+    from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
+    from models.deployment import ZOO_DIR
+
+    gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
+    chosen = resolve_execution_path("auto", SimpleNamespace(name="s2d2-tiny-ps3-demo"), "cpu")
+    assert chosen != "eager" and gate[chosen]["passed"]
+    import torch
+
+    from models.backends.paths import EXECUTION_PATHS
+
+    ungated = resolve_execution_path("auto", SimpleNamespace(name="no-gate-stored-for-this"), "cpu")
+    # never a reduced-precision path without a gate result
+    assert EXECUTION_PATHS.get(ungated).compute_dtype == torch.float32, ungated
+    assert resolve_execution_path("eager", SimpleNamespace(name="x"), "cpu") == "eager"
+    with pytest.raises(RefineError, match="unknown execution path 'nope'.*eager"):
+        resolve_execution_path("nope", SimpleNamespace(name="x"), "cpu")
+    monkeypatch.setenv("GSSC_EXECUTION_PATH", "channels_last")
+    assert default_execution_path() == "channels_last"
+    assert resolve_execution_path(None, SimpleNamespace(name="x"), "cpu") == "channels_last"
+    monkeypatch.delenv("GSSC_EXECUTION_PATH")
+    assert default_execution_path() == "auto"
+    # the path is part of what a resume must match
+    card = SimpleNamespace(name="m", files={"model.safetensors": "ab"})
+    assert refiner_identity(card, "cpu", 2, "eager") != refiner_identity(card, "cpu", 2, "compile_bf16")

@@ -1,0 +1,68 @@
+"""The main job as the README starts it: a real uvicorn process on the bundled models/zoo with every
+setting at its default, so the refiner runs on ``auto``: the fastest path its stored fidelity gate
+(models/configs/fidelity/<card name>.json) lets through, compiled at warm-up. On a real sweep its
+labels agree with the eager float32 reference in this process at least as well as the gate demands
+(SPEC §10 / issue 8: >= 99.9 %), and a later-step request (the second compiled graph) is answered."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import numpy as np
+import pytest
+
+from models.semkitti import GRID_SHAPE, read_bits
+from service.repository import BUNDLED_REPOSITORY, DEPLOYMENT_FILE
+
+pytestmark = pytest.mark.slow
+TIMEOUT_S = 300
+GATE_DIR = BUNDLED_REPOSITORY.parent / "configs" / "fidelity"
+MIN_AGREEMENT = 0.999  # the gate's label-agreement threshold (issue 8)
+
+
+@pytest.fixture(scope="module")
+def default_service(start_service):
+    return start_service(None, execution_path=None, torch_threads=2)
+
+
+@pytest.fixture(scope="module")
+def sweep(mini_root) -> np.ndarray:
+    return read_bits(mini_root / "sequences" / "08" / "voxels" / "000000.bin")
+
+
+def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels(default_service, sweep):
+    import torch
+
+    from models.backends import TorchBackend
+    from models.checkpoints import load_checkpoint
+    from models.pipeline import RefinementPipeline
+    from models.schedulers import DiffusionSchedule
+
+    described = httpx.get(f"{default_service.url}/v1/models", timeout=30).json()
+    refiner = next(m for m in described["models"] if m["name"] == described["default_refiner"])
+    path = refiner["execution_path"]
+    gate = json.loads((GATE_DIR / f"{refiner['name']}.json").read_text())["paths"]
+    assert path != "eager" and gate[path]["passed"], (path, gate.get(path))
+    assert f"runs on execution path {path}" in default_service.log()
+
+    response = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
+                          params={"outputs": "labels", "steps": 1}, timeout=TIMEOUT_S)
+    assert response.status_code == 200, response.text
+    served = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
+
+    # the eager float32 reference, composed from the checkpoints in this process
+    deployment = json.loads((BUNDLED_REPOSITORY / DEPLOYMENT_FILE).read_text())
+    torch.set_num_threads(2)
+    base, _ = load_checkpoint(BUNDLED_REPOSITORY / deployment["base"])
+    module, card = load_checkpoint(BUNDLED_REPOSITORY / deployment["refiner"])
+    reference = RefinementPipeline(TorchBackend(module), base, DiffusionSchedule.from_dict(card.schedule))(
+        occupancy=sweep, steps=1).labels
+    assert (reference > 0).sum() > 10_000  # a real scene, not an empty grid
+    agreement = float((served == reference).mean())
+    assert agreement >= MIN_AGREEMENT, agreement
+
+    later = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
+                       params={"outputs": "labels", "steps": 2}, timeout=TIMEOUT_S)
+    assert later.status_code == 200, later.text
+    assert len(later.content) == int(np.prod(GRID_SHAPE))
