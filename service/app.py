@@ -72,6 +72,9 @@ async def _load_models(state: ServiceState) -> None:
         if settings.warmup_delay_s:
             await asyncio.sleep(settings.warmup_delay_s)
         for name in repository.refiner_names():
+            path = repository.execution_path_of(name)
+            if path is not None:
+                state.telemetry.set_execution_path(name, path)
             vru = validated_vru_iou(repository.models[name].card)
             if vru is None:
                 logger.warning("model %s: its card holds no validated VRU IoUs; no DW-VRU-IoU gauge", name)

@@ -61,6 +61,9 @@ class Telemetry:
         self.validated_vru_iou = Gauge(
             "gssc_validated_vru_iou", "Validated per-class IoU (fraction) from the model card.",
             ("model", "class_name"), registry=self.registry)
+        self.execution_path = Gauge(
+            "gssc_refiner_execution_path", "1 for the execution path each refiner runs on (GSSC_EXECUTION_PATH "
+            "resolved: auto picks by the refiner's stored fidelity gate).", ("model", "path"), registry=self.registry)
         self._totals_s: collections.deque[float] = collections.deque(maxlen=rate_window)
         self._vru_ious: dict[str, tuple[float, float, float]] = {}
         self._lock = threading.Lock()
@@ -86,6 +89,10 @@ class Telemetry:
         for name, value in zip(VRU_NAMES, vru_ious):
             self.validated_vru_iou.labels(model, name).set(value)
         self._update_dw()
+
+    def set_execution_path(self, model: str, path: str) -> None:
+        """Record the execution path ``model`` (a refiner) runs on."""
+        self.execution_path.labels(model, path).set(1)
 
     def record_end_to_end(self, total_s: float) -> None:
         """One answered inference request of ``total_s`` seconds end to end."""

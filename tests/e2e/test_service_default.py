@@ -14,6 +14,7 @@ import pytest
 
 from models.semkitti import GRID_SHAPE, read_bits
 from service.repository import BUNDLED_REPOSITORY, DEPLOYMENT_FILE
+from support_service import metric_value
 
 pytestmark = pytest.mark.slow
 TIMEOUT_S = 300
@@ -45,6 +46,8 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     gate = json.loads((GATE_DIR / f"{refiner['name']}.json").read_text())["paths"]
     assert path != "eager" and gate[path]["passed"], (path, gate.get(path))
     assert f"runs on execution path {path}" in default_service.log()
+    metrics = httpx.get(f"{default_service.url}/metrics", timeout=30).text
+    assert metric_value(metrics, "gssc_refiner_execution_path", model=refiner["name"], path=path) == 1
 
     response = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
                           params={"outputs": "labels", "steps": 1}, timeout=TIMEOUT_S)

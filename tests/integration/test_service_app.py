@@ -289,6 +289,8 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
         assert metric_value(text, "gssc_stage_latency_seconds_count", stage=stage) > 0, stage
     assert metric_value(text, "gssc_batch_size_count") > 0
     assert metric_value(text, "gssc_requests_in_flight") == 0
+    # tests pin eager (tests/conftest.py)
+    assert metric_value(text, "gssc_refiner_execution_path", model=REFINER_NAME, path="eager") == 1
     rate = metric_value(text, "gssc_end_to_end_fps")
     assert rate > 0
     # SPEC §5, computed here from the formula: mean over the VRU classes of 1 - (1 - IoU)^(R T)
