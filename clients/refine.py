@@ -97,10 +97,11 @@ def default_execution_path() -> str:
 def resolve_execution_path(name: str | None, card, device: str) -> str:
     """The concrete execution path ``name`` means for this refiner (``auto``: by its card's stored gate)."""
     from models.backends.paths import AUTO, EXECUTION_PATHS, select_default_path
+    from models.fidelity import card_weights_sha256
 
     name = name or default_execution_path()
     if name == AUTO:
-        return select_default_path(device, model=card.name)
+        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card))
     if name not in EXECUTION_PATHS:
         raise RefineError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or auto")
     return name

@@ -181,17 +181,20 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
 
 
 def save_gate_results(model: str, results: dict[str, PathResult], weights: str, scenes: list[GateScene],
-                      grid: tuple[int, int, int], directory: Path | None = None) -> Path:
-    """Write (merge into) ``<directory>/<model>.json``; ``weights`` names the weights gated (a sha256 of
-    the safetensors file, or e.g. ``"random-init seed 0"``). Returns the file path."""
+                      grid: tuple[int, int, int], directory: Path | None = None,
+                      weights_sha256: str | None = None) -> Path:
+    """Write (merge into) ``<directory>/<model>.json``; ``weights`` describes the weights gated (e.g.
+    ``"random-init seed 0"``), ``weights_sha256`` is the sha256 of the checkpoint file they were loaded
+    from (the model card's ``files`` entry), when they came from one. Returns the file path."""
     directory = Path(directory or RESULTS_DIR)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{model}.json"
     data = json.loads(path.read_text()) if path.is_file() else {}
-    if data.get("weights") != weights or tuple(data.get("grid", ())) != tuple(grid):
+    if (data.get("weights") != weights or data.get("weights_sha256") != weights_sha256
+            or tuple(data.get("grid", ())) != tuple(grid)):
         data = {}  # different weights or grid: old results do not apply
     data.update({
-        "model": model, "weights": weights, "grid": list(grid),
+        "model": model, "weights": weights, "weights_sha256": weights_sha256, "grid": list(grid),
         "thresholds": {"min_agreement": MIN_AGREEMENT, "max_miou_delta_pp": MAX_MIOU_DELTA_PP},
         "scenes": [{"name": s.name, "source": s.source, "scored": s.target is not None} for s in scenes],
         "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -201,9 +204,11 @@ def save_gate_results(model: str, results: dict[str, PathResult], weights: str, 
     return path
 
 
-def load_gate_results(model: str | None, directory: Path | None = None, weights: str | None = None) -> dict:
-    """``{path name: result dict}`` stored for ``model`` ({} if none). With ``weights`` given, results
-    recorded for other weights are ignored."""
+def load_gate_results(model: str | None, directory: Path | None = None, weights: str | None = None,
+                      weights_sha256: str | None = None) -> dict:
+    """``{path name: result dict}`` stored for ``model`` ({} if none). With ``weights`` (the description)
+    or ``weights_sha256`` (the checkpoint file's sha256) given, results recorded for other weights, or
+    with no sha256 on record, are ignored: a gate speaks only for the weights it measured."""
     if not model:
         return {}
     path = Path(directory or RESULTS_DIR) / f"{model}.json"
@@ -212,7 +217,20 @@ def load_gate_results(model: str | None, directory: Path | None = None, weights:
     data = json.loads(path.read_text())
     if weights is not None and data.get("weights") != weights:
         return {}
+    if weights_sha256 is not None and data.get("weights_sha256") != weights_sha256:
+        if data.get("paths"):
+            log.warning("gate results for %s were measured on other weights (sha256 %s, these %s): ignored",
+                        model, str(data.get("weights_sha256"))[:16], weights_sha256[:16])
+        return {}
     return dict(data.get("paths", {}))
+
+
+def card_weights_sha256(card) -> str | None:
+    """The sha256 of the file ``load_checkpoint`` loads for this card (EMA weights when present)."""
+    from models.checkpoints import EMA_FILE, MODEL_FILE
+
+    files = getattr(card, "files", None) or {}
+    return files.get(EMA_FILE) or files.get(MODEL_FILE)
 
 
 def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, crop: int = 32, lr: float = 1e-3,

@@ -222,11 +222,12 @@ class ModelRepository:
         if refiner not in self._backends:
             from models.backends import build_backend
             from models.backends.paths import AUTO, select_default_path
+            from models.fidelity import card_weights_sha256
 
             card = self.models[refiner].card
             path = resolve_execution_path(self.execution_path, self.dtype)
-            if path == AUTO:  # the fastest path this refiner's stored fidelity gate allows
-                path = select_default_path(self.device, model=card.name)
+            if path == AUTO:  # the fastest path this refiner's stored fidelity gate (for these weights) allows
+                path = select_default_path(self.device, model=card.name, weights_sha256=card_weights_sha256(card))
             backend = build_backend(path, self.models[refiner].module, self.device, model=card.name)
             logger.info("refiner %s runs on execution path %s", refiner, path)
             self._backends[refiner] = (path, backend)

@@ -184,6 +184,16 @@ def load_model(name: str, weights: str | None, widen_from: str | None = None):
     return S2D2Denoiser(name).eval(), f"{name}, random-init weights (torch.manual_seed(0))"
 
 
+def weights_sha256_of(weights: str | None) -> str | None:
+    """The sha256 of the weights file a checkpoint directory's card says ``load_checkpoint`` loads."""
+    if not weights:
+        return None
+    from models.checkpoints import ModelCard
+    from models.fidelity import card_weights_sha256
+
+    return card_weights_sha256(ModelCard.read(Path(weights)))
+
+
 # ---------------------------------------------------------------------------------------------------
 # the run
 
@@ -257,11 +267,12 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
             "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
         })
-    gates = load_gate_results(model_name)
+    sha256 = weights_sha256_of(weights) if weights and not widen_from else None
+    gates = load_gate_results(model_name, weights_sha256=sha256)
     allowed = [r for r in rows if "error" not in r and (
         gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))]
     return {
-        "default": select_default_path(device, model=model_name),
+        "default": select_default_path(device, model=model_name, weights_sha256=sha256),
         # what this run's times say the default should be (SPEED_ORDER is kept in line with it)
         "fastest_allowed": min(allowed, key=lambda r: r["seconds"])["name"] if allowed else None,
         "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
@@ -298,6 +309,7 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
         key = f"{model_name}-copy-trained"
     else:
         model, weights_id = load_model(model_name, weights, widen_from)
+    sha256 = weights_sha256_of(weights) if weights and not widen_from else None
     reference = REFERENCE_PATH["cpu"]
     names = paths or [p for p in paths_for("cpu") if p != reference and EXECUTION_PATHS.get(p).available()[0]]
     scenes = heldout_scenes(grid=grid)
@@ -308,7 +320,7 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
         except Exception as exc:
             log.warning("path %s unavailable for the gate: %s", name, exc)
     results = run_gate(backends, build_backend(reference, model, "cpu"), scenes)
-    path = save_gate_results(key, results, weights_id, scenes, grid)
+    path = save_gate_results(key, results, weights_id, scenes, grid, weights_sha256=sha256)
     log.info("gate results for %s written to %s", key, path)
     return json.loads(path.read_text())
 

@@ -327,20 +327,21 @@ def paths_for(device: str) -> list[str]:
 
 
 def select_default_path(device: str = "cpu", model: str | None = None, gate_results: dict | None = None,
-                        speed_order: list[str] | None = None) -> str:
+                        speed_order: list[str] | None = None, weights_sha256: str | None = None) -> str:
     """The fastest path for ``device`` that is available and allowed for ``model``.
 
     Allowed: an exact float32 path (:func:`is_exact`) unless a stored gate result says it failed; any
     other path only if the fidelity gate's stored result for ``model`` says it passed
     (``gate_results`` ``{path: {"passed": bool, ...}}``, read by :func:`models.fidelity.load_gate_results`
-    when not given). ``speed_order`` (fastest first) defaults to :data:`SPEED_ORDER` of the device kind.
+    when not given; with ``weights_sha256``, the checkpoint's, only a result measured on those weights
+    counts). ``speed_order`` (fastest first) defaults to :data:`SPEED_ORDER` of the device kind.
     Never returns a path that failed the gate or, unless exact, was never gated."""
     _ensure_registered()
     kind = torch.device(device).type
     if gate_results is None:
         from models.fidelity import load_gate_results
 
-        gate_results = load_gate_results(model) if model else {}
+        gate_results = load_gate_results(model, weights_sha256=weights_sha256) if model else {}
     for name in speed_order or SPEED_ORDER.get(kind, []):
         if name not in EXECUTION_PATHS:
             continue
@@ -357,12 +358,15 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     return REFERENCE_PATH.get(kind, "eager")
 
 
-def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str | None = None, **options):
-    """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device`` and the model
-    card name ``model``) for the float32 ``module``; raises with the reason if it is unavailable."""
+def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str | None = None,
+                  weights_sha256: str | None = None, **options):
+    """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device``, the model
+    card name ``model`` and its weights' ``weights_sha256``) for the float32 ``module``; raises with the
+    reason if it is unavailable."""
     _ensure_registered()
     if name == AUTO:
-        name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None))
+        name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None),
+                                   weights_sha256=weights_sha256)
         log.info("execution path auto -> %s", name)
     path = EXECUTION_PATHS.get(name)
     kind = torch.device(device).type

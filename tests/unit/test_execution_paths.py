@@ -356,6 +356,11 @@ def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_pa
     loaded = load_gate_results("unit-test-model", tmp_path)
     assert loaded["fast"]["passed"] and not loaded["noisy"]["passed"]
     assert load_gate_results("unit-test-model", tmp_path, weights="other weights") == {}
+    assert load_gate_results("unit-test-model", tmp_path, weights_sha256="ab" * 32) == {}  # none on record
+    save_gate_results("unit-test-model", results, "a checkpoint", scenes, (32, 32, 32), tmp_path,
+                      weights_sha256="cd" * 32)
+    assert load_gate_results("unit-test-model", tmp_path, weights_sha256="cd" * 32)["fast"]["passed"]
+    assert load_gate_results("unit-test-model", tmp_path, weights_sha256="ab" * 32) == {}  # other weights
     assert path.is_file()
     # stored as if "noisy" were the fast_bf16 path: the selection must skip it for the exact one
     as_paths = {"fast_bf16": loaded["noisy"], "fast": loaded["fast"]}

@@ -169,11 +169,16 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
     from types import SimpleNamespace
 
     from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
+    from models.checkpoints import ModelCard
     from models.deployment import ZOO_DIR
 
     gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
-    chosen = resolve_execution_path("auto", SimpleNamespace(name="s2d2-tiny-ps3-demo"), "cpu")
+    card = ModelCard.read(ZOO_DIR / "s2d2-tiny-ps3-demo")
+    chosen = resolve_execution_path("auto", card, "cpu")
     assert chosen != "eager" and gate[chosen]["passed"]
+    # the same name with other weights (say, retrained): the stored gate does not speak for them
+    retrained = SimpleNamespace(name=card.name, files={k: "0" * 64 for k in card.files})
+    assert resolve_execution_path("auto", retrained, "cpu") != chosen
     import torch
 
     from models.backends.paths import EXECUTION_PATHS
