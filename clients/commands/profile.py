@@ -184,6 +184,17 @@ def load_model(name: str, weights: str | None, widen_from: str | None = None):
     return S2D2Denoiser(name).eval(), f"{name}, random-init weights (torch.manual_seed(0))"
 
 
+def grid_divisor_of(name: str, weights: str | None) -> int:
+    """What every grid axis must be divisible by for config ``name`` (or the checkpoint ``weights``)."""
+    from models.refiner.config import resolve_config
+
+    if weights:
+        from models.checkpoints import ModelCard
+
+        return resolve_config(ModelCard.read(Path(weights)).config).grid_divisor
+    return resolve_config(name).grid_divisor
+
+
 def weights_sha256_of(weights: str | None) -> str | None:
     """The sha256 of the weights file a checkpoint directory's card says ``load_checkpoint`` loads."""
     if not weights:
@@ -369,6 +380,15 @@ def _main(args) -> int:
     if args.widen_from and (args.weights or args.stand_in_steps):
         print("error: --widen-from builds the weights itself; drop --weights / --stand-in-steps", file=sys.stderr)
         return 2
+    try:
+        divisor = grid_divisor_of(args.model, args.weights)
+    except Exception as exc:  # unknown config name, unreadable card
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if any(g % divisor for g in grid):
+        print(f"error: --grid {args.grid}: every axis must be divisible by {divisor} for this refiner "
+              f"(one factor 2 per down-sampling level), e.g. 64x64x16 or 256x256x32", file=sys.stderr)
+        return 2
     if args.gate:
         data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps, args.widen_from)
         print(f"fidelity gate for {data['model']} ({data['weights']}) at {'x'.join(map(str, grid))}:")
@@ -392,7 +412,7 @@ def add_parser(subparsers) -> None:
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="s2d2-small", help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) "
                    "or, with --weights, the name recorded in the results")
-    p.add_argument("--grid", default="64x64x8", help="XxYxZ, each divisible by 16 (default 64x64x8)")
+    p.add_argument("--grid", default="64x64x16", help="XxYxZ, each divisible by 16 (default 64x64x16)")
     p.add_argument("--paths", default=None, help="comma-separated execution paths (default: every available "
                    "one for the CPU); the eager reference always runs")
     p.add_argument("--weights", default=None, help="checkpoint directory (config.json + safetensors)")

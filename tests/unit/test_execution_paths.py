@@ -395,3 +395,9 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
     assert "eager" in capsys.readouterr().out
     assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--weights", str(zoo),
                  "--grid", "32x32x16"]) == 2
+    capsys.readouterr()
+    # four stride-2 levels: 8 is not divisible by 2**4; a clear error, before any model is built
+    assert main(["profile", "--model", "s2d2-tiny", "--grid", "64x64x8", "--paths", "eager"]) == 2
+    assert "divisible by 16" in capsys.readouterr().err
+    assert main(["profile", "--weights", str(zoo), "--grid", "40x40x16", "--paths", "eager"]) == 2
+    assert "divisible by 16" in capsys.readouterr().err
