@@ -95,16 +95,14 @@ def default_execution_path() -> str:
 
 
 def resolve_execution_path(name: str | None, card, device: str) -> str:
-    """The concrete execution path ``name`` means for this refiner (``auto``: by its card's stored gate)."""
-    from models.backends.paths import AUTO, EXECUTION_PATHS, select_default_path
-    from models.fidelity import card_weights_sha256
+    """The concrete execution path ``name`` (None: :func:`default_execution_path`) means for this
+    refiner (``auto``: by its card's stored gate, :func:`models.backends.paths.path_for_card`)."""
+    from models.backends.paths import path_for_card
 
-    name = name or default_execution_path()
-    if name == AUTO:
-        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card))
-    if name not in EXECUTION_PATHS:
-        raise RefineError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or auto")
-    return name
+    try:
+        return path_for_card(name or default_execution_path(), card, device)
+    except ValueError as exc:
+        raise RefineError(str(exc)) from None
 
 
 def refiner_identity(card, device: str, torch_threads: int | None, execution_path: str = "eager") -> dict:
@@ -145,7 +143,7 @@ class LocalRefiner:
         self.execution_path = resolve_execution_path(execution_path, card, device)
         log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
         try:
-            backend = build_backend(self.execution_path, module, device, model=card.name)
+            backend = build_backend(self.execution_path, module, device)
         except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
             raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
         self.pipeline = RefinementPipeline(backend, None, DiffusionSchedule.from_dict(card.schedule), device=device)

@@ -221,14 +221,12 @@ class ModelRepository:
         pipelines run one at a time (the batcher's single worker, or warm-up before it starts)."""
         if refiner not in self._backends:
             from models.backends import build_backend
-            from models.backends.paths import AUTO, select_default_path
-            from models.fidelity import card_weights_sha256
+            from models.backends.paths import path_for_card
 
             card = self.models[refiner].card
-            path = resolve_execution_path(self.execution_path, self.dtype)
-            if path == AUTO:  # the fastest path this refiner's stored fidelity gate (for these weights) allows
-                path = select_default_path(self.device, model=card.name, weights_sha256=card_weights_sha256(card))
-            backend = build_backend(path, self.models[refiner].module, self.device, model=card.name)
+            # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
+            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), card, self.device)
+            backend = build_backend(path, self.models[refiner].module, self.device)
             logger.info("refiner %s runs on execution path %s", refiner, path)
             self._backends[refiner] = (path, backend)
         return self._backends[refiner][1]

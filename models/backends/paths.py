@@ -358,6 +358,20 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     return REFERENCE_PATH.get(kind, "eager")
 
 
+def path_for_card(name: str, card: Any, device: str = "cpu") -> str:
+    """The concrete path setting ``name`` means for the refiner of model card ``card``: ``auto`` is
+    :func:`select_default_path` by the card's name and the sha256 of the weights ``load_checkpoint``
+    loads (so only a gate measured on these weights counts); any other name must be registered."""
+    _ensure_registered()
+    if name == AUTO:
+        from models.fidelity import card_weights_sha256
+
+        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card))
+    if name not in EXECUTION_PATHS:
+        raise ValueError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or {AUTO}")
+    return name
+
+
 def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str | None = None,
                   weights_sha256: str | None = None, **options):
     """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device``, the model
