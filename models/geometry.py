@@ -22,6 +22,29 @@ except ImportError:  # pragma: no cover
 Z_CONVENTIONS = ("v1.0", "v1.1")
 
 
+def voxel_indices(points: np.ndarray, *, version: str = "v1.1",
+                  grid_shape: tuple[int, int, int] = GRID_SHAPE) -> tuple[np.ndarray, np.ndarray]:
+    """-> (voxel index ``[M, 3]`` int64, point index ``[M]`` int64) of the points of ``[N, >=3]`` that fall
+    inside the grid: index = floor((xyz - min corner) / 0.2) in float32; ``version="v1.0"`` adds 1 to z
+    after the range check and drops z = Z (the SSC v1.0 voxelizer), ``"v1.1"`` does not."""
+    if version not in Z_CONVENTIONS:
+        raise ValueError(f"unknown z convention {version!r}; choose one of {Z_CONVENTIONS}")
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be [N, >=3], got shape {points.shape}")
+    xyz = points[:, :3].astype(np.float32, copy=False)
+    origin = np.asarray(GRID_MIN_M, dtype=np.float32)
+    idx = np.floor((xyz - origin) / np.float32(VOXEL_SIZE_M)).astype(np.int64)
+    shape = np.asarray(grid_shape)
+    inside = np.all((idx >= 0) & (idx < shape), axis=1)
+    if version == "v1.0":
+        # the v1.0 voxelizer shifted everything one voxel up: range check first, then shift, drop the top
+        idx[:, 2] += 1
+        inside &= idx[:, 2] < grid_shape[2]
+    which = np.nonzero(inside)[0]
+    return idx[which], which
+
+
 def voxelize(
     points: np.ndarray,
     labels: np.ndarray | None = None,
@@ -38,26 +61,14 @@ def voxelize(
     in range is kept. ``version="v1.0"`` reproduces the SSC v1.0 files, whose grids sit one voxel
     UP in z (add 1 to z, drop z = 32); ``"v1.1"`` is the corrected convention.
     """
-    if version not in Z_CONVENTIONS:
-        raise ValueError(f"unknown z convention {version!r}; choose one of {Z_CONVENTIONS}")
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must be [N, >=3], got shape {points.shape}")
-    xyz = points[:, :3].astype(np.float32, copy=False)
     if labels is not None:
         labels = np.asarray(labels)
-        if labels.shape[0] != xyz.shape[0]:
-            raise ValueError(f"{labels.shape[0]} labels for {xyz.shape[0]} points")
+        if labels.shape[0] != points.shape[0]:
+            raise ValueError(f"{labels.shape[0]} labels for {points.shape[0]} points")
         keep = keep_label(labels) if keep_label is not None else labels != 0
-        xyz = xyz[keep]
-    origin = np.asarray(GRID_MIN_M, dtype=np.float32)
-    idx = np.floor((xyz - origin) / np.float32(VOXEL_SIZE_M)).astype(np.int64)
-    shape = np.asarray(grid_shape)
-    idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
-    if version == "v1.0":
-        # the v1.0 voxelizer shifted everything one voxel up: range check first, then shift, drop the top
-        idx[:, 2] += 1
-        idx = idx[idx[:, 2] < grid_shape[2]]
+        points = points[keep]
+    idx, _ = voxel_indices(points, version=version, grid_shape=grid_shape)
     grid = np.zeros(grid_shape, dtype=bool)
     grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return grid

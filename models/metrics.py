@@ -12,9 +12,9 @@ Official semantics, in short:
 5. completion (occupied = class >= 1): precision, recall (denominators + float32 eps) and
    ``IoU_completion = sum(conf[1:, 1:]) / (sum(conf) - conf[0, 0])``.
 
-Where the official script would crash (a prediction id >= 359, or a scored prediction voxel whose id
-maps to 255 — the usual symptom of writing train ids instead of raw ids), this module raises a
-:class:`~models.semkitti.FormatError` that says so instead.
+Where the official script would crash (a prediction or ground-truth id >= 359, or a scored prediction
+voxel whose id maps to 255 — the usual symptom of writing train ids instead of raw ids), this module
+raises a :class:`~models.semkitti.FormatError` that says so instead, naming the file and the ids.
 
 Memory is bounded: each frame is reduced to a 20 x 20 ``int64`` count with one ``np.bincount``.
 """
@@ -101,12 +101,15 @@ class SSCConfusion:
         self.matrix += np.bincount(flat, minlength=n * n).reshape(n, n)
         self.frames += 1
 
-    def add_raw(self, pred_raw, target_raw, invalid=None, *, source: str = "prediction") -> None:
+    def add_raw(self, pred_raw, target_raw, invalid=None, *, source: str = "prediction",
+                target_source: str | None = None) -> None:
         """Add one frame with the official semantics.
 
         ``pred_raw``, ``target_raw``: uint16 raw SemanticKITTI ids, same shape (any, e.g. ``[256,256,32]``
         or flat ``[2097152]``). ``invalid``: optional 0/1 or bool array of the same shape; voxels
-        with ``invalid == 1`` are not scored. ``source`` names the frame in error messages."""
+        with ``invalid == 1`` are not scored. ``source`` names the frame (the prediction file) in error
+        messages, ``target_source`` the ground truth (default: ``source``). Ids >= 359 in either are an
+        error naming them (the official script crashes on them)."""
         if self.num_classes != NUM_CLASSES:
             raise ValueError("add_raw uses the SemanticKITTI label map and needs num_classes = 20")
         pred = _as_numpy(pred_raw, f"{source} (prediction)")
@@ -118,8 +121,12 @@ class SSCConfusion:
                 f"{source}: prediction ids must lie in 0..{EVAL_LUT_SIZE - 1} (the official lookup table); "
                 f"found {int(pred.min())}..{int(pred.max())}"
             )
-        if target.size and (int(target.min()) < 0 or int(target.max()) > 65535):
-            raise FormatError(f"{source}: target raw ids must lie in 0..65535")
+        if target.size and (int(target.min()) < 0 or int(target.max()) >= EVAL_LUT_SIZE):
+            ids = np.unique(target[(target < 0) | (target >= EVAL_LUT_SIZE)])
+            shown = ", ".join(str(int(i)) for i in ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")
+            raise FormatError(
+                f"{target_source or source}: ground-truth raw ids must lie in 0..{EVAL_LUT_SIZE - 1} (the official "
+                f"lookup table; evaluate_completion.py crashes on larger ids); found {shown}")
         target_train = RAW_TO_TRAIN[target]
         mask = target_train != IGNORE_INDEX
         if invalid is not None:
@@ -446,7 +453,7 @@ def evaluate_predictions(
         target = read_labels(frame.label_path)
         invalid = read_bits(frame.invalid_path)
         pred = read_labels(pred_path)
-        conf.add_raw(pred, target, invalid, source=str(pred_path))
+        conf.add_raw(pred, target, invalid, source=str(pred_path), target_source=str(frame.label_path))
     logger.info("scored %d frames from %s", conf.frames, predictions_root)
     return conf.compute(sc_tiers)
 

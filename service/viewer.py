@@ -3,15 +3,28 @@ shows a sweep, its base prediction, the refined prediction and, if given, the gr
 images in the SemanticKITTI palette, plus an interactive 3D voxel view.
 
 The page itself calls the public ``POST /v1/complete`` (so the viewer sees exactly what clients see);
-this router only serves the page, the palette and, when ``GSSC_VIEWER_SAMPLES`` names a
-SemanticKITTI root, the sweeps (and ground truth / base predictions found beside them) to select:
+this router only serves the page, the palette and the sweeps (and ground truth / base predictions
+found beside them) to select. The samples come from ``GSSC_VIEWER_SAMPLES`` when it names a
+SemanticKITTI root; without it, from the demo scenes (``service.demo_scenes``: scenes 0-2 of the
+held-out synthetic seed 9999, generated once in a background thread into a cache root on the first
+``/viewer/samples`` request; ``GSSC_VIEWER_DEMO=0`` turns them off, ``GSSC_VIEWER_DEMO_DIR`` names the
+cache root; offered only when the service's grid is the full 256 x 256 x 32):
 
 - ``GET /viewer/palette``: class names, RGB colours per train id, raw id -> train id for every known raw id;
-- ``GET /viewer/samples``: ``{"samples": [{"key": "08/000000", "ground_truth": bool, "base": bool}]}``;
+- ``GET /viewer/samples``: ``{"source": "GSSC_VIEWER_SAMPLES" | "demo" | null, "demo": state,
+  "samples": [{"key": "08/000000", "ground_truth": bool, "base": bool, "title": str?}]}``, ``demo``
+  one of ``disabled`` / ``generating`` / ``ready`` / ``error`` (while ``generating`` the samples are
+  the demo scenes finished so far; the page polls); never a filesystem path;
 - ``GET /viewer/samples/{sequence}/{frame_id}/{sweep|ground_truth|base}``: the file's bytes.
 
+With ``api_token`` set every route here needs it, like the API: the bearer header, or
+``/viewer?token=<token>`` in a browser (the page then sends the header on its own requests; see
+``service.routes.deps.require_page_token``). Nothing here names a filesystem path: samples are keys
+relative to the configured root (``XX/NNNNNN``), errors name keys and environment variables.
+
 ``GSSC_VIEWER_BASE_PREDICTIONS`` optionally names a root of base predictions
-(``sequences/XX/predictions/NNNNNN.label``) offered with the samples.
+(``sequences/XX/predictions/NNNNNN.label``) offered with the ``GSSC_VIEWER_SAMPLES`` samples (demo
+scenes have none: the page asks ``/v1/complete`` for the served base's prediction).
 """
 
 from __future__ import annotations
@@ -20,11 +33,13 @@ import os
 import re
 from pathlib import Path
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
-from models.semkitti import CLASS_NAMES, COLORS_RGB, RAW_CLASSES, RAW_TO_TRAIN, Frame
+from models.semkitti import CLASS_NAMES, COLORS_RGB, GRID_SHAPE, RAW_CLASSES, RAW_TO_TRAIN, Frame
+from service import demo_scenes
 from service.errors import NotFound
+from service.routes.deps import require_page_token
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 SAMPLES_ENV = "GSSC_VIEWER_SAMPLES"
@@ -33,8 +48,10 @@ MAX_SAMPLES = 200
 _SEQ = re.compile(r"^\d{2}$")
 _FRAME = re.compile(r"^\d{6}$")
 SAMPLE_KINDS = ("sweep", "ground_truth", "base")
+SOURCE_SAMPLES, SOURCE_DEMO = SAMPLES_ENV, "demo"
 
-router = APIRouter(tags=["viewer"])
+# behind the token like the API (header, ?token= or the page cookie: see require_page_token)
+router = APIRouter(tags=["viewer"], dependencies=[Depends(require_page_token)])
 
 
 def _samples_root() -> Path | None:
@@ -56,6 +73,17 @@ def _sample_path(frame: Frame, kind: str) -> Path:
     return frame.prediction_path(base) if base else Path("/nonexistent")
 
 
+def _demo(request: Request) -> demo_scenes.DemoScenes | None:
+    """The demo scenes when they are on and the service's grid is theirs, else None."""
+    if not demo_scenes.demo_enabled():
+        return None
+    state = getattr(request.app.state, "service", None)
+    grid = tuple(state.settings.grid_shape) if state is not None else GRID_SHAPE
+    if grid != GRID_SHAPE:
+        return None
+    return demo_scenes.demo_scenes_for()
+
+
 @router.get("/viewer", response_class=HTMLResponse, summary="The result viewer (BEV panels + 3D voxels)")
 async def viewer_page() -> HTMLResponse:
     return HTMLResponse((STATIC_DIR / "viewer.html").read_text(encoding="utf-8"))
@@ -70,12 +98,10 @@ async def palette() -> dict:
     }
 
 
-@router.get("/viewer/samples", summary="Sweeps available to select (GSSC_VIEWER_SAMPLES)")
-async def samples() -> dict:
-    root = _samples_root()
-    if root is None or not (root / "sequences").is_dir():
-        return {"root": None, "samples": []}
+def _dataset_samples(root: Path) -> list[dict]:
     out = []
+    if not (root / "sequences").is_dir():
+        return out
     for seq_dir in sorted(p for p in (root / "sequences").iterdir() if _SEQ.match(p.name)):
         for sweep in sorted((seq_dir / "voxels").glob("*.bin")):
             if not _FRAME.match(sweep.stem):
@@ -84,20 +110,46 @@ async def samples() -> dict:
             out.append({"key": frame.key, "ground_truth": frame.label_path.is_file(),
                         "base": _sample_path(frame, "base").is_file()})
             if len(out) >= MAX_SAMPLES:
-                return {"root": str(root), "samples": out}
-    return {"root": str(root), "samples": out}
+                return out
+    return out
+
+
+# plain ``def`` handlers: FastAPI runs them in its thread pool, so their disk reads (and the first
+# import of the scene generator) never hold up the event loop
+@router.get("/viewer/samples", summary="Sweeps available to select (GSSC_VIEWER_SAMPLES, or the demo scenes)")
+def samples(request: Request) -> dict:
+    root = _samples_root()
+    if root is not None:
+        return {"source": SOURCE_SAMPLES, "demo": demo_scenes.DISABLED, "samples": _dataset_samples(root)}
+    demo = _demo(request)
+    if demo is None:
+        return {"source": None, "demo": demo_scenes.DISABLED, "samples": []}
+    state = demo.start()
+    listed = [{"key": frame.key, "ground_truth": True, "base": False,
+               "title": f"held-out synthetic scene {int(frame.frame_id)} of seed {demo.seed}"}
+              for frame in demo.ready_frames()]
+    return {"source": SOURCE_DEMO, "demo": state, "samples": listed}
 
 
 @router.get("/viewer/samples/{sequence}/{frame_id}/{kind}", summary="One sample file's bytes")
-async def sample_file(sequence: str, frame_id: str, kind: str):
-    root = _samples_root()
-    if root is None:
-        raise NotFound(f"no samples: set {SAMPLES_ENV} to a SemanticKITTI root")
+def sample_file(request: Request, sequence: str, frame_id: str, kind: str):
     if not _SEQ.match(sequence) or not _FRAME.match(frame_id):
         raise NotFound(f"no sample {sequence}/{frame_id}: expected XX/NNNNNN")
     if kind not in SAMPLE_KINDS:
         raise NotFound(f"unknown sample file {kind!r}; known: {', '.join(SAMPLE_KINDS)}")
-    path = _sample_path(Frame(root, sequence, frame_id), kind)
+    root = _samples_root()
+    if root is not None:
+        path = _sample_path(Frame(root, sequence, frame_id), kind)
+    else:
+        demo = _demo(request)
+        if demo is None:
+            raise NotFound(f"no samples: set {SAMPLES_ENV} to a SemanticKITTI root")
+        demo.start()   # a finished root (a link from before a restart) is ready at once
+        frames = {frame.key: frame for frame in demo.ready_frames()}
+        frame = frames.get(f"{sequence}/{frame_id}")
+        if frame is None:
+            raise NotFound(f"no demo sample {sequence}/{frame_id} (ready: {', '.join(frames) or 'none yet'})")
+        path = _sample_path(frame, kind) if kind != "base" else Path("/nonexistent")
     if not path.is_file():
         return JSONResponse({"error": f"sample {sequence}/{frame_id} has no {kind} file"}, status_code=404)
     return FileResponse(path, media_type="application/octet-stream")

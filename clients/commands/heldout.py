@@ -34,6 +34,15 @@ VARIANTS = {  # name -> (steps, tta); "base" is the base alone
     "refined_n4": (4, "none"),
     "refined_n1_d4": (1, "d4"),
 }
+# scored on every scene, with the same code as the models
+ABLATION = "refined_n1_empty_base"   # the same refiner, N = 1, on an all-empty base prediction
+TRIVIAL = ("trivial_height_bands", "trivial_all_road")  # the input copied: one class per z layer / road
+ALWAYS = ("base", "refined_n1", ABLATION) + TRIVIAL
+ORDER = ("base", "refined_n1", "refined_n4", "refined_n1_d4", ABLATION) + TRIVIAL
+# paired bootstrap intervals (a - b) reported by the command
+COMPARISONS = (("refined_n1", "base"), ("refined_n1", ABLATION), ("base", "trivial_height_bands"),
+               ("base", "trivial_all_road"))
+DEFAULT_BANDS = Path(__file__).resolve().parents[2] / "models" / "configs" / "baselines" / "height_bands.json"
 
 
 def add_parser(subparsers) -> None:
@@ -55,6 +64,9 @@ def add_parser(subparsers) -> None:
                    help="write the measured metrics (and the data they were measured on) into both model cards")
     p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.add_argument("--bands", type=Path, default=DEFAULT_BANDS,
+                   help="the height-band rule (fitted on a validation seed by `gssc fit-bands`; default "
+                        "models/configs/baselines/height_bands.json)")
     p.set_defaults(func=run)
 
 
@@ -62,8 +74,10 @@ _STATE: dict = {}
 
 
 def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: str | None = None,
-                 prepare_only: bool = False) -> None:
+                 prepare_only: bool = False, bands: str | None = None) -> None:
     import torch
+
+    from models.baselines import HeightBandRule
 
     from models.checkpoints import load_checkpoint
     from models.pipeline import RefinementPipeline
@@ -77,6 +91,7 @@ def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: st
     _STATE["cache"] = Path(cache) if cache else None
     _STATE["prepare_only"] = prepare_only
     _STATE["generator_hash"] = generator_fingerprint()
+    _STATE["bands"] = HeightBandRule.read(bands) if bands else None
     if not prepare_only:
         refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
         schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
@@ -147,7 +162,7 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
                                f"_base{_STATE['base_hash']}_ref{_STATE['refiner_hash']}.json")
         if scores_path.exists():
             saved = json.loads(scores_path.read_text())
-            wanted = set(VARIANTS) | {"base"} if all_variants else {"base", "refined_n1"}
+            wanted = (set(VARIANTS) | set(ALWAYS)) if all_variants else set(ALWAYS)
             if wanted <= set(saved["confusion"]):
                 saved["confusion"] = {k: np.asarray(saved["confusion"][k], dtype=np.int64) for k in wanted}
                 return saved
@@ -163,6 +178,8 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
         out["confusion"][name] = conf.matrix
 
     score("base", base_labels)
+    for name, pred in trivial_predictions(occupancy, _STATE["bands"]).items():
+        score(name, pred)
     with torch.inference_mode():
         for name, (steps, tta) in VARIANTS.items():
             if name != "refined_n1" and not all_variants:
@@ -171,11 +188,30 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
             res = pipe(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
             out["timings"][name] = time.perf_counter() - t
             score(name, res.labels)
+        score(ABLATION, ablation_prediction(pipe, occupancy))
     if scores_path is not None:
         tmp = scores_path.with_name(scores_path.name + ".tmp")
         tmp.write_text(json.dumps({**out, "confusion": {k: v.tolist() for k, v in out["confusion"].items()}}))
         os.replace(tmp, scores_path)
     return out
+
+
+def trivial_predictions(occupancy: np.ndarray, bands) -> dict[str, np.ndarray]:
+    """The trivial rules on one sweep: ``trivial_all_road`` and (with a fitted rule)
+    ``trivial_height_bands``."""
+    from models.baselines import all_road
+
+    out = {"trivial_all_road": all_road(occupancy)}
+    if bands is not None:
+        out["trivial_height_bands"] = bands(occupancy)
+    return out
+
+
+def ablation_prediction(pipe, occupancy: np.ndarray) -> np.ndarray:
+    """The refiner at N = 1 on an all-empty base prediction (its BEV empty too)."""
+    from models.baselines import empty_base
+
+    return pipe(occupancy=occupancy, base_labels=empty_base(occupancy.shape), steps=1, tta="none").labels
 
 
 def paired_bootstrap(base: np.ndarray, refined: np.ndarray, resamples: int, seed: int) -> dict:
@@ -207,7 +243,7 @@ def per_class_plot(results: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     names = list(results["base"]["per_class"])
-    variants = [v for v in ("base", "refined_n1", "refined_n4", "refined_n1_d4") if v in results]
+    variants = [v for v in ORDER if v in results]
     width = 0.8 / len(variants)
     fig, ax = plt.subplots(figsize=(14, 4.5))
     x = np.arange(len(names))
@@ -257,15 +293,19 @@ def run(args: argparse.Namespace) -> int:
     results_per_scene: list[dict] = []
     threads = 1 if args.workers > 1 else None
     cache = str(args.cache) if args.cache else None
+    bands = str(args.bands) if args.bands else None
+    if bands and not Path(bands).is_file():
+        raise SystemExit(f"--bands {bands}: no such file (fit one with `gssc fit-bands`)")
     if args.workers == 1:
-        _init_worker(str(base_dir), str(refiner_dir), None, cache, args.prepare_only)
+        _init_worker(str(base_dir), str(refiner_dir), None, cache, args.prepare_only, bands)
         iterator = map(score_scene, jobs)
         pool = None
     else:
         from concurrent.futures import ProcessPoolExecutor
 
         pool = ProcessPoolExecutor(args.workers, initializer=_init_worker,
-                                   initargs=(str(base_dir), str(refiner_dir), threads, cache, args.prepare_only))
+                                   initargs=(str(base_dir), str(refiner_dir), threads, cache, args.prepare_only,
+                                             bands))
         iterator = pool.map(score_scene, jobs)
     try:
         for res in tqdm(iterator, total=len(jobs), desc="heldout", unit="scene"):
@@ -282,26 +322,34 @@ def run(args: argparse.Namespace) -> int:
                  "base_model": base_card.name, "refiner_model": refiner_name,
                  "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
                          f"official scoring with each scene's .invalid mask"}
-    for name in ("base", "refined_n1", "refined_n4", "refined_n1_d4"):
+    if bands:
+        from models.baselines import HeightBandRule
+
+        out["height_bands"] = HeightBandRule.read(bands).to_dict()
+    for name in ORDER:
         mats = [r["confusion"][name] for r in results_per_scene if name in r["confusion"]]
         if mats:
             scores = SSCScores.from_confusion(np.sum(mats, axis=0), frames=len(mats)).to_dict()
             out[name] = scores
-    base_mats = np.stack([r["confusion"]["base"] for r in results_per_scene])
-    n1_mats = np.stack([r["confusion"]["refined_n1"] for r in results_per_scene])
-    out["bootstrap_refined_n1_minus_base"] = paired_bootstrap(base_mats, n1_mats, args.bootstrap, args.bootstrap_seed)
+    out["bootstrap"] = {}
+    for a, b in COMPARISONS:
+        if a in out and b in out:
+            mats_a = np.stack([r["confusion"][a] for r in results_per_scene])
+            mats_b = np.stack([r["confusion"][b] for r in results_per_scene])
+            out["bootstrap"][f"{a}_minus_{b}"] = paired_bootstrap(mats_b, mats_a, args.bootstrap, args.bootstrap_seed)
+    out["bootstrap_refined_n1_minus_base"] = out["bootstrap"]["refined_n1_minus_base"]
     timing_keys = sorted({k for r in results_per_scene for k in r["timings"]})
     out["mean_seconds_per_scene"] = {k: float(np.mean([r["timings"][k] for r in results_per_scene if k in r["timings"]]))
                                      for k in timing_keys}
     out["wall_seconds"] = time.time() - started
 
-    for name in ("base", "refined_n1", "refined_n4", "refined_n1_d4"):
+    for name in ORDER:
         if name in out:
             s = out[name]
-            print(f"{name:>14}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)")
-    b = out["bootstrap_refined_n1_minus_base"]
-    print(f"refined_n1 - base mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
-          f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes")
+            print(f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)")
+    for key, b in out["bootstrap"].items():
+        print(f"{key} mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
+              f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2) + "\n")
@@ -319,15 +367,17 @@ def run(args: argparse.Namespace) -> int:
 
 def markdown_tables(out: dict) -> str:
     """The summary and per-class tables of a result (percent, 2 decimals)."""
-    variants = [v for v in ("base", "refined_n1", "refined_n4", "refined_n1_d4") if v in out]
+    variants = [v for v in ORDER if v in out]
     f = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
     lines = ["| variant | scenes | mIoU | completion IoU | precision | recall |", "|---|---|---|---|---|---|"]
     for v in variants:
         s = out[v]
         lines.append(f"| {v} | {s['frames']} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |")
-    b = out["bootstrap_refined_n1_minus_base"]
-    lines += ["", f"refined_n1 − base mIoU: **{b['delta_miou']:+.2f} pp**, paired bootstrap 95 % interval over "
-              f"{b['scenes']} scenes ({b['resamples']} resamples): [{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] pp", ""]
+    lines += ["", "| comparison (mIoU) | difference | paired bootstrap 95 % |", "|---|---:|---|"]
+    for key, b in out["bootstrap"].items():
+        lines.append(f"| {key.replace('_minus_', ' − ')} | **{b['delta_miou']:+.2f} pp** | "
+                     f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] ({b['scenes']} scenes, {b['resamples']} resamples) |")
+    lines.append("")
     lines += ["| class | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
     for name in out["base"]["per_class"]:
         lines.append(f"| {name} | " + " | ".join(f(out[v]["per_class"][name]) for v in variants) + " |")

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 log = logging.getLogger("gssc.synth")
 
-GENERATOR_NAME = "procedural-street-v1+halo"
+from models.synthesis.pairs import GENERATOR_VERSION as GENERATOR_NAME  # noqa: E402
 
 
 def add_parser(subparsers) -> None:
@@ -52,6 +52,67 @@ def add_parser(subparsers) -> None:
     r.add_argument("--png", type=Path, default=None, help="write the plot here (e.g. docs/img/realism.png)")
     r.add_argument("--json", type=Path, default=None, help="write the numbers here")
     r.set_defaults(func=run_realism)
+
+    q = subparsers.add_parser(
+        "synth-pools",
+        help="regenerate the training and validation pools of models/configs/pools.yaml and check their sha256",
+        description="Generates every pool of the pools file that is missing or incomplete (the same as `gssc synth` "
+                    "with the pool's seed, scenes and split), then checks each pool's sha256 against the file. "
+                    "--record writes the measured sha256 into the file instead.",
+    )
+    q.add_argument("--pools", type=Path, default=POOLS_FILE, help="pools file (default models/configs/pools.yaml)")
+    q.add_argument("--only", nargs="+", default=None, help="only these pools (by name)")
+    q.add_argument("--verify", action="store_true", help="generate nothing; only check the sha256")
+    q.add_argument("--record", action="store_true", help="write the measured sha256 into the pools file")
+    q.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    q.set_defaults(func=run_pools)
+
+
+POOLS_FILE = Path(__file__).resolve().parents[2] / "models" / "configs" / "pools.yaml"
+
+
+def run_pools(args: argparse.Namespace) -> int:
+    import yaml
+
+    from models.synthesis.writer import pool_digest
+
+    spec = yaml.safe_load(Path(args.pools).read_text())
+    if spec.get("generator") != GENERATOR_NAME:
+        raise SystemExit(f"{args.pools} describes generator {spec.get('generator')!r}; this code is {GENERATOR_NAME!r}")
+    names = args.only or list(spec["pools"])
+    unknown = sorted(set(names) - set(spec["pools"]))
+    if unknown:
+        raise SystemExit(f"unknown pools {unknown}; known: {sorted(spec['pools'])}")
+    repo = POOLS_FILE.parents[2]
+    failed = []
+    for name in names:
+        pool = spec["pools"][name]
+        out = Path(pool["out"]) if Path(pool["out"]).is_absolute() else repo / pool["out"]
+        if not args.verify:
+            run(argparse.Namespace(scenes=int(pool["scenes"]), seed=int(pool["seed"]), out=out,
+                                   split_name=str(pool["split_name"]), start=0, workers=args.workers,
+                                   overwrite=False, ready_file=True))
+        digest = pool_digest(out, str(pool["split_name"]), int(pool["scenes"]))
+        expected = pool.get("sha256")
+        status = "recorded" if args.record else ("ok" if digest == expected else "MISMATCH")
+        print(f"{name}: {out} seed {pool['seed']} scenes {pool['scenes']}: sha256 {digest} {status}")
+        if args.record:
+            pool["sha256"] = digest
+        elif digest != expected:
+            failed.append(name)
+    if args.record:
+        text = Path(args.pools).read_text()
+        for name in names:
+            block_start = text.index(f"  {name}:\n")
+            at = text.index("sha256:", block_start)
+            end = text.index("\n", at)
+            text = text[:at] + f"sha256: {spec['pools'][name]['sha256']}" + text[end:]
+        Path(args.pools).write_text(text)
+        print(f"wrote {args.pools}")
+    if failed:
+        print(f"sha256 mismatch: {failed} (a changed generator or a corrupted pool)")
+        return 1
+    return 0
 
 
 def run_realism(args: argparse.Namespace) -> int:

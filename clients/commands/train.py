@@ -32,6 +32,19 @@ def add_parser(subparsers) -> None:
                    help="do not train: export the model saved in <output.dir>/state.pt")
     p.set_defaults(func=run)
 
+    c = subparsers.add_parser("plot-run", help="plot a training run's loss curves (metrics.jsonl) as a PNG")
+    c.add_argument("metrics", help="<output.dir>/metrics.jsonl of a run")
+    c.add_argument("--png", required=True, help="write the plot here")
+    c.add_argument("--title", default=None, help="plot title (default: the run directory and its length)")
+    c.set_defaults(func=run_plot)
+
+
+def run_plot(args) -> int:
+    from models.training.curves import plot_curves
+
+    print(f"wrote {plot_curves(args.metrics, args.png, title=args.title)}")
+    return 0
+
 
 def run(args) -> int:
     from models.training.config import load_config

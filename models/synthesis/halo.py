@@ -3,14 +3,17 @@
 Beam model, exactly as SPEC §8 gives it: 64 beams at the calibrated elevations, 2048 azimuths evenly
 over [-90°, +90°), origin at grid coordinate (0, 128, 10) (0 m in the LiDAR frame), march step
 0.05 m, range limit 80 m, at most 2 returns per beam; a return is a newly hit occupied voxel different
-from the previous return's voxel; after a return the beam skips 0.2 m and keeps marching; each return
+from the previous return's voxel; after a return the beam skips 0.2 m and keeps marching (Alg. 1 read
+exactly: t <- t + 0.2 m, then the loop adds one march step before the next lookup, so the next
+candidate sample lies 0.25 m past the hit); each return
 gives 2 jittered samples (range sigma 0.03 m, angular sigma 0.002 rad on elevation and azimuth), and a
 sample marks its voxel only if that voxel is occupied. Outputs: the sparse mask X (the sweep
 ``voxels/*.bin``), ``invalid = occupied & ~X`` and ``occluded``.
 
 ``occluded`` follows the SemanticKITTI meaning (not visible from the current viewpoint): every voxel
 that no beam traversed as free space before its first return. Such voxels include every occupied
-voxel, hence ``occluded ⊇ X ∪ invalid`` as in the real files (SPEC §2).
+voxel, hence ``occluded ⊇ X``. A pair's scoring masks (``.invalid`` from a short drive, ``.occluded``)
+come from :mod:`models.synthesis.drive`.
 
 The march is vectorised over all beams, a block of steps at a time (numpy), so a full 256x256x32
 scene renders in a few seconds on one core.
@@ -70,7 +73,7 @@ class HaloResult:
     ``point_voxel`` int64 [N] the flat index of the voxel each point marked."""
 
     observed: np.ndarray
-    invalid: np.ndarray
+    missed: np.ndarray
     occluded: np.ndarray
     points: np.ndarray
     returns: np.ndarray
@@ -130,7 +133,8 @@ def render_sweep(
     step_vox = (_unit(el, az) * (config.step_m / VOXEL_SIZE_M)).astype(np.float64)
     n_beams = el.size
     max_steps = int(round(config.max_range_m / config.step_m))
-    skip_steps = int(round(config.skip_after_return_m / config.step_m))
+    # the first step allowed to return after a hit at step h: h + skip + 1 (0.25 m past the hit)
+    resume_steps = int(round(config.skip_after_return_m / config.step_m)) + 1
 
     n_ret = np.zeros(n_beams, np.int64)
     last_vox = np.full(n_beams, -1, np.int64)
@@ -178,10 +182,10 @@ def render_sweep(
             ret_step.append(hit_step)
             n_ret[beams] += 1
             last_vox[beams] = hit_vox
-            skip_until[beams] = hit_step + skip_steps
+            skip_until[beams] = hit_step + resume_steps
             # look for the next return of these beams inside the same block
             first_cand = first_cand.copy()
-            first_cand[rows] &= (vid[rows] != hit_vox[:, None]) & (steps[None, :] >= (hit_step + skip_steps)[:, None])
+            first_cand[rows] &= (vid[rows] != hit_vox[:, None]) & (steps[None, :] >= (hit_step + resume_steps)[:, None])
             first_cand[~has] = False
         # keep beams that can still return and have not left the grid (a ray leaves a box for good)
         still_inside = inb[:, -1]
@@ -207,10 +211,10 @@ def render_sweep(
     points = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
 
     observed = observed.reshape(occupancy.shape)
-    invalid = occupancy & ~observed
+    missed = occupancy & ~observed
     occluded = ~free_seen.reshape(occupancy.shape)
     returns = np.stack([el[beams], az[beams], ranges], axis=1).astype(np.float32)
     return HaloResult(
-        observed=observed, invalid=invalid, occluded=occluded, points=points, returns=returns, return_beam=beams,
+        observed=observed, missed=missed, occluded=occluded, points=points, returns=returns, return_beam=beams,
         point_voxel=svid[hit],
     )

@@ -172,7 +172,7 @@ class RealismReport:
 
 def compare(real_root: str | Path, scenes: int, seed: int, progress: bool = True) -> RealismReport:
     """Profile every real sweep under ``real_root`` and ``scenes`` synthetic sweeps of ``seed``."""
-    from models.synthesis.pairs import generate_pair
+    from models.synthesis.pairs import generate_sweep
 
     if scenes < 1:
         raise ValueError("need at least one synthetic scene")
@@ -182,11 +182,11 @@ def compare(real_root: str | Path, scenes: int, seed: int, progress: bool = True
     syn_prof, syn_frac, scene_frac = [], [], []
     class_counts = np.zeros(20, dtype=np.float64)
     for i in tqdm(range(scenes), desc="realism", unit="scene", disable=not progress):
-        pair = generate_pair(seed, i)
-        syn_prof.append(ring_profile(pair.occupancy))
-        syn_frac.append(pair.occupancy.mean())
-        scene_frac.append((pair.labels > 0).mean())
-        class_counts += np.bincount(pair.labels.ravel(), minlength=20)[:20]
+        labels, sweep = generate_sweep(seed, i)
+        syn_prof.append(ring_profile(sweep))
+        syn_frac.append(sweep.mean())
+        scene_frac.append((labels > 0).mean())
+        class_counts += np.bincount(labels.ravel(), minlength=20)[:20]
     syn_prof = np.stack(syn_prof)
     n_rings = real_prof.shape[1]
     return RealismReport(

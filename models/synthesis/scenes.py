@@ -268,8 +268,25 @@ def _segments(rng: np.random.Generator, length: int, lo: int, hi: int) -> list[t
     return out
 
 
+@dataclasses.dataclass
+class Street:
+    """A scene and the road the recording car drives along: ``labels`` uint8 train ids
+    ``[256, 256, 32]``; ``ego_y`` float [X] the y voxel coordinate of the ego lane's centre line at
+    each x (the sensor's own y at x = 0); ``ground_z`` int [X] the road layer at each x."""
+
+    labels: np.ndarray
+    ego_y: np.ndarray
+    ground_z: np.ndarray
+
+
 def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) -> np.ndarray:
     """Draw one street scene -> uint8 train ids ``[256, 256, 32]`` (v1.1 z convention)."""
+    return generate_street(rng, config).labels
+
+
+def generate_street(rng: np.random.Generator, config: SceneConfig | None = None) -> Street:
+    """Draw one street scene with its ego path -> :class:`Street` (the same draws as
+    :func:`generate_scene`: the labels are identical for the same generator state)."""
     cfg = config or SceneConfig()
     cv = _Canvas(rng, cfg)
     nx, ny, nz = GRID_SHAPE
@@ -541,7 +558,9 @@ def generate_scene(rng: np.random.Generator, config: SceneConfig | None = None) 
         on_road(int(rng.integers(1, 3)), lambda: rider_template(rng, MOTORCYCLIST))
     if rng.random() < 0.3:
         on_road(int(rng.integers(1, 3)), lambda: person_template(rng))  # crossing the street
-    return cv.labels
+    # the ego lane follows the road's drift from the sensor's own position (y = 128 at x = 0)
+    ego_y = (SENSOR_Y + drift).astype(np.float64)
+    return Street(labels=cv.labels, ego_y=ego_y, ground_z=cv.base(xs).astype(np.int64))
 
 
 def _tree(cv: _Canvas, x: int, y: int) -> None:

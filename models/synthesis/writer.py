@@ -83,3 +83,21 @@ def write_manifest(root: str | os.PathLike, info: dict) -> None:
                 )
         info = {**old, **info, "scenes": max(int(old.get("scenes", 0)), int(info.get("scenes", 0)))}
     path.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+
+
+def pool_digest(root: str | os.PathLike, split_name: str, scenes: int) -> str:
+    """sha256 over every file of scenes 0..scenes-1 of a root, in index order and ``FILE_KINDS`` order
+    (each file's path relative to the root, a NUL, its bytes). Raises if a frame is incomplete."""
+    import hashlib
+
+    root = Path(root)
+    digest = hashlib.sha256()
+    for i in range(int(scenes)):
+        frame = frame_for(root, split_name, i)
+        for kind in FILE_KINDS:
+            path = getattr(frame, kind)
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: missing (scene {i} of {root} is incomplete)")
+            digest.update(str(path.relative_to(root)).encode() + b"\0")
+            digest.update(path.read_bytes())
+    return digest.hexdigest()

@@ -29,6 +29,10 @@ def _strict(cls, d: dict | None, where: str):
 class ModelSection:
     architecture: str
     config: dict = dataclasses.field(default_factory=dict)
+    channels_last: bool = False  # train on channels-last activations where the model offers it
+    # warm start (fine-tuning): a .safetensors file, or a checkpoint directory (its model.safetensors),
+    # whose weights initialise the model before step 0; a resumed run reads its state.pt instead
+    init_from: str | None = None
 
 
 @dataclasses.dataclass
@@ -72,6 +76,11 @@ class OutputSection:
     checkpoint_every: int = 100
     export_dir: str | None = None
     onnx: bool = False
+    deploy_weights: str = "ema"  # ema | live: which weights the export offers to deployment
+
+    def __post_init__(self):
+        if self.deploy_weights not in ("ema", "live"):
+            raise ValueError(f"output.deploy_weights must be 'ema' or 'live', got {self.deploy_weights!r}")
 
 
 @dataclasses.dataclass

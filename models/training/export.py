@@ -46,7 +46,13 @@ def export_trained(trainer, directory: str | Path, *, completed: bool = True, me
         files={}, notes=notes,
     )
     ema_state = trainer.ema.state_dict_for(model)
-    save_checkpoint(directory, model, card, ema_state_dict=ema_state)
+    if getattr(cfg.output, "deploy_weights", "ema") == "live":
+        # the live weights are what deployment loads: no EMA file, so loaders fall back to model.safetensors
+        card.notes += " Deployed weights: the live weights (output.deploy_weights: live), not the EMA."
+        (directory / "model_ema.safetensors").unlink(missing_ok=True)
+        save_checkpoint(directory, model, card)
+    else:
+        save_checkpoint(directory, model, card, ema_state_dict=ema_state)
     if cfg.output.onnx:
         ema_model = copy.deepcopy(model)
         ema_model.load_state_dict(ema_state)

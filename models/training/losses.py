@@ -45,6 +45,16 @@ def lmscnet_class_weights(counts: np.ndarray = LMSCNET_CLASS_COUNTS, epsilon: fl
     return torch.from_numpy(1.0 / np.log(counts + epsilon)).float()
 
 
+def enet_class_weights(frequencies: np.ndarray = S2D2_CLASS_FREQUENCIES, c: float = 1.1) -> torch.Tensor:
+    """ENet's class weights ``1 / ln(c + p_class)`` (Paszke et al., 2016) over class *fractions* p, float32
+    ``[20]``. With the SemanticKITTI fractions and c = 1.1 an occupied class weighs 7-8x empty (LMSCNet's
+    ``1 / ln(count)`` gives 1.3-1.9x, which a short run answers by predicting empty almost everywhere)."""
+    f = np.asarray(frequencies, dtype=np.float64)
+    if c <= 1.0 or np.any(f < 0):
+        raise ValueError(f"ENet weights need c > 1 and non-negative fractions, got c={c}")
+    return torch.from_numpy(1.0 / np.log(c + f)).float()
+
+
 def class_balanced_weights(
     frequencies: np.ndarray = S2D2_CLASS_FREQUENCIES,
     *,

@@ -23,7 +23,8 @@ from models.registry import ARCHITECTURES
 from models.semkitti import NUM_CLASSES
 from models.training.datasets import sample_seed
 from models.training.losses import (
-    DiffusionLossConfig, class_balanced_weights, diffusion_objective, draw_training_state, lmscnet_class_weights,
+    DiffusionLossConfig, class_balanced_weights, diffusion_objective, draw_training_state, enet_class_weights,
+    lmscnet_class_weights,
     lmscnet_loss, one_hot_grid,
 )
 
@@ -47,9 +48,19 @@ class BaseTask:
     needs_base_predictions = False
 
     def __init__(self, loss_config: dict, schedule_config: dict | None = None):
-        if loss_config:
-            raise ValueError(f"the base task's loss has no options; got {sorted(loss_config)}")
-        self.class_weights = lmscnet_class_weights()
+        """``loss_config``: ``class_weights`` = ``lmscnet`` (default, 1 / ln(count)) or ``enet``
+        (1 / ln(c + fraction), with ``enet_c``, default 1.1)."""
+        cfg = dict(loss_config or {})
+        kind = cfg.pop("class_weights", "lmscnet")
+        enet_c = float(cfg.pop("enet_c", 1.1))
+        if cfg:
+            raise ValueError(f"unknown base loss options {sorted(cfg)}; known: class_weights, enet_c")
+        if kind == "lmscnet":
+            self.class_weights = lmscnet_class_weights()
+        elif kind == "enet":
+            self.class_weights = enet_class_weights(c=enet_c)
+        else:
+            raise ValueError(f"loss.class_weights must be 'lmscnet' or 'enet', got {kind!r}")
         self.schedule = None
 
     def loss(self, model: nn.Module, batch: dict, positions: list[int], seed: int) -> dict[str, torch.Tensor]:

@@ -61,6 +61,25 @@ def _optimizer(cfg: TrainConfig, params) -> torch.optim.Optimizer:
     raise ValueError(f"unknown optimizer {o.optimizer!r}; known: adamw, adam")
 
 
+def _init_weights(model: nn.Module, path: Path) -> None:
+    """Load ``model.init_from`` (a .safetensors file or a checkpoint directory's ``model.safetensors``)
+    into ``model``; every parameter and buffer must match by name and shape."""
+    from safetensors.torch import load_file
+
+    file = path / "model.safetensors" if path.is_dir() else path
+    if not file.is_file():
+        raise ValueError(f"model.init_from: {file} is not a file")
+    state = load_file(str(file))
+    own = model.state_dict()
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    bad = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or unexpected or bad:
+        raise ValueError(f"model.init_from: {file} does not fit this model (missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]})")
+    model.load_state_dict(state)
+    log.info("initialised from %s", file)
+
+
 class Trainer:
     """Train one model from a :class:`TrainConfig`. ``fit()`` runs to ``optim.steps`` (or the time
     limit), checkpointing every ``output.checkpoint_every`` steps, and exports on completion."""
@@ -88,6 +107,12 @@ class Trainer:
             flips=config.data.flips, rot90=config.data.rot90, weighted=config.data.weighted,
             crop_around_occupied=config.data.crop_around_occupied)
         self.model = build_model(config.model.architecture, config.model.config)
+        if config.model.channels_last:
+            if not hasattr(self.model, "use_channels_last"):
+                raise ValueError(f"model.channels_last: {config.model.architecture} has no channels-last training path")
+            self.model.use_channels_last(True)
+        if config.model.init_from:
+            _init_weights(self.model, Path(config.model.init_from))
         self.train_module: nn.Module = MultiscaleForward(self.model) if config.task == "base" else self.model
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = _optimizer(config, self.params)

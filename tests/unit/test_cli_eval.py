@@ -173,6 +173,26 @@ def test_wrong_size_and_train_id_predictions_fail_clearly(tiny, tmp_path, capsys
     assert not (tmp_path / "scores.txt").exists()
 
 
+def test_ground_truth_ids_beyond_the_official_table_fail_naming_the_file_and_ids(tiny, tmp_path, capsys):
+    """Raw ids >= 359 in a ground-truth .label crash evaluate_completion.py (its 359-entry lookup
+    table); `gssc eval` refuses them naming the file and the ids instead of ignoring those voxels."""
+    data = _copy_dataset(tiny[0], tmp_path / "data", frames=2)
+    label = data / "sequences" / "08" / "voxels" / "000005.label"
+    target = sk.read_labels(label).reshape(sk.GRID_SHAPE)
+    target[7, 7, 0] = 359
+    target[8, 8, 0:2] = 4000
+    sk.write_labels(label, target)
+    rc = main(["eval", "-d", str(data), "-p", str(tiny[1]), "--output", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    line = next(ln for ln in err.splitlines() if "ground-truth raw ids" in ln)
+    assert str(label) in line and "found 359, 4000" in line and "0..358" in line
+    assert not (tmp_path / "out" / "scores.txt").exists()
+    target[7, 7, 0], target[8, 8, 0:2] = 358, 0  # the largest id the table holds is accepted
+    sk.write_labels(label, target)
+    assert main(["eval", "-d", str(data), "-p", str(tiny[1]), "--output", str(tmp_path / "out"), "--no-progress"]) == 0
+
+
 def test_split_without_ground_truth_fails_clearly(tiny, tmp_path, capsys):
     assert main(["eval", "-d", str(tiny[0]), "--split", "test", "--output", str(tmp_path)]) == 1
     assert "11 missing sequence voxel directories" in capsys.readouterr().err

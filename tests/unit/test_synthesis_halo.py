@@ -110,10 +110,10 @@ def test_sweep_invariants_on_a_street_scene():
     res = render_sweep(occupied, np.random.default_rng(5))
     assert res.observed.sum() > 1000
     assert not (res.observed & ~occupied).any(), "X must be a subset of the occupied voxels"
-    assert np.array_equal(res.invalid, occupied & ~res.observed)
-    assert not (res.invalid & ~occupied).any(), "an empty voxel is never invalid"
-    assert not (res.observed & res.invalid).any()
-    assert (res.occluded >= (res.observed | res.invalid)).all(), "occluded must contain X and invalid"
+    assert np.array_equal(res.missed, occupied & ~res.observed)  # the paper's V, a diagnostic
+    assert not (res.missed & ~occupied).any(), "an empty voxel is never in V"
+    assert not (res.observed & res.missed).any()
+    assert (res.occluded >= res.observed).all(), "occluded must contain X"
     assert np.bincount(res.return_beam).max() <= 2
 
 
@@ -128,9 +128,9 @@ def test_jitter_is_seeded():
     assert not np.array_equal(a.points, c.points)
 
 
-def test_empty_scene_has_no_returns_and_no_invalid_voxels():
+def test_empty_scene_has_no_returns_and_misses_nothing():
     res = render_sweep(np.zeros(SMALL, dtype=bool), np.random.default_rng(0), SPEC_CONFIG)
-    assert res.returns.shape[0] == 0 and not res.observed.any() and not res.invalid.any()
+    assert res.returns.shape[0] == 0 and not res.observed.any() and not res.missed.any()
     # voxels right in front of the sensor are crossed by beams, so they are not occluded
     assert not res.occluded[1:5, 31:33, 9:11].all()
 

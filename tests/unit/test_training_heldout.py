@@ -46,7 +46,10 @@ def test_markdown_tables_list_every_variant_and_class():
     from models.metrics import SSCScores
 
     scores = SSCScores.from_confusion(_scene(10, 2), frames=1).to_dict()
-    out = {"base": scores, "refined_n1": scores,
-           "bootstrap_refined_n1_minus_base": {"delta_miou": 0.0, "ci95": [0.0, 0.0], "resamples": 10, "scenes": 1}}
+    boot = {"delta_miou": 0.0, "ci95": [0.0, 0.0], "resamples": 10, "scenes": 1}
+    out = {"base": scores, "refined_n1": scores, "refined_n1_empty_base": scores, "trivial_all_road": scores,
+           "bootstrap": {"refined_n1_minus_base": boot, "refined_n1_minus_refined_n1_empty_base": boot}}
     text = markdown_tables(out)
     assert "| refined_n1 | 1 |" in text and "| traffic-sign |" in text and "| road |" in text
+    assert "| refined_n1_empty_base | 1 |" in text and "| trivial_all_road | 1 |" in text
+    assert "| refined_n1 − refined_n1_empty_base |" in text

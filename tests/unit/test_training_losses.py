@@ -207,3 +207,26 @@ def test_timestep_draw_spec_default_is_uniform_and_final_fraction_pins_t99():
     assert all(m == u for m, u in zip(mixed, uniform) if m != 99)
     with pytest.raises(ValueError, match="t_final_fraction"):
         DiffusionLossConfig(t_final_fraction=1.5)
+
+
+def test_enet_weights_are_one_over_log_of_c_plus_the_fraction():
+    from models.training.losses import enet_class_weights
+
+    got = enet_class_weights(np.array([0.95, 0.01, 0.0]), c=1.1).numpy()
+    want = [1.0 / math.log(2.05), 1.0 / math.log(1.11), 1.0 / math.log(1.1)]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert got[1] / got[0] > 6.5  # an occupied class weighs several times empty
+    with pytest.raises(ValueError):
+        enet_class_weights(c=1.0)
+
+
+def test_the_base_task_takes_the_class_weights_option_and_rejects_unknown_keys():
+    from models.training.tasks import BaseTask
+
+    assert torch.allclose(BaseTask({}).class_weights, lmscnet_class_weights())
+    enet = BaseTask({"class_weights": "enet", "enet_c": 1.2}).class_weights
+    assert abs(float(enet[0]) - 1.0 / math.log(1.2 + 0.9501)) < 1e-6
+    with pytest.raises(ValueError, match="class_weights"):
+        BaseTask({"class_weights": "uniform"})
+    with pytest.raises(ValueError, match="unknown base loss options"):
+        BaseTask({"focal": 2})

@@ -125,3 +125,48 @@ def test_bad_config_names_the_problem(toy_root, tmp_path):
     cfg["data"]["sources"][0]["base_predictions"] = str(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="dump-base"):
         Trainer(TrainConfig.from_dict(cfg), show_progress=False)
+
+
+def test_deploy_weights_live_exports_the_live_weights_for_deployment(toy_root, tmp_path):
+    from models.checkpoints import load_checkpoint
+
+    cfg = _config(toy_root, tmp_path / "run", task="base", steps=2)
+    cfg.output.deploy_weights = "live"
+    trainer = Trainer(cfg, show_progress=False)
+    out = trainer.fit()
+    assert not (out / "model_ema.safetensors").exists()
+    model, card = load_checkpoint(out)  # the default (use_ema=True) falls back to the live weights
+    live = trainer.model.state_dict()
+    assert all(torch.equal(v, live[k]) for k, v in model.state_dict().items())
+    assert "live weights" in card.notes and set(card.files) == {"model.safetensors"}
+    with pytest.raises(ValueError, match="deploy_weights"):
+        TrainConfig.from_dict({**cfg.to_dict(), "output": {**cfg.to_dict()["output"], "deploy_weights": "best"}})
+
+
+def test_init_from_warm_starts_from_a_checkpoint_and_rejects_one_that_does_not_fit(toy_root, tmp_path):
+    from safetensors.torch import save_file
+
+    from models.training.tasks import build_model
+
+    donor = build_model("s2d2", {"preset": "s2d2-tiny"})
+    with torch.no_grad():
+        for p in donor.parameters():
+            p.add_(0.5)  # weights no fresh initialisation has
+    save_file({k: v.contiguous() for k, v in donor.state_dict().items()}, str(tmp_path / "donor.safetensors"))
+    cfg = _config(toy_root, tmp_path / "run")
+    cfg.model.init_from = str(tmp_path / "donor.safetensors")
+    trainer = Trainer(cfg, show_progress=False)
+    assert trainer.step == 0
+    for name, value in donor.state_dict().items():
+        assert torch.equal(trainer.model.state_dict()[name], value), name
+        if name in trainer.ema.shadow:
+            assert torch.equal(trainer.ema.shadow[name], value), name  # the EMA starts from the same weights
+
+    wide = build_model("s2d2", {"preset": "s2d2-small"})
+    save_file({k: v.contiguous() for k, v in wide.state_dict().items()}, str(tmp_path / "wide.safetensors"))
+    cfg.model.init_from = str(tmp_path / "wide.safetensors")
+    with pytest.raises(ValueError, match="does not fit"):
+        Trainer(cfg, show_progress=False)
+    cfg.model.init_from = str(tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match="not a file"):
+        Trainer(cfg, show_progress=False)
