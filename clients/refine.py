@@ -62,17 +62,19 @@ class FrameRefiner(Protocol):
 def resolve_model_dir(model: str | None, repository: str | os.PathLike | None = None) -> Path:
     """A checkpoint directory from ``model``: an existing directory path, or a name inside the
     model repository, or (``None``) the refiner named by the repository's ``deployment.json``."""
+    from models.checkpoints import is_model_folder
+
     repo = Path(repository) if repository else ZOO_DIR
-    if model and Path(model).is_dir():
-        return Path(model)
+    if model and (Path(model).is_dir() or Path(model).is_file()):
+        return Path(model)  # a project checkpoint, an official run directory or an official checkpoint file
     if model is None:
         try:
             return deployment_model_dir("refiner", repo)
         except (FileNotFoundError, ValueError) as exc:
             raise RefineError(f"no --model given and no usable default refiner: {exc}") from None
     candidate = repo / model
-    if not (candidate / "config.json").is_file():
-        known = sorted(p.name for p in repo.iterdir() if (p / "config.json").is_file()) if repo.is_dir() else []
+    if not is_model_folder(candidate):
+        known = sorted(p.name for p in repo.iterdir() if is_model_folder(p)) if repo.is_dir() else []
         raise RefineError(f"unknown model {model!r} in {repo}; known: {', '.join(known) or '(none)'}")
     return candidate
 
@@ -124,7 +126,7 @@ class LocalRefiner:
     overlaps reading and writing)."""
 
     def __init__(self, model_dir: str | os.PathLike, device: str = "cpu", threads: int | None = None,
-                 execution_path: str | None = None):
+                 execution_path: str | None = None, bev: str = "base"):
         import torch
 
         from models.backends import build_backend
@@ -143,33 +145,54 @@ class LocalRefiner:
         self.execution_path = resolve_execution_path(execution_path, card, device)
         log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
         try:
+            if EXECUTION_PATHS.get(self.execution_path).compiles:
+                from models.backends.compile_cache import use_compile_cache
+
+                use_compile_cache()  # persistent: the next run reuses the kernels compiled here
             backend = build_backend(self.execution_path, module, device)
         except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
             raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
         self.pipeline = RefinementPipeline(backend, None, DiffusionSchedule.from_dict(card.schedule), device=device)
         self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
         self.identity = refiner_identity(card, device, torch.get_num_threads(), self.execution_path)
+        from models.pipeline import BEV_MODES
+
+        if bev not in BEV_MODES:
+            raise RefineError(f"--bev must be one of {BEV_MODES}, got {bev!r}")
+        self.bev = bev
+        if bev != "base":  # a resumed run must not mix BEV rules (the default keeps older done logs valid)
+            self.identity["bev"] = bev
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
         if self._serial is not None:
             with self._serial:  # compiled graphs: one caller at a time (and one compilation)
-                out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+                out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta, bev=self.bev)
         else:
-            out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+            out = self.pipeline(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta, bev=self.bev)
         return np.asarray(out.labels, dtype=np.uint8)
 
 
 class RemoteRefiner:
-    """Sends each frame to a running gssc server (``POST /v1/complete``) with :class:`GSSCClient`."""
+    """Sends each frame to a running gssc server: ``POST /v1/complete`` with :class:`GSSCClient`, or
+    for ``grpc://HOST:PORT`` the KServe v2 gRPC protocol's ModelInfer (:class:`clients.grpc_client.GrpcClient`;
+    the protocol names the model, so ``model`` is required)."""
 
     def __init__(self, server: str, model: str | None = None, token: str | None = None, timeout_s: float = 300.0):
         from clients.client import GSSCClient
+        from clients.grpc_client import GrpcClient, is_grpc_url
 
-        self.client = GSSCClient(server, token=token, timeout_s=timeout_s)
+        self.grpc = is_grpc_url(server)
+        if self.grpc and not model:
+            raise RefineError(f"--server {server}: the gRPC protocol names the model; give --model (the served refiner)")
+        self.client = GrpcClient(server, token=token, timeout_s=timeout_s) if self.grpc \
+            else GSSCClient(server, token=token, timeout_s=timeout_s)
         self.model = model
         self.identity = {"model": model or "(server default)", "server": server.rstrip("/")}
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
+        if self.grpc:
+            return self.client.complete_v2(self.model, occupancy, base_labels, steps=steps, tta=tta,
+                                           outputs=("labels",)).labels
         result = self.client.complete(occupancy=occupancy, base_labels=base_labels, model=self.model,
                                       steps=steps, tta=tta)
         return result.labels

@@ -19,12 +19,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
-# One error type and one strict loader for every checkpoint in the project (defined beside the bases'
-# importers, which need them without importing this module).
-from models.bases.interface import CheckpointError, strict_load
+# One error type, one reader per container and one strict loader for every checkpoint in the project
+# (defined beside the bases' importers, which need them without importing this module).
+from models.bases.interface import (
+    CheckpointError,
+    one_line,
+    read_safetensors,
+    strict_load,
+    strip_wrapper_prefixes,
+    torch_load_weights_only,
+)
 from models.registry import ARCHITECTURES
 
 log = logging.getLogger(__name__)
@@ -71,6 +78,7 @@ class ModelCard:
     parameter_count: int = 0
     files: dict[str, str] = field(default_factory=dict)
     notes: str = ""
+    provenance: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.kind not in CARD_KINDS:
@@ -99,14 +107,38 @@ class ModelCard:
 
     @classmethod
     def read(cls, directory) -> "ModelCard":
-        path = Path(directory) / CARD_FILE
-        if not path.is_file():
-            raise CheckpointError(f"no model card: {path} does not exist")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{path} is not valid JSON: {exc}") from None
-        return cls.from_dict(data)
+        """The card of a checkpoint: a project directory's ``config.json``, or, for an official release
+        as it ships (a run directory with ``model_ema.safetensors`` and optionally the official trainer's
+        ``config.json``, a v1.0.0 ``.pt``, an official base checkpoint; a directory or the file itself),
+        a card derived from it (:func:`official_card`)."""
+        path = Path(directory)
+        if path.is_file():
+            return official_card(path)
+        card_path = path / CARD_FILE
+        if card_path.is_file():
+            data = read_json(card_path)
+            if not isinstance(data, dict):
+                raise CheckpointError(f"{card_path}: expected a JSON object, got {type(data).__name__}")
+            if "kind" not in data and "architecture" not in data:  # the official trainer's config.json
+                return official_card(path)
+            try:
+                return cls.from_dict(data)
+            except CheckpointError as exc:
+                raise CheckpointError(f"{card_path}: {exc}") from None
+            except (TypeError, ValueError) as exc:
+                raise CheckpointError(f"{card_path}: bad model card: {one_line(exc)}") from None
+        if path.is_dir() and _official_weights_in(path):
+            return official_card(path)
+        raise CheckpointError(f"no model card: {card_path} does not exist and {path} holds no official "
+                              f"checkpoint ({EMA_FILE}, {MODEL_FILE} or one of *{', *'.join(TORCH_SUFFIXES)})")
+
+
+def read_json(path: Path):
+    """A JSON file's value; unreadable or invalid JSON is a :class:`CheckpointError` naming the file."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path} is not valid JSON: {one_line(exc)}") from None
 
 
 def build_architecture(architecture: str, config: dict | None) -> nn.Module:
@@ -140,8 +172,10 @@ def save_checkpoint(directory, model: nn.Module, card: ModelCard, ema_state_dict
 
 
 def verify_files(directory, card: ModelCard) -> None:
-    """Check every file the card lists exists and matches its sha256."""
+    """Check every file the card lists exists and matches its sha256 (``directory`` may be the weights
+    file of an official checkpoint: its folder is meant)."""
     directory = Path(directory)
+    directory = directory.parent if directory.is_file() else directory
     if not card.files:
         raise CheckpointError(f"model card of {directory} lists no files (no hashes to verify)")
     for filename, expected in card.files.items():
@@ -165,6 +199,8 @@ def load_checkpoint(directory, use_ema: bool = True, device: str | torch.device 
     logged). Returns ``(module in eval mode, card)``."""
     directory = Path(directory)
     card = ModelCard.read(directory)
+    if card.provenance.get("layout") == OFFICIAL_LAYOUT:
+        return load_official(card, use_ema=use_ema).to(device).eval(), card
     verify_files(directory, card)
     filename = EMA_FILE if use_ema and EMA_FILE in card.files else MODEL_FILE
     if use_ema and filename != EMA_FILE:
@@ -172,7 +208,7 @@ def load_checkpoint(directory, use_ema: bool = True, device: str | torch.device 
     if filename not in card.files:
         raise CheckpointError(f"{directory}: the model card lists neither {EMA_FILE} nor {MODEL_FILE}")
     model = build_architecture(card.architecture, card.config)
-    state = load_file(str(directory / filename))
+    state = read_safetensors(directory / filename, who=card.name)
     load_state_strict(model, state, str(directory / filename))
     return model.to(device).eval(), card
 
@@ -181,23 +217,131 @@ def load_checkpoint(directory, use_ema: bool = True, device: str | torch.device 
 # The official GSSC-S2D2 release (reference/gssc_s2d2_state_dict.md)
 
 OFFICIAL_CONFIG_DEFAULTS = {"num_classes": 20, "base_channels": 32, "no_bev": False, "ssc_multiscale": False}
+OFFICIAL_LAYOUT = "official"  # provenance["layout"] of a card derived from an official release as it ships
+IMPORTED_LAYOUT = "imported"  # provenance["layout"] of a project card written by `gssc import official`
+TORCH_SUFFIXES = (".pt", ".pth", ".ckpt", ".tar")
 
 
 def _official_config(directory: Path) -> dict:
+    """The four settings the official loader reads from a run directory's ``config.json`` (its
+    defaults when there is none); an unreadable file or an unsupported variant is a CheckpointError."""
     path = directory / CARD_FILE
     config = dict(OFFICIAL_CONFIG_DEFAULTS)
     if path.is_file():
-        data = json.loads(path.read_text())
+        data = read_json(path)
+        if not isinstance(data, dict):
+            raise CheckpointError(f"{path}: expected a JSON object, got {type(data).__name__}")
         # an upstream config.json may nest the model settings; read the four the loader reads
         source = data.get("model", data) if isinstance(data.get("model"), dict) else data
         for key in OFFICIAL_CONFIG_DEFAULTS:
             if key in source:
                 config[key] = source[key]
+        for key in ("num_classes", "base_channels"):
+            if not isinstance(config[key], int) or isinstance(config[key], bool) or config[key] < 1:
+                raise CheckpointError(f"{path}: {key} must be a positive integer, got {config[key]!r}")
     if config["no_bev"] or config["ssc_multiscale"]:
-        raise CheckpointError(f"{directory}: official configuration no_bev={config['no_bev']}, "
+        raise CheckpointError(f"{path}: official configuration no_bev={config['no_bev']}, "
                               f"ssc_multiscale={config['ssc_multiscale']} is not supported (only the headline "
                               "no_bev=False, ssc_multiscale=False)")
     return config
+
+
+def is_model_folder(path) -> bool:
+    """A project checkpoint folder (``config.json``) or an official checkpoint as it ships (a run
+    directory with ``model_ema.safetensors`` / ``model.safetensors``, or a torch checkpoint file)."""
+    path = Path(path)
+    return path.is_dir() and ((path / CARD_FILE).is_file() or bool(_official_weights_in(path)))
+
+
+def _official_weights_in(directory: Path, use_ema: bool = True) -> list[Path]:
+    """The official weights files of a directory, preferred first: the run directory's safetensors
+    (EMA first when ``use_ema``), else its torch files."""
+    names = [EMA_FILE, MODEL_FILE] if use_ema else [MODEL_FILE, EMA_FILE]
+    found = [directory / n for n in names if (directory / n).is_file()]
+    return found or sorted(p for p in directory.iterdir() if p.is_file() and p.suffix in TORCH_SUFFIXES)
+
+
+def _official_weights(path: Path, use_ema: bool = True) -> Path:
+    if path.is_file():
+        if path.suffix not in (".safetensors",) + TORCH_SUFFIXES:
+            raise CheckpointError(f"{path}: expected .safetensors or a torch file ({', '.join(TORCH_SUFFIXES)}), "
+                                  f"got {path.suffix!r}")
+        return path
+    if not path.is_dir():
+        raise CheckpointError(f"{path} does not exist")
+    found = _official_weights_in(path, use_ema)
+    if not found:
+        raise CheckpointError(f"{path} holds none of {EMA_FILE}, {MODEL_FILE}, *{', *'.join(TORCH_SUFFIXES)}")
+    if found[0].suffix != ".safetensors" and len(found) > 1:
+        raise CheckpointError(f"{path} holds several torch checkpoints ({', '.join(p.name for p in found)}); "
+                              "name the file")
+    return found[0]
+
+
+def _official_torch_kind(path: Path, blob) -> tuple[str, str, str]:
+    """(kind, architecture, format) of an official torch checkpoint from its structure and key names."""
+    if isinstance(blob, dict) and "model_state_dict" in blob:
+        return "refiner", "s2d2", "GSSC-S2D2 v1.0.0 .pt (model_state_dict + ema_shadow)"
+    if isinstance(blob, dict) and isinstance(blob.get("model"), dict):
+        keys = strip_wrapper_prefixes(blob["model"], who=str(path))
+        if any(k.startswith("Encoder_block1.") for k in keys):
+            single = not any(k.startswith("seg_head_1_2.") for k in keys)
+            return "base", "lmscnet-ss" if single else "lmscnet", "LMSCNet torch dict (checkpoint['model'])"
+    if isinstance(blob, dict) and all(isinstance(v, torch.Tensor) for v in blob.values()):
+        keys = strip_wrapper_prefixes(blob, who=str(path))
+        if any(k.startswith("cylinder_3d_") for k in keys):
+            return "base", "scpnet", "SCPNet state dict (spconv 1.x kernels)"
+        if any(k.startswith(("complet_head.", "voxelpool.")) for k in keys):
+            return "base", "js3c", "JS3C-Net state dict (SCN kernels)"
+    what = sorted(blob)[:5] if isinstance(blob, dict) else type(blob).__name__
+    raise CheckpointError(f"{path}: not an official layout this project reads (GSSC-S2D2 v1.0.0 .pt, LMSCNet, "
+                          f"SCPNet, JS3C-Net); found {what}")
+
+
+def official_card(path, use_ema: bool = True) -> ModelCard:
+    """A card for an official checkpoint as it ships (``path``: its run directory or weights file): the
+    architecture detected from the layout, ``files`` = sha256 of what was read, ``provenance`` =
+    ``{"layout": "official", "format", "weights": the file, "source_files": {name: sha256}}``."""
+    from models.schedulers import DiffusionSchedule
+
+    path = Path(path)
+    weights = _official_weights(path, use_ema)
+    directory = weights.parent
+    if weights.suffix == ".safetensors":
+        kind, architecture = "refiner", "s2d2"
+        fmt = f"GSSC-S2D2 run directory ({weights.name}" + (" + config.json)" if (directory / CARD_FILE).is_file() else ")")
+    else:
+        kind, architecture, fmt = _official_torch_kind(weights, torch_load_weights_only(weights, who=str(weights)))
+    config: dict = {}
+    files = {weights.name: sha256_file(weights)}
+    if kind == "refiner":
+        from models.refiner import RefinerConfig
+
+        official = _official_config(directory)
+        config = RefinerConfig(num_classes=int(official["num_classes"]),
+                               base_channels=int(official["base_channels"])).to_dict()
+        if (directory / CARD_FILE).is_file():
+            files[CARD_FILE] = sha256_file(directory / CARD_FILE)
+    name = directory.name if path.is_dir() or weights.stem in ("model_ema", "model") else weights.stem
+    return ModelCard(
+        name=name or weights.stem, kind=kind, architecture=architecture, config=config,
+        schedule=DiffusionSchedule().to_dict() if kind == "refiner" else None, files=files,
+        notes=f"official checkpoint as it ships ({fmt}); never validated in this project",
+        provenance={"layout": OFFICIAL_LAYOUT, "format": fmt, "weights": str(weights.resolve()),
+                    "source_files": dict(files), "use_ema": bool(use_ema)})
+
+
+def load_official(card: ModelCard, use_ema: bool = True) -> nn.Module:
+    """The module of a card from :func:`official_card` (strict; every failure a CheckpointError)."""
+    weights = Path(card.provenance["weights"])
+    if card.kind == "refiner":
+        model = import_official_refiner(weights, use_ema=use_ema)
+    else:
+        from models.bases import import_official
+
+        model = import_official(card.architecture, weights)
+    card.parameter_count = int(sum(p.numel() for p in model.parameters()))
+    return model
 
 
 def import_official_refiner(path, use_ema: bool = True, sparse_backend: str = "dense") -> nn.Module:
@@ -206,43 +350,54 @@ def import_official_refiner(path, use_ema: bool = True, sparse_backend: str = "d
     ``path``: a ``<group>/<name>/`` directory (``model_ema.safetensors`` or ``model.safetensors``, plus
     its ``config.json``), a ``.safetensors`` file, or a v1.0.0 ``.pt`` holding ``model_state_dict``
     (278 entries) and ``ema_shadow`` (233 parameters; overrides them when ``use_ema``). Keys are matched
-    by name; every key must be consumed and every shape equal."""
+    by name (wrapper prefixes stripped as for every model); every key must be consumed, every shape and
+    dtype equal. Every failure is a :class:`CheckpointError` naming the file."""
     from models.refiner import RefinerConfig, S2D2Denoiser
 
-    path = Path(path)
-    directory = path if path.is_dir() else path.parent
-    if path.is_dir():
-        candidates = [EMA_FILE, MODEL_FILE] if use_ema else [MODEL_FILE]
-        found = [path / c for c in candidates if (path / c).is_file()]
-        if not found:
-            raise CheckpointError(f"{path} holds none of {candidates}")
-        path = found[0]
-    if not path.is_file():
-        raise CheckpointError(f"{path} does not exist")
-    official = _official_config(directory)
+    path = _official_weights(Path(path), use_ema)
+    official = _official_config(path.parent)
     config = RefinerConfig(num_classes=int(official["num_classes"]), base_channels=int(official["base_channels"]),
                            sparse_backend=sparse_backend)
+    who = str(path)
     if path.suffix == ".safetensors":
-        state = load_file(str(path))
-    elif path.suffix in (".pt", ".pth"):
-        blob = torch.load(str(path), map_location="cpu", weights_only=True)
+        state = read_safetensors(path, who=who)
+    else:
+        blob = torch_load_weights_only(path, who=who)
         if not isinstance(blob, dict) or "model_state_dict" not in blob:
             raise CheckpointError(f"{path}: expected a dict with 'model_state_dict' (official v1.0.0 .pt)")
-        state = dict(blob["model_state_dict"])
+        state = strip_wrapper_prefixes(blob["model_state_dict"], who=who)
         if use_ema:
             shadow = blob.get("ema_shadow")
             if not isinstance(shadow, dict):
                 raise CheckpointError(f"{path}: use_ema=True but the file has no 'ema_shadow'")
+            shadow = strip_wrapper_prefixes(shadow, who=who)
             extra = sorted(set(shadow) - set(state))
             if extra:
                 raise CheckpointError(f"{path}: ema_shadow names unknown parameters {extra[:3]}")
             state.update(shadow)
-    else:
-        raise CheckpointError(f"{path}: expected .safetensors or .pt, got {path.suffix!r}")
-    state = {k.removeprefix("module.").removeprefix("_orig_mod."): v for k, v in state.items()}
     model = S2D2Denoiser(config)
-    load_state_strict(model, state, str(path))
+    load_state_strict(model, state, who)
     return model.eval()
+
+
+def import_official_to_repository(source, out, name: str | None = None, use_ema: bool = True) -> ModelCard:
+    """``gssc import official``: load an official checkpoint (strictly) and write it to ``out`` as a
+    project checkpoint (``model.safetensors`` + ``config.json``) whose card records the source files'
+    sha256 and format in ``provenance`` (layout ``imported``)."""
+    source, out = Path(source), Path(out)
+    card = official_card(source, use_ema)
+    model = load_official(card, use_ema)
+    if out.exists() and any(out.iterdir()):
+        raise CheckpointError(f"{out} exists and is not empty; choose a new folder")
+    provenance = {**card.provenance, "layout": IMPORTED_LAYOUT, "source": str(source.resolve())}
+    provenance.pop("weights", None)
+    provenance["source_weights"] = Path(card.provenance["weights"]).name
+    imported = ModelCard(name=name or out.name, kind=card.kind, architecture=card.architecture,
+                         config=card.config or dict(getattr(model, "config", {}) or {}), schedule=card.schedule,
+                         notes=f"imported from the official checkpoint {source} ({card.provenance['format']}); "
+                               "never validated in this project",
+                         provenance=provenance)
+    return save_checkpoint(out, model, imported)
 
 
 # ---------------------------------------------------------------------------------------------

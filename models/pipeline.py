@@ -30,7 +30,9 @@ NUM_CLASSES_DEFAULT = 20
 class PipelineRequest:
     """One frame: ``occupancy`` ``[X, Y, Z]`` bool (the sweep; needed when steps >= 1 or no base labels),
     ``base_labels`` ``[X, Y, Z]`` uint8 train ids (client-supplied; else the base runs), ``scan``
-    ``[N, 4]`` float32 (for scan-based bases), ``steps`` N >= 0 (0 = base only), ``tta`` "none" | "d4"."""
+    ``[N, 4]`` float32 (for scan-based bases), ``steps`` N >= 0 (0 = base only), ``tta`` "none" | "d4",
+    ``bev`` the refiner's BEV condition: "base" (the documented rule, the top-most label of the base per
+    column) or "zero" (an all-zero BEV, as the official no-TTA script ``scripts/infer.py`` conditions)."""
 
     occupancy: np.ndarray | torch.Tensor | None = None
     base_labels: np.ndarray | torch.Tensor | None = None
@@ -39,6 +41,10 @@ class PipelineRequest:
     tta: str = "none"
     return_probs: bool = False
     temperature: float = 1.0
+    bev: str = "base"
+
+
+BEV_MODES = ("base", "zero")
 
 
 @dataclass
@@ -129,8 +135,8 @@ class RefinementPipeline:
 
     # -- public API ---------------------------------------------------------------------------
     def __call__(self, occupancy=None, base_labels=None, scan=None, steps: int = 1, tta: str = "none",
-                 return_probs: bool = False, temperature: float = 1.0) -> PipelineOutput:
-        request = PipelineRequest(occupancy, base_labels, scan, steps, tta, return_probs, temperature)
+                 return_probs: bool = False, temperature: float = 1.0, bev: str = "base") -> PipelineOutput:
+        request = PipelineRequest(occupancy, base_labels, scan, steps, tta, return_probs, temperature, bev)
         return self.run_batch([request])[0]
 
     def run_batch(self, requests: Sequence[PipelineRequest]) -> list[PipelineOutput]:
@@ -143,9 +149,10 @@ class RefinementPipeline:
         outputs: list[PipelineOutput | None] = [None] * len(requests)
         groups: dict[tuple, list[int]] = {}
         for i, (req, grid) in enumerate(prepared):
-            groups.setdefault((grid, req.steps, req.tta, float(req.temperature)), []).append(i)
-        for (grid, steps, tta, temperature), indices in groups.items():
-            for i, out in zip(indices, self._run_group([prepared[i][0] for i in indices], grid, steps, tta, temperature)):
+            groups.setdefault((grid, req.steps, req.tta, float(req.temperature), req.bev), []).append(i)
+        for (grid, steps, tta, temperature, bev), indices in groups.items():
+            group = [prepared[i][0] for i in indices]
+            for i, out in zip(indices, self._run_group(group, grid, steps, tta, temperature, bev)):
                 outputs[i] = out
         return outputs  # type: ignore[return-value]
 
@@ -158,6 +165,8 @@ class RefinementPipeline:
             raise ValueError(f"{who}: tta must be one of {TTA_MODES}, got {req.tta!r}")
         if not req.temperature > 0:
             raise ValueError(f"{who}: temperature must be > 0, got {req.temperature}")
+        if req.bev not in BEV_MODES:
+            raise ValueError(f"{who}: bev must be one of {BEV_MODES}, got {req.bev!r}")
         grid = None
         occupancy = base_labels = None
         if req.occupancy is not None:
@@ -200,7 +209,7 @@ class RefinementPipeline:
             tta_elements(req.tta, grid)
         scan = None if req.scan is None else _as_tensor(req.scan, f"{who}: scan").float()
         checked = PipelineRequest(occupancy, base_labels, scan, int(req.steps), req.tta, req.return_probs,
-                                  float(req.temperature))
+                                  float(req.temperature), req.bev)
         return checked, grid
 
     def _run_base(self, reqs: list[PipelineRequest]) -> torch.Tensor:
@@ -219,13 +228,16 @@ class RefinementPipeline:
                 labels[i] = predicted[j]
         return torch.stack(labels)
 
-    def _sample(self, view: View, steps: int, temperature: float, step_times: list) -> torch.Tensor:
-        """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step)."""
+    def _sample(self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base") -> torch.Tensor:
+        """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
+        ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot."""
         k = self.num_classes
         scheduler = CorrectionScheduler(self.schedule)
         scheduler.set_timesteps(steps)
         x_src = one_hot_channels(view.base_labels, k, self.device)
         bev = one_hot_channels(view.bev, k, self.device)
+        if bev_mode == "zero":
+            bev = torch.zeros_like(bev)
         lidar = view.lidar.to(self.device)
         x = x_src
         batch = x_src.shape[0]
@@ -236,7 +248,8 @@ class RefinementPipeline:
             x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
         return x
 
-    def _run_group(self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float) -> list[PipelineOutput]:
+    def _run_group(self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float,
+                   bev_mode: str = "base") -> list[PipelineOutput]:
         total_start = time.perf_counter()
         timings = {"base": 0.0, "bev": 0.0, "refiner": 0.0, "tta": 0.0}
         start = time.perf_counter()
@@ -251,7 +264,7 @@ class RefinementPipeline:
 
             def run_view(view: View) -> torch.Tensor:
                 start_v = time.perf_counter()
-                probs_v = self._sample(view, steps, temperature, step_times)
+                probs_v = self._sample(view, steps, temperature, step_times, bev_mode)
                 timings["refiner"] += time.perf_counter() - start_v
                 return probs_v.cpu()
 

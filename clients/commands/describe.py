@@ -233,11 +233,12 @@ def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occu
              flops: bool = True, lidar_path: Path | None = None) -> dict:
     card = None
     config = None
+    loaded = None
     if weights is not None:
-        from models.checkpoints import ModelCard, verify_files
+        from models.checkpoints import load_checkpoint
 
-        card = ModelCard.read(weights)
-        verify_files(weights, card)
+        # hashes verified and the weights loaded strictly: a file that would not serve fails here
+        loaded, card = load_checkpoint(weights)
         if name is not None and name not in (card.name, card.architecture) and name != card.config.get("preset"):
             logger.warning("%s names %r (architecture %r), not %r: describing the card's model",
                            weights, card.name, card.architecture, name)
@@ -245,6 +246,7 @@ def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occu
     if name is None:
         raise ValueError("give a model name or --weights DIR")
     module, info = build(name, config)
+    module = loaded if loaded is not None else module
     report = {"name": card.name if card else name, **info, **parameter_summary(module)}
     if flops:
         from models.refiner import S2D2Denoiser

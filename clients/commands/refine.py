@@ -33,6 +33,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--model-repo", type=Path, default=None, help="model repository (default: the bundled models/zoo)")
     p.add_argument("--steps", type=int, default=1, help="correction steps N (default 1)")
     p.add_argument("--tta", default="none", choices=("none", "d4"), help="test-time augmentation (default none)")
+    p.add_argument("--bev", default="base", choices=("base", "zero"),
+                   help="the refiner's BEV condition: base = derived from the base prediction (default, the documented "
+                   "rule), zero = all zeros, as the official no-TTA script scripts/infer.py conditions (docs/bases.md)")
     p.add_argument("--device", default="cpu", help="torch device for in-process refinement (default cpu)")
     p.add_argument("--execution-path", default=None,
                    help="refiner execution path (gssc profile lists them) or auto = the fastest path the "
@@ -67,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("refine: %s", {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"})
     try:
         job.frames()  # every missing input listed before any model is loaded
+        if args.bev != "base" and (args.ray is not None or args.server):
+            raise RefineError("--bev zero applies to in-process refinement (with a server, pass bev=zero to "
+                              "/v1/complete or the inference protocol yourself)")
         if args.ray is not None:
             if args.server:
                 raise RefineError("--ray and --server exclude each other (the Ray actors load the model themselves)")
@@ -83,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
                 refiner = RemoteRefiner(args.server, model=args.model, token=args.token)
             else:
                 refiner = LocalRefiner(resolve_model_dir(args.model, args.model_repo), device=args.device,
-                                       threads=args.threads, execution_path=args.execution_path)
+                                       threads=args.threads, execution_path=args.execution_path, bev=args.bev)
             report = run_refine(job, refiner)
     except (RefineError, MissingFilesError, FormatError, FileNotFoundError, ValueError) as exc:
         print(f"gssc refine: error: {exc}", file=sys.stderr)

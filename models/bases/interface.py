@@ -96,14 +96,45 @@ def check_scan_inputs(occupancy: torch.Tensor, scans, grid: Sequence[int], who: 
 # Loading official state dicts
 
 
+WRAPPER_PREFIXES = ("module.", "_orig_mod.")  # DataParallel / DDP and torch.compile wrappers
+
+
+def one_line(exc: BaseException) -> str:
+    """The informative line of an exception's text (torch's weights-only refusal spans a dozen lines:
+    keep the one naming the refused global)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in lines:
+        if "WeightsUnpickler error" in ln or "GLOBAL" in ln or "Unsupported global" in ln:
+            return ln
+    return lines[0] if lines else type(exc).__name__
+
+
+def strip_wrapper_prefixes(state: Mapping[str, torch.Tensor], *, who: str) -> dict[str, torch.Tensor]:
+    """The one ``module.`` rule of every model: each key loses its leading ``module.`` / ``_orig_mod.``
+    wrapper prefixes (any order, any count); two keys that collide once stripped are an error."""
+    out: dict[str, torch.Tensor] = {}
+    for key, value in state.items():
+        name = key
+        while name.startswith(WRAPPER_PREFIXES):
+            name = name.removeprefix("module.").removeprefix("_orig_mod.")
+        if name in out:
+            raise CheckpointError(f"{who}: keys collide once the module./_orig_mod. prefixes are stripped: {name}")
+        out[name] = value
+    return out
+
+
 def strict_load(module: nn.Module, state_dict: Mapping[str, torch.Tensor], *, who: str) -> None:
-    """Load ``state_dict`` into ``module`` strictly, with one error listing every mismatch."""
+    """Load ``state_dict`` into ``module`` strictly, with one error listing every mismatch (missing or
+    unexpected keys, shapes, dtypes); wrapper prefixes are stripped first (:func:`strip_wrapper_prefixes`)."""
+    state_dict = strip_wrapper_prefixes(state_dict, who=who)
     own = module.state_dict()
     missing = sorted(set(own) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(own))
     bad_shapes = [f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
                   for k in own if k in state_dict and tuple(state_dict[k].shape) != tuple(own[k].shape)]
-    if missing or unexpected or bad_shapes:
+    bad_dtypes = [f"{k}: checkpoint {state_dict[k].dtype} vs model {own[k].dtype}"
+                  for k in own if k in state_dict and state_dict[k].dtype != own[k].dtype]
+    if missing or unexpected or bad_shapes or bad_dtypes:
         parts = []
         if missing:
             parts.append(f"{len(missing)} missing keys (e.g. {', '.join(missing[:5])})")
@@ -111,23 +142,45 @@ def strict_load(module: nn.Module, state_dict: Mapping[str, torch.Tensor], *, wh
             parts.append(f"{len(unexpected)} unexpected keys (e.g. {', '.join(unexpected[:5])})")
         if bad_shapes:
             parts.append(f"{len(bad_shapes)} shape mismatches (e.g. {'; '.join(bad_shapes[:3])})")
+        if bad_dtypes:
+            parts.append(f"{len(bad_dtypes)} dtype mismatches (e.g. {'; '.join(bad_dtypes[:3])})")
         raise CheckpointError(f"{who}: state dict does not match the architecture: " + "; ".join(parts))
     module.load_state_dict(dict(state_dict), strict=True)
+
+
+def read_safetensors(path: str | os.PathLike, *, who: str) -> dict[str, torch.Tensor]:
+    """Every tensor of a safetensors file; a missing, truncated, corrupt or non-safetensors file is one
+    :class:`CheckpointError` naming the file."""
+    from safetensors.torch import load_file
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{who}: checkpoint {path} does not exist")
+    try:
+        return load_file(path)
+    except Exception as exc:  # SafetensorError, OSError, ...: one line naming the file
+        raise CheckpointError(f"{who}: {path} is not a readable safetensors file: {one_line(exc)}") from None
+
+
+def torch_load_weights_only(path: str | os.PathLike, *, who: str):
+    """``torch.load(weights_only=True)`` of an official torch file (never unpickles code); every
+    failure (missing, truncated, refused pickle) is one :class:`CheckpointError` naming the file."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{who}: checkpoint {path} does not exist")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError/RuntimeError with long texts
+        raise CheckpointError(f"{who}: cannot read {path} as a weights-only torch checkpoint: {one_line(exc)}") from None
 
 
 def torch_load_state_dict(path: str | os.PathLike, *, entry: str | None, who: str) -> dict[str, torch.Tensor]:
     """Read an official torch checkpoint with ``weights_only=True`` (never unpickles code).
 
     ``entry``: the key of the state dict inside the saved dict (LMSCNet: ``"model"``), or ``None``
-    for a plain state dict (SCPNet, JS3C-Net).
+    for a plain state dict (SCPNet, JS3C-Net). Wrapper prefixes are stripped (:func:`strip_wrapper_prefixes`).
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{who}: checkpoint {path} does not exist")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises UnpicklingError/RuntimeError with long texts
-        raise CheckpointError(f"{who}: cannot read {path} as a weights-only torch checkpoint: {exc}") from exc
+    obj = torch_load_weights_only(path, who=who)
     if entry is not None:
         if not isinstance(obj, Mapping) or entry not in obj:
             keys = sorted(obj)[:10] if isinstance(obj, Mapping) else type(obj).__name__
@@ -135,7 +188,7 @@ def torch_load_state_dict(path: str | os.PathLike, *, entry: str | None, who: st
         obj = obj[entry]
     if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise CheckpointError(f"{who}: {path} does not hold a state dict of tensors")
-    return dict(obj)
+    return strip_wrapper_prefixes(obj, who=who)
 
 
 # ---------------------------------------------------------------------------------------------

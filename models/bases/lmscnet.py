@@ -49,9 +49,15 @@ class SegmentationHead(nn.Module):
             nn.Conv3d(planes, planes, kernel_size=3, padding=d, dilation=d, bias=False) for d in dilations)
         self.bn2 = nn.ModuleList(nn.BatchNorm3d(planes) for _ in dilations)
         self.conv_classes = nn.Conv3d(planes, num_classes, kernel_size=3, padding=1)
+        # channels-last 3D activations: oneDNN's 8-channel 3D convs (and above all their backward)
+        # run 2-4x faster that way on this CPU; off by default so inference keeps the reference layout
+        self.channels_last = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu(self.conv0(x[:, None]))
+        x = x[:, None]
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last_3d)
+        x = F.relu(self.conv0(x))
         y = None
         for conv1, bn1, conv2, bn2 in zip(self.conv1, self.bn1, self.conv2, self.bn2):
             branch = bn2(conv2(F.relu(bn1(conv1(x)))))
@@ -115,6 +121,14 @@ class LMSCNet(SSCBase):
             self.seg_head_1_2 = SegmentationHead(1, 8, self.num_classes)
             self.seg_head_1_4 = SegmentationHead(1, 8, self.num_classes)
             self.seg_head_1_8 = SegmentationHead(1, 8, self.num_classes)
+
+    def use_channels_last(self, enabled: bool = True) -> "LMSCNet":
+        """Run the 3D heads on channels-last activations (faster training on CPU; the same function
+        up to float rounding). Returns self."""
+        for m in self.modules():
+            if isinstance(m, SegmentationHead):
+                m.channels_last = bool(enabled)
+        return self
 
     @staticmethod
     def _to_original(occupancy: torch.Tensor) -> torch.Tensor:

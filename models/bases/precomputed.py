@@ -148,10 +148,39 @@ class PredictionFolder:
         return self.root / seq / f"{frame_id}_pred.npy"
 
     def check_frames(self, keys: Sequence[str]) -> None:
-        """Raise one :class:`MissingFilesError` listing every missing prediction of ``keys``."""
+        """Check every prediction of ``keys`` before any work: one :class:`MissingFilesError` listing every
+        missing file, or, when some are present but malformed (a ``.label`` of the wrong size, a ``.npy``
+        that is not a plain uint8 array of the grid), one :class:`FormatError` listing each with its
+        problem (and the missing files too). Only sizes and ``.npy`` headers are read here; the ids are
+        checked when a frame is read."""
         missing = [self._expected_path(k) for k in keys if k not in self._paths]
+        malformed = [f"{self._paths[k]}: {problem}" for k in keys if k in self._paths
+                     for problem in [self._file_problem(self._paths[k])] if problem]
+        if malformed:
+            lines = malformed[:50] + ([f"... and {len(malformed) - 50} more"] if len(malformed) > 50 else [])
+            lines += [f"{p}: missing" for p in missing[:50]]
+            raise FormatError(f"{self.root}: {len(malformed)} malformed and {len(missing)} missing base predictions "
+                              f"({self.layout} layout):\n  " + "\n  ".join(lines))
         if missing:
             raise MissingFilesError(missing, "base predictions")
+
+    def _file_problem(self, path: Path) -> str | None:
+        """Why the file at ``path`` cannot be a prediction of this layout (None: it can), from its size or header."""
+        expected = int(np.prod(GRID_SHAPE))
+        if self.layout == "semantickitti":
+            size = path.stat().st_size
+            if size != 2 * expected:
+                return f"{size} bytes, a .label of the grid {GRID_SHAPE} holds {2 * expected} (uint16 raw ids)"
+            return None
+        try:
+            arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            return f"not a plain .npy array ({exc})"
+        if arr.dtype != np.uint8:
+            return f"dtype {arr.dtype}, the refiner layout stores uint8 train ids"
+        if arr.shape != GRID_SHAPE and not (arr.ndim == 1 and arr.size == expected):
+            return f"shape {arr.shape}, expected {GRID_SHAPE}"
+        return None
 
     def read(self, key: str) -> np.ndarray:
         """Frame ``"XX/NNNNNN"`` -> uint8 train ids ``[256, 256, 32]``."""

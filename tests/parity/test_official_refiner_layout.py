@@ -14,6 +14,7 @@ from safetensors.torch import save_file
 
 from models.checkpoints import CheckpointError, import_official_refiner
 from models.refiner import S2D2Denoiser
+from support_official import random_tensors
 
 REFERENCE = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "gssc_s2d2_state_dict.md"
 LINE = re.compile(r"^([A-Za-z0-9_.]+) \[([0-9,]*)\]$")
@@ -33,16 +34,7 @@ def official_listing() -> list[tuple[str, tuple[int, ...]]]:
 
 @pytest.fixture(scope="module")
 def official_state(official_listing):
-    g = torch.Generator().manual_seed(0)
-    state = {}
-    for name, shape in official_listing:
-        if name.endswith("num_batches_tracked"):
-            state[name] = torch.tensor(1000, dtype=torch.int64)
-        elif name.endswith("running_var"):
-            state[name] = torch.rand(shape, generator=g) + 0.5
-        else:
-            state[name] = torch.randn(shape, generator=g) * 0.02
-    return state
+    return random_tensors(dict(official_listing), seed=0)
 
 
 def test_listing_has_the_published_counts(official_listing):

@@ -159,3 +159,22 @@ def test_runs_on_real_sweeps_at_full_resolution(mini_root):
         out = model(torch.from_numpy(occ).float()[:, None])
     assert out.shape == (1, 20, 256, 256, 32)
     assert torch.isfinite(out).all()
+
+
+def test_channels_last_heads_compute_the_same_function_and_gradients():
+    torch.manual_seed(0)
+    model = LMSCNet(grid=(32, 32, 16)).train()
+    x = (torch.rand(2, 1, 32, 32, 16) < 0.1).float()
+    ref = model.forward_multiscale(x)
+    loss_ref = sum(v.square().mean() for v in ref.values())
+    loss_ref.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+    model.zero_grad()
+    model.use_channels_last(True)
+    got = model.forward_multiscale(x)
+    assert all(m.channels_last for m in model.modules() if hasattr(m, "channels_last"))
+    for k in ref:
+        torch.testing.assert_close(got[k], ref[k], rtol=1e-3, atol=1e-4)
+    sum(v.square().mean() for v in got.values()).backward()
+    for n, p in model.named_parameters():
+        torch.testing.assert_close(p.grad, grads[n], rtol=1e-2, atol=1e-5, msg=n)

@@ -107,6 +107,35 @@ def test_bad_prediction_contents_are_rejected(tmp_path):
         folder.read("08/000010")
 
 
+def test_a_partial_folder_lists_every_malformed_and_missing_file_before_any_read(tmp_path):
+    """Sizes and .npy headers are checked for every frame up front, each problem named with its file."""
+    d = tmp_path / "k" / "sequences" / "08" / "predictions"
+    _write_kitti(tmp_path / "k", "08/000000", _labels(0))
+    (d / "000005.label").write_bytes(b"\0" * 1000)  # truncated
+    (d / "000010.label").write_bytes(b"\0" * (2 * 256 * 256 * 32 + 2))  # two bytes too many
+    folder = PredictionFolder(tmp_path / "k")
+    with pytest.raises(FormatError) as err:
+        folder.check_frames(["08/000000", "08/000005", "08/000010", "08/000015"])
+    text = str(err.value)
+    assert "2 malformed and 1 missing" in text
+    assert "000005.label: 1000 bytes" in text and f"000010.label: {2 * 256 * 256 * 32 + 2} bytes" in text
+    assert "000015.label: missing" in text and "000000.label" not in text
+    folder.check_frames(["08/000000"])  # a well-formed frame passes
+    r = tmp_path / "r" / "08"
+    r.mkdir(parents=True)
+    np.save(r / "000000_pred.npy", _labels(0))
+    np.save(r / "000005_pred.npy", _labels(0).astype(np.int64))
+    np.save(r / "000010_pred.npy", np.zeros((256, 256, 16), np.uint8))
+    (r / "000015_pred.npy").write_bytes(b"not numpy")
+    folder = PredictionFolder(tmp_path / "r")
+    with pytest.raises(FormatError) as err:
+        folder.check_frames(["08/000000", "08/000005", "08/000010", "08/000015"])
+    text = str(err.value)
+    assert "3 malformed and 0 missing" in text and "000000_pred.npy" not in text
+    assert "000005_pred.npy: dtype int64" in text and "000010_pred.npy: shape (256, 256, 16)" in text
+    assert "000015_pred.npy: not a plain .npy array" in text
+
+
 def test_base_returns_one_hot_scores_of_the_given_labels(tmp_path):
     a = _labels(4)
     _write_refiner(tmp_path, "00/000000", a)

@@ -172,16 +172,23 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
     from models.checkpoints import ModelCard
     from models.deployment import ZOO_DIR
 
+    import torch
+
+    import models.backends.paths as paths
+    from models.backends.paths import EXECUTION_PATHS
+
     gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
     card = ModelCard.read(ZOO_DIR / "s2d2-tiny-ps3-demo")
+    # as on a CPU with native bfloat16, where the gated bf16 paths are the fastest
+    monkeypatch.setattr(paths, "native_bf16", lambda: (True, "native bfloat16 (test)"))
     chosen = resolve_execution_path("auto", card, "cpu")
-    assert chosen != "eager" and gate[chosen]["passed"]
+    assert chosen != "eager" and gate[chosen]["passed"] and EXECUTION_PATHS.get(chosen).compute_dtype == torch.bfloat16
     # the same name with other weights (say, retrained): the stored gate does not speak for them
     retrained = SimpleNamespace(name=card.name, files={k: "0" * 64 for k in card.files})
     assert resolve_execution_path("auto", retrained, "cpu") != chosen
-    import torch
-
-    from models.backends.paths import EXECUTION_PATHS
+    # a CPU that emulates bfloat16: an exact float32 path, gate or not
+    monkeypatch.setattr(paths, "native_bf16", lambda: (False, "no native bfloat16 (test)"))
+    assert EXECUTION_PATHS.get(resolve_execution_path("auto", card, "cpu")).compute_dtype == torch.float32
 
     ungated = resolve_execution_path("auto", SimpleNamespace(name="no-gate-stored-for-this"), "cpu")
     # never a reduced-precision path without a gate result

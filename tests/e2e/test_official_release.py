@@ -1,0 +1,182 @@
+"""The official release used as it ships (issue 15), built in the test from ../shared/reference/: the
+GSSC-S2D2 run directory (model_ema.safetensors + the trainer's config.json), the v1.0.0 .pt and the
+LMSCNet, SCPNet and JS3C-Net checkpoints, through `gssc describe`, `gssc import official`, `gssc refine`
+and a real uvicorn serving them from a model repository (labels equal to the in-process pipeline on a
+real sweep). The full-size refiner at the full grid: slow on CPU (one forward per check)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from models.semkitti import GRID_SHAPE, raw_to_train, read_bits, read_labels
+from support_official import (
+    OFFICIAL_REFINER_PARAMETERS,
+    listing,
+    refiner_state,
+    write_js3c,
+    write_lmscnet,
+    write_run_directory,
+    write_scpnet,
+    write_v1_pt,
+)
+
+pytestmark = pytest.mark.slow
+REPO_ROOT = Path(__file__).resolve().parents[2]
+TIMEOUT_S = 600
+
+
+def gssc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GSSC_")}
+    env.update(PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
+    result = subprocess.run([sys.executable, "-m", "clients.cli", *args], cwd=cwd, env=env, capture_output=True,
+                            text=True, timeout=TIMEOUT_S)
+    assert result.returncode == 0, (args, result.stderr[-3000:])
+    return result
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("official")
+    state = refiner_state(seed=0)
+    paths = {
+        "run": write_run_directory(root / "gssc_mf" / "gssc_31k_mf_step40000", state),
+        "v1": root / "v1.0.0" / "checkpoint_best.pt",
+        "lmscnet": root / "LMSCNet" / "LMSCNet_SemanticKITTI.pth",
+        "scpnet": root / "SCPNet" / "model_save.pt",
+        "js3c": root / "JS3C-Net" / "JS3C-Net-kitti.pth",
+    }
+    write_v1_pt(paths["v1"], refiner_state(seed=1))
+    write_lmscnet(paths["lmscnet"])
+    write_scpnet(paths["scpnet"])
+    write_js3c(paths["js3c"])
+    return paths
+
+
+def test_the_listing_is_the_published_headline_layout():
+    layout = listing("gssc_s2d2_state_dict.md")
+    params = {k: s for k, s in layout.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+    assert len(layout) == 278 and len(params) == 233
+    assert sum(int(np.prod(s)) for s in params.values()) == OFFICIAL_REFINER_PARAMETERS
+
+
+@pytest.mark.parametrize("form", ["run", "run-file", "run-without-config", "v1"])
+def test_describe_reports_the_official_parameter_count(release, form, tmp_path):
+    target = {"run": release["run"], "run-file": release["run"] / "model_ema.safetensors",
+              "v1": release["v1"]}.get(form)
+    if form == "run-without-config":
+        target = tmp_path / "bare"
+        target.mkdir()
+        shutil.copyfile(release["run"] / "model_ema.safetensors", target / "model_ema.safetensors")
+    report = json.loads(gssc("describe", "--weights", str(target), "--json", "--no-flops", cwd=tmp_path).stdout)
+    assert report["parameters"] == OFFICIAL_REFINER_PARAMETERS
+    assert report["state_tensors"] == 278 and report["kind"] == "refiner"
+    card = report["model_card"]
+    assert card["provenance"]["layout"] == "official"
+    weights = Path(card["provenance"]["weights"])
+    assert card["provenance"]["source_files"][weights.name] == sha256(weights)
+
+
+@pytest.mark.parametrize("name", ["lmscnet", "scpnet", "js3c"])
+def test_describe_reads_each_official_base(release, name, tmp_path):
+    from models.bases import BASES
+
+    report = json.loads(gssc("describe", "--weights", str(release[name]), "--json", "--no-flops", cwd=tmp_path).stdout)
+    assert report["architecture"] == name
+    assert report["parameters"] == BASES.get(name).official_parameter_count
+    assert report["model_card"]["kind"] == "base"
+    assert report["model_card"]["provenance"]["source_files"][release[name].name] == sha256(release[name])
+
+
+def test_import_official_records_the_sources_and_loads_the_same_weights(release, tmp_path):
+    from models.checkpoints import load_checkpoint
+
+    out = tmp_path / "repo" / "s2d2-official"
+    printed = json.loads(gssc("import", "official", str(release["v1"]), "--out", str(out), cwd=tmp_path).stdout)
+    assert printed["parameters"] == OFFICIAL_REFINER_PARAMETERS
+    card = json.loads((out / "config.json").read_text())
+    assert card["provenance"]["layout"] == "imported"
+    assert card["provenance"]["source_files"] == {"checkpoint_best.pt": sha256(release["v1"])}
+    blob = torch.load(release["v1"], weights_only=True)
+    imported, _ = load_checkpoint(out)
+    for key, value in imported.state_dict().items():
+        expected = blob["ema_shadow"].get(key, blob["model_state_dict"][key])
+        assert torch.equal(value, expected), key
+
+
+@pytest.fixture(scope="module")
+def sweep(mini_root) -> np.ndarray:
+    return read_bits(mini_root / "sequences" / "08" / "voxels" / "000000.bin")
+
+
+def in_process(refiner_dir: Path, base_path: Path | None, occupancy, base_labels=None):
+    """The pipeline composed directly from the files (no command or service code)."""
+    from models.backends import TorchBackend
+    from models.checkpoints import load_checkpoint
+    from models.pipeline import RefinementPipeline
+    from models.schedulers import DiffusionSchedule
+
+    refiner, card = load_checkpoint(refiner_dir)
+    base = load_checkpoint(base_path)[0] if base_path is not None else None
+    pipe = RefinementPipeline(TorchBackend(refiner), base, DiffusionSchedule.from_dict(card.schedule))
+    return pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
+
+
+def test_refine_with_the_official_run_directory(release, mini_root, tmp_path):
+    from support_refine import make_base_predictions, make_dataset
+
+    dataset, base = tmp_path / "kitti", tmp_path / "base"
+    keys = make_dataset(mini_root, dataset, {"08": 1})
+    make_base_predictions(dataset, base, keys)
+    gssc("refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output", str(tmp_path / "out"),
+         "--sequences", "08", "--model", str(release["run"]), "--execution-path", "eager", "--threads", "1",
+         cwd=tmp_path)
+    refined = read_labels(tmp_path / "out" / "sequences" / "08" / "predictions" / "000000.label")
+    occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
+    base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label"))
+    expected = in_process(release["run"], None, occupancy, base_labels.reshape(GRID_SHAPE))
+    np.testing.assert_array_equal(raw_to_train(refined).reshape(GRID_SHAPE), expected.labels)
+
+
+def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sweep, tmp_path_factory):
+    repository = tmp_path_factory.mktemp("official-repository")
+    shutil.copytree(release["run"], repository / "s2d2-official")
+    (repository / "lmscnet-official").mkdir()
+    shutil.copyfile(release["lmscnet"], repository / "lmscnet-official" / release["lmscnet"].name)
+    (repository / "s2d2-v1").mkdir()  # the v1.0.0 .pt alone in its folder
+    shutil.copyfile(release["v1"], repository / "s2d2-v1" / release["v1"].name)
+    (repository / "deployment.json").write_text(json.dumps({"base": "lmscnet-official", "refiner": "s2d2-official"}))
+    service = start_service(repository, execution_path="eager", warmup_runs=0, torch_threads=1)
+    listed = {m["name"]: m for m in httpx.get(f"{service.url}/v1/models", timeout=60).json()["models"]}
+    assert set(listed) == {"s2d2-official", "s2d2-v1", "lmscnet-official"}
+    assert listed["s2d2-v1"]["provenance"]["source_files"] == {release["v1"].name: sha256(release["v1"])}
+    assert listed["s2d2-v1"]["kind"] == "refiner" and listed["s2d2-official"]["default"]
+    refiner = listed["s2d2-official"]
+    assert refiner["provenance"]["layout"] == "official"
+    assert refiner["provenance"]["source_files"] == {
+        "model_ema.safetensors": sha256(release["run"] / "model_ema.safetensors"),
+        "config.json": sha256(release["run"] / "config.json")}
+    assert listed["lmscnet-official"]["provenance"]["source_files"] == {release["lmscnet"].name: sha256(release["lmscnet"])}
+    torch.set_num_threads(1)
+    for refiner_name in ("s2d2-official", "s2d2-v1"):
+        response = httpx.post(f"{service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
+                              params={"outputs": "labels", "steps": 1, "model": refiner_name}, timeout=TIMEOUT_S)
+        assert response.status_code == 200, response.text
+        assert response.headers["x-gssc-model"] == refiner_name
+        labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
+        expected = in_process(repository / refiner_name, repository / "lmscnet-official", sweep)
+        np.testing.assert_array_equal(labels, expected.labels)
