@@ -8,8 +8,13 @@ Two load shapes:
   ``concurrency`` (when given) caps the requests in flight: one that finds no free slot is counted
   ``dropped_client_side`` and never sent.
 
-Every request is sent exactly once (no client retries), so the number sent equals the increase of
-the server's ``gssc_requests_total{route="/v1/complete"}``; the report checks it. Figures: latency
+Three protocols (``protocol``) send the same sweep: ``rest`` (``POST /v1/complete``), ``oip`` (the
+Open Inference Protocol over HTTP, binary tensors) and ``grpc`` (the KServe v2 gRPC protocol,
+:mod:`clients.grpc_client`, at ``grpc_url``). Every request is sent exactly once (no client
+retries), so the number sent equals the increase of the server's ``gssc_requests_total`` for the
+protocol's route (:data:`ROUTES`); the report checks it. ``model_s`` is the server-side model time
+per answered request (base, BEV, refiner steps, TTA from ``/metrics``) and ``overhead_ratio`` the
+mean client latency beyond it as a ratio to it: what the protocol, queueing and coding add. Figures: latency
 p50/p95/p99 of the answered (200) requests, throughput, status counts, the per-stage mean latency
 from the increase of ``gssc_stage_latency_seconds_{sum,count}`` over the run, and DW-VRU-IoU
 (SPEC §5) from the refiner card's validated VRU IoUs at the measured throughput.
@@ -32,7 +37,10 @@ from models.metrics import dw_vru_iou
 
 log = logging.getLogger(__name__)
 
-ROUTE = "/v1/complete"
+ROUTES = {"rest": "/v1/complete", "oip": "/v2/models/{name}/infer", "grpc": "/inference.GRPCInferenceService/ModelInfer"}
+"""The ``gssc_requests_total`` route of each protocol's inference requests."""
+ROUTE = ROUTES["rest"]
+MODEL_STAGES = ("base", "bev", "refiner_step", "tta")
 OPEN_LOOP_MAX_IN_FLIGHT = 1024
 DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
 
@@ -61,11 +69,12 @@ def scrape(metrics_text: str) -> dict:
     return {"requests": requests, "stage_sum": stage_sum, "stage_count": stage_count}
 
 
-def scrape_delta(before: dict, after: dict) -> dict:
-    """Requests counted by the server during the run (by status) and the mean seconds per stage."""
+def scrape_delta(before: dict, after: dict, route_counted: str = ROUTE) -> dict:
+    """Requests counted by the server on ``route_counted`` during the run (by status) and the mean
+    seconds per stage."""
     by_status: dict[str, int] = {}
     for (route, status), value in after["requests"].items():
-        if route == ROUTE:
+        if route == route_counted:
             delta = int(round(value - before["requests"].get((route, status), 0.0)))
             if delta:
                 by_status[status] = delta
@@ -102,6 +111,8 @@ class BenchConfig:
     model: str | None = None
     token: str | None = None
     timeout_s: float = 120.0
+    protocol: str = "rest"  # rest | oip | grpc
+    grpc_url: str | None = None  # grpc://HOST:PORT for protocol grpc
 
     def validate(self) -> None:
         if (self.requests is None) == (self.duration_s is None):
@@ -114,12 +125,19 @@ class BenchConfig:
             raise ValueError(f"--concurrency must be >= 1, got {self.concurrency}")
         if self.rate is not None and self.rate <= 0:
             raise ValueError(f"--rate must be > 0, got {self.rate}")
+        if self.protocol not in ROUTES:
+            raise ValueError(f"--protocol must be one of {', '.join(ROUTES)}, got {self.protocol!r}")
+        if self.protocol == "grpc" and not self.grpc_url:
+            raise ValueError("--protocol grpc needs the gRPC server (--grpc grpc://HOST:PORT)")
 
 
-async def _one(client: AsyncGSSCClient, cfg: BenchConfig, payload: dict, t_origin: float) -> Sample:
+async def _one(client, cfg: BenchConfig, payload: dict, t_origin: float, model: str | None) -> Sample:
     start = time.perf_counter()
     try:
-        await client.complete(**payload, model=cfg.model, steps=cfg.steps, tta=cfg.tta, outputs=("labels",))
+        if cfg.protocol == "rest":
+            await client.complete(**payload, model=cfg.model, steps=cfg.steps, tta=cfg.tta, outputs=("labels",))
+        else:  # the inference protocol (HTTP or gRPC) names the model
+            await client.complete_v2(model, **payload, steps=cfg.steps, tta=cfg.tta, outputs=("labels",))
         status, error = 200, ""
     except GSSCError as exc:
         status, error = exc.status, exc.message
@@ -128,13 +146,21 @@ async def _one(client: AsyncGSSCClient, cfg: BenchConfig, payload: dict, t_origi
     return Sample(start - t_origin, time.perf_counter() - start, status, error)
 
 
-async def _run_load(cfg: BenchConfig, payloads: list[dict]) -> tuple[list[Sample], int, float]:
+def _load_client(cfg: BenchConfig, in_flight_cap: int):
+    if cfg.protocol == "grpc":
+        from clients.grpc_client import AsyncGrpcClient
+
+        return AsyncGrpcClient(cfg.grpc_url, token=cfg.token, timeout_s=cfg.timeout_s)
+    return AsyncGSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s, max_retries=0,
+                           max_connections=in_flight_cap)
+
+
+async def _run_load(cfg: BenchConfig, payloads: list[dict], model: str | None = None) -> tuple[list[Sample], int, float]:
     """Returns (samples, dropped, wall seconds)."""
     samples: list[Sample] = []
     dropped = 0
     in_flight_cap = cfg.concurrency or (1 if cfg.rate is None else OPEN_LOOP_MAX_IN_FLIGHT)
-    async with AsyncGSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s, max_retries=0,
-                               max_connections=in_flight_cap) as client:
+    async with _load_client(cfg, in_flight_cap) as client:
         t0 = time.perf_counter()
         deadline = t0 + cfg.duration_s if cfg.duration_s else None
         counter = iter(range(10 ** 12))
@@ -148,7 +174,7 @@ async def _run_load(cfg: BenchConfig, payloads: list[dict]) -> tuple[list[Sample
         if cfg.rate is None:  # closed loop
             async def worker():
                 while (i := next_index()) is not None:
-                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0))
+                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0, model))
 
             await asyncio.gather(*(worker() for _ in range(in_flight_cap)))
         else:  # open loop
@@ -157,7 +183,7 @@ async def _run_load(cfg: BenchConfig, payloads: list[dict]) -> tuple[list[Sample
 
             async def fire(i):
                 try:
-                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0))
+                    samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0, model))
                 finally:
                     slots.release()
 
@@ -206,16 +232,18 @@ def run_bench(cfg: BenchConfig, payloads: list[dict]) -> dict:
     with GSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s) as sync:
         sync.wait_ready(timeout_s=cfg.timeout_s)
         models = sync.models()
+        refiner, vru = _validated_vru(models, cfg.model)
         before = scrape(sync.metrics())
-        samples, dropped, wall = asyncio.run(_run_load(cfg, payloads))
+        samples, dropped, wall = asyncio.run(_run_load(cfg, payloads, refiner))
         after = scrape(sync.metrics())
-    server = scrape_delta(before, after)
+    server = scrape_delta(before, after, ROUTES[cfg.protocol])
     ok = [s.latency_s for s in samples if s.status == 200]
     statuses: dict[str, int] = {}
     for s in samples:
         statuses[str(s.status)] = statuses.get(str(s.status), 0) + 1
     throughput = len(ok) / wall if wall > 0 else 0.0
-    refiner, vru = _validated_vru(models, cfg.model)
+    model_s = sum(server["stages"][s]["mean_s"] * server["stages"][s]["observations"]
+                  for s in MODEL_STAGES if s in server["stages"]) / len(ok) if ok else None
     dw = None
     if vru is not None and throughput > 0:
         dw = {f"{w:g}": dw_vru_iou(vru, throughput, w) for w in DW_WINDOWS_S}
@@ -229,6 +257,9 @@ def run_bench(cfg: BenchConfig, payloads: list[dict]) -> dict:
         "wall_s": wall,
         "throughput_fps": throughput,
         "latency_s": _percentiles(ok),
+        "protocol": cfg.protocol,
+        "model_s": model_s,
+        "overhead_ratio": (float(np.mean(ok)) - model_s) / model_s if model_s else None,
         "server": server,
         "server_count_matches": server["requests"] == len(samples),
         "validated_vru_iou": vru,
@@ -277,6 +308,8 @@ def summary_lines(report: dict) -> list[str]:
         f"({'matches' if report['server_count_matches'] else 'DOES NOT MATCH'})",
         f"latency p50 {ms(lat['p50'])}  p95 {ms(lat['p95'])}  p99 {ms(lat['p99'])}  throughput {report['throughput_fps']:.3f} frames/s",
         "stages (server mean): " + ", ".join(f"{k} {v['mean_s'] * 1000:.1f} ms" for k, v in report["server"]["stages"].items()),
+        f"protocol {report['protocol']}: model {ms(report['model_s'])} a request, overhead "
+        + (f"{report['overhead_ratio']:.3f} x the model time" if report["overhead_ratio"] is not None else "n/a"),
     ]
     if report["dw_vru_iou"]:
         lines.append(f"DW-VRU-IoU of {report['refiner']} at {report['throughput_fps']:.3f} frames/s: "

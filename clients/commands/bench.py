@@ -33,6 +33,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--synthetic", type=float, default=None, metavar="DENSITY",
                    help="send seeded random occupancy of this density at the server's grid (load only)")
     p.add_argument("--token", default=None, help="bearer token")
+    p.add_argument("--protocol", default="rest", choices=("rest", "oip", "grpc"),
+                   help="rest: POST /v1/complete; oip: the Open Inference Protocol over HTTP; grpc: the KServe v2 "
+                   "gRPC protocol at --grpc (default rest)")
+    p.add_argument("--grpc", default=None, metavar="grpc://HOST:PORT",
+                   help="the gRPC server for --protocol grpc (default: --server's host, port 8001)")
     p.add_argument("--out", type=Path, default=Path("bench"), help="folder for bench.json and bench.png (default ./bench)")
     p.set_defaults(func=run)
 
@@ -56,6 +61,16 @@ def _payloads(args, grid: tuple[int, int, int]) -> list[dict]:
     return [{"occupancy": o} for o in occs]
 
 
+def _grpc_url(args) -> str | None:
+    if args.protocol != "grpc":
+        return None
+    if args.grpc:
+        return args.grpc
+    from urllib.parse import urlsplit
+
+    return f"grpc://{urlsplit(args.server).hostname or '127.0.0.1'}:8001"
+
+
 def run(args: argparse.Namespace) -> int:
     from clients.bench import BenchConfig, run_bench, summary_lines, write_report
     from clients.client import GSSCClient, GSSCError
@@ -65,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         args.requests = 20
     cfg = BenchConfig(server=args.server, concurrency=args.concurrency, requests=args.requests,
                       duration_s=args.duration, rate=args.rate, steps=args.steps, tta=args.tta, model=args.model,
-                      token=args.token)
+                      token=args.token, protocol=args.protocol, grpc_url=_grpc_url(args))
     try:
         cfg.validate()
         with GSSCClient(args.server, token=args.token) as c:

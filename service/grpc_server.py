@@ -1,0 +1,454 @@
+"""The KServe v2 / Triton gRPC protocol (``inference.GRPCInferenceService``) beside REST, in the same
+process and on the same event loop as uvicorn (``grpc.aio``), so the official ``tritonclient.grpc``
+(or Triton's C++ gRPC client) works against the service unchanged.
+
+It shares everything with the HTTP routes: the service state (the batcher, the model repository,
+the limits, telemetry and the bearer token) and the Open Inference Protocol's request handling
+(:func:`service.routes.oip.prepare_inference`, :func:`~service.routes.oip.output_tensors`): a gRPC
+request is turned into the protocol's request shape (a header and its binary tensor data) and
+checked and decoded by the very code the HTTP route runs, so inputs, parameters (``steps``, ``tta``,
+``base``, ``encoding``) and outputs (``labels``, ``bev``, ``base_labels``, ``confidence``) are the same.
+The protocol definitions are the generated modules ``tritonclient[grpc]`` ships.
+
+RPCs: ServerLive, ServerReady, ModelReady, ServerMetadata, ModelMetadata, ModelConfig, ModelInfer
+(``raw_input_contents`` or typed ``contents``; answers ``raw_output_contents``) and ModelStreamInfer
+(bidirectional: results in request order, a failed request answered with ``error_message`` while the
+stream goes on), plus the standard ``grpc.health.v1.Health`` service (never behind the token).
+
+Errors are gRPC status codes: INVALID_ARGUMENT (bad input, the same message as the HTTP 400/422),
+NOT_FOUND (unknown model), RESOURCE_EXHAUSTED (queue full; trailing metadata ``retry-after`` in
+seconds), DEADLINE_EXCEEDED (the client's deadline, or the service's ``request_deadline_s``, passed
+before the work started: the queued work is skipped), UNAVAILABLE (loading, draining; ``retry-after``),
+UNAUTHENTICATED (a token is set and ``authorization: Bearer <token>`` metadata is missing or wrong).
+
+:func:`install_grpc` attaches the server to an app's lifespan: it listens from startup (answering
+UNAVAILABLE until the models are warm), and stops after the app's drain at shutdown.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import time
+from typing import Any, AsyncIterator
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import aio as health_aio
+from tritonclient.grpc import model_config_pb2 as mc
+from tritonclient.grpc import service_pb2 as pb
+from tritonclient.grpc import service_pb2_grpc as pb_grpc
+
+from service.errors import BadInput, NotReady, ServiceError
+from service.inference import ServiceState, finish
+from service.routes import health, oip
+from service.settings import ServiceSettings
+
+logger = logging.getLogger(__name__)
+
+SERVICE_NAME = "inference.GRPCInferenceService"
+STOP_GRACE_S = 5.0
+"""Seconds the gRPC server's stop waits for calls still being answered (after the service's drain)."""
+HEALTH_POLL_S = 0.1
+
+_STATUS_CODES: dict[int, grpc.StatusCode] = {
+    400: grpc.StatusCode.INVALID_ARGUMENT, 422: grpc.StatusCode.INVALID_ARGUMENT,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED, 401: grpc.StatusCode.UNAUTHENTICATED,
+    404: grpc.StatusCode.NOT_FOUND, 429: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    503: grpc.StatusCode.UNAVAILABLE, 504: grpc.StatusCode.DEADLINE_EXCEEDED, 499: grpc.StatusCode.CANCELLED,
+}
+_CONTENTS: dict[str, str] = {
+    "BOOL": "bool_contents", "UINT8": "uint_contents", "UINT16": "uint_contents", "UINT32": "uint_contents",
+    "UINT64": "uint64_contents", "INT8": "int_contents", "INT16": "int_contents", "INT32": "int_contents",
+    "INT64": "int64_contents", "FP32": "fp32_contents", "FP64": "fp64_contents",
+}
+"""The typed ``InferTensorContents`` field of each datatype (FP16 travels only as raw contents)."""
+
+
+class GrpcError(Exception):
+    """A gRPC status to answer: code, message, trailing metadata."""
+
+    def __init__(self, code: grpc.StatusCode, message: str, trailing: tuple[tuple[str, str], ...] = ()):
+        super().__init__(message)
+        self.code, self.message, self.trailing = code, message, trailing
+
+
+def grpc_error(exc: BaseException) -> GrpcError:
+    """The gRPC status of a service error (anything else is INTERNAL, logged)."""
+    if isinstance(exc, GrpcError):
+        return exc
+    if isinstance(exc, ServiceError):
+        code = _STATUS_CODES.get(exc.status, grpc.StatusCode.INTERNAL)
+        trailing = tuple((k.lower(), v) for k, v in exc.headers.items() if k.lower() == "retry-after")
+        message = str(exc.message).encode("utf-8", "backslashreplace").decode("utf-8")
+        return GrpcError(code, message, trailing)
+    logger.error("unhandled error in a gRPC call", exc_info=exc)
+    return GrpcError(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages <-> the protocol's request shape
+
+
+def _parameter_value(parameter: pb.InferParameter) -> Any:
+    kind = parameter.WhichOneof("parameter_choice")
+    return None if kind is None else getattr(parameter, kind)
+
+
+def _parameters(parameters) -> dict[str, Any]:
+    return {key: _parameter_value(value) for key, value in parameters.items()}
+
+
+def _set_parameter(parameters, key: str, value: Any) -> None:
+    if isinstance(value, bool):
+        parameters[key].bool_param = value
+    elif isinstance(value, int):
+        parameters[key].int64_param = value
+    elif isinstance(value, float):
+        parameters[key].double_param = value
+    else:
+        parameters[key].string_param = str(value)
+
+
+def request_header(request: pb.ModelInferRequest) -> tuple[dict, bytes]:
+    """A ``ModelInferRequest`` as the protocol's JSON header and binary tensor data (what the HTTP
+    route reads), for :func:`service.routes.oip.prepare_inference`."""
+    raw = list(request.raw_input_contents)
+    if raw and len(raw) != len(request.inputs):
+        raise BadInput(f"raw_input_contents holds {len(raw)} tensors for {len(request.inputs)} inputs; "
+                       "send one raw tensor per input, in order")
+    inputs = []
+    for index, tensor in enumerate(request.inputs):
+        spec: dict[str, Any] = {"name": tensor.name, "datatype": tensor.datatype, "shape": list(tensor.shape)}
+        given = [field.name for field, _ in tensor.contents.ListFields()]
+        if raw:
+            if given:
+                raise BadInput(f"input {tensor.name!r}: both raw_input_contents and typed contents "
+                               f"({', '.join(given)}); send one of them")
+            spec["parameters"] = {"binary_data_size": len(raw[index])}
+        else:
+            field = _CONTENTS.get(tensor.datatype)
+            if field is None and tensor.datatype in oip.DATATYPES:
+                raise BadInput(f"input {tensor.name!r}: {tensor.datatype} has no typed contents; send it in "
+                               "raw_input_contents")
+            wrong = [g for g in given if g != field]
+            if wrong:
+                raise BadInput(f"input {tensor.name!r}: {tensor.datatype} data goes in contents.{field}, "
+                               f"got contents.{', contents.'.join(wrong)}")
+            if field is not None:
+                spec["data"] = np.asarray(getattr(tensor.contents, field))
+        inputs.append(spec)
+    header: dict[str, Any] = {"inputs": inputs, "parameters": _parameters(request.parameters),
+                              "outputs": [{"name": o.name, "parameters": _parameters(o.parameters)}
+                                          for o in request.outputs]}
+    if request.id:
+        header["id"] = request.id
+    return header, b"".join(raw)
+
+
+def model_config(metadata: dict, settings: ServiceSettings) -> mc.ModelConfig:
+    """The Triton model configuration of a served refiner, from its OIP metadata: every input
+    optional (a request sends a subset), the batch dimension first (up to the queue size)."""
+
+    def tensors(kind, specs):
+        return [kind(name=s["name"], data_type=mc.DataType.Value(f"TYPE_{s['datatype']}"), dims=s["shape"][1:],
+                     **({"optional": True} if kind is mc.ModelInput else {})) for s in specs]
+
+    return mc.ModelConfig(
+        name=metadata["name"], platform=metadata["platform"], max_batch_size=settings.queue_size,
+        input=tensors(mc.ModelInput, metadata["inputs"]), output=tensors(mc.ModelOutput, metadata["outputs"]),
+        dynamic_batching=mc.ModelDynamicBatching(
+            preferred_batch_size=[settings.max_batch_size],
+            max_queue_delay_microseconds=int(settings.max_wait_ms * 1000)))
+
+
+def max_message_bytes(settings: ServiceSettings) -> tuple[int, int]:
+    """(receive, send) limits that cover the largest request and response: a request of one sweep
+    with every input as typed contents (occupancy one bool a voxel, base labels up to 3 varint bytes
+    a voxel, the largest scan), or the HTTP body limit if larger; a response of every output of a
+    full batch (labels and base labels UINT16, confidence FP32, the BEV), with 1 MiB for the rest."""
+    x, y, _ = settings.grid_shape
+    one_sweep = 4 * settings.num_voxels + 4 * 5 * settings.max_scan_points + (1 << 20)
+    receive = max(settings.max_body_bytes, settings.max_decompressed_bytes, one_sweep)
+    per_frame = (2 + 2 + 4) * settings.num_voxels + 2 * x * y
+    return receive, settings.queue_size * per_frame + (1 << 20)
+
+
+# ---------------------------------------------------------------------------------------------
+# The service
+
+
+class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
+    """``inference.GRPCInferenceService`` on the service state the HTTP routes use."""
+
+    def __init__(self, state: ServiceState):
+        self.state = state
+
+    # --- plumbing
+    def _authorize(self, context: grpc.aio.ServicerContext) -> None:
+        token = self.state.settings.api_token
+        if token is None:
+            return
+        metadata = dict(context.invocation_metadata() or ())
+        scheme, _, value = str(metadata.get("authorization", "")).partition(" ")
+        if scheme.lower() != "bearer" or not value.strip():
+            raise GrpcError(grpc.StatusCode.UNAUTHENTICATED,
+                            "missing bearer token: send metadata 'authorization: Bearer <token>'")
+        if not hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode()):
+            raise GrpcError(grpc.StatusCode.UNAUTHENTICATED, "invalid bearer token")
+
+    async def _call(self, method: str, context, handler, *, authorize: bool = True, model: str = "",
+                    labels: dict | None = None):
+        """Run ``handler()``, answer its error as a gRPC status, count the call (its model label is
+        ``model``, or ``labels["model"]`` when the call ends: the handler may resolve it)."""
+        labels = {"model": model} if labels is None else labels
+        code = grpc.StatusCode.OK
+        try:
+            if authorize:
+                self._authorize(context)
+            return await handler()
+        except asyncio.CancelledError:  # the client left or its deadline passed: its queued work is skipped
+            remaining = context.time_remaining()
+            code = grpc.StatusCode.DEADLINE_EXCEEDED if remaining is not None and remaining <= 0 \
+                else grpc.StatusCode.CANCELLED
+            raise
+        except Exception as exc:
+            error = grpc_error(exc)
+            code = error.code
+            if error.trailing:
+                context.set_trailing_metadata(error.trailing)
+            await context.abort(error.code, error.message)
+        finally:
+            self.state.telemetry.count_request(f"/{SERVICE_NAME}/{method}", labels["model"], code.name,
+                                               protocol="grpc")
+
+    def _known_model(self, name: str) -> str:
+        """``name`` for the telemetry label if it names a served refiner, else ''."""
+        repository = self.state.repository
+        return name if repository is not None and name in repository.refiner_names() else ""
+
+    # --- health and metadata
+    async def ServerLive(self, request, context):
+        return await self._call("ServerLive", context, lambda: _value(pb.ServerLiveResponse(live=True)),
+                                authorize=False)
+
+    async def ServerReady(self, request, context):
+        async def handler():
+            return pb.ServerReadyResponse(ready=health._ready(self.state).status_code == 200)
+        return await self._call("ServerReady", context, handler, authorize=False)
+
+    async def ModelReady(self, request, context):
+        async def handler():
+            try:
+                await oip.model_ready(request.name, self.state, request.version or None)
+            except NotReady:
+                return pb.ModelReadyResponse(ready=False)
+            return pb.ModelReadyResponse(ready=health._ready(self.state).status_code == 200)
+        return await self._call("ModelReady", context, handler, model=self._known_model(request.name))
+
+    async def ServerMetadata(self, request, context):
+        async def handler():
+            meta = await oip.server_metadata()
+            return pb.ServerMetadataResponse(name=meta["name"], version=meta["version"], extensions=meta["extensions"])
+        return await self._call("ServerMetadata", context, handler)
+
+    async def _metadata(self, request) -> dict:
+        return await oip.model_metadata(request.name, self.state, request.version or None)
+
+    async def ModelMetadata(self, request, context):
+        async def handler():
+            meta = await self._metadata(request)
+            tensors = lambda specs: [pb.ModelMetadataResponse.TensorMetadata(**s) for s in specs]  # noqa: E731
+            return pb.ModelMetadataResponse(name=meta["name"], versions=meta["versions"], platform=meta["platform"],
+                                            inputs=tensors(meta["inputs"]), outputs=tensors(meta["outputs"]))
+        return await self._call("ModelMetadata", context, handler, model=self._known_model(request.name))
+
+    async def ModelConfig(self, request, context):
+        async def handler():
+            return pb.ModelConfigResponse(config=model_config(await self._metadata(request), self.state.settings))
+        return await self._call("ModelConfig", context, handler, model=self._known_model(request.name))
+
+    # --- inference
+    async def _infer(self, request: pb.ModelInferRequest, context, labels: dict) -> tuple[pb.ModelInferResponse, dict]:
+        """One inference: (the response, the HTTP route's response headers)."""
+        started = time.monotonic()
+        state = self.state
+        oip._check_model(state, request.model_name, request.model_version or None)
+        header, binary = request_header(request)
+        prepared = oip.prepare_inference(state, header, binary, request.model_name,
+                                         on_model=lambda model: labels.__setitem__("model", model))
+        decode_s = time.monotonic() - started
+        results = await oip.run_prepared(state, prepared, decode_s, None)  # cancelled with the call
+        encode_started = time.monotonic()
+        response = pb.ModelInferResponse(model_name=request.model_name, model_version=oip.MODEL_VERSION,
+                                         id=request.id)
+        for name, datatype, array, _ in oip.output_tensors(results, prepared):
+            response.outputs.add(name=name, datatype=datatype, shape=list(array.shape))
+            response.raw_output_contents.append(np.ascontiguousarray(array).tobytes())
+        meta, headers = finish(state, results[0], time.monotonic() - encode_started, started)
+        for key, value in oip._flat_parameters(meta).items():
+            _set_parameter(response.parameters, key, value)
+        return response, headers
+
+    async def ModelInfer(self, request, context):
+        labels = {"model": ""}
+
+        async def handler():
+            response, headers = await self._infer(request, context, labels)
+            context.set_trailing_metadata(tuple((k.lower(), v) for k, v in headers.items()))
+            return response
+        labels["model"] = self._known_model(request.model_name)
+        return await self._call("ModelInfer", context, handler, labels=labels)
+
+    async def ModelStreamInfer(self, request_iterator: AsyncIterator[pb.ModelInferRequest], context):
+        """Requests are queued as they arrive (so a stream's sweeps share batches) and answered in
+        their order; a failed request is answered with its ``error_message`` and the stream goes on."""
+        try:
+            self._authorize(context)
+        except GrpcError as error:
+            self.state.telemetry.count_request(f"/{SERVICE_NAME}/ModelStreamInfer", "", error.code.name,
+                                               protocol="grpc")
+            await context.abort(error.code, error.message)
+        pending: asyncio.Queue = asyncio.Queue(maxsize=self.state.settings.queue_size)
+
+        async def one(request) -> pb.ModelStreamInferResponse:
+            labels = {"model": self._known_model(request.model_name)}
+            code = grpc.StatusCode.OK
+            try:
+                response, _ = await self._infer(request, context, labels)
+                return pb.ModelStreamInferResponse(infer_response=response)
+            except Exception as exc:
+                error = grpc_error(exc)
+                code = error.code
+                return pb.ModelStreamInferResponse(
+                    error_message=f"{error.code.name}: {error.message}",
+                    infer_response=pb.ModelInferResponse(model_name=request.model_name, id=request.id))
+            finally:
+                self.state.telemetry.count_request(f"/{SERVICE_NAME}/ModelStreamInfer", labels["model"], code.name,
+                                                   protocol="grpc")
+
+        async def read() -> None:
+            try:
+                async for request in request_iterator:
+                    await pending.put(asyncio.ensure_future(one(request)))
+            finally:
+                await pending.put(None)
+
+        reader = asyncio.ensure_future(read())
+        try:
+            while True:
+                task = await pending.get()
+                if task is None:
+                    break
+                yield await task
+            await reader  # a broken request stream is the call's error
+        finally:
+            reader.cancel()
+            while not pending.empty():
+                task = pending.get_nowait()
+                if task is not None:
+                    task.cancel()
+
+
+async def _value(value):
+    return value
+
+
+class ReadinessHealth:
+    """The standard ``grpc.health.v1.Health`` service: SERVING for the server ('') and the
+    inference service once the models are warm, NOT_SERVING while loading or draining."""
+
+    def __init__(self, state: ServiceState):
+        self.state = state
+        self.servicer = health_aio.HealthServicer()
+        self._task: asyncio.Task | None = None
+
+    def serving(self) -> bool:
+        return health._ready(self.state).status_code == 200
+
+    async def _publish(self, serving: bool) -> None:
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        for service in ("", SERVICE_NAME):
+            await self.servicer.set(service, status)
+
+    async def _follow(self) -> None:
+        current = None
+        while True:
+            serving = self.serving()
+            if serving != current:
+                await self._publish(serving)
+                current = serving
+            await asyncio.sleep(HEALTH_POLL_S)
+
+    async def start(self) -> None:
+        await self._publish(False)
+        self._task = asyncio.get_running_loop().create_task(self._follow(), name="gssc-grpc-health")
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        await self.servicer.enter_graceful_shutdown()
+
+
+def _address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+class GrpcServer:
+    """The gRPC listener of one service process."""
+
+    def __init__(self, state: ServiceState):
+        self.state = state
+        settings = state.settings
+        receive, send = max_message_bytes(settings)
+        self.server = grpc.aio.server(options=[("grpc.max_receive_message_length", receive),
+                                               ("grpc.max_send_message_length", send)])
+        pb_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceServicer(state), self.server)
+        self.health = ReadinessHealth(state)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health.servicer, self.server)
+        self.port: int | None = None
+
+    async def start(self) -> int:
+        settings = self.state.settings
+        address = _address(settings.host, settings.grpc_port)
+        try:
+            self.port = self.server.add_insecure_port(address)
+        except RuntimeError as exc:
+            raise RuntimeError(f"cannot listen for gRPC on {address}: {exc}") from None
+        if not self.port:
+            raise RuntimeError(f"cannot listen for gRPC on {address}")
+        await self.server.start()
+        await self.health.start()
+        logger.info("gRPC (inference.GRPCInferenceService, grpc.health.v1) on %s", _address(settings.host, self.port))
+        return self.port
+
+    async def stop(self, grace_s: float = STOP_GRACE_S) -> None:
+        await self.health.stop()
+        await self.server.stop(grace_s)
+
+
+def install_grpc(app) -> None:
+    """Serve gRPC beside ``app`` (from :func:`service.app.create_app`) for the app's lifetime, on
+    ``settings.grpc_port`` (0: not at all): listening from startup, stopped after the app's own
+    shutdown (its drain), so accepted gRPC calls are answered as HTTP requests are."""
+    state: ServiceState = app.state.service
+    if not state.settings.grpc_port:
+        return
+    inner = app.router.lifespan_context
+
+    @contextlib.asynccontextmanager
+    async def lifespan(asgi_app):
+        server = GrpcServer(state)
+        await server.start()
+        try:
+            async with inner(asgi_app) as value:
+                yield value
+        finally:
+            await server.stop()
+
+    app.router.lifespan_context = lifespan
