@@ -17,13 +17,18 @@ import time
 
 from fastapi import FastAPI
 from fastapi.responses import Response
+from starlette.middleware.cors import CORSMiddleware
 
+from service.api_docs import install_api_docs
 from service.batching import Batcher
 from service.codecs import Grid
 from service.errors import install_error_handlers
-from service.inference import ServiceState, run_pipeline_batch
+from service.inference import BatchKey, ServiceState, run_pipeline_batch
 from service.repository import ModelRepository, validated_vru_iou
 from service.routes import health, oip, v1
+from service.security import (
+    CORS_EXPOSED_HEADERS, CORS_METHODS, CORS_REQUEST_HEADERS, HostPolicy, RequestGuard, redact_tokens_in_access_log,
+)
 from service.settings import ServiceSettings, get_settings
 from service.telemetry import METRICS_CONTENT_TYPE, Telemetry
 
@@ -66,9 +71,10 @@ async def _load_models(state: ServiceState) -> None:
         started = time.monotonic()
         repository = ModelRepository(settings.model_repository, grid_shape=settings.grid_shape,
                                      device=settings.device, dtype=settings.dtype,
-                                     execution_path=settings.execution_path, torch_threads=settings.torch_threads)
+                                     execution_path=settings.execution_path, torch_threads=settings.torch_threads,
+                                     compile_cache_dir=settings.compile_cache_dir)
         await asyncio.to_thread(repository.load)
-        await asyncio.to_thread(repository.warm_up, settings.warmup_runs)
+        warm_up_s = await asyncio.to_thread(repository.warm_up, settings.warmup_runs, settings.max_batch_size)
         if settings.warmup_delay_s:
             await asyncio.sleep(settings.warmup_delay_s)
         for name in repository.refiner_names():
@@ -83,6 +89,8 @@ async def _load_models(state: ServiceState) -> None:
         batcher = Batcher(lambda key, payloads: run_pipeline_batch(repository, key, payloads),
                           max_batch_size=settings.max_batch_size, max_wait_s=settings.max_wait_ms / 1000.0,
                           queue_size=settings.queue_size, on_batch=state.telemetry.observe_batch)
+        for (refiner, base, steps), seconds in warm_up_s.items():  # first estimates: Retry-After on a cold server
+            batcher.observe(BatchKey(refiner, base, steps, "none"), seconds)
         batcher.start()
         state.repository, state.batcher = repository, batcher
         state.ready = True
@@ -111,17 +119,24 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                 loader.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await loader
-            if state.batcher is not None:
-                await state.batcher.close(settings.drain_timeout_s)
+            await state.drain()  # already done under `gssc serve` (service.server), idempotent
             state.ready = False
             logger.info("shut down")
 
-    app = FastAPI(title="gssc-serve", version="1", lifespan=lifespan,
+    # FastAPI's own /docs, /redoc load their assets from a CDN and ignore the token: service.api_docs
+    app = FastAPI(title="gssc-serve", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
+                  openapi_url=None,
                   description="LiDAR semantic scene completion with the S2D2 one-step refiner: REST, "
                               "the Open Inference Protocol v2 and Prometheus metrics.")
     app.state.service = state
     install_error_handlers(app)
+    # outermost last: the counter sees every answer, the guard runs before CORS and the routes
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=list(CORS_METHODS),
+                           allow_headers=list(CORS_REQUEST_HEADERS), expose_headers=list(CORS_EXPOSED_HEADERS))
+    app.add_middleware(RequestGuard, hosts=HostPolicy.from_settings(settings), cors_origins=settings.cors_origins)
     app.add_middleware(RequestCounter, telemetry=telemetry)
+    redact_tokens_in_access_log()
     app.include_router(health.router)
     app.include_router(v1.router)
     app.include_router(oip.router)
@@ -130,6 +145,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def metrics() -> Response:
         return Response(telemetry.render(), media_type=METRICS_CONTENT_TYPE)
 
+    install_api_docs(app, settings.api_docs)
     if importlib.util.find_spec(VIEWER_MODULE) is not None:
         app.include_router(importlib.import_module(VIEWER_MODULE).router)
     return app

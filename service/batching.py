@@ -3,13 +3,19 @@
 Requests with the same batch key (model, base, steps, TTA, outputs) are grouped, up to
 ``max_batch_size``, waiting at most ``max_wait_s`` after the oldest one arrived. Rules:
 
-- a full queue refuses new work at once with 429 and ``Retry-After`` (:class:`QueueFull`);
+- a full queue refuses new work at once with 429 and ``Retry-After`` (:class:`QueueFull`): the
+  predicted wait for the work ahead (the running batch's remaining time plus the queued batches),
+  from the measured service time, a moving average per batch key (model, base, steps, TTA);
+- a request of several frames is admitted atomically (:meth:`Batcher.submit_many`): all its frames
+  or none, so a refused request holds no queue slot;
 - a closing batcher refuses new work with 503 (:class:`NotReady`);
-- a request not answered by its deadline gets 504 (:class:`DeadlineExceeded`); if it was still
-  queued, its work is skipped;
+- a request whose work has not started by its deadline gets 504 (:class:`DeadlineExceeded`) and its
+  work is skipped; work already started is answered with its result, even past the deadline;
 - a request whose client disconnected is cancelled: skipped if still queued, its result dropped if
   its batch already ran (a forward pass cannot be interrupted);
-- shutdown (:meth:`Batcher.close`) stops intake and drains what was accepted;
+- shutdown (:meth:`Batcher.close`) stops intake and drains within the drain timeout: queued work
+  predicted not to finish by then gets 503 at once (and again before each batch starts), work still
+  queued at the timeout gets 503, a running batch always finishes;
 - every accepted request's future is resolved exactly once (result or error), and the number of
   outputs of a batch is checked against the number of inputs.
 """
@@ -30,9 +36,12 @@ from service.errors import ClientGone, DeadlineExceeded, NotReady, QueueFull, Se
 logger = logging.getLogger(__name__)
 
 RunBatch = Callable[[Hashable, Sequence[Any]], Sequence[Any]]
+DRAIN_SAFETY = 1.5
+"""While draining, a batch starts only if 1.5 x its predicted duration ends before the drain deadline:
+a batch cannot be interrupted, and one that overran would push the exit past the drain timeout."""
 
 
-@dataclass
+@dataclass(eq=False)  # identity: items are compared by ``in`` (their payloads are arrays)
 class WorkItem:
     """One accepted request. Times are ``time.monotonic()`` seconds."""
 
@@ -68,8 +77,9 @@ class Batcher:
         self._worker: asyncio.Task | None = None
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gssc-pipeline")
         self._closing = False
-        self._running_batch = 0
-        self._batch_time_s = 1.0  # running mean of one batch's duration, for Retry-After
+        self._drain_deadline = math.inf
+        self._running: tuple[Hashable, float] | None = None  # (key, start) of the batch in the executor
+        self._service_s: dict[Hashable, float] = {}  # moving average of one batch's duration per key
 
     # --- lifecycle
     def start(self) -> None:
@@ -78,20 +88,28 @@ class Batcher:
             self._worker = asyncio.get_running_loop().create_task(self._work(), name="gssc-batcher")
 
     async def close(self, drain_timeout_s: float = 30.0) -> None:
-        """Stop intake, let accepted work finish (up to ``drain_timeout_s``), then stop the worker.
-        Work still queued after the timeout is answered with 503."""
-        self._closing = True
+        """Stop intake and drain: queued work predicted not to finish within ``drain_timeout_s``
+        gets 503 at once, the rest runs; work still queued at the timeout gets 503; the running
+        batch always finishes (a forward pass cannot be interrupted). Idempotent."""
+        if not self._closing:
+            self._closing = True
+            self._drain_deadline = time.monotonic() + drain_timeout_s
+            shed = self._shed_unfinishable()
+            if shed:
+                logger.info("drain: %d queued requests cannot finish within %.1f s; they get 503", shed, drain_timeout_s)
         if self._wakeup is not None:
             self._wakeup.set()
         if self._worker is not None:
             try:
-                await asyncio.wait_for(asyncio.shield(self._worker), drain_timeout_s)
+                await asyncio.wait_for(asyncio.shield(self._worker),
+                                       max(0.0, self._drain_deadline - time.monotonic()))
             except asyncio.TimeoutError:
-                logger.warning("drain timed out after %.1f s; %d queued requests get 503", drain_timeout_s, len(self._pending))
+                logger.warning("drain timed out after %.1f s; %d queued requests get 503", drain_timeout_s,
+                               len(self._pending))
         while self._pending:
-            self._resolve_error(self._pending.popleft(), NotReady("the service is shutting down"))
-        if self._worker is not None and not self._worker.done():
-            self._worker.cancel()
+            self._resolve_error(self._pending.popleft(), self._draining_error())
+        if self._worker is not None:
+            await asyncio.shield(self._worker)  # the running batch finishes; its requests get their results
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     @property
@@ -102,37 +120,115 @@ class Batcher:
     def queued(self) -> int:
         return len(self._pending)
 
+    # --- service time
+    def observe(self, key: Hashable, seconds: float) -> None:
+        """Fold one batch's measured duration into the moving average of its key."""
+        known = self._service_s.get(key)
+        self._service_s[key] = seconds if known is None else 0.7 * known + 0.3 * seconds
+
+    def service_s(self, key: Hashable) -> float:
+        """The expected duration of one batch of ``key``: its moving average. For a key never seen:
+        a key with a step count (``BatchKey``) scales the nearest measured step count of the same
+        model, base and TTA by (steps + 1) / (measured steps + 1) (the base costs about a step);
+        otherwise the mean over the keys measured so far (1 s before any measurement)."""
+        known = self._service_s.get(key)
+        if known is not None:
+            return known
+        steps = getattr(key, "steps", None)
+        if isinstance(steps, int):
+            alike = [(k.steps, v) for k, v in self._service_s.items()
+                     if type(k) is type(key) and k._replace(steps=0) == key._replace(steps=0)]
+            if alike:
+                near, seconds = min(alike, key=lambda sv: abs(sv[0] - steps))
+                return seconds * (steps + 1) / (near + 1)
+        return sum(self._service_s.values()) / len(self._service_s) if self._service_s else 1.0
+
+    def _schedule(self) -> list[tuple[list[WorkItem], float]]:
+        """The queued work as the worker will run it, (batch, predicted finish time) in order: the
+        running batch's remaining time first, then batches grouped by key as :meth:`_take_batch` does."""
+        now = time.monotonic()
+        at = now
+        if self._running is not None:
+            key, started = self._running
+            at = max(now, started + self.service_s(key))
+        pending = [item for item in self._pending if not item.cancelled and not item.future.done()]
+        batches = []
+        while pending:
+            key = pending[0].key
+            batch = [item for item in pending if item.key == key][: self.max_batch_size]
+            pending = [item for item in pending if item not in batch]
+            at += self.service_s(key)
+            batches.append((batch, at))
+        return batches
+
+    def expected_wait_s(self) -> float:
+        """Predicted seconds until the work running and queued now has been served."""
+        schedule = self._schedule()
+        if schedule:
+            return schedule[-1][1] - time.monotonic()
+        if self._running is not None:
+            key, started = self._running
+            return max(0.0, started + self.service_s(key) - time.monotonic())
+        return 0.0
+
     # --- intake
     def submit(self, key: Hashable, payload: Any, deadline_s: float) -> WorkItem:
         """Accept one request or refuse it at once (429 queue full, 503 closing)."""
+        return self.submit_many(key, [payload], deadline_s)[0]
+
+    def submit_many(self, key: Hashable, payloads: Sequence[Any], deadline_s: float) -> list[WorkItem]:
+        """Accept every payload of one request, or none: 429 if the queue has no room for all of them
+        (``Retry-After`` = the predicted wait for the work ahead), 503 while closing."""
         if self._closing or self._worker is None:
             raise NotReady("the service is shutting down" if self._closing else "the batcher is not running")
-        if len(self._pending) >= self.queue_size:
-            wait = math.ceil((len(self._pending) / self.max_batch_size + 1) * self._batch_time_s)
-            raise QueueFull(f"queue full ({len(self._pending)} requests waiting); retry later", retry_after_s=wait)
+        if len(payloads) > self.queue_size:
+            raise ValueError(f"{len(payloads)} payloads can never fit a queue of {self.queue_size}")
+        if len(self._pending) + len(payloads) > self.queue_size:
+            wait = self.expected_wait_s()
+            raise QueueFull(f"queue full ({len(self._pending)} of {self.queue_size} waiting, {len(payloads)} more "
+                            f"asked); the work ahead should be done in about {wait:.1f} s", retry_after_s=math.ceil(wait))
         now = time.monotonic()
-        item = WorkItem(key, payload, asyncio.get_running_loop().create_future(), now, now + deadline_s)
-        self._pending.append(item)
+        loop = asyncio.get_running_loop()
+        items = [WorkItem(key, payload, loop.create_future(), now, now + deadline_s) for payload in payloads]
+        self._pending.extend(items)
         assert self._wakeup is not None
         self._wakeup.set()
-        return item
+        return items
 
     async def wait(self, item: WorkItem, is_disconnected: Callable[[], Awaitable[bool]] | None = None,
                    poll_s: float = 0.05) -> Any:
-        """Wait for ``item``'s result; 504 past its deadline, :class:`ClientGone` if the client left."""
-        while True:
-            remaining = item.deadline - time.monotonic()
-            if remaining <= 0:
+        """Wait for ``item``'s result (see :meth:`wait_all`)."""
+        return (await self.wait_all([item], is_disconnected, poll_s))[0]
+
+    async def wait_all(self, items: Sequence[WorkItem], is_disconnected: Callable[[], Awaitable[bool]] | None = None,
+                       poll_s: float = 0.05) -> list[Any]:
+        """The results of ``items`` (one request's frames), in order. 504 if one has not started by its
+        deadline (work already started is awaited past it); :class:`ClientGone` if the client left;
+        any error cancels the request's other items."""
+        try:
+            while True:
+                waiting = [item.future for item in items if not item.future.done()]
+                if not waiting:
+                    return [item.future.result() for item in items]
+                failed = next((item for item in items if item.future.done() and item.future.exception()), None)
+                if failed is not None:
+                    return [failed.future.result()]  # raises its error
+                now = time.monotonic()
+                late = [item for item in items if item.started_at is None and item.deadline <= now]
+                if late:
+                    raise DeadlineExceeded(
+                        f"no answer within the deadline of {late[0].deadline - late[0].enqueued_at:.1f} s "
+                        "(the work had not started)")
+                unstarted = [item.deadline for item in items if item.started_at is None]
+                timeout = min([poll_s] + [d - now for d in unstarted])
+                await asyncio.wait(waiting, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
+                if is_disconnected is not None and not all(item.future.done() for item in items) \
+                        and await is_disconnected():
+                    raise ClientGone("the client disconnected; its work was cancelled")
+        except BaseException:
+            for item in items:
                 item.cancelled = True
-                if item.future.done():  # finished at the last moment: deliver it
-                    return item.future.result()
-                raise DeadlineExceeded(f"no answer within the deadline of {item.deadline - item.enqueued_at:.1f} s")
-            done, _ = await asyncio.wait({item.future}, timeout=min(poll_s, remaining))
-            if done:
-                return item.future.result()
-            if is_disconnected is not None and await is_disconnected():
-                item.cancelled = True
-                raise ClientGone("the client disconnected; its work was cancelled")
+            raise
 
     # --- worker
     def _take_batch(self) -> list[WorkItem]:
@@ -170,11 +266,15 @@ class Batcher:
                     break
             now = time.monotonic()
             live = []
-            for item in self._take_batch():
+            batch = self._take_batch()
+            draining_miss = self._closing and now + DRAIN_SAFETY * self.service_s(first.key) > self._drain_deadline
+            for item in batch:
                 if item.cancelled or item.future.done():
                     self._resolve_error(item, ClientGone("cancelled before it ran"))
                 elif now >= item.deadline:
                     self._resolve_error(item, DeadlineExceeded("the deadline passed while the request was queued"))
+                elif draining_miss:
+                    self._resolve_error(item, self._draining_error())
                 else:
                     item.started_at = now
                     live.append(item)
@@ -184,8 +284,8 @@ class Batcher:
                 item.batch_size = len(live)
             if self._on_batch is not None:
                 self._on_batch(len(live))
-            self._running_batch = len(live)
             started = time.monotonic()
+            self._running = (first.key, started)
             try:
                 results = await loop.run_in_executor(
                     self._executor, self._run_batch, first.key, [item.payload for item in live])
@@ -203,8 +303,26 @@ class Batcher:
                     if not item.future.done():
                         item.future.set_result(result)
             finally:
-                self._running_batch = 0
-                self._batch_time_s = 0.8 * self._batch_time_s + 0.2 * (time.monotonic() - started)
+                self._running = None
+                self.observe(first.key, time.monotonic() - started)
+
+    def _draining_error(self) -> NotReady:
+        return NotReady("the service is shutting down: this request could not be served within its drain "
+                        "timeout; retry (another replica)")
+
+    def _shed_unfinishable(self) -> int:
+        """503 for every queued item whose batch is predicted to finish after the drain deadline."""
+        shed = 0
+        now = time.monotonic()
+        for batch, finish in self._schedule():
+            if now + DRAIN_SAFETY * (finish - now) > self._drain_deadline:
+                for item in batch:
+                    self._resolve_error(item, self._draining_error())
+                    item.cancelled = True
+                    shed += 1
+        if shed:
+            self._pending = collections.deque(item for item in self._pending if not item.future.done())
+        return shed
 
     @staticmethod
     def _resolve_error(item: WorkItem, exc: BaseException) -> None:

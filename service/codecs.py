@@ -101,14 +101,25 @@ def _bounded_zstd(body: bytes, bound: int) -> bytes:
 
 
 def _bounded_zlib(body: bytes, coding: str, bound: int) -> bytes:
-    decoder = zlib.decompressobj(wbits=31 if coding == "gzip" else 15)
-    try:
-        out = decoder.decompress(body, bound + 1)
-    except zlib.error as exc:
-        raise BadInput(f"{coding} body is corrupt or truncated: {exc}") from None
-    if len(out) <= bound and not decoder.eof:
-        raise BadInput(f"{coding} body is corrupt or truncated: the stream does not end")
-    return out
+    """Decode at most ``bound + 1`` bytes. gzip may hold several members back to back (RFC 1952);
+    anything after the last complete stream that is not another member is trailing garbage (400)."""
+    out = bytearray()
+    rest = body
+    while True:
+        decoder = zlib.decompressobj(wbits=31 if coding == "gzip" else 15)
+        try:
+            out += decoder.decompress(rest, bound + 1 - len(out))
+        except zlib.error as exc:
+            raise BadInput(f"{coding} body is corrupt or truncated: {exc}") from None
+        if len(out) > bound:
+            return bytes(out)  # the caller answers 413
+        if not decoder.eof:
+            raise BadInput(f"{coding} body is corrupt or truncated: the stream does not end")
+        rest = decoder.unused_data
+        if not rest:
+            return bytes(out)
+        if coding != "gzip" or not rest.startswith(b"\x1f\x8b"):
+            raise BadInput(f"{coding} body has {len(rest):,} bytes of trailing garbage after the compressed stream")
 
 
 def encode_content(data: bytes, accept_encoding: str | None) -> tuple[bytes, str | None]:

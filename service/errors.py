@@ -10,6 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,16 @@ class UnprocessableInput(ServiceError):
 
 class PayloadTooLarge(ServiceError):
     status = 413
+
+
+class RequestTimeout(ServiceError):
+    """The client stalled while sending its body; the connection closes after the answer (the rest
+    of the body was never read)."""
+
+    status = 408
+
+    def __init__(self, message: str):
+        super().__init__(message, headers={"Connection": "close"})
 
 
 class UnsupportedMediaType(ServiceError):
@@ -84,6 +95,9 @@ class ClientGone(ServiceError):
 
 
 def error_response(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    # a message may quote client text: lone surrogates (valid in JSON escapes, not in UTF-8) become
+    # \udXXX escapes instead of failing the UTF-8 encoding of the error itself
+    message = str(message).encode("utf-8", "backslashreplace").decode("utf-8")
     return JSONResponse({"error": message}, status_code=status, headers=headers)
 
 
@@ -110,6 +124,12 @@ def install_error_handlers(app: FastAPI) -> None:
         if exc.status_code == 404 and message == "Not Found":
             message = f"no route {request.method} {request.url.path}"
         return error_response(exc.status_code, message, getattr(exc, "headers", None))
+
+    @app.exception_handler(ClientDisconnect)
+    async def _client_disconnect(request: Request, exc: ClientDisconnect) -> JSONResponse:
+        # wherever the body was being read: a client event, counted as 499, without a traceback
+        logger.info("client disconnected during %s %s", request.method, request.url.path)
+        return error_response(ClientGone.status, "the client disconnected before the request was read")
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

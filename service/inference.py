@@ -30,6 +30,7 @@ class BatchKey(NamedTuple):
     base: str
     steps: int
     tta: str
+    bev: str = "base"  # the refiner's BEV condition: "base" (derived from the base) or "zero"
 
 
 @dataclass
@@ -41,16 +42,28 @@ class ServiceState:
     batcher: Batcher | None = None
     ready: bool = False
     load_error: str | None = None
+    draining: bool = False
     started_at: float = field(default_factory=time.monotonic)
 
+    @property
+    def shutting_down(self) -> bool:
+        return self.draining or (self.batcher is not None and self.batcher.closing)
+
     def require_ready(self) -> tuple[ModelRepository, Batcher]:
+        if self.shutting_down:
+            raise NotReady("the service is shutting down; retry (another replica)")
         if self.load_error is not None:
             raise NotReady(f"the model repository failed to load: {self.load_error}", retry_after_s=30)
         if not self.ready or self.repository is None or self.batcher is None:
             raise NotReady("the models are still loading and warming up", retry_after_s=2)
-        if self.batcher.closing:
-            raise NotReady("the service is shutting down")
         return self.repository, self.batcher
+
+    async def drain(self) -> None:
+        """Stop intake and drain the batcher within ``drain_timeout_s`` (idempotent; see
+        :meth:`service.batching.Batcher.close`)."""
+        self.draining = True
+        if self.batcher is not None:
+            await self.batcher.close(self.settings.drain_timeout_s)
 
     def repository_or_503(self) -> ModelRepository:
         return self.require_ready()[0]
@@ -76,14 +89,14 @@ def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: lis
     pipe = repository.pipeline(key.refiner, key.base)
     requests = [
         PipelineRequest(occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan,
-                        steps=key.steps, tta=key.tta)
+                        steps=key.steps, tta=key.tta, bev=key.bev)
         for p in payloads
     ]
     return pipe.run_batch(requests)
 
 
 def resolve_key(state: ServiceState, model: str | None, base: str | None, steps: int | None, tta: str | None,
-                client_base: bool) -> BatchKey:
+                client_base: bool, bev: str | None = None) -> BatchKey:
     """Validated batch key; 404 for unknown names, 422 for parameters out of range."""
     repository, _ = state.require_ready()
     refiner, base_name = repository.resolve(model, base, client_base)
@@ -96,26 +109,45 @@ def resolve_key(state: ServiceState, model: str | None, base: str | None, steps:
         raise UnprocessableInput(f"tta must be one of {TTA_MODES}, got {tta!r}")
     if tta == "d4" and state.grid.shape[0] != state.grid.shape[1]:
         raise UnprocessableInput(f"tta=d4 rotates the x-y plane and needs a square grid; this grid is {state.grid.shape}")
-    return BatchKey(refiner, base_name, steps, tta)
+    from models.pipeline import BEV_MODES
+
+    bev = bev or "base"
+    if bev not in BEV_MODES:
+        raise UnprocessableInput(f"bev must be one of {BEV_MODES} (base: derived from the base prediction, the "
+                                 f"default; zero: the official no-TTA script's all-zero BEV), got {bev!r}")
+    return BatchKey(refiner, base_name, steps, tta, bev)
 
 
 async def run_inference(state: ServiceState, key: BatchKey, decoded: DecodedInput, decode_s: float,
                         is_disconnected: Callable[[], Awaitable[bool]] | None) -> InferenceResult:
     """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
+    return (await run_inferences(state, key, [decoded], decode_s, is_disconnected))[0]
+
+
+async def run_inferences(state: ServiceState, key: BatchKey, frames: list[DecodedInput], decode_s: float,
+                         is_disconnected: Callable[[], Awaitable[bool]] | None) -> list[InferenceResult]:
+    """Queue the frames of one request together (all admitted or none: a refused request holds no
+    queue slot) and wait for every pipeline output; an error on one frame cancels the others."""
     repository, batcher = state.require_ready()
-    if key.base != CLIENT_BASE and decoded.scan is None and getattr(repository.models[key.base].module, "needs_scan", False):
-        raise UnprocessableInput(f"base {key.base} works on the raw scan: send input=scan (float32 N x 4)")
-    if decoded.occupancy is None and key.base != CLIENT_BASE:
-        raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
-    if decoded.occupancy is None and key.steps >= 1:
-        raise UnprocessableInput("the refiner conditions on the sweep: send its packed occupancy with the base "
-                                 "prediction (or steps=0)")
-    item = batcher.submit(key, decoded, state.settings.request_deadline_s)
-    state.telemetry.in_flight.inc()
+    for decoded in frames:
+        if key.base != CLIENT_BASE and decoded.scan is None and getattr(repository.models[key.base].module, "needs_scan", False):
+            raise UnprocessableInput(f"base {key.base} works on the raw scan: send input=scan (float32 N x 4)")
+        if decoded.occupancy is None and key.base != CLIENT_BASE:
+            raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
+        if decoded.occupancy is None and key.steps >= 1:
+            raise UnprocessableInput("the refiner conditions on the sweep: send its packed occupancy with the base "
+                                     "prediction (or steps=0)")
+    items = batcher.submit_many(key, frames, state.settings.request_deadline_s)
+    state.telemetry.in_flight.inc(len(items))
     try:
-        output = await batcher.wait(item, is_disconnected)
+        outputs = await batcher.wait_all(items, is_disconnected)
     finally:
-        state.telemetry.in_flight.dec()
+        state.telemetry.in_flight.dec(len(items))
+    return [_observed(state, key, item, output, decode_s) for item, output in zip(items, outputs)]
+
+
+def _observed(state: ServiceState, key: BatchKey, item, output, decode_s: float) -> InferenceResult:
+    """Record one frame's per-stage telemetry; its :class:`InferenceResult`."""
     telemetry = state.telemetry
     timings = dict(getattr(output, "timings", {}) or {})
     telemetry.observe_stage("queue", item.queue_s)
@@ -155,6 +187,7 @@ def finish(state: ServiceState, result: InferenceResult, encode_s: float, starte
         "base": result.key.base,
         "steps": result.key.steps,
         "tta": result.key.tta,
+        "bev": result.key.bev,
         "batch_size": result.batch_size,
         "timings_s": timings,
         "refiner_steps_s": [float(s) for s in result.timings.get("refiner_steps", []) or []],
@@ -167,6 +200,7 @@ def finish(state: ServiceState, result: InferenceResult, encode_s: float, starte
         "X-GSSC-Base": result.key.base,
         "X-GSSC-Steps": str(result.key.steps),
         "X-GSSC-TTA": result.key.tta,
+        "X-GSSC-BEV": result.key.bev,
     }
     if rate is not None:
         headers["X-GSSC-End-To-End-FPS"] = f"{rate:.4f}"

@@ -17,6 +17,7 @@ import dataclasses
 import json
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,8 +113,10 @@ class ModelRepository:
     """Loads and serves the models of one repository directory."""
 
     def __init__(self, root: Path | None, *, grid_shape: tuple[int, int, int], device: str = "cpu",
-                 dtype: str = "float32", execution_path: str = "eager", torch_threads: int | None = None):
+                 dtype: str = "float32", execution_path: str = "eager", torch_threads: int | None = None,
+                 compile_cache_dir: Path | None = None):
         self.torch_threads = torch_threads
+        self.compile_cache_dir = compile_cache_dir  # None: models.backends.compile_cache's default
         self.root = Path(root) if root is not None else BUNDLED_REPOSITORY
         self.grid_shape = tuple(grid_shape)
         self.device = device
@@ -128,7 +131,7 @@ class ModelRepository:
 
     # --- loading
     def load(self) -> None:
-        from models.checkpoints import load_checkpoint
+        from models.checkpoints import is_model_folder, load_checkpoint
         import models.bases  # noqa: F401  registers the base architectures
         import models.refiner  # noqa: F401  registers the refiner architecture
 
@@ -140,9 +143,11 @@ class ModelRepository:
             deployment = json.loads(deployment_path.read_text())
         except json.JSONDecodeError as exc:
             raise RepositoryError(f"{deployment_path}: not valid JSON ({exc})") from None
-        directories = sorted(p for p in self.root.iterdir() if (p / "config.json").is_file())
+        # project folders (<name>/config.json) and official run directories as they ship
+        directories = sorted(p for p in self.root.iterdir() if p.is_dir() and is_model_folder(p))
         if not directories:
-            raise RepositoryError(f"model repository {self.root}: no model folders (<name>/config.json)")
+            raise RepositoryError(f"model repository {self.root}: no model folders (<name>/config.json, or an "
+                                  "official run directory with model_ema.safetensors or a torch checkpoint)")
         for directory in directories:
             module, card = load_checkpoint(directory)
             if tuple(card.grid) != self.grid_shape:
@@ -221,13 +226,25 @@ class ModelRepository:
         pipelines run one at a time (the batcher's single worker, or warm-up before it starts)."""
         if refiner not in self._backends:
             from models.backends import build_backend
-            from models.backends.paths import path_for_card
+            from models.backends.paths import EXECUTION_PATHS, path_for_card
 
             card = self.models[refiner].card
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
             path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), card, self.device)
+            if EXECUTION_PATHS.get(path).compiles:
+                from models.backends.compile_cache import use_compile_cache
+
+                try:  # a persistent cache: a restart reuses the kernels compiled at the last warm-up
+                    use_compile_cache(self.compile_cache_dir)
+                except ValueError as exc:
+                    raise RepositoryError(f"setting compile_cache_dir: {exc}") from None
             backend = build_backend(path, self.models[refiner].module, self.device)
-            logger.info("refiner %s runs on execution path %s", refiner, path)
+            if self.device == "cpu" and self.execution_path == "auto":
+                from models.backends.paths import native_bf16
+
+                logger.info("refiner %s runs on execution path %s (auto; %s)", refiner, path, native_bf16()[1])
+            else:
+                logger.info("refiner %s runs on execution path %s", refiner, path)
             self._backends[refiner] = (path, backend)
         return self._backends[refiner][1]
 
@@ -254,16 +271,21 @@ class ModelRepository:
             torch.set_num_threads(self.torch_threads)
 
     # --- warm-up
-    def warm_up(self, runs: int = 1) -> None:
+    def warm_up(self, runs: int = 1, max_batch_size: int = 1) -> dict[tuple[str, str, int], float]:
         """Build the pipeline of every refiner with every base (and the client base), then run ``runs``
         dummy requests through each refiner's default ones, so the first real request pays no lazy
         initialisation and a backend that cannot be built fails here, before readiness. A compiling
-        path runs N = 2 there: the first step and the later steps are two compiled graphs."""
+        path runs N = 2 there: the first step and the later steps are two compiled graphs; it also runs
+        one batch of every size 2 .. ``max_batch_size`` (the batcher's limit), since each batch size is
+        a graph of its own (compiled with static shapes).
+        Returns the seconds of the last run per (refiner, base, steps): the batcher's first service
+        time estimates (``Retry-After`` on a cold server)."""
         for refiner in self.refiner_names():
             for base in self.base_names() + [CLIENT_BASE]:
                 self.pipeline(refiner, base)
+        timings: dict[tuple[str, str, int], float] = {}
         if runs <= 0:
-            return
+            return timings
         self.apply_threads()
         occupancy = np.zeros(self.grid_shape, dtype=bool)
         occupancy[: self.grid_shape[0] // 4, :, : max(1, self.grid_shape[2] // 8)] = True  # a ground slab
@@ -273,8 +295,18 @@ class ModelRepository:
                 pipe = self.pipeline(refiner, base)
                 steps = 2 if self.compiles(refiner) else 1
                 for _ in range(runs):
+                    started = time.monotonic()
                     if base == CLIENT_BASE:
                         pipe(occupancy=occupancy, base_labels=base_labels, steps=steps)
                     else:
                         pipe(occupancy=occupancy, steps=steps)
+                    timings[(refiner, base, steps)] = time.monotonic() - started
+                if self.compiles(refiner):
+                    from models.pipeline import PipelineRequest
+
+                    one = PipelineRequest(occupancy=occupancy, steps=steps,
+                                          base_labels=base_labels if base == CLIENT_BASE else None)
+                    for size in range(2, max_batch_size + 1):
+                        pipe.run_batch([one] * size)
                 logger.info("warmed up %s with base %s", refiner, base)
+        return timings

@@ -12,11 +12,11 @@ import functools
 import json
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 ENV_PREFIX = "GSSC_"
 CONFIG_FILE_ENV = "GSSC_CONFIG_FILE"
@@ -44,6 +44,9 @@ class ServiceSettings(BaseSettings):
     max_steps: int = Field(100, ge=1, le=100, description="largest N a request may ask for")
     default_tta: Literal["none", "d4"] = Field("none", description="test-time augmentation when a request names none")
     warmup_runs: int = Field(1, ge=0, description="dummy forwards per model before the service reports ready")
+    compile_cache_dir: Path | None = Field(
+        None, description="persistent torch.compile (inductor) cache of the compiling execution paths; None = "
+        "TORCHINDUCTOR_CACHE_DIR if set, else $XDG_CACHE_HOME/gssc/inductor (~/.cache/gssc/inductor)")
     warmup_delay_s: float = Field(0.0, ge=0.0, description="extra wait before ready (tests use it to observe warm-up)")
 
     # --- batching and limits
@@ -56,11 +59,24 @@ class ServiceSettings(BaseSettings):
     max_decompressed_bytes: int = Field(
         24 * MIB, ge=1024, description="largest body after zstd decoding; more get 413")
     max_scan_points: int = Field(400_000, ge=1, description="largest raw scan accepted (points)")
+    body_read_timeout_s: float = Field(
+        20.0, gt=0.0, description="longest stall while a request body arrives (no bytes for this long): 408")
 
     # --- network
     host: str = Field("127.0.0.1", description="bind address (loopback unless deliberately exposed)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
-    api_token: SecretStr | None = Field(None, description="bearer token required on every non-health route")
+    grpc_port: int = Field(8001, ge=0, le=65535, description="TCP port of the KServe v2 / Triton gRPC "
+                           "protocol (service.grpc_server) on the same host, under `gssc serve`; 0 = no gRPC")
+    api_token: SecretStr | None = Field(
+        None, description="bearer token required on every route but health and /metrics (API, docs, viewer)")
+    allowed_hosts: Annotated[tuple[str, ...] | None, NoDecode] = Field(
+        None, description="Host header names accepted (comma-separated; '*.example.com' a suffix, '*' any); "
+        "None = the loopback names on a loopback bind, plus the bind address (any IP address on 0.0.0.0/::) "
+        "elsewhere")
+    cors_origins: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="origins allowed cross-origin requests (comma-separated 'scheme://host[:port]', '*' any); "
+        "empty = CORS off")
+    api_docs: bool = Field(True, description="serve /docs (Swagger UI) and /redoc from locally installed assets")
     log_level: str = Field("info", description="uvicorn and service log level")
 
     @field_validator("model_repository", mode="before")
@@ -72,6 +88,35 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _empty_token_is_none(cls, value: Any) -> Any:
         return None if value in ("", None) else value
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: Any) -> Any:
+        names = _split_list(value)
+        return None if names is None or not names else tuple(n.lower() for n in names)
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _check_hosts(cls, value: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        for name in value or ():
+            if "/" in name or "@" in name or " " in name:
+                raise ValueError(f"allowed_hosts: {name!r} is not a host name (no scheme, path or user)")
+        return value
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: Any) -> Any:
+        origins = _split_list(value)
+        return () if origins is None else tuple(o.rstrip("/") for o in origins)
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _check_origins(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for origin in value:
+            scheme, sep, rest = origin.partition("://")
+            if origin != "*" and (not sep or scheme not in ("http", "https") or not rest or "/" in rest):
+                raise ValueError(f"cors_origins: {origin!r} is not an origin such as https://app.example.com or *")
+        return value
 
     @model_validator(mode="after")
     def _check_consistency(self) -> "ServiceSettings":
@@ -102,6 +147,15 @@ class ServiceSettings(BaseSettings):
     @property
     def packed_bytes(self) -> int:
         return self.num_voxels // 8
+
+
+def _split_list(value: Any) -> list[str] | None:
+    """A comma-separated string (the environment) or a list (a settings file) as stripped, non-empty
+    items; None stays None."""
+    if value is None:
+        return None
+    items = value.split(",") if isinstance(value, str) else list(value)
+    return [str(item).strip() for item in items if str(item).strip()]
 
 
 def read_settings_file(path: str | os.PathLike) -> dict[str, Any]:

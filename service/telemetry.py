@@ -1,6 +1,8 @@
 """Telemetry: every Prometheus metric of the service, declared once, here, with units in the names.
 
-- ``gssc_requests_total{route,model,status}``: every answered request (route = the route template);
+- ``gssc_requests_total{route,model,status,protocol}``: every answered request (protocol ``http``:
+  route = the route template, status = the HTTP status; ``grpc``: route = the full method name,
+  status = the gRPC status code's name);
 - ``gssc_stage_latency_seconds{stage}``: queue, decode, base, bev, refiner_step, tta, encode, total;
 - ``gssc_batch_size``: requests per pipeline batch;
 - ``gssc_requests_in_flight``: accepted work not answered yet;
@@ -42,8 +44,9 @@ class Telemetry:
     def __init__(self, max_batch_size: int = 64, rate_window: int = 64):
         self.registry = CollectorRegistry(auto_describe=True)
         self.requests = Counter(
-            "gssc_requests_total", "Answered requests by route template, model and HTTP status.",
-            ("route", "model", "status"), registry=self.registry)
+            "gssc_requests_total", "Answered requests by route template (gRPC: method), model, status (HTTP "
+            "status; gRPC: code name) and protocol (http, grpc).",
+            ("route", "model", "status", "protocol"), registry=self.registry)
         self.stage_latency = Histogram(
             "gssc_stage_latency_seconds", "Latency per stage of an inference request, seconds.",
             ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry)
@@ -71,8 +74,8 @@ class Telemetry:
             self.stage_latency.labels(stage)
 
     # --- recording
-    def count_request(self, route: str, model: str, status: int) -> None:
-        self.requests.labels(route, model, str(status)).inc()
+    def count_request(self, route: str, model: str, status: int | str, protocol: str = "http") -> None:
+        self.requests.labels(route, model, str(status), protocol).inc()
 
     def observe_stage(self, stage: str, seconds: float) -> None:
         if stage not in STAGES:

@@ -59,6 +59,26 @@ def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *
     return root
 
 
+def load_failure(settings) -> str:
+    """Start the app on ``settings``, wait until loading has failed, check liveness stays up; the
+    readiness error."""
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    with TestClient(create_app(settings), base_url="http://localhost") as client:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
+            time.sleep(0.05)
+        response = client.get("/readyz")
+        assert response.status_code == 503
+        assert client.get("/livez").status_code == 200
+        assert client.get("/v1/models").status_code == 503
+        return response.json()["error"]
+
+
 def sparse_occupancy(grid: tuple[int, int, int], fraction: float = 0.02, seed: int = 0) -> np.ndarray:
     """A random bool occupancy ``grid`` for small-grid tests (real sweeps are full-grid)."""
     rng = np.random.default_rng(seed)
@@ -80,6 +100,15 @@ def wait_until_ready(client, timeout_s: float = 120.0) -> None:
         time.sleep(0.05)
     raise AssertionError(f"the app did not become ready: {response.status_code if response else None} "
                          f"{response.text if response else ''}")
+
+
+def error_of(response, status: int) -> str:
+    """The ``{"error": ...}`` message of a JSON error answer with ``status`` (asserted)."""
+    assert response.status_code == status, (response.status_code, response.text[:500])
+    assert response.headers["content-type"].startswith("application/json")
+    message = response.json()["error"]
+    assert isinstance(message, str) and message
+    return message
 
 
 def metric_value(text: str, name: str, **labels) -> float:

@@ -1,17 +1,34 @@
-"""Dependencies the routes share: the service state, the bearer-token check, bounded body reading."""
+"""Dependencies the routes share: the service state, the bearer-token checks (API routes; browser
+pages), the refusal of the content types a browser sends cross-origin without asking, bounded body
+reading."""
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import json
+import re
+import secrets
 import time
 from typing import Annotated, Any
 
-from fastapi import Depends, Request
+import numpy as np
+from fastapi import Depends, Request, Response
+from starlette.requests import ClientDisconnect
 
 from service.codecs import decode_content
-from service.errors import BadInput, PayloadTooLarge, Unauthorized
+from service.errors import BadInput, ClientGone, PayloadTooLarge, RequestTimeout, Unauthorized, UnsupportedMediaType
 from service.inference import ServiceState
+
+MAX_JSON_DEPTH = 64
+"""The deepest JSON nesting (objects and arrays) a request body may hold; deeper is 400. Python's
+parser recurses per level (a body nested 50,000 deep would raise RecursionError), and no valid
+request needs more than a handful of levels (OIP ``data`` of a ``[B, X, Y, Z]`` tensor: 6)."""
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_DEPTH_STEP = np.zeros(256, dtype=np.int8)
+_DEPTH_STEP[[ord("["), ord("{")]] = 1
+_DEPTH_STEP[[ord("]"), ord("}")]] = -1
 
 
 def get_state(request: Request) -> ServiceState:
@@ -21,17 +38,99 @@ def get_state(request: Request) -> ServiceState:
 State = Annotated[ServiceState, Depends(get_state)]
 
 
-def require_token(request: Request, state: State) -> None:
-    """401 unless the configured bearer token is presented (no token configured: open)."""
+TOKEN_COOKIE = "gssc_token"
+TOKEN_QUERY = "token"
+SIMPLE_CONTENT_TYPES = ("text/plain", "application/x-www-form-urlencoded", "multipart/form-data")
+"""The content types of a CORS "simple request": a browser POSTs them to any origin without a
+preflight, so a route that accepted them could be driven by any web page."""
+
+
+def _check_token(presented: str | None, state: ServiceState, missing: str) -> None:
     token = state.settings.api_token
     if token is None:
         return
-    header = request.headers.get("authorization", "")
-    scheme, _, value = header.partition(" ")
-    if scheme.lower() != "bearer" or not value:
-        raise Unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
-    if not hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode()):
+    if not presented:
+        raise Unauthorized(missing)
+    if not hmac.compare_digest(presented.strip().encode(), token.get_secret_value().encode()):
         raise Unauthorized("invalid bearer token")
+
+
+def _bearer(request: Request) -> str | None:
+    scheme, _, value = request.headers.get("authorization", "").partition(" ")
+    return value if scheme.lower() == "bearer" and value else None
+
+
+def require_token(request: Request, state: State) -> None:
+    """401 unless the configured bearer token is presented (no token configured: open)."""
+    _check_token(_bearer(request), state, "missing bearer token: send 'Authorization: Bearer <token>'")
+
+
+def require_page_token(request: Request, state: State) -> None:
+    """The token check of the browser pages (``/docs``, ``/redoc``, ``/openapi.json``, ``/viewer``):
+    the bearer header, or the ``token`` query parameter (a link a browser can open), or the
+    ``gssc_token`` cookie that :func:`remember_token` sets after a query-parameter visit."""
+    presented = _bearer(request) or request.query_params.get(TOKEN_QUERY) or request.cookies.get(TOKEN_COOKIE)
+    _check_token(presented, state, "missing bearer token: send 'Authorization: Bearer <token>', or open "
+                 f"{request.url.path}?{TOKEN_QUERY}=<token> in a browser")
+
+
+def remember_token(request: Request, response: Response) -> Response:
+    """After a page was opened with ``?token=`` (already checked), keep the token in an HttpOnly,
+    SameSite=Strict cookie so the page's own requests (scripts, the OpenAPI document) carry it."""
+    token = request.query_params.get(TOKEN_QUERY)
+    if token and request.app.state.service.settings.api_token is not None:
+        response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict", path="/",
+                            secure=request.url.scheme == "https")
+    return response
+
+
+def media_type(request: Request) -> str:
+    """The request's ``Content-Type`` without parameters, lower case ('' when absent)."""
+    return (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+
+
+def refuse_simple_content_types(accepted: str):
+    """A dependency: 415 naming ``accepted`` for a body of one of :data:`SIMPLE_CONTENT_TYPES`
+    (this blocks cross-origin simple POSTs; no ``Content-Type`` at all is still fine)."""
+
+    def check(request: Request) -> None:
+        media = media_type(request)
+        if media in SIMPLE_CONTENT_TYPES:
+            raise UnsupportedMediaType(
+                f"Content-Type {media} is not accepted on {request.url.path} (a browser may send it from any "
+                f"web page without asking); send {accepted}")
+
+    return Depends(check)
+
+
+def reject_unknown_query(request: Request) -> None:
+    """400 naming the query parameters the matched route does not declare (and the ones it does), so
+    a typo such as ``?step=100`` is an error instead of silently running the default."""
+    if not request.query_params:
+        return
+    known = _declared_query(request.scope.get("route"))
+    unknown = sorted(set(request.query_params.keys()) - known)
+    if unknown:
+        raise BadInput(f"unknown query parameters {unknown}; known: {sorted(known) if known else 'none'}")
+
+
+def _declared_query(route: Any) -> frozenset[str]:
+    """The aliases of every query parameter ``route`` (its endpoint and dependencies) declares
+    (collected once, kept on the route)."""
+    known = getattr(route, "_gssc_query_params", None)
+    if known is None:
+        names: set[str] = set()
+        stack = [getattr(route, "dependant", None)]
+        while stack:
+            dependant = stack.pop()
+            if dependant is None:
+                continue
+            names.update(getattr(f, "alias", None) or f.name for f in dependant.query_params)
+            stack.extend(dependant.dependencies)
+        known = frozenset(names)
+        if route is not None:
+            route._gssc_query_params = known
+    return known
 
 
 def label_model(request: Request, model: str) -> None:
@@ -53,21 +152,106 @@ async def read_body(request: Request, state: ServiceState) -> tuple[bytes, float
         if declared_bytes > limit:
             raise PayloadTooLarge(f"body of {declared_bytes:,} bytes exceeds the limit of {limit:,} bytes")
     chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"body exceeds the limit of {limit:,} bytes")
-        chunks.append(chunk)
+    stall_s = state.settings.body_read_timeout_s
+    stream = request.stream()
+    try:
+        while True:
+            try:  # a stalled client (part of a body, then nothing) must not hold the request forever
+                chunk = await asyncio.wait_for(anext(stream), stall_s)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                raise RequestTimeout(f"the request body stalled: no bytes for {stall_s:g} s after {size:,} bytes "
+                                     "(setting body_read_timeout_s)") from None
+            size += len(chunk)
+            if size > limit:
+                raise PayloadTooLarge(f"body exceeds the limit of {limit:,} bytes")
+            chunks.append(chunk)
+    except ClientDisconnect:  # closed mid-body: a client event (499), not a server error
+        raise ClientGone(f"the client disconnected after {size:,} bytes of the body") from None
     body = decode_content(b"".join(chunks), request.headers.get("content-encoding"),
                           state.settings.max_decompressed_bytes)
     return body, time.monotonic() - started
 
 
+async def off_loop(function, *args):
+    """``function(*args)`` in a worker thread, so the event loop keeps serving (``/livez``, other
+    requests) while a large answer (a 44 MB JSON one) is encoded; ``deploy/livez_during_encode.py``
+    measures it against the code before."""
+    return await asyncio.to_thread(function, *args)
+
+
+JSON_ARRAY_CHUNK = 16_384
+"""Elements encoded per call by :func:`json_array`: ``tolist()`` and ``json.dumps`` are single C calls
+that hold the GIL throughout, so a 2-million-element tensor in one call would block the event loop
+even from a worker thread; in chunks, the loop gets the GIL back between them."""
+
+
+class RawJSON:
+    """JSON text already encoded (:func:`json_array`), spliced into the answer by :func:`json_bytes`."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: bytes):
+        self.text = text
+
+
+def json_array(array: np.ndarray) -> RawJSON:
+    """A flat JSON list of ``array``'s numbers, the same text ``json.dumps(array.tolist())`` gives
+    (compact), encoded :data:`JSON_ARRAY_CHUNK` elements at a time."""
+    flat = array.reshape(-1)
+    parts = [json.dumps(flat[i:i + JSON_ARRAY_CHUNK].tolist(), allow_nan=False, separators=(",", ":"))[1:-1].encode()
+             for i in range(0, flat.size, JSON_ARRAY_CHUNK)]
+    return RawJSON(b"[" + b",".join(parts) + b"]")
+
+
+def json_bytes(content: Any) -> bytes:
+    """``content`` as the JSON bytes Starlette's ``JSONResponse`` sends (compact, UTF-8, no NaN), with
+    every :class:`RawJSON` in it spliced in as its text."""
+    raws: list[bytes] = []
+    token = f"gssc-raw-{secrets.token_hex(8)}-"
+
+    def placeholder(value: Any) -> str:
+        if not isinstance(value, RawJSON):
+            raise TypeError(f"{type(value).__name__} is not JSON serializable")
+        raws.append(value.text)
+        return f"{token}{len(raws) - 1}"
+
+    text = json.dumps(content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":"),
+                      default=placeholder).encode("utf-8")
+    if not raws:
+        return text
+    pieces = text.split(f'"{token}'.encode())
+    out = [pieces[0]]
+    for piece in pieces[1:]:  # '<index>"<rest>'
+        index, _, rest = piece.partition(b'"')
+        out += [raws[int(index)], rest]
+    return b"".join(out)
+
+
+async def json_response(content: Any, headers: dict[str, str] | None = None) -> Response:
+    """A JSON answer whose body is serialised off the event loop (:func:`off_loop`)."""
+    return Response(await off_loop(json_bytes, content), media_type="application/json", headers=headers)
+
+
+def json_depth(body: bytes) -> int:
+    """The deepest nesting of objects and arrays in ``body`` (brackets inside strings do not count),
+    found without parsing: strings are cut out, the remaining brackets summed (+1 open, -1 close)."""
+    brackets = _JSON_STRING.sub(b"", body).translate(None, _NOT_BRACKETS)
+    if not brackets:
+        return 0
+    return int(np.cumsum(_DEPTH_STEP[np.frombuffer(brackets, dtype=np.uint8)], dtype=np.int64).max())
+
+
 def parse_json_object(body: bytes, what: str) -> dict[str, Any]:
-    """A JSON object from ``body``; 400 naming the problem otherwise."""
+    """A JSON object from ``body``; 400 naming the problem otherwise (malformed, not UTF-8, nested
+    deeper than :data:`MAX_JSON_DEPTH`, an integer of more digits than Python converts)."""
+    depth = json_depth(body)
+    if depth > MAX_JSON_DEPTH:
+        raise BadInput(f"{what}: JSON nested too deep: {depth} levels of objects or arrays, at most {MAX_JSON_DEPTH}")
     try:
         data = json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, int digit limit
         raise BadInput(f"{what}: malformed JSON ({exc})") from None
     if not isinstance(data, dict):
         raise BadInput(f"{what}: expected a JSON object, got {type(data).__name__}")

@@ -7,32 +7,35 @@ Models are the served refiners. Inputs (any subset that makes a request, batch `
 - ``scan``: FP32 ``[N, 4]`` or ``[1, N, 4]`` (one raw velodyne scan, voxelised server-side);
 - ``base_labels``: UINT8 ``[B, X, Y, Z]`` train ids or UINT16 raw ids (a client base prediction).
 
-Request parameters: ``base``, ``steps``, ``tta``, ``encoding`` (``train``|``raw``).
+Request parameters: ``base``, ``steps``, ``tta``, ``bev`` (``base``|``zero``), ``encoding`` (``train``|``raw``).
 Outputs: ``labels`` and ``bev`` (UINT8 train ids or UINT16 raw ids), ``base_labels``, ``confidence``
 (FP32). Errors are ``{"error": "..."}``.
 """
 
 from __future__ import annotations
 
-import asyncio
-import json
 import math
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Awaitable, Callable
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 
 from service import codecs
 from service.codecs import DecodedInput
 from service.errors import BadInput, NotFound, UnprocessableInput
-from service.inference import finish, resolve_key, run_inference
-from service.routes.deps import State, label_model, parse_json_object, read_body, require_token
+from service.inference import BatchKey, InferenceResult, finish, resolve_key, run_inferences
+from service.routes.deps import (
+    State, json_array, json_bytes, json_response, label_model, off_loop, parse_json_object, read_body,
+    refuse_simple_content_types, require_token,
+)
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol v2"], dependencies=[Depends(require_token)])
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
+_INFER_BODY = refuse_simple_content_types(f"application/json, or application/octet-stream with {HEADER_LENGTH}")
 SERVER_NAME = "gssc-serve"
 MODEL_VERSION = "1"
 DATATYPES: dict[str, np.dtype] = {
@@ -41,7 +44,14 @@ DATATYPES: dict[str, np.dtype] = {
     "INT64": np.dtype("<i8"), "FP16": np.dtype("<f2"), "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"),
 }
 INPUT_NAMES = ("occupancy", "scan", "base_labels")
-_REQUEST_PARAMETERS = {"base", "steps", "tta", "encoding", "binary_data_output", "timeout"}
+_REQUEST_PARAMETERS = {"base", "steps", "tta", "bev", "encoding", "binary_data_output", "timeout"}
+_PARAMETER_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "base": ((str,), "a string"), "steps": ((int,), "an integer"), "tta": ((str,), "a string"),
+    "bev": ((str,), "a string"), "encoding": ((str,), "a string"), "binary_data_output": ((bool,), "true or false"),
+    "timeout": ((int, float), "a number"),
+}
+MAX_DIMS = 8  # the inputs are at most [B, X, Y, Z]
+MAX_DIM = 2**31 - 1
 _OUTPUT_DATATYPE = {"train": "UINT8", "raw": "UINT16"}
 
 
@@ -89,6 +99,32 @@ async def model_metadata(name: str, state: State, version: str | None = None) ->
     }
 
 
+# int64/uint64 fields of the configuration: numbers in Triton's JSON (proto3 JSON would quote them)
+_CONFIG_INTEGERS = {"dims", "preferred_batch_size", "max_queue_delay_microseconds"}
+
+
+def _triton_json(value, key: str = ""):
+    if isinstance(value, dict):
+        return {k: _triton_json(v, k) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_triton_json(v, key) for v in value]
+    return int(value) if key in _CONFIG_INTEGERS and isinstance(value, str) else value
+
+
+@router.get("/models/{name}/config", summary="Model configuration (the Triton model configuration, JSON)")
+@router.get("/models/{name}/versions/{version}/config", summary="Model configuration (versioned)",
+            include_in_schema=False)
+async def model_config(name: str, state: State, version: str | None = None) -> dict:
+    """What ``tritonclient.http``'s ``get_model_config`` reads: the same ``ModelConfig`` the gRPC
+    ``ModelConfig`` RPC answers (``service.grpc_server.model_config``), as Triton writes it in JSON."""
+    from google.protobuf import json_format
+
+    from service.grpc_server import model_config as triton_model_config
+
+    config = triton_model_config(await model_metadata(name, state, version), state.settings)
+    return _triton_json(json_format.MessageToDict(config, preserving_proto_field_name=True))
+
+
 @router.get("/models/{name}/ready", summary="Model readiness")
 @router.get("/models/{name}/versions/{version}/ready", summary="Model readiness (versioned)")
 async def model_ready(name: str, state: State, version: str | None = None) -> dict:
@@ -118,11 +154,13 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
         raise BadInput("each input must be a JSON object with name, shape, datatype and data")
     name, shape, datatype = spec.get("name"), spec.get("shape"), spec.get("datatype")
     if not isinstance(name, str):
-        raise BadInput("an input has no name")
-    if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
-        raise BadInput(f"input {name!r}: shape must be a list of non-negative integers, got {shape!r}")
-    if datatype not in DATATYPES:
-        raise BadInput(f"input {name!r}: unsupported datatype {datatype!r}; known: {', '.join(DATATYPES)}")
+        raise BadInput("an input has no name (a string)")
+    if (not isinstance(shape, list) or len(shape) > MAX_DIMS
+            or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DIM for d in shape)):
+        raise BadInput(f"input {name!r}: shape must be a list of at most {MAX_DIMS} integers in 0..{MAX_DIM}, "
+                       f"got {_short(shape)}")
+    if not isinstance(datatype, str) or datatype not in DATATYPES:
+        raise BadInput(f"input {name!r}: unsupported datatype {_short(datatype)} (a string); known: {', '.join(DATATYPES)}")
     dtype = DATATYPES[datatype]
     count = math.prod(shape)
     parameters = spec.get("parameters") or {}
@@ -138,7 +176,7 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
         if size != count * dtype.itemsize:
             raise BadInput(f"input {name!r}: binary_data_size {size} does not match shape {shape} of {datatype} "
                            f"({count * dtype.itemsize} bytes)")
-        array = np.frombuffer(binary[offset:offset + size], dtype=dtype).reshape(shape)
+        array = _reshape(name, np.frombuffer(binary[offset:offset + size], dtype=dtype), shape)
         return name, array, offset + size
     if "data" not in spec:
         raise BadInput(f"input {name!r}: no data (JSON 'data' or binary_data_size)")
@@ -150,17 +188,32 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
     if array.dtype.kind not in "biuf" or array.size != count:
         raise BadInput(f"input {name!r}: data must hold {count} numbers for shape {shape}, got {array.size} "
                        f"values of kind {array.dtype.kind!r}")
-    if dtype.kind in "ui" and array.dtype.kind == "f":
+    if dtype.kind in "ui" and array.dtype.kind == "f" and array.size:  # [] parses as float64: no numbers at all
         raise BadInput(f"input {name!r}: {datatype} data holds non-integer numbers")
     if dtype.kind in "ui" and array.size and (array.min() < np.iinfo(dtype).min or array.max() > np.iinfo(dtype).max):
         raise BadInput(f"input {name!r}: values out of range for {datatype}")
-    return name, array.astype(dtype).reshape(shape), offset
+    return name, _reshape(name, array.astype(dtype), shape), offset
+
+
+def _reshape(name: str, array: np.ndarray, shape: list[int]) -> np.ndarray:
+    try:  # a shape with a zero may still name more elements than numpy can index
+        return array.reshape(shape)
+    except ValueError as exc:
+        raise BadInput(f"input {name!r}: shape {shape} is not a valid array shape ({exc})") from None
+
+
+def _short(value: Any, limit: int = 200) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for messages that quote client input."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text):,} characters)"
 
 
 def _frames(name: str, array: np.ndarray, per_frame: tuple[int, ...], what: str) -> list[np.ndarray]:
     """Split ``[B, *per_frame]`` (or ``[B, prod(per_frame)]``) into B frames."""
     size = int(np.prod(per_frame))
-    if array.ndim < 1 or array.shape[0] < 1 or array.size != array.shape[0] * size:
+    if array.ndim >= 1 and array.shape[0] == 0:
+        raise BadInput(f"input {name!r}: shape {list(array.shape)} is a batch of 0 frames; B must be at least 1")
+    if array.ndim < 1 or array.size != array.shape[0] * size:
         raise BadInput(f"input {name!r}: shape {list(array.shape)} is not [B, {', '.join(map(str, per_frame))}] ({what})")
     return [array[b].reshape(-1) for b in range(array.shape[0])]
 
@@ -210,15 +263,57 @@ def _decode_inputs(state, inputs: dict[str, tuple[str, np.ndarray]]) -> list[Dec
 
 
 def _requested_outputs(header: dict) -> list[tuple[str, bool]]:
-    default_binary = bool((header.get("parameters") or {}).get("binary_data_output", False))
+    default_binary = (header.get("parameters") or {}).get("binary_data_output", False)
     outputs = header.get("outputs")
-    if outputs is None:
+    if outputs is None or outputs == []:  # none named: labels (parse_outputs' default)
         return [("labels", default_binary)]
     if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
-        raise BadInput("outputs must be a list of objects with a name")
+        raise BadInput("outputs must be a list of objects with a name (a string)")
     names = codecs.parse_outputs([o["name"] for o in outputs])
-    binary = {o["name"]: bool((o.get("parameters") or {}).get("binary_data", default_binary)) for o in outputs}
+    binary = {}
+    for o in outputs:
+        params = o.get("parameters")
+        if params is None:
+            params = {}
+        if not isinstance(params, dict):
+            raise BadInput(f"output {o['name']!r}: parameters must be a JSON object, got {type(params).__name__}")
+        unknown = sorted(set(params) - {"binary_data"})
+        if unknown:
+            raise BadInput(f"output {o['name']!r}: unknown parameters {unknown}; known: ['binary_data']")
+        flag = params.get("binary_data", default_binary)
+        if not isinstance(flag, bool):
+            raise BadInput(f"output {o['name']!r}: parameter binary_data must be true or false, got {_short(flag)}")
+        binary[o["name"]] = flag
     return [(n, binary[n]) for n in names]
+
+
+def _check_header(header: dict) -> dict:
+    """The request's ``id`` and ``parameters`` checked before any work: types as the protocol and
+    this service define them, 400 naming the field otherwise. Returns the parameters."""
+    request_id = header.get("id")
+    if request_id is not None:
+        if not isinstance(request_id, str):
+            raise BadInput(f"id must be a string, got {type(request_id).__name__}")
+        try:
+            request_id.encode("utf-8")
+        except UnicodeEncodeError:
+            raise BadInput(f"id {_short(request_id)} is not valid UTF-8 text (it holds a lone surrogate)") from None
+    parameters = header.get("parameters")
+    if parameters is None:
+        parameters = {}
+    if not isinstance(parameters, dict):
+        raise BadInput(f"parameters must be a JSON object, got {type(parameters).__name__}")
+    unknown = sorted(set(parameters) - _REQUEST_PARAMETERS)
+    if unknown:
+        raise BadInput(f"unknown request parameters {_short(unknown)}; known: {sorted(_REQUEST_PARAMETERS)}")
+    for key, (types, what) in _PARAMETER_TYPES.items():
+        value = parameters.get(key)
+        if value is not None and (not isinstance(value, types) or (bool not in types and isinstance(value, bool))):
+            raise BadInput(f"parameter {key} must be {what}, got {_short(value)}")
+    encoding = parameters.get("encoding", "train")
+    if encoding not in _OUTPUT_DATATYPE:
+        raise BadInput(f"parameter encoding must be 'train' or 'raw', got {_short(encoding)}")
+    return parameters
 
 
 def _flat_parameters(meta: dict) -> dict:
@@ -233,22 +328,23 @@ def _flat_parameters(meta: dict) -> dict:
     return params
 
 
-@router.post("/models/{name}/infer", summary="Inference (JSON tensors or the binary tensor extension)",
-             openapi_extra={"requestBody": {"content": {"application/json": {"schema": {"type": "object"}},
-                                                        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
-                                            "required": True}})
-@router.post("/models/{name}/versions/{version}/infer", summary="Inference (versioned)", include_in_schema=False)
-async def infer(name: str, request: Request, state: State, version: str | None = None) -> Response:
-    started = time.monotonic()
-    _check_model(state, name, version)
-    body, _ = await read_body(request, state)
-    header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
-    parameters = header.get("parameters") or {}
-    if not isinstance(parameters, dict):
-        raise BadInput("parameters must be a JSON object")
-    unknown = sorted(set(parameters) - _REQUEST_PARAMETERS)
-    if unknown:
-        raise BadInput(f"unknown request parameters {unknown}; known: {sorted(_REQUEST_PARAMETERS)}")
+@dataclass
+class PreparedInference:
+    """A checked, decoded inference request: what to run and which outputs to answer. The HTTP route
+    and the gRPC service (service.grpc_server) both build it from the protocol's request shape."""
+
+    key: BatchKey
+    frames: list[DecodedInput]
+    outputs: list[tuple[str, bool]]  # (output name, as binary data)
+    encoding: str  # "train" | "raw"
+
+
+def prepare_inference(state, header: dict, binary: bytes, model: str,
+                      on_model: Callable[[str], None] | None = None) -> PreparedInference:
+    """Check an inference request (the protocol's JSON header, its binary tensor data) and decode its
+    inputs for ``model``: 400 naming the field otherwise, 404/422 from the model and parameter checks;
+    ``on_model`` learns the refiner as soon as it is resolved (before the inputs are decoded)."""
+    parameters = _check_header(header)
     raw_inputs = header.get("inputs")
     if not isinstance(raw_inputs, list) or not raw_inputs:
         raise BadInput("inputs must be a non-empty list of tensors")
@@ -265,47 +361,83 @@ async def infer(name: str, request: Request, state: State, version: str | None =
         raise BadInput(f"{len(binary) - offset} bytes of binary data belong to no input")
     requested = _requested_outputs(header)
     encoding = parameters.get("encoding", "train")
-    if encoding not in _OUTPUT_DATATYPE:
-        raise BadInput(f"parameter encoding must be 'train' or 'raw', got {encoding!r}")
-    steps = parameters.get("steps")
-    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool)):
-        raise BadInput(f"parameter steps must be an integer, got {steps!r}")
-    key = resolve_key(state, name, parameters.get("base"), steps, parameters.get("tta"), "base_labels" in inputs)
-    label_model(request, key.refiner)
+    key = resolve_key(state, model, parameters.get("base"), parameters.get("steps"), parameters.get("tta"),
+                      "base_labels" in inputs, parameters.get("bev"))
+    if on_model is not None:
+        on_model(key.refiner)
     frames = _decode_inputs(state, inputs)
     if len(frames) > state.settings.queue_size:
         raise BadInput(f"{len(frames)} frames in one request exceed the queue size of {state.settings.queue_size}; "
                        "split the batch")
-    decode_s = time.monotonic() - started
-    results = await asyncio.gather(*(run_inference(state, key, f, decode_s, request.is_disconnected) for f in frames))
+    return PreparedInference(key, frames, requested, encoding)
 
-    encode_started = time.monotonic()
-    out_specs, chunks = [], []
-    for out_name, as_binary in requested:
+
+async def run_prepared(state, prepared: PreparedInference, decode_s: float,
+                       is_disconnected: Callable[[], Awaitable[bool]] | None) -> list[InferenceResult]:
+    """Queue every frame of ``prepared`` and wait for the results, in order."""
+    return await run_inferences(state, prepared.key, prepared.frames, decode_s, is_disconnected)  # all frames or none
+
+
+def output_tensors(results: list[InferenceResult], prepared: PreparedInference) -> list[tuple[str, str, np.ndarray, bool]]:
+    """(name, datatype, array ``[B, ...]``, as binary) of every requested output; 422 for confidence
+    without a refiner step."""
+    tensors = []
+    for out_name, as_binary in prepared.outputs:
         if out_name == "confidence":
             if any(r.output.confidence is None for r in results):
                 raise UnprocessableInput("confidence needs at least one refiner step (steps >= 1)")
             array = np.stack([np.asarray(r.output.confidence, dtype="<f4") for r in results])
             datatype = "FP32"
         else:
-            array = np.stack([codecs.encode_labels(np.asarray(getattr(r.output, out_name)), encoding) for r in results])
-            datatype = _OUTPUT_DATATYPE[encoding]
+            array = np.stack([codecs.encode_labels(np.asarray(getattr(r.output, out_name)), prepared.encoding)
+                              for r in results])
+            datatype = _OUTPUT_DATATYPE[prepared.encoding]
+        tensors.append((out_name, datatype, array, as_binary))
+    return tensors
+
+
+def _encode_outputs(results: list[InferenceResult], prepared) -> tuple[list[dict], list[bytes]]:
+    """The response's output specs (JSON ``data`` lists or ``binary_data_size``) and binary chunks
+    (runs in a worker thread: :func:`service.routes.deps.off_loop`)."""
+    out_specs, chunks = [], []
+    for out_name, datatype, array, as_binary in output_tensors(results, prepared):
         spec: dict[str, Any] = {"name": out_name, "datatype": datatype, "shape": list(array.shape)}
         if as_binary:
             data = np.ascontiguousarray(array).tobytes()
             spec["parameters"] = {"binary_data_size": len(data)}
             chunks.append(data)
         else:
-            spec["data"] = array.reshape(-1).tolist()
+            spec["data"] = json_array(array)  # chunked: the event loop gets the GIL between chunks
         out_specs.append(spec)
+    return out_specs, chunks
+
+
+@router.post("/models/{name}/infer", summary="Inference (JSON tensors or the binary tensor extension)",
+             openapi_extra={"requestBody": {"content": {"application/json": {"schema": {"type": "object"}},
+                                                        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+                                            "required": True}},
+             dependencies=[_INFER_BODY])
+@router.post("/models/{name}/versions/{version}/infer", summary="Inference (versioned)", include_in_schema=False,
+             dependencies=[_INFER_BODY])
+async def infer(name: str, request: Request, state: State, version: str | None = None) -> Response:
+    started = time.monotonic()
+    _check_model(state, name, version)
+    body, _ = await read_body(request, state)
+    header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
+    prepared = prepare_inference(state, header, binary, name, on_model=lambda model: label_model(request, model))
+    decode_s = time.monotonic() - started
+    results = await run_prepared(state, prepared, decode_s, request.is_disconnected)
+
+    encode_started = time.monotonic()
+    out_specs, chunks = await off_loop(_encode_outputs, results, prepared)  # a JSON tensor can be 44 MB
     encode_s = time.monotonic() - encode_started
     meta, headers = finish(state, results[0], encode_s, started)
     response_header = {"model_name": name, "model_version": MODEL_VERSION, "outputs": out_specs,
                        "parameters": _flat_parameters(meta)}
-    if isinstance(header.get("id"), str):
+    if header.get("id") is not None:  # a string of valid UTF-8 (_check_header)
         response_header["id"] = header["id"]
     if not chunks:
-        return JSONResponse(response_header, headers=headers)
-    head = json.dumps(response_header).encode()
+        return await json_response(response_header, headers)
+    head = await off_loop(json_bytes, response_header)  # JSON tensors may sit beside the binary ones
     headers[HEADER_LENGTH] = str(len(head))
     return Response(head + b"".join(chunks), media_type="application/octet-stream", headers=headers)

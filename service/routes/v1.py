@@ -26,10 +26,14 @@ from service.codecs import DecodedInput
 from service.errors import BadInput, UnprocessableInput
 from service.inference import finish, resolve_key, run_inference
 from service.repository import card_summary
-from service.routes.deps import State, label_model, parse_json_object, read_body, require_token
+from service.routes.deps import (
+    State, json_response, label_model, media_type, off_loop, parse_json_object, read_body, refuse_simple_content_types,
+    reject_unknown_query, require_token,
+)
 from service.telemetry import DW_WINDOWS_S, window_label
 
-router = APIRouter(prefix="/v1", tags=["v1"], dependencies=[Depends(require_token)])
+# unknown query parameters are 400 (a typo such as ?step=100 must not silently run the default)
+router = APIRouter(prefix="/v1", tags=["v1"], dependencies=[Depends(require_token), Depends(reject_unknown_query)])
 
 BINARY = "application/octet-stream"
 
@@ -48,6 +52,7 @@ class CompleteJSONRequest(BaseModel):
     base: str | None = None
     steps: int | None = Field(None, ge=0, le=100)
     tta: Literal["none", "d4"] | None = None
+    bev: Literal["base", "zero"] | None = None
     outputs: list[str] | None = None
     encoding: Literal["train", "raw"] | None = None
 
@@ -64,8 +69,9 @@ _BINARY_BODY = {"content": {BINARY: {"schema": {"type": "string", "format": "bin
                 "required": True}
 
 
-def _params(model, base, steps, tta, outputs, encoding):
-    return {"model": model, "base": base, "steps": steps, "tta": tta, "outputs": outputs, "encoding": encoding}
+def _params(model, base, steps, tta, outputs, encoding, bev=None):
+    return {"model": model, "base": base, "steps": steps, "tta": tta, "outputs": outputs, "encoding": encoding,
+            "bev": bev}
 
 
 def _decode_json_inputs(req: CompleteJSONRequest, grid: codecs.Grid, max_points: int) -> DecodedInput:
@@ -106,11 +112,16 @@ def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[
     return arrays
 
 
+def _json_outputs(arrays: list[tuple[str, np.ndarray]]) -> dict[str, dict]:
+    return {name: {"dtype": str(arr.dtype), "shape": list(arr.shape), "data": codecs.b64encode(arr.tobytes())}
+            for name, arr in arrays}
+
+
 async def _complete(request: Request, state, body: bytes, started: float, query: dict,
                     binary_kind: str | None, binary_dtype: str | None) -> tuple:
     """Decode, run and return (result, output names, encoding, is_json). The decode stage runs from
     ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher."""
-    is_json = (request.headers.get("content-type") or "").split(";")[0].strip().lower() == "application/json"
+    is_json = media_type(request) == "application/json"
     if is_json:
         req = _validate(CompleteJSONRequest, parse_json_object(body, "/v1/complete"))
         params = {k: (getattr(req, k) if getattr(req, k) is not None else v) for k, v in query.items()}
@@ -122,12 +133,12 @@ async def _complete(request: Request, state, body: bytes, started: float, query:
     if req is not None:
         # names first: an unknown model is a 404 before any decoding work
         key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          req.base_labels is not None)
+                          req.base_labels is not None, params["bev"])
         label_model(request, key.refiner)
         decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
     else:
         key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          binary_kind == "base")
+                          binary_kind == "base", params["bev"])
         label_model(request, key.refiner)
         decoded = codecs.decode_binary_input(body, grid, binary_kind or "occupancy", binary_dtype,
                                              state.settings.max_scan_points)
@@ -137,6 +148,7 @@ async def _complete(request: Request, state, body: bytes, started: float, query:
 
 
 @router.post("/complete", openapi_extra={"requestBody": _BINARY_BODY},
+             dependencies=[refuse_simple_content_types(f"{BINARY} (or no Content-Type) or application/json")],
              summary="Complete one sweep: dense labels (+ BEV, confidence), binary or JSON",
              responses={200: {"content": {BINARY: {}, "application/json": {}}}})
 async def complete(
@@ -146,6 +158,9 @@ async def complete(
     base: Annotated[str | None, Query(description="base name, or 'client' with a base prediction in the body")] = None,
     steps: Annotated[int | None, Query(ge=0, le=100, description="refiner steps N (0 = base only)")] = None,
     tta: Annotated[Literal["none", "d4"] | None, Query(description="test-time augmentation")] = None,
+    bev: Annotated[Literal["base", "zero"] | None, Query(
+        description="the refiner's BEV condition: base (derived from the base, the default) or zero (all zeros, as "
+                    "the official no-TTA script conditions)")] = None,
     outputs: Annotated[str | None, Query(description="comma-separated: labels, bev, confidence, base_labels")] = None,
     encoding: Annotated[Literal["train", "raw"] | None, Query(description="labels as uint8 train ids or uint16 raw ids")] = None,
     input: Annotated[Literal["occupancy", "scan", "base"], Query(description="what the binary body holds")] = "occupancy",
@@ -154,17 +169,16 @@ async def complete(
     started = time.monotonic()
     body, _ = await read_body(request, state)
     result, names, encoding, is_json = await _complete(
-        request, state, body, started, _params(model, base, steps, tta, outputs, encoding), input, dtype)
+        request, state, body, started, _params(model, base, steps, tta, outputs, encoding, bev), input, dtype)
     encode_started = time.monotonic()
     arrays = _output_arrays(result.output, names, encoding)
     if is_json:
-        payload = {name: {"dtype": str(arr.dtype), "shape": list(arr.shape), "data": codecs.b64encode(arr.tobytes())}
-                   for name, arr in arrays}
+        payload = await off_loop(_json_outputs, arrays)  # base64 of every output, in a worker thread
         encode_s = time.monotonic() - encode_started
         meta, headers = finish(state, result, encode_s, started)
-        return JSONResponse({**meta, "encoding": encoding, "outputs": payload}, headers=headers)
+        return await json_response({**meta, "encoding": encoding, "outputs": payload}, headers)
     data = b"".join(arr.tobytes() for _, arr in arrays)
-    data, content_encoding = codecs.encode_content(data, request.headers.get("accept-encoding"))
+    data, content_encoding = await off_loop(codecs.encode_content, data, request.headers.get("accept-encoding"))
     encode_s = time.monotonic() - encode_started
     meta, headers = finish(state, result, encode_s, started)
     headers["X-GSSC-Outputs"] = ",".join(f"{n}:{a.dtype.name}:{'x'.join(map(str, a.shape))}" for n, a in arrays)
@@ -187,6 +201,7 @@ async def list_models(state: State) -> dict:
 
 
 @router.post("/evaluate", summary="Complete one sweep and score it against its ground truth",
+             dependencies=[refuse_simple_content_types("application/json")],
              openapi_extra={"requestBody": {"content": {"application/json": {
                  "schema": EvaluateRequest.model_json_schema()}}, "required": True}})
 async def evaluate(request: Request, state: State) -> JSONResponse:
@@ -204,7 +219,7 @@ async def evaluate(request: Request, state: State) -> JSONResponse:
     invalid = None
     if req.invalid is not None:
         invalid = codecs.decode_occupancy(codecs.b64decode(req.invalid, "invalid"), grid, "packed")
-    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None)
+    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None, req.bev)
     label_model(request, key.refiner)
     decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
     decode_s = time.monotonic() - started

@@ -1,4 +1,4 @@
-"""`gssc refine --server` through a real server process, and the Python client's two protocols:
+"""`gssc refine --server` through a real server process (HTTP and grpc://), and the Python client's two protocols:
 the server path writes the same bytes as the in-process run of the same refiner (batch of one,
 same thread count), and /v1/complete and the inference protocol return the same labels."""
 
@@ -42,7 +42,7 @@ def live_service(start_service, tmp_path_factory):
     repo = build_tiny_repository(tmp_path_factory.mktemp("refine-repo"), FULL_GRID)
     make_tiny_refiner(repo / REFINER_NAME)
     (repo / "deployment.json").write_text(json.dumps({"base": BASE_NAME, "refiner": REFINER_NAME}))
-    return start_service(repo, warmup_runs=0, torch_threads=2)
+    return start_service(repo, warmup_runs=0, torch_threads=2, grpc=True)
 
 
 @pytest.fixture(scope="module")
@@ -92,3 +92,18 @@ def test_render_through_the_server_draws_the_served_labels(live_service, served)
                  "--out", str(tmp_path / "files")]) == 0
     for panel in ("sweep.png", "base.png", "refined.png"):
         assert (tmp_path / "served" / panel).read_bytes() == (tmp_path / "files" / panel).read_bytes(), panel
+
+
+def test_refine_through_grpc_writes_the_same_bytes(live_service, served):
+    """`gssc refine --server grpc://HOST:PORT`: the gRPC protocol's ModelInfer, the same bytes as
+    through /v1/complete; the protocol names the model, so --model is required."""
+    tmp_path, keys = served
+    server = f"grpc://127.0.0.1:{live_service.settings['grpc_port']}"
+    assert _refine(tmp_path, "grpc", "--server", server, "--model", REFINER_NAME)["ok"]
+    rel = Path("sequences/11/predictions") / f"{keys[0].split('/')[1]}.label"
+    assert (tmp_path / "grpc" / rel).read_bytes() == (tmp_path / "remote" / rel).read_bytes()
+    proc = subprocess.run([sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp_path / "kitti"),
+                           "--base-predictions", str(tmp_path / "base"), "--output", str(tmp_path / "no-model"),
+                           "--split", "test", "--sequences", "11", "--server", server],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "give --model" in proc.stderr

@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
+from models.backends.paths import is_exact
 from models.semkitti import GRID_SHAPE, read_bits
 from service.repository import BUNDLED_REPOSITORY, DEPLOYMENT_FILE
 from support_service import metric_value
@@ -43,8 +44,10 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     described = httpx.get(f"{default_service.url}/v1/models", timeout=30).json()
     refiner = next(m for m in described["models"] if m["name"] == described["default_refiner"])
     path = refiner["execution_path"]
-    gate = json.loads((GATE_DIR / f"{refiner['name']}.json").read_text())["paths"]
-    assert path != "eager" and gate[path]["passed"], (path, gate.get(path))
+    gate_file = GATE_DIR / f"{refiner['name']}.json"
+    gate = json.loads(gate_file.read_text())["paths"] if gate_file.is_file() else {}
+    # a gated path, or an exact float32 one (the only kind auto takes on a CPU that emulates bfloat16)
+    assert path != "eager" and (is_exact(path) or gate[path]["passed"]), (path, gate.get(path))
     assert f"runs on execution path {path}" in default_service.log()
     metrics = httpx.get(f"{default_service.url}/metrics", timeout=30).text
     assert metric_value(metrics, "gssc_refiner_execution_path", model=refiner["name"], path=path) == 1

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import signal
 import threading
 import time
 
@@ -98,10 +97,9 @@ def test_graceful_shutdown_drains_accepted_requests(start_service, tiny_reposito
     for t in threads:
         t.join(120)
     assert results == [200, 200, 200]
-    # uvicorn finishes its graceful shutdown, then re-raises the SIGTERM it caught
-    assert code in (0, -signal.SIGTERM)
+    assert code == 0  # a drained shutdown is a normal end (service.server)
     log = service.log()
-    assert log.index("Shutting down") < log.rindex('"POST /v1/complete?steps=6 HTTP/1.1" 200')
+    assert log.index("signal SIGTERM: draining") < log.rindex('"POST /v1/complete?steps=6 HTTP/1.1" 200')
     assert "Application shutdown complete" in log
 
 

@@ -35,7 +35,7 @@ def repository(tmp_path_factory):
 def client(repository):
     settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, max_body_bytes=64 * 1024,
                                max_decompressed_bytes=64 * 1024, max_batch_size=2, max_wait_ms=2)
-    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+    with TestClient(create_app(settings), base_url="http://localhost", raise_server_exceptions=False) as c:
         wait_until_ready(c)
         yield c
 
@@ -261,7 +261,7 @@ def test_malformed_inference_protocol_json_is_400(client):
 
 def test_missing_token_is_401_when_one_is_configured(repository):
     settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, api_token="s3cret", warmup_runs=0)
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings), base_url="http://localhost") as c:
         assert c.get("/livez").status_code == 200  # health stays open for probes
         wait_until_ready(c)
         response = c.get("/v1/models")

@@ -150,3 +150,98 @@ def test_a_batch_returning_the_wrong_number_of_outputs_fails_every_request_once(
 
     outcomes = run(main())
     assert all(isinstance(o, RuntimeError) and "1 outputs for 2 inputs" in str(o) for o in outcomes)
+
+
+def test_close_sheds_at_once_what_cannot_finish_and_lets_the_running_batch_finish():
+    """Drain of 0.5 s with batches of 0.3 s (measured first): the running batch finishes past the
+    timeout if it must, the queued batch that cannot end by the deadline gets 503 at once."""
+
+    async def main():
+        gate = threading.Event()
+        rec = Recorder(delay_s=0.3)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=8)
+        batcher.start()
+        assert await batcher.wait(batcher.submit("a", 0, 30)) == 0  # measures the service time of "a"
+        rec.gate = gate
+        running = batcher.submit("a", 1, 30)
+        await asyncio.sleep(0.05)  # the worker takes it and blocks on the gate
+        queued = [batcher.submit("a", i, 30) for i in (2, 3)]
+        closing = asyncio.create_task(batcher.close(drain_timeout_s=0.5))
+        await asyncio.sleep(0.01)
+        shed_at_once = [it.future.done() for it in queued]
+        await asyncio.sleep(0.7)  # past the drain timeout: the running batch still runs
+        assert not closing.done() and not running.future.done()
+        gate.set()
+        await closing
+        return shed_at_once, running.future.result(), [it.future.exception() for it in queued]
+
+    shed_at_once, result, errors = run(main())
+    assert shed_at_once == [True, True]  # behind the running batch, each queued 0.3 s batch ends past the 0.5 s deadline
+    assert result == 2
+    assert all(isinstance(e, NotReady) and e.status == 503 and "drain timeout" in e.message for e in errors)
+
+
+def test_a_request_of_several_frames_is_admitted_whole_or_not_at_all():
+    async def main():
+        gate = threading.Event()
+        rec = Recorder(gate=gate)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=3)
+        batcher.start()
+        blocker = batcher.submit("a", 0, 5)
+        await asyncio.sleep(0.05)  # running: the queue is empty, 3 slots
+        one = batcher.submit("a", 1, 5)
+        with pytest.raises(QueueFull):
+            batcher.submit_many("a", [10, 11, 12], 5)  # 3 frames, 2 slots left
+        held = batcher.queued
+        two = batcher.submit_many("a", [2, 3], 5)  # the refused request held nothing: both fit
+        gate.set()
+        results = await batcher.wait_all([blocker, one, *two])
+        await batcher.close()
+        return held, results, rec
+
+    held, results, rec = run(main())
+    assert held == 1
+    assert results == [0, 2, 4, 6]
+    assert sorted(p for _, (p,) in rec.batches) == [0, 1, 2, 3]  # no frame of the refused request ran
+
+
+def test_started_work_is_answered_past_its_deadline_queued_work_is_not():
+    async def main():
+        rec = Recorder(delay_s=0.4)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=4)
+        batcher.start()
+        started = batcher.submit("a", 1, 0.1)
+        await asyncio.sleep(0.02)
+        queued = batcher.submit("a", 2, 0.1)
+        outcomes = await asyncio.gather(batcher.wait(started), batcher.wait(queued), return_exceptions=True)
+        await batcher.close()
+        return outcomes, rec
+
+    (result, error), rec = run(main())
+    assert result == 2  # 0.4 s of work against a 0.1 s deadline: it had started, so it is answered
+    assert isinstance(error, DeadlineExceeded) and "had not started" in error.message
+    assert [p for _, p in rec.batches] == [[1]]  # the queued one was skipped
+
+
+def test_retry_after_is_the_predicted_wait_for_the_work_ahead():
+    from service.inference import BatchKey
+
+    async def main():
+        gate = threading.Event()
+        batcher = Batcher(Recorder(gate=gate), max_batch_size=2, max_wait_s=0.0, queue_size=4)
+        batcher.start()
+        key = BatchKey("m", "b", 3, "none")
+        batcher.observe(key, 4.0)
+        assert batcher.service_s(key._replace(steps=7)) == pytest.approx(8.0)  # (7 + 1) / (3 + 1) x 4 s
+        assert batcher.service_s(key._replace(refiner="other")) == pytest.approx(4.0)  # another model: the mean
+        running = batcher.submit(key, 0, 30)
+        await asyncio.sleep(0.05)  # runs, ~4 s left
+        queued = [batcher.submit(key, i, 30) for i in range(1, 5)]  # two batches of 2 behind it
+        with pytest.raises(QueueFull) as excinfo:
+            batcher.submit(key, 9, 30)
+        gate.set()
+        await batcher.wait_all([running, *queued])
+        await batcher.close()
+        return int(excinfo.value.headers["Retry-After"])
+
+    assert run(main()) == 12  # ~3.95 s left of the running batch + 2 x 4 s, rounded up

@@ -10,14 +10,14 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import ServiceSettings
-from support_service import SMALL_GRID, build_tiny_repository
+from support_service import SMALL_GRID, build_tiny_repository, load_failure
 
 
 def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
     repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
     settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, warmup_runs=1, warmup_delay_s=1.5)
     timeline = []
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(settings), base_url="http://localhost") as client:
         early = client.post("/v1/complete", content=bytes(SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8))
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -35,19 +35,6 @@ def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
     assert readiness[0] == 503 and readiness[-1] == 200
     assert len(readiness) > 5  # the warm-up delay was observed as a run of 503s
     assert readiness.index(200) == len(readiness) - 1  # once ready, it stays ready
-
-
-def load_failure(settings: ServiceSettings) -> str:
-    """Start the app, wait until loading has failed, check liveness stays up; the readiness error."""
-    with TestClient(create_app(settings)) as client:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and "failed" not in client.get("/readyz").text:
-            time.sleep(0.05)
-        response = client.get("/readyz")
-        assert response.status_code == 503
-        assert client.get("/livez").status_code == 200
-        assert client.get("/v1/models").status_code == 503
-        return response.json()["error"]
 
 
 def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):

@@ -1,0 +1,66 @@
+"""The uvicorn server ``gssc serve`` runs: uvicorn's own, with a drain that keeps its promise.
+
+On SIGTERM (or SIGINT):
+
+1. readiness answers 503 at once (the signal handler marks the service as draining);
+2. the listener stays open while the batcher drains: new inference requests get a JSON 503 with
+   ``Retry-After``, running batches finish, queued requests that cannot be served within
+   ``drain_timeout_s`` get a JSON 503 (:meth:`service.batching.Batcher.close`);
+3. then uvicorn's graceful shutdown closes the listener and waits for the answers being written,
+   bounded by its own timeout (:func:`graceful_timeout_s`, above the drain timeout), so it never
+   cancels a request the batcher is still answering;
+4. the process exits 0: a drained shutdown is a normal end (uvicorn would re-raise the signal and
+   end with 143 under Kubernetes).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+
+import uvicorn
+
+from service.settings import ServiceSettings
+
+logger = logging.getLogger(__name__)
+
+SHUTDOWN_MARGIN_S = 5
+"""Seconds uvicorn's graceful shutdown may take beyond the drain timeout (answers still being
+written, a request still reading its body); the Kubernetes grace period adds it too."""
+
+
+def graceful_timeout_s(settings: ServiceSettings) -> int:
+    """uvicorn's ``timeout_graceful_shutdown``: above the drain timeout, so uvicorn never cancels a
+    request task (a plain-text 500) while the batcher still answers it."""
+    return math.ceil(settings.drain_timeout_s) + SHUTDOWN_MARGIN_S
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server with the service's drain before uvicorn's own shutdown, and exit 0."""
+
+    def __init__(self, config: uvicorn.Config, app):
+        super().__init__(config)
+        self.service = app.state.service
+
+    def handle_exit(self, sig: int, frame) -> None:
+        # not recorded in _captured_signals: uvicorn would re-raise it after shutdown (exit 143)
+        if self.should_exit and sig == signal.SIGINT:
+            self.force_exit = True
+            return
+        if not self.should_exit:
+            logger.info("signal %s: draining for up to %.1f s", signal.Signals(sig).name,
+                        self.service.settings.drain_timeout_s)
+        self.service.draining = True  # readiness and new requests answer 503 from now on
+        self.should_exit = True
+
+    async def shutdown(self, sockets=None) -> None:
+        await self.service.drain()  # the listener is still open: new requests get a JSON 503
+        await super().shutdown(sockets)
+
+
+def serve(app, settings: ServiceSettings) -> None:
+    """Run ``app`` (from :func:`service.app.create_app`) until SIGTERM/SIGINT, then drain and return."""
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                            timeout_graceful_shutdown=graceful_timeout_s(settings))
+    DrainingServer(config, app).run()

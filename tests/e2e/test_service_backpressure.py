@@ -1,0 +1,134 @@
+"""Honest backpressure on a REAL uvicorn process (32 x 32 x 16 grid, tiny random-weight models, eager,
+one request per batch):
+
+- a 429's ``Retry-After`` is the predicted wait for the work ahead (the measured service time of the
+  request's model and step count times the queue ahead): it lies within a factor of 2 of the wait
+  measured until that work has been answered, also on a cold server (the warm-up's timing);
+- an OIP request of several frames that does not fit the queue is refused whole and holds no slot:
+  single requests sent right after it are admitted;
+- a request whose batch has started is answered (200) past its deadline; one still queued at its
+  deadline gets 504 and its work never runs.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from support_service import REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+
+pytestmark = pytest.mark.slow
+
+STEPS = 8  # about 1.5-2.7 s a request on the shared 2-core CPU
+QUEUE = 3
+
+
+@pytest.fixture(scope="module")
+def body() -> bytes:
+    return np.packbits(sparse_occupancy(SMALL_GRID, seed=7)).tobytes()
+
+
+def in_flight(service) -> float:
+    return metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_requests_in_flight")
+
+
+def wait_in_flight(service, count: int) -> None:
+    deadline = time.monotonic() + 60
+    while in_flight(service) < count:
+        assert time.monotonic() < deadline, f"{count} requests were never in flight together"
+        time.sleep(0.02)
+
+
+def send_in_background(url: str, body: bytes, count: int, answers: list) -> list[threading.Thread]:
+    def one() -> None:
+        answers.append(httpx.post(url, content=body, params={"steps": STEPS}, timeout=120))
+
+    threads = [threading.Thread(target=one) for _ in range(count)]
+    for t in threads:
+        t.start()
+    return threads
+
+
+@pytest.fixture(scope="module")
+def service(start_service, tiny_repository_small_grid):
+    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=QUEUE,
+                         warmup_runs=1, torch_threads=1, request_deadline_s=120)
+
+
+def _retry_after_and_wait_when_full(service, body, label: str) -> tuple[int, float]:
+    """Fill ``service`` (one running, the queue full), send one more request: it must be refused with a
+    Retry-After within a factor of 2 of the time until the work ahead of it was answered (all 200)."""
+    url = f"{service.url}/v1/complete"
+    answers: list[httpx.Response] = []
+    threads = send_in_background(url, body, 1 + QUEUE, answers)  # one running, the queue full
+    wait_in_flight(service, 1 + QUEUE)
+    refused_at = time.monotonic()
+    refused = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60)
+    assert "queue full" in error_of(refused, 429)
+    retry_after = int(refused.headers["retry-after"])
+    for t in threads:
+        t.join(120)
+    waited = time.monotonic() - refused_at  # until the work ahead of it was answered
+    print(f"{label}: Retry-After {retry_after} s, waited {waited:.2f} s")
+    assert [r.status_code for r in answers] == [200] * (1 + QUEUE)
+    assert retry_after / 2 <= waited <= 2 * retry_after, (retry_after, waited)
+    return retry_after, waited
+
+
+def test_retry_after_is_within_a_factor_of_2_of_the_measured_wait(service, body):
+    url = f"{service.url}/v1/complete"
+    for _ in range(2):  # measure the service time of this model and step count
+        assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
+    retry_after, waited = _retry_after_and_wait_when_full(service, body, "warm")
+    assert retry_after >= 3  # 3 queued requests of > 1 s each ahead, plus the running one's remainder
+
+
+def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny_repository_small_grid, body):
+    """No request served yet: the estimate comes from the warm-up's timed run (N = 1), scaled to the
+    request's step count by (N + 1) / 2; it still lies within a factor of 2 of the measured wait."""
+    cold = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=QUEUE,
+                         warmup_runs=2, torch_threads=1, request_deadline_s=120)
+    _retry_after_and_wait_when_full(cold, body, "cold")
+
+
+def test_a_refused_multi_frame_request_holds_no_queue_slot(service, body):
+    url = f"{service.url}/v1/complete"
+    answers: list[httpx.Response] = []
+    threads = send_in_background(url, body, 2, answers)  # one running, one queued: 2 of 3 slots free
+    wait_in_flight(service, 2)
+    frames = np.frombuffer(body * QUEUE, dtype=np.uint8).reshape(QUEUE, -1)
+    request = {"parameters": {"steps": 1},
+               "inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": list(frames.shape),
+                           "data": frames.reshape(-1).tolist()}]}
+    refused = httpx.post(f"{service.url}/v2/models/{REFINER_NAME}/infer", json=request, timeout=60)
+    assert "queue full" in error_of(refused, 429) and int(refused.headers["retry-after"]) >= 1
+    assert in_flight(service) == 2  # none of its 3 frames stayed queued
+    threads += send_in_background(url, body, 2, answers)  # the 2 free slots are still free
+    for t in threads:
+        t.join(120)
+    assert [r.status_code for r in answers] == [200] * 4, [(r.status_code, r.text[:200]) for r in answers]
+
+
+def test_started_work_is_answered_past_its_deadline(start_service, tiny_repository_small_grid, body):
+    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=4,
+                            warmup_runs=1, torch_threads=1, request_deadline_s=0.5)
+    url = f"{service.url}/v1/complete"
+    answers: list[httpx.Response] = []
+    threads = send_in_background(url, body, 1, answers)  # starts at once, runs > 1 s
+    deadline = time.monotonic() + 30
+    while metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_batch_size_count") < 1:
+        assert time.monotonic() < deadline, "the first request never started"
+        time.sleep(0.01)
+    queued = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60)  # waits behind it
+    for t in threads:
+        t.join(60)
+    (started,) = answers
+    assert started.status_code == 200, started.text[:300]
+    assert float(started.headers["server-timing"].split("total;dur=")[1]) / 1000 > 0.5  # answered past 0.5 s
+    assert "had not started" in error_of(queued, 504)
+    metrics = httpx.get(f"{service.url}/metrics", timeout=10).text
+    assert metric_value(metrics, "gssc_batch_size_count") == 1  # the queued request's work never ran
