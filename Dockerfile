@@ -7,6 +7,8 @@
 # The torch wheel comes from the PyTorch index of the chosen variant; everything else from PyPI.
 # The service runs as an unprivileged user and binds 0.0.0.0 inside the container only; the device
 # setting follows the variant (GSSC_DEVICE=cpu or cuda, the torch device names).
+# Bound to 0.0.0.0 the service answers IP-address and loopback Host headers only: a DNS name in front of
+# it (a proxy, an ingress) goes into GSSC_ALLOWED_HOSTS (docs/service.md, closed by default).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -42,10 +44,16 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     GSSC_HOST=0.0.0.0 \
     GSSC_PORT=8000 \
+    GSSC_GRPC_PORT=8001 \
+    GSSC_COMPILE_CACHE_DIR=/home/gssc/.cache/gssc/inductor \
     GSSC_DEVICE=${VARIANT}
 USER 10001:10001
 WORKDIR /home/gssc
+# compiled kernels of the compiling execution paths: mount a volume here so a new container skips the compile
+VOLUME ["/home/gssc/.cache/gssc"]
+# HTTP (REST, OIP) and gRPC (KServe v2 / Triton)
 EXPOSE 8000
+EXPOSE 8001
 # Ready (models loaded and warmed) is the container's health; warm-up gets a generous start period.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=180s --retries=3 \
   CMD ["python", "-c", "import os, sys, urllib.request; port = os.environ.get('GSSC_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(f'http://127.0.0.1:{port}/v2/health/ready', timeout=4).status == 200 else 1)"]

@@ -3,8 +3,11 @@
 ``gssc profile --model NAME --grid XxYxZ [--json FILE] [--paths a,b,...] [--weights DIR] [--repeats N]``
 
 Runs the float32 eager reference and each candidate path on the same inputs, interleaved round by round
-(the shared machine's speed drifts, so every path sees the same drift), and prints per path the median
-``seconds``, the ``speedup`` over the reference (reference median / path median), the peak RSS growth
+(the shared machine's speed drifts, so every path sees the same drift; the first path of a round rotates),
+and prints per path the median ``seconds``, the ``paired_speedup`` over the reference (the median of the
+per-round ratios reference / path, with their spread; ``speedup`` = reference median / path median is kept
+in the JSON), the reference's own first call, timed before any other path was built, and a warning when its
+timed rounds drift more than 20 % from it (``reference_drift``), the peak RSS growth
 during its calls, the achieved GFLOP/s (the dense network's nominal FLOPs / seconds, so a path that does
 less arithmetic shows its effective rate) and that rate's fraction of the measured machine peak of the
 path's compute dtype (a large matmul and a large Conv3d, measured in the same run), plus its label
@@ -32,6 +35,26 @@ from tqdm import tqdm
 log = logging.getLogger(__name__)
 
 DEFAULT_REAL_SWEEP = ("08", "000000")
+DRIFT_TOLERANCE = 0.20  # the reference's timed rounds may differ this much from its first call
+
+
+def paired_ratios(reference: list[float], candidate: list[float]) -> dict:
+    """Per-round speed-ups ``reference[r] / candidate[r]`` of two paths timed in the same rounds, with their
+    median and spread: each ratio compares calls made moments apart, so the machine's drift cancels."""
+    if len(reference) != len(candidate) or not reference:
+        raise ValueError("paired ratios need the same, non-zero number of rounds for both paths")
+    ratios = [r / c for r, c in zip(reference, candidate)]
+    return {"ratios": ratios, "median": statistics.median(ratios), "min": min(ratios), "max": max(ratios)}
+
+
+def reference_drift(first_call_s: float, rounds_s: list[float], tolerance: float = DRIFT_TOLERANCE) -> dict:
+    """How far the reference's timed rounds (median) moved from its own first call, measured before any
+    other path was built. ``flagged`` when more than ``tolerance``: the other paths' presence (caches,
+    compiled code, memory) changed the reference, and ratios against it are suspect."""
+    median = statistics.median(rounds_s)
+    drift = median / first_call_s - 1.0
+    return {"first_call_s": first_call_s, "rounds_median_s": median, "drift": drift, "tolerance": tolerance,
+            "flagged": abs(drift) > tolerance}
 
 
 def parse_grid(text: str) -> tuple[int, int, int]:
@@ -213,7 +236,8 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
                 repeats: int = 3, measure_peaks: bool = True, widen_from: str | None = None) -> dict:
     """Measure and return the profile dict (the ``--json`` content)."""
     from models.backends.paths import (
-        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, is_exact, paths_for, select_default_path,
+        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, is_exact, native_bf16, paths_for,
+        select_default_path,
     )
     from models.backends.peak import measure_peaks as _measure_peaks
     from models.fidelity import denoiser_inputs, load_gate_results
@@ -229,13 +253,16 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
     log.info("profile %s at %s: %.1f GFLOP nominal per forward; paths %s", model_desc, grid, flop, names)
 
     peaks = _measure_peaks() if measure_peaks else None
-    backends, warmup, errors, rss, outputs = {}, {}, {}, {}, {}
+    backends, warmup, first_call, errors, rss, outputs = {}, {}, {}, {}, {}, {}
+    # the reference first, alone: its first call is timed before any other path exists
     for name in tqdm(names, desc="build + warm-up", leave=False):
         try:
             start = time.perf_counter()
             with PeakRSS() as mem:
                 backends[name] = build_backend(name, model, device, grid=grid)
+                called = time.perf_counter()
                 outputs[name] = backends[name](*inputs)
+            first_call[name] = time.perf_counter() - called
             warmup[name] = time.perf_counter() - start
             rss[name] = mem.growth_mb
         except Exception as exc:
@@ -246,8 +273,11 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         raise RuntimeError(f"the reference path {reference!r} failed: {errors.get(reference)}")
 
     times = {name: [] for name in backends}
-    for _ in tqdm(range(repeats), desc="rounds", leave=False):
-        for name, backend in backends.items():
+    order = list(backends)
+    for r in tqdm(range(repeats), desc="rounds", leave=False):
+        # every path once per round (ABAB...), the starting path rotated so none always follows the same one
+        for name in order[r % len(order):] + order[: r % len(order)]:
+            backend = backends[name]
             fresh = [v.clone() for v in inputs]  # a new request each call: no path may reuse conditioning
             with PeakRSS() as mem:
                 start = time.perf_counter()
@@ -258,6 +288,11 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
 
     ref_seconds = statistics.median(times[reference])
     ref_best = min(times[reference])
+    drift = reference_drift(first_call[reference], times[reference])
+    if drift["flagged"]:
+        log.warning("the reference %s drifted %+.0f%% from its first call (%.3f s) to its timed rounds (median %.3f s): "
+                    "speed-ups against it are suspect", reference, 100 * drift["drift"], drift["first_call_s"],
+                    drift["rounds_median_s"])
     ref_labels = outputs[reference].argmax(1)
     rows = []
     for name in names:
@@ -268,8 +303,13 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         dtype = compute_dtype_of(name)
         gflops = flop / seconds
         peak = peaks.for_dtype(dtype) if peaks else None
+        paired = paired_ratios(times[reference], times[name])
         rows.append({
             "name": name, "seconds": seconds, "speedup": ref_seconds / seconds, "peak_rss_mb": rss[name],
+            # the figure to quote: median of the per-round paired ratios, with their spread
+            "paired_speedup": paired["median"], "paired_speedup_min": paired["min"],
+            "paired_speedup_max": paired["max"], "paired_ratios": paired["ratios"],
+            "first_call_seconds": first_call[name],
             # best of the rounds: on a shared machine, contention only ever adds time
             "best_seconds": min(times[name]), "best_speedup": ref_best / min(times[name]),
             "gflops": gflops, "peak_fraction": (gflops / peak) if peak else None,
@@ -287,10 +327,11 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         # what this run's times say the default should be (SPEED_ORDER is kept in line with it)
         "fastest_allowed": min(allowed, key=lambda r: r["seconds"])["name"] if allowed else None,
         "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
-        "reference": reference, "repeats": repeats, "nominal_gflop": flop,
+        "reference": reference, "repeats": repeats, "nominal_gflop": flop, "reference_drift": drift,
         "peaks_gflops": peaks.to_dict() if peaks else None,
         "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "loadavg_1min": os.getloadavg()[0]},
+                    "torch": torch.__version__, "loadavg_1min": os.getloadavg()[0],
+                    "native_bf16": native_bf16()[1]},
         "command": "gssc " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("gssc") else None,
         "paths": rows,
     }
@@ -345,15 +386,21 @@ def format_table(result: dict) -> str:
         p = result["peaks_gflops"]
         lines.append(f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "
                      f"Conv3d fp32 {p['conv3d_fp32']:.0f}, bf16 {p['conv3d_bf16']:.0f}")
-    lines.append(f"{'path':<20}{'seconds':>9}{'speedup':>9}{'best s':>9}{'best x':>9}{'peak MB':>9}{'GFLOP/s':>9}"
+    drift = result.get("reference_drift")
+    if drift:
+        lines.append(f"reference first call {drift['first_call_s']:.3f} s, timed rounds median {drift['rounds_median_s']:.3f} s "
+                     f"({100 * drift['drift']:+.0f}%)" + ("  ** DRIFT over the tolerance: ratios are suspect **"
+                                                          if drift["flagged"] else ""))
+    lines.append(f"{'path':<20}{'seconds':>9}{'paired x':>9}{'spread':>14}{'best s':>9}{'peak MB':>9}{'GFLOP/s':>9}"
                  f"{'of peak':>9}{'agree':>9}{'warm-up s':>11}")
     for row in result["paths"]:
         if "error" in row:
             lines.append(f"{row['name']:<20}  unavailable: {row['error']}")
             continue
         frac = f"{100 * row['peak_fraction']:.0f}%" if row.get("peak_fraction") is not None else "-"
-        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['speedup']:>8.2f}x{row['best_seconds']:>9.3f}"
-                     f"{row['best_speedup']:>8.2f}x{row['peak_rss_mb']:>9.0f}"
+        spread = f"{row['paired_speedup_min']:.2f}-{row['paired_speedup_max']:.2f}x"
+        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['paired_speedup']:>8.2f}x{spread:>14}"
+                     f"{row['best_seconds']:>9.3f}{row['peak_rss_mb']:>9.0f}"
                      f"{row['gflops']:>9.0f}{frac:>9}{100 * row['agreement']:>8.3f}%{row['warmup_seconds']:>11.1f}")
     return "\n".join(lines)
 

@@ -26,16 +26,26 @@ spec:
         runAsGroup: 10001
         fsGroup: 10001
         seccompProfile: {type: RuntimeDefault}
-      terminationGracePeriodSeconds: 45  # > the service's drain timeout (30 s): in-flight requests finish
+      # preStop sleep (5 s: the endpoint removal reaches the proxies while the pod still serves) + the
+      # drain (GSSC_DRAIN_TIMEOUT_S, 30 s) + uvicorn's margin after it (service.server.SHUTDOWN_MARGIN_S, 5 s)
+      # + one batch already running at SIGTERM (10 s here), which always finishes
+      terminationGracePeriodSeconds: 50
       containers:
         - name: gssc-serve
           image: gssc-serve:cpu
           imagePullPolicy: IfNotPresent
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}
+            - {name: grpc, containerPort: 8001, protocol: TCP}
           env:
             - {name: GSSC_HOST, value: "0.0.0.0"}
+            # Host names the pods answer besides IP addresses (probes, scrapes) and loopback: the Service's DNS names
+            - {name: GSSC_ALLOWED_HOSTS, value: "gssc-serve,*.svc,*.svc.cluster.local"}
             - {name: GSSC_PORT, value: "8000"}
+            - {name: GSSC_GRPC_PORT, value: "8001"}
+            # compiled kernels survive container restarts in the pod (a PersistentVolume keeps them across pods)
+            - {name: GSSC_COMPILE_CACHE_DIR, value: /var/cache/gssc/inductor}
+            - {name: GSSC_DRAIN_TIMEOUT_S, value: "30"}
             - {name: GSSC_DEVICE, value: cpu}
             - {name: GSSC_TORCH_THREADS, value: "4"}
             - {name: GSSC_MAX_BATCH_SIZE, value: "1"}
@@ -49,6 +59,10 @@ spec:
             capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: tmp, mountPath: /tmp}
+            - {name: compile-cache, mountPath: /var/cache/gssc}
+          lifecycle:
+            preStop:
+              exec: {command: [sleep, "5"]}
           startupProbe:
             httpGet: {path: /v2/health/ready, port: http}
             periodSeconds: 10
@@ -65,4 +79,6 @@ spec:
             failureThreshold: 6
       volumes:
         - name: tmp
+          emptyDir: {}
+        - name: compile-cache
           emptyDir: {}

@@ -9,3 +9,4 @@ spec:
   selector: {app.kubernetes.io/name: gssc-serve}
   ports:
     - {name: http, port: 80, targetPort: http, protocol: TCP}
+    - {name: grpc, port: 8001, targetPort: grpc, protocol: TCP}

@@ -306,11 +306,35 @@ for _path in (
 REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 
 # Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
+# The CPU order holds where the CPU computes bfloat16 natively (AVX-512-BF16 or AMX: the Xeon the gates
+# and profiles of docs/performance.md were taken on). Elsewhere (AVX2 only, e.g. AMD Zen 3) oneDNN
+# emulates bfloat16 and every bf16 path is far slower than float32 (compile_bf16 took 122 s per
+# full-grid forward against eager float32's 4.3 s on an EPYC with AVX2): the automatic selection then
+# skips them (see :func:`native_bf16`), and they stay available by name.
 SPEED_ORDER = {
     "cpu": ["compile_bf16", "fast_bf16_compile", "fast_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
             "channels_last", "onnxruntime", "eager"],
     "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
 }
+
+
+def native_bf16() -> tuple[bool, str]:
+    """Whether this CPU computes bfloat16 natively (AVX-512-BF16 or AMX tiles, as torch's CPU capability
+    checks report them), and the reason in words."""
+    cpu = getattr(torch, "cpu", None)
+
+    def check(name: str) -> bool:
+        fn = getattr(cpu, name, None)
+        try:
+            return bool(fn()) if fn is not None else False
+        except Exception:  # pragma: no cover - depends on the build
+            return False
+
+    found = [label for fn, label in (("_is_avx512_bf16_supported", "AVX-512-BF16"), ("_is_amx_tile_supported", "AMX"))
+             if check(fn)]
+    if found:
+        return True, f"native bfloat16 ({' and '.join(found)})"
+    return False, "no native bfloat16 on this CPU (neither AVX-512-BF16 nor AMX): bf16 paths are emulated"
 
 
 def _ensure_registered() -> None:
@@ -327,7 +351,8 @@ def paths_for(device: str) -> list[str]:
 
 
 def select_default_path(device: str = "cpu", model: str | None = None, gate_results: dict | None = None,
-                        speed_order: list[str] | None = None, weights_sha256: str | None = None) -> str:
+                        speed_order: list[str] | None = None, weights_sha256: str | None = None,
+                        native_bf16_cpu: bool | None = None) -> str:
     """The fastest path for ``device`` that is available and allowed for ``model``.
 
     Allowed: an exact float32 path (:func:`is_exact`) unless a stored gate result says it failed; any
@@ -335,6 +360,8 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     (``gate_results`` ``{path: {"passed": bool, ...}}``, read by :func:`models.fidelity.load_gate_results`
     when not given; with ``weights_sha256``, the checkpoint's, only a result measured on those weights
     counts). ``speed_order`` (fastest first) defaults to :data:`SPEED_ORDER` of the device kind.
+    On a CPU without native bfloat16 (``native_bf16_cpu``, detected by :func:`native_bf16` when None)
+    the bfloat16 CPU paths are skipped: emulated, they are slower than float32.
     Never returns a path that failed the gate or, unless exact, was never gated."""
     _ensure_registered()
     kind = torch.device(device).type
@@ -342,12 +369,16 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
         from models.fidelity import load_gate_results
 
         gate_results = load_gate_results(model, weights_sha256=weights_sha256) if model else {}
+    if kind == "cpu" and native_bf16_cpu is None:
+        native_bf16_cpu = native_bf16()[0]
     for name in speed_order or SPEED_ORDER.get(kind, []):
         if name not in EXECUTION_PATHS:
             continue
         path = EXECUTION_PATHS.get(name)
         if path.device != kind or not path.available()[0]:
             continue
+        if kind == "cpu" and not native_bf16_cpu and compute_dtype_of(name) == torch.bfloat16:
+            continue  # emulated bfloat16: slower than float32 here
         result = gate_results.get(name)
         if result is not None:
             if result.get("passed", False):
@@ -381,7 +412,7 @@ def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str 
     if name == AUTO:
         name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None),
                                    weights_sha256=weights_sha256)
-        log.info("execution path auto -> %s", name)
+        log.info("execution path auto -> %s (%s)", name, native_bf16()[1] if torch.device(device).type == "cpu" else device)
     path = EXECUTION_PATHS.get(name)
     kind = torch.device(device).type
     if path.device != kind:

@@ -49,7 +49,7 @@ def get_routes(app):
 
 @pytest.fixture(scope="module")
 def http(app):
-    return TestClient(app)  # no `with`: the lifespan (model loading) does not run, as before warm-up
+    return TestClient(app, base_url="http://localhost")  # no `with`: the lifespan (model loading) does not run, as before warm-up
 
 
 def _docs(name):
@@ -73,6 +73,12 @@ def test_deployment_probes_and_ports_point_at_real_routes(name, get_routes, http
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
     env = {e["name"]: e["value"] for e in c["env"]}
     assert int(env["GSSC_PORT"]) == ports["http"] and env["GSSC_HOST"] == "0.0.0.0"
+    assert int(env["GSSC_GRPC_PORT"]) == ports["grpc"]
+    # the compile cache on a writable volume (the root filesystem is read-only)
+    mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
+    assert c["securityContext"]["readOnlyRootFilesystem"] is True
+    assert any(env["GSSC_COMPILE_CACHE_DIR"].startswith(path + "/") for path in mounts.values())
+    assert {v["name"] for v in pod["spec"]["volumes"]} >= set(mounts)
     assert set(env) <= {f"GSSC_{f.upper()}" for f in ServiceSettings.model_fields}, "env names a setting that does not exist"
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         get = c[probe]["httpGet"]
@@ -91,6 +97,32 @@ def test_deployment_probes_and_ports_point_at_real_routes(name, get_routes, http
         assert c["resources"]["limits"]["nvidia.com/gpu"] == 1 and env["GSSC_DEVICE"] == "cuda"
 
 
+@pytest.mark.parametrize("name", ["deployment.yaml", "deployment-gpu.yaml"])
+def test_termination_grace_covers_the_prestop_sleep_the_drain_and_uvicorns_margin(name):
+    """SIGTERM comes after the preStop hook; the process then drains (GSSC_DRAIN_TIMEOUT_S) and
+    uvicorn finishes within its margin: the grace period must hold all three plus a running batch,
+    or the kubelet's SIGKILL cuts the promised answers."""
+    from service.server import SHUTDOWN_MARGIN_S, graceful_timeout_s
+    from service.settings import ServiceSettings
+
+    (dep,) = _docs(name)
+    pod = dep["spec"]["template"]["spec"]
+    c = _container(dep)
+    env = {e["name"]: e["value"] for e in c["env"]}
+    drain_s = float(env["GSSC_DRAIN_TIMEOUT_S"])
+    command = c["lifecycle"]["preStop"]["exec"]["command"]
+    assert command[0] == "sleep" and len(command) == 2
+    pre_stop_s = float(command[1])
+    assert pre_stop_s >= 1  # the endpoint removal must reach the proxies before the drain begins
+    settings = ServiceSettings(drain_timeout_s=drain_s)
+    assert graceful_timeout_s(settings) > drain_s
+    grace = pod["terminationGracePeriodSeconds"]
+    assert grace >= pre_stop_s + drain_s + SHUTDOWN_MARGIN_S + 5, (grace, pre_stop_s, drain_s)
+    # probes fit inside it: readiness stops traffic before the grace runs out
+    probe = c["readinessProbe"]
+    assert probe["periodSeconds"] * probe["failureThreshold"] < grace
+
+
 def test_service_hpa_and_kustomization_fit_the_deployment():
     (dep,) = _docs("deployment.yaml")
     (gpu,) = _docs("deployment-gpu.yaml")
@@ -99,7 +131,9 @@ def test_service_hpa_and_kustomization_fit_the_deployment():
     (kust,) = _docs("kustomization.yaml")
     for d in (dep, gpu):
         assert svc["spec"]["selector"].items() <= d["spec"]["template"]["metadata"]["labels"].items()
-    assert {p["targetPort"] for p in svc["spec"]["ports"]} == {"http"}
+    assert {p["targetPort"] for p in svc["spec"]["ports"]} == {"http", "grpc"}
+    for d in (dep, gpu):  # every Service port names a port of both pods
+        assert {p["targetPort"] for p in svc["spec"]["ports"]} <= {p["name"] for p in _container(d)["ports"]}
     assert hpa["kind"] == "HorizontalPodAutoscaler" and hpa["apiVersion"] == "autoscaling/v2"
     assert hpa["spec"]["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": dep["metadata"]["name"]}
     assert 1 <= hpa["spec"]["minReplicas"] <= hpa["spec"]["maxReplicas"]
@@ -159,8 +193,12 @@ def test_dockerfile_runs_unprivileged_with_a_health_check_on_a_real_route(get_ro
     (health,) = re.findall(r"^HEALTHCHECK .*?CMD (.+?)$", text, re.M | re.S)
     paths = re.findall(r"(/v2/health/\w+|/\w+z)", health)
     assert paths and all(p in get_routes for p in paths)
-    (expose,) = re.findall(r"^EXPOSE (\d+)$", text, re.M)
-    assert int(expose) == ServiceSettings().port
+    exposed = {int(p) for p in re.findall(r"^EXPOSE (\d+)$", text, re.M)}
+    assert exposed == {ServiceSettings().port, ServiceSettings().grpc_port}  # HTTP and gRPC
+    env = dict(re.findall(r"^\s+(GSSC_\w+)=(\S+)", text, re.M))
+    assert int(env["GSSC_PORT"]) == ServiceSettings().port and int(env["GSSC_GRPC_PORT"]) == ServiceSettings().grpc_port
+    (volume,) = re.findall(r"^VOLUME \[\"(.+)\"\]$", text, re.M)
+    assert env["GSSC_COMPILE_CACHE_DIR"].startswith(volume + "/")  # the compile cache lies on the volume
     (entry,) = re.findall(r"^ENTRYPOINT (\[.*\])$", text, re.M)
     assert json.loads(entry) == ["gssc", "serve"] and "serve" in COMMAND_MODULES
     assert re.search(r"GSSC_DEVICE=\$\{VARIANT\}", text)  # cpu / cuda: both torch device names

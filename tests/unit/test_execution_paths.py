@@ -4,6 +4,8 @@ identities against plain dense convolutions, the oneDNN bf16 stride-2 guard, and
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,7 @@ from models.backends.fast_denoiser import (
     onednn_bf16_hazard, sparse_lidar_levels, zprofile_avg_pool2, zprofile_conv3,
 )
 from models.backends.paths import (
-    EXECUTION_PATHS, build_backend, is_exact, paths_for, select_default_path,
+    EXECUTION_PATHS, build_backend, compute_dtype_of, is_exact, paths_for, select_default_path,
 )
 from models.fidelity import GateScene, denoiser_inputs, load_gate_results, run_gate, save_gate_results
 from models.refiner import S2D2Denoiser
@@ -311,7 +313,7 @@ def test_default_never_picks_a_path_that_failed_the_gate():
     rng = np.random.default_rng(0)
     for _ in range(50):
         results = {n: {"passed": bool(rng.random() < 0.5)} for n in cpu if rng.random() < 0.8}
-        chosen = select_default_path("cpu", gate_results=results)
+        chosen = select_default_path("cpu", gate_results=results, native_bf16_cpu=bool(rng.random() < 0.5))
         assert results.get(chosen, {"passed": True})["passed"], (chosen, results)
         assert chosen in results or is_exact(chosen), chosen  # ungated only if exact float32
 
@@ -319,11 +321,38 @@ def test_default_never_picks_a_path_that_failed_the_gate():
 def test_default_takes_the_fastest_passing_path():
     order = ["fast_bf16_compile", "fast_bf16", "fast", "eager"]
     gates = {"fast_bf16_compile": {"passed": False}, "fast_bf16": {"passed": True}}
-    assert select_default_path("cpu", gate_results=gates, speed_order=order) == "fast_bf16"
-    assert select_default_path("cpu", gate_results={}, speed_order=order) == "fast"  # bf16 never gated
+    assert select_default_path("cpu", gate_results=gates, speed_order=order, native_bf16_cpu=True) == "fast_bf16"
+    assert select_default_path("cpu", gate_results={}, speed_order=order, native_bf16_cpu=True) == "fast"  # never gated
     gates = {"fast_bf16": {"passed": False}, "fast": {"passed": False}}
-    assert select_default_path("cpu", gate_results=gates, speed_order=order) == "eager"
+    assert select_default_path("cpu", gate_results=gates, speed_order=order, native_bf16_cpu=True) == "eager"
 
+
+def test_default_skips_bf16_paths_on_a_cpu_that_emulates_bf16():
+    """Emulated bfloat16 (AVX2 only) is far slower than float32: a gate pass does not make it the default."""
+    bf16 = [n for n in paths_for("cpu") if compute_dtype_of(n) == torch.bfloat16]
+    gates = {n: {"passed": True} for n in paths_for("cpu")}
+    chosen = select_default_path("cpu", gate_results=gates, native_bf16_cpu=False)
+    assert chosen not in bf16 and is_exact(chosen), chosen
+    assert select_default_path("cpu", gate_results=gates, native_bf16_cpu=True) in bf16
+    order = ["fast_bf16", "fast", "eager"]
+    assert select_default_path("cpu", gate_results=gates, speed_order=order, native_bf16_cpu=False) == "fast"
+
+
+def test_native_bf16_detection_agrees_with_the_kernels_cpu_flags():
+    """torch's capability checks against the flags Linux reports for the CPU (the independent source)."""
+    from models.backends.paths import native_bf16
+
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.is_file():
+        pytest.skip("no /proc/cpuinfo")
+    flags = set()
+    for line in cpuinfo.read_text().splitlines():
+        if line.startswith("flags"):
+            flags |= set(line.split(":", 1)[1].split())
+    expected = bool({"avx512_bf16", "amx_bf16"} & flags)
+    ok, why = native_bf16()
+    assert ok == expected, (why, sorted(f for f in flags if "bf16" in f or "amx" in f))
+    assert why
 
 def test_build_backend_rejects_unknown_and_wrong_device_paths(small_model):
     with pytest.raises(KeyError, match="known"):
@@ -364,7 +393,8 @@ def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_pa
     assert path.is_file()
     # stored as if "noisy" were the fast_bf16 path: the selection must skip it for the exact one
     as_paths = {"fast_bf16": loaded["noisy"], "fast": loaded["fast"]}
-    assert select_default_path("cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"]) == "fast"
+    assert select_default_path("cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"],
+                               native_bf16_cpu=True) == "fast"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -390,7 +420,9 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
     rows = {row["name"]: row for row in data["paths"]}
     assert set(rows) == {"eager", "fast"}
     for row in rows.values():
-        assert {"seconds", "speedup", "peak_rss_mb", "gflops"} <= set(row) and row["seconds"] > 0
+        assert {"seconds", "speedup", "paired_speedup", "paired_ratios", "first_call_seconds", "peak_rss_mb",
+                "gflops"} <= set(row) and row["seconds"] > 0
+    assert {"first_call_s", "rounds_median_s", "drift", "flagged"} <= set(data["reference_drift"])
     assert rows["eager"]["speedup"] == 1.0 and rows["fast"]["agreement"] == 1.0
     assert "eager" in capsys.readouterr().out
     assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--weights", str(zoo),
@@ -401,3 +433,49 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
     assert "divisible by 16" in capsys.readouterr().err
     assert main(["profile", "--weights", str(zoo), "--grid", "40x40x16", "--paths", "eager"]) == 2
     assert "divisible by 16" in capsys.readouterr().err
+
+
+def test_paired_ratios_and_the_drift_check_by_hand():
+    from clients.commands.profile import paired_ratios, reference_drift
+
+    paired = paired_ratios([10.0, 12.0, 8.0], [5.0, 4.0, 4.0])
+    assert paired["ratios"] == [2.0, 3.0, 2.0] and paired["median"] == 2.0
+    assert (paired["min"], paired["max"]) == (2.0, 3.0)
+    with pytest.raises(ValueError, match="same"):
+        paired_ratios([1.0], [1.0, 2.0])
+    steady = reference_drift(10.0, [10.5, 9.8, 11.0])
+    assert not steady["flagged"] and steady["rounds_median_s"] == 10.5
+    drifted = reference_drift(16.4, [28.0, 27.8, 19.2])  # the pattern issue 19 reports
+    assert drifted["flagged"] and drifted["drift"] == pytest.approx(27.8 / 16.4 - 1)
+
+
+def test_profile_flags_a_reference_that_drifts_after_the_other_paths_are_built(monkeypatch):
+    """A synthetic drifting reference: eager answers at its own speed on its first call, then 0.3 s slower
+    on every timed round. The profile must report the drift and flag it; the paired ratios see it too."""
+    import time as _time
+
+    import models.backends.paths as paths
+    from clients.commands.profile import run_profile
+
+    real_build = paths.build_backend
+
+    def build(name, module, device="cpu", **options):
+        backend = real_build(name, module, device, **options)
+        if name != "eager":
+            return backend
+        calls = []
+
+        def drifting(*args):
+            calls.append(1)
+            if len(calls) > 1:
+                _time.sleep(0.3)
+            return backend(*args)
+        return drifting
+
+    monkeypatch.setattr(paths, "build_backend", build)
+    result = run_profile("s2d2-tiny", (32, 32, 16), paths=["fast"], repeats=3, measure_peaks=False)
+    drift = result["reference_drift"]
+    assert drift["flagged"] and drift["drift"] > 0.2, drift
+    rows = {r["name"]: r for r in result["paths"]}
+    assert rows["eager"]["paired_speedup"] == 1.0 and len(rows["fast"]["paired_ratios"]) == 3
+    assert rows["fast"]["paired_speedup_min"] <= rows["fast"]["paired_speedup"] <= rows["fast"]["paired_speedup_max"]

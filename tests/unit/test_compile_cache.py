@@ -1,0 +1,101 @@
+"""The persistent compile cache (models.backends.compile_cache): which directory wins, a clear error for
+one that cannot be used, and a repository on a compiling path really writes its kernels there."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.backends.compile_cache import INDUCTOR_ENV, default_compile_cache_dir, use_compile_cache
+
+
+@pytest.fixture
+def clean_env(monkeypatch):
+    # restored by monkeypatch after the test, whatever use_compile_cache set
+    monkeypatch.setenv(INDUCTOR_ENV, os.environ.get(INDUCTOR_ENV, ""))
+    monkeypatch.delenv(INDUCTOR_ENV)
+    return monkeypatch
+
+
+def test_the_setting_wins_then_the_environment_then_the_user_cache(clean_env, tmp_path):
+    clean_env.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_compile_cache_dir() == tmp_path / "xdg" / "gssc" / "inductor"
+    assert use_compile_cache() == tmp_path / "xdg" / "gssc" / "inductor"
+    assert os.environ[INDUCTOR_ENV] == str(tmp_path / "xdg" / "gssc" / "inductor")
+    clean_env.setenv(INDUCTOR_ENV, str(tmp_path / "operator"))
+    assert use_compile_cache() == tmp_path / "operator" and (tmp_path / "operator").is_dir()
+    assert use_compile_cache(tmp_path / "setting") == tmp_path / "setting"
+    assert os.environ[INDUCTOR_ENV] == str(tmp_path / "setting")
+    clean_env.delenv("XDG_CACHE_HOME")
+    assert default_compile_cache_dir() == Path.home() / ".cache" / "gssc" / "inductor"
+
+
+def test_a_directory_that_cannot_be_made_is_named(clean_env, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    with pytest.raises(ValueError, match=str(blocker / "cache")):
+        use_compile_cache(blocker / "cache")
+    clean_env.setenv(INDUCTOR_ENV, str(blocker / "env-cache"))  # the operator's variable: also an error
+    with pytest.raises(ValueError, match="env-cache"):
+        use_compile_cache()
+
+
+def test_an_unusable_default_falls_back_with_a_warning(clean_env, tmp_path, caplog):
+    """A read-only home (a container with a read-only root filesystem): no error, nothing set."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    clean_env.setenv("XDG_CACHE_HOME", str(blocker))
+    with caplog.at_level("WARNING", logger="models.backends.compile_cache"):
+        assert use_compile_cache() is None
+    assert INDUCTOR_ENV not in os.environ
+    assert "GSSC_COMPILE_CACHE_DIR" in caplog.text and str(blocker) in caplog.text
+
+
+@pytest.mark.slow
+def test_a_compiling_repository_writes_its_kernels_into_the_setting(clean_env, tmp_path):
+    from service.repository import ModelRepository
+    from support_service import SMALL_GRID, build_tiny_repository
+
+    root = build_tiny_repository(tmp_path / "repo")
+    cache = tmp_path / "compile-cache"
+    repository = ModelRepository(root, grid_shape=SMALL_GRID, execution_path="fast_compile", compile_cache_dir=cache)
+    repository.load()
+    repository.warm_up(1)
+    assert os.environ[INDUCTOR_ENV] == str(cache)
+    written = [p for p in cache.rglob("*") if p.is_file()]
+    assert written, "inductor wrote nothing into the compile cache"
+    assert any(p.suffix in (".so", ".py", ".cpp") for p in written), sorted(p.name for p in written)[:10]
+    out = repository.pipeline(repository.default_refiner, repository.default_base)(
+        occupancy=np.zeros(SMALL_GRID, dtype=bool), steps=1)
+    assert out.labels.shape == SMALL_GRID
+
+
+def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_path, monkeypatch):
+    """Static-shape compilation: each batch size is its own graph, so warm-up runs batches of 2 ..
+    max_batch_size on a compiling path (and none on a path that does not compile)."""
+    from models.pipeline import RefinementPipeline
+    from service.repository import ModelRepository
+    from support_service import SMALL_GRID, build_tiny_repository
+
+    root = build_tiny_repository(tmp_path / "repo")
+    sizes: list[int] = []
+    real = RefinementPipeline.run_batch
+
+    def recording(self, requests):
+        requests = list(requests)
+        sizes.append(len(requests))
+        return real(self, requests)
+
+    monkeypatch.setattr(RefinementPipeline, "run_batch", recording)
+    repository = ModelRepository(root, grid_shape=SMALL_GRID, execution_path="eager")
+    repository.load()
+    repository.warm_up(1, max_batch_size=3)
+    assert [s for s in sizes if s > 1] == []  # eager compiles nothing
+    sizes.clear()
+    monkeypatch.setattr(ModelRepository, "compiles", lambda self, refiner: True)
+    repository.warm_up(1, max_batch_size=3)
+    # per base (the deployment's and the client's): the single request(s), then one batch of 2 and of 3
+    assert sorted(s for s in sizes if s > 1) == [2, 2, 3, 3], sizes
