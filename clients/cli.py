@@ -22,7 +22,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "profile",
     "dump_base",
     "heldout",
+    "baselines",
     "describe",
+    "import_official",
 )
 
 
@@ -49,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    code = args.func(args)
+    from models.bases.interface import CheckpointError
+
+    try:
+        code = args.func(args)
+    except CheckpointError as exc:  # every load failure of every model: one line naming the file, exit 2
+        print(f"gssc {args.command}: {exc}", file=sys.stderr)
+        return 2
     return int(code or 0)
 
 

@@ -12,6 +12,8 @@ import pytest
 # would pay in every test for nothing. The e2e servers pin it in their settings file (e2e/conftest.py);
 # tests of the default itself pass execution_path explicitly or clear this.
 os.environ.setdefault("GSSC_EXECUTION_PATH", "eager")
+# in-process apps offer no viewer demo scenes unless a test turns them on (generating them takes ~20 s)
+os.environ.setdefault("GSSC_VIEWER_DEMO", "0")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("GSSC_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))

@@ -8,8 +8,11 @@ Use them from any e2e test:
   ``grid_shape=(32, 32, 16)``, ``api_token="secret"``), written to a YAML settings file and passed
   with ``--config``; ``execution_path`` is ``eager`` unless given (``None``: the service's default),
   ``repository=None`` serves the bundled models/zoo; waits until ``/v2/health/ready`` answers 200 (``wait_ready=False`` returns as soon
-  as the port answers). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
-  ``LiveService.stop()`` stops one earlier and returns its exit code.
+  as the port answers); ``env={...}`` adds environment variables to the process (the test
+  process's own ``GSSC_*`` variables are never passed on, but these are, e.g.
+  ``env={"GSSC_VIEWER_DEMO": "1"}``; the demo scenes are off by default in tests). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
+  ``LiveService.stop()`` stops one earlier and returns its exit code. ``grpc=True`` serves the gRPC
+  protocol too, on a free port (``settings["grpc_port"]``); it is off otherwise.
 - ``tiny_repository_full_grid``: a repository at the full 256 x 256 x 32 grid with LMSCNet-SS and the
   narrowest S2D2 (RANDOM weights, see ``tests/support_service.py``), built once per session.
 - ``tiny_repository_small_grid``: the same at 32 x 32 x 16 (for load tests; pass
@@ -38,7 +41,7 @@ import yaml
 from support_service import FULL_GRID, MINIMAL_REFINER, SMALL_GRID, build_tiny_repository
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-READY_TIMEOUT_S = float(os.environ.get("GSSC_TEST_READY_TIMEOUT_S", "240"))
+READY_TIMEOUT_S = float(os.environ.get("GSSC_TEST_READY_TIMEOUT_S", "600"))  # a cold compile of the default path took > 240 s on a loaded machine
 
 
 def free_port() -> int:
@@ -92,21 +95,27 @@ class LiveService:
 def start_service(tmp_path_factory):
     started: list[LiveService] = []
 
-    def start(repository: Path | None, *, wait_ready: bool = True, **settings) -> LiveService:
+    def start(repository: Path | None, *, wait_ready: bool = True, env: dict | None = None, grpc: bool = False,
+              **settings) -> LiveService:
         port = free_port()
         workdir = tmp_path_factory.mktemp("service")
         # eager unless a test asks otherwise: the service's default (auto) compiles at warm-up, which
         # these random-weight repositories would pay for nothing; a setting passed as None is left out
         # (the service's own default applies), and so is repository=None (the bundled models/zoo)
+        # no gRPC listener (its default port 8001 would collide) unless a test asks: grpc=True, a free port
         values = {"model_repository": None if repository is None else str(repository), "log_level": "info",
-                  "execution_path": "eager", **settings}
+                  "execution_path": "eager", "grpc_port": free_port() if grpc else 0, **settings}
         values = {k: v for k, v in values.items() if v is not None}
         if "grid_shape" in values:
             values["grid_shape"] = list(values["grid_shape"])
         config = workdir / "settings.yaml"
         config.write_text(yaml.safe_dump(values))
         log_path = workdir / "server.log"
+        extra_env = {str(k): str(v) for k, v in (env or {}).items()}
         env = {k: v for k, v in os.environ.items() if not k.startswith("GSSC_") or k == "GSSC_REAL_DATA"}
+        # no viewer demo scenes unless a test asks (a fuzzer hitting /viewer/samples would generate them)
+        env["GSSC_VIEWER_DEMO"] = "0"
+        env.update(extra_env)
         env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         with open(log_path, "wb") as log:
             process = subprocess.Popen(
