@@ -445,8 +445,9 @@ class FastS2D2Denoiser(nn.Module):
             self._stacked_cond_weights[name] = (w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST),
                                                 (blk.bev_proj.bias + blk.lidar_proj.bias).detach().to(compute_dtype))
         self._time_cache: dict[tuple, dict[str, tuple[torch.Tensor, torch.Tensor]]] = {}
-        self._cond_inputs: tuple | None = None  # strong references: ids cannot be reused while held
-        self._cond: Conditioning | None = None
+        # the last request: ((x_src, bev, lidar), their versions, its Conditioning), replaced as one
+        # object (strong references: ids cannot be reused while held)
+        self._request: tuple | None = None
 
     # -- names --------------------------------------------------------------------------------------
     def _block_names(self) -> list[tuple[str, int]]:
@@ -583,9 +584,19 @@ class FastS2D2Denoiser(nn.Module):
         self.reference._check_inputs(x_t, t, x_src, bev, lidar)
         inputs = (x_src, bev, lidar)
         versions = tuple(None if v.is_inference() else v._version for v in inputs)
-        held = self._cond_inputs
+        # Read the shared cache once and use only what this call read or prepared: threads that share
+        # this module (``gssc refine --workers N``) may replace it at any point between two lines.
+        held = self._request
         if held is None or any(a is not b for a, b in zip(held[0], inputs)) or held[1] != versions:
-            self._cond = self._cond_inputs = None  # free the previous request's tensors first
-            self._cond = self.prepare(x_src, bev, lidar)
-            self._cond_inputs = (inputs, versions)
-        return self.forward_prepared(x_t, t, self._cond)
+            self._request = None  # free the previous request's tensors first
+            cond = self.prepare(x_src, bev, lidar)
+            self._request = (inputs, versions, cond)
+        else:
+            cond = held[2]
+        return self.forward_prepared(x_t, t, cond)
+
+    @property
+    def _cond(self) -> Conditioning | None:
+        """The conditioning of the last request prepared (for inspection; ``forward`` never reads it)."""
+        held = self._request
+        return None if held is None else held[2]
