@@ -187,7 +187,30 @@ async def complete(
     return Response(data, media_type=BINARY, headers=headers)
 
 
-@router.get("/models", summary="The served models and their cards")
+def _model_link(path: str, method: str, field: str, description: str) -> dict:
+    """An OpenAPI link from this listing to the OIP operation ``method path`` for the model it names in ``field``."""
+    return {"operationRef": "#/paths/" + path.replace("~", "~0").replace("/", "~1") + "/" + method,
+            "parameters": {"name": f"$response.body#/{field}"}, "description": description}
+
+
+# The listing names the models the OIP routes take: links say so (API docs, schemathesis' stateful runs).
+MODELS_RESPONSE = {200: {
+    "description": "The default base and refiner, the grid, and each served model's card summary",
+    "content": {"application/json": {"schema": {
+        "type": "object", "required": ["default_refiner", "default_base", "grid", "models"],
+        "properties": {"default_refiner": {"type": "string"}, "default_base": {"type": "string"},
+                       "grid": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
+                       "models": {"type": "array", "items": {"type": "object"}}}}}},
+    "links": {
+        "DefaultRefinerMetadata": _model_link("/v2/models/{name}", "get", "default_refiner", "OIP metadata of the default refiner"),
+        "DefaultBaseMetadata": _model_link("/v2/models/{name}", "get", "default_base", "OIP metadata of the default base"),
+        "DefaultRefinerConfig": _model_link("/v2/models/{name}/config", "get", "default_refiner", "its model configuration"),
+        "DefaultRefinerReady": _model_link("/v2/models/{name}/ready", "get", "default_refiner", "its readiness"),
+        "InferWithDefaultRefiner": _model_link("/v2/models/{name}/infer", "post", "default_refiner", "inference with it"),
+    }}}
+
+
+@router.get("/models", summary="The served models and their cards", responses=MODELS_RESPONSE)
 async def list_models(state: State) -> dict:
     repository = state.repository_or_503()
     defaults = {repository.default_base, repository.default_refiner}

@@ -10,7 +10,9 @@ in the server log, and the server keeps answering good requests afterwards:
 - unknown ``/v1`` query parameters (``?step=100``) -> 400; gzip / zstd bodies with trailing garbage
   after the compressed stream -> 400;
 - a seeded type-confusion fuzz over OIP (and ``/v1`` JSON) bodies: every field of a valid request
-  replaced by every JSON type, plus random multi-field mutations, >= 1,000 cases, 0 answers 500.
+  replaced by every JSON type, plus random multi-field mutations, >= 1,000 cases, 0 answers 500;
+- schemathesis over the OpenAPI this process serves, every operation, then stateful runs chained by
+  the links between operations: 0 answers 500.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ import httpx
 import numpy as np
 import pytest
 import zstandard
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from schemathesis.checks import not_a_server_error
 
 from support_service import REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
@@ -390,6 +395,56 @@ def test_type_confusion_fuzz_never_answers_500(client, service, packed):
     assert requests_with_status(client, "/v1/complete", "500") == 0
     assert_serving(client, packed)
     assert_clean_log(service)
+
+
+# ---------------------------------------------------------------------------------------------
+# schemathesis against this process: every operation of the served OpenAPI, then stateful runs
+# (sequences chained by the links schemathesis finds between operations: /v1/models -> /v2/models/{name}
+# -> .../config, .../ready, .../infer)
+
+HYPOTHESIS = dict(deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+
+
+@pytest.fixture(scope="module")
+def live_schema(service):
+    return schemathesis.openapi.from_url(f"{service.url}/openapi.json")
+
+
+def test_schemathesis_over_the_served_schema_gets_no_server_error(live_schema, client, packed):
+    operations = [result.ok() for result in live_schema.get_all_operations()]
+    assert len(operations) >= 15, [op.label for op in operations]
+    statuses: dict[int, int] = {}
+    for operation in operations:
+        @given(case=operation.as_strategy())
+        @settings(max_examples=10, **HYPOTHESIS)
+        def check(case):
+            response = case.call(timeout=60)
+            statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
+            case.validate_response(response, checks=[not_a_server_error])
+            assert response.status_code < 500, (case.method, case.formatted_path, response.text[:300])
+
+        check()
+    print(f"{len(operations)} operations, statuses {dict(sorted(statuses.items()))}")
+    assert statuses.get(200, 0) > 0 and any(400 <= code < 500 for code in statuses)
+    assert_serving(client, packed)
+
+
+def test_stateful_schemathesis_runs_get_no_server_error(live_schema, client, service, packed):
+    machine = live_schema.as_state_machine()
+    links = [name for name in vars(machine) if "___200_" in name]  # transitions: "<source> 200 -> <target>"
+    assert any(name.startswith("GET_v1_models") and "v2_models_name" in name for name in links), links
+    calls: list[tuple[str, int]] = []
+
+    class Checked(machine):
+        def validate_response(self, response, case, additional_checks=None, **kwargs):
+            calls.append((case.formatted_path, response.status_code))
+            case.validate_response(response, checks=[not_a_server_error])
+
+    Checked.run(settings=settings(max_examples=12, stateful_step_count=6, **HYPOTHESIS))
+    chained = [path for path, status in calls if path.startswith("/v2/models/") and status == 200]
+    print(f"{len(calls)} stateful calls; {len(chained)} answered 200 on /v2/models/{{name}}...")
+    assert chained, calls[:20]  # the links led to the served models, not only to 404s
+    assert_serving(client, packed)
 
 
 def test_the_whole_file_left_no_500_and_no_traceback(client, service, packed):
