@@ -9,7 +9,11 @@ Measures, in one run of under 10 minutes:
   with the LMSCNet base and the fastest refiner path;
 and prints the card's name first. Weights: ``--weights DIR`` (a model card directory), else random
 initialisation (timing does not depend on the values; agreement with random weights is a lower bound,
-see docs/performance.md). Written on a machine without a GPU: never run there.
+see docs/performance.md).
+
+``--dry-run`` runs the same script end to end on the CPU (the CPU execution paths, eager float32 as the
+reference, a small grid by default) so that it is known to work before a GPU is lent; its numbers are
+not GPU numbers and say so in the output.
 """
 
 from __future__ import annotations
@@ -28,10 +32,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 GPU_PATHS = ["cuda_fp32", "cuda_fp16_graph", "cuda_bf16_graph", "cuda_fast_bf16", "ort_cuda", "ort_tensorrt"]
+DRY_RUN_PATHS = ["eager", "fast", "channels_last"]  # CPU stand-ins, eager float32 first (the reference)
+DEVICE = "cuda"
 
 
 def _sync():
-    torch.cuda.synchronize()
+    if DEVICE == "cuda":
+        torch.cuda.synchronize()
 
 
 def time_calls(fn, repeats: int, budget_s: float) -> list[float]:
@@ -49,34 +56,44 @@ def time_calls(fn, repeats: int, budget_s: float) -> list[float]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--grid", default="256x256x32")
+    parser.add_argument("--grid", default=None, help="XxYxZ (default 256x256x32; 32x32x16 with --dry-run)")
     parser.add_argument("--model", default="s2d2-full")
     parser.add_argument("--weights", default=None, help="refiner checkpoint directory (default: random init)")
     parser.add_argument("--base-weights", default=None, help="LMSCNet checkpoint directory (default: random init)")
-    parser.add_argument("--paths", default=",".join(GPU_PATHS))
+    parser.add_argument("--paths", default=None, help=f"default: {','.join(GPU_PATHS)} ({','.join(DRY_RUN_PATHS)} with --dry-run)")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--budget-s", type=float, default=480.0, help="stop starting new measurements after this")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--dry-run", action="store_true", help="run end to end on the CPU (not GPU numbers)")
     args = parser.parse_args(argv)
+    global DEVICE
+    DEVICE = "cpu" if args.dry_run else "cuda"
+    args.grid = args.grid or ("32x32x16" if args.dry_run else "256x256x32")
+    args.paths = args.paths or ",".join(DRY_RUN_PATHS if args.dry_run else GPU_PATHS)
     t_start = time.perf_counter()
-    if not torch.cuda.is_available():
-        print("error: no CUDA device visible to torch", file=sys.stderr)
-        return 2
-    card = torch.cuda.get_device_name(0)
-    print(f"card: {card}; torch {torch.__version__}, CUDA {torch.version.cuda}, cuDNN {torch.backends.cudnn.version()}",
-          flush=True)
+    if args.dry_run:
+        card = "DRY RUN on the CPU (not a GPU measurement)"
+        print(f"card: {card}; torch {torch.__version__}", flush=True)
+    else:
+        if not torch.cuda.is_available():
+            print("error: no CUDA device visible to torch (--dry-run runs on the CPU)", file=sys.stderr)
+            return 2
+        card = torch.cuda.get_device_name(0)
+        print(f"card: {card}; torch {torch.__version__}, CUDA {torch.version.cuda}, cuDNN {torch.backends.cudnn.version()}",
+              flush=True)
     torch.backends.cudnn.benchmark = True
     torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference stays IEEE fp32
     torch.backends.cudnn.allow_tf32 = False
 
     from clients.commands.profile import load_model, nominal_gflop, parse_grid, profile_scene
-    from models.backends.paths import EXECUTION_PATHS, build_backend
+    from models.backends.paths import EXECUTION_PATHS, REFERENCE_PATH, build_backend
     from models.fidelity import denoiser_inputs
 
     grid = parse_grid(args.grid)
     model, desc = load_model(args.model, args.weights)
     base_labels, occupancy, source = profile_scene(grid)
-    inputs = [v.cuda() for v in denoiser_inputs(base_labels, occupancy, model.config.num_classes)]
+    inputs = [v.to(DEVICE) for v in denoiser_inputs(base_labels, occupancy, model.config.num_classes)]
+    reference = REFERENCE_PATH[DEVICE]
     flop = nominal_gflop(model, grid)
     print(f"refiner {desc} at {args.grid} ({flop:.0f} GFLOP nominal), scene: {source}", flush=True)
 
@@ -93,7 +110,7 @@ def main(argv=None) -> int:
             continue
         try:
             t0 = time.perf_counter()
-            backend = build_backend(name, model, "cuda", grid=grid)
+            backend = build_backend(name, model, DEVICE, grid=grid)
             out = backend(*inputs)
             out = backend(*inputs)  # second warm-up (graph capture, autotuning)
             _sync()
@@ -103,8 +120,8 @@ def main(argv=None) -> int:
             rows.append({"name": name, "error": f"{type(exc).__name__}: {exc}"})
             print(f"{name:<18} failed: {type(exc).__name__}: {exc}", flush=True)
             continue
-        out = out.float().cuda()
-        if reference_out is None and name == "cuda_fp32":
+        out = out.float().to(DEVICE)
+        if reference_out is None and name == reference:
             reference_out = out
         ms = 1e3 * statistics.median(times)
         row = {"name": name, "ms": ms, "warmup_s": warm, "gflops": flop / (ms / 1e3), "times_ms": [1e3 * t for t in times]}
@@ -116,7 +133,7 @@ def main(argv=None) -> int:
             fastest = (name, ms, backend)
         print(f"{name:<18} {ms:8.2f} ms  {row['gflops']:8.0f} GFLOP/s  agreement "
               f"{100 * row.get('agreement', float('nan')):.3f} %  (warm-up {warm:.1f} s)", flush=True)
-    ref_ms = next((r["ms"] for r in rows if r["name"] == "cuda_fp32" and "ms" in r), None)
+    ref_ms = next((r["ms"] for r in rows if r["name"] == reference and "ms" in r), None)
     for r in rows:
         if ref_ms and "ms" in r:
             r["speedup"] = ref_ms / r["ms"]
@@ -132,8 +149,8 @@ def main(argv=None) -> int:
             base, _ = load_checkpoint(args.base_weights)
         else:
             torch.manual_seed(0)
-            base = get_base("lmscnet")
-        pipe = RefinementPipeline(fastest[2], base.cuda().eval(), device="cuda")
+            base = get_base("lmscnet", {"grid": list(grid)})
+        pipe = RefinementPipeline(fastest[2], base.to(DEVICE).eval(), device=DEVICE)
         pipe(occupancy=occupancy, steps=1)  # warm-up
         _sync()
         times = time_calls(lambda: pipe(occupancy=occupancy, steps=1), max(5, args.repeats // 2), 60.0)
@@ -142,7 +159,8 @@ def main(argv=None) -> int:
         print(f"end to end (LMSCNet base + refiner N=1 via {fastest[0]}): "
               f"{1e3 * e2e['seconds_per_frame']:.1f} ms per frame = {e2e['fps']:.2f} FPS", flush=True)
 
-    result = {"card": card, "torch": torch.__version__, "cuda": torch.version.cuda, "grid": list(grid),
+    result = {"card": card, "dry_run": args.dry_run, "device": DEVICE, "reference": reference,
+              "torch": torch.__version__, "cuda": torch.version.cuda, "grid": list(grid),
               "model": desc, "nominal_gflop": flop, "paths": rows, "end_to_end": e2e,
               "wall_s": time.perf_counter() - t_start}
     if args.json:

@@ -8,7 +8,9 @@
 # (for the ort_cuda / ort_tensorrt paths) and tensorrt. Everything is installed with --no-index into a
 # fresh virtual environment; the repository itself is used from this checkout (PYTHONPATH), not
 # installed. Prints the card's name, the refiner N = 1 time per GPU path and the base + refiner rate.
-# Not run in development (no GPU there).
+# On a machine without a GPU, `--dry-run` runs every stage on the CPU (small grid; not GPU numbers):
+#   GSSC_BENCH_VENV=.venv deploy/gpu_bench.sh EMPTY_DIR --dry-run --model s2d2-tiny
+# (tests/unit/test_gpu_bench_dry_run.py does exactly that).
 set -euo pipefail
 WHEELS="${1:?usage: deploy/gpu_bench.sh WHEEL_DIR [options]}"
 shift
