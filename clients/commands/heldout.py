@@ -14,7 +14,9 @@ a fingerprint of the generator's source (``models/synthesis/*.py``, so a changed
 stale scenes) and the base's weights hash) so a second run, or a run after ``--prepare-only`` (generate + base, no
 refiner), only runs the refiner. ``--subset K`` runs N = 4 and N = 1 + D₄ (4 and 8 denoiser forwards a scene) on the first K scenes
 only, for machines where the whole set would take too long; the JSON records how many scenes each
-variant saw, and the bootstrap always uses every scene."""
+variant saw, adds every variant scored on those same K scenes (``same_subset``), and the bootstrap
+always uses every scene. ``scenes_from_cache`` counts the scenes whose scores a cache held (a rerun
+of a finished command only re-aggregates)."""
 
 from __future__ import annotations
 
@@ -165,6 +167,7 @@ def score_scene(job: tuple[int, int, bool]) -> dict:
             wanted = (set(VARIANTS) | set(ALWAYS)) if all_variants else set(ALWAYS)
             if wanted <= set(saved["confusion"]):
                 saved["confusion"] = {k: np.asarray(saved["confusion"][k], dtype=np.int64) for k in wanted}
+                saved["cached"] = True
                 return saved
     labels, occupancy, invalid, base_labels = _scene_and_base(seed, index, out["timings"])
     if _STATE["prepare_only"]:
@@ -338,6 +341,13 @@ def run(args: argparse.Namespace) -> int:
             mats_b = np.stack([r["confusion"][b] for r in results_per_scene])
             out["bootstrap"][f"{a}_minus_{b}"] = paired_bootstrap(mats_b, mats_a, args.bootstrap, args.bootstrap_seed)
     out["bootstrap_refined_n1_minus_base"] = out["bootstrap"]["refined_n1_minus_base"]
+    if 0 < subset < args.scenes:
+        # every variant on the same first `subset` scenes, so N = 4 and N = 1 + D4 compare like with like
+        first = [r for r in results_per_scene if r["index"] < subset]
+        out["same_subset"] = {"scenes": subset, **{
+            name: SSCScores.from_confusion(np.sum([r["confusion"][name] for r in first], axis=0), frames=len(first)).to_dict()
+            for name in ORDER if all(name in r["confusion"] for r in first)}}
+    out["scenes_from_cache"] = sum(1 for r in results_per_scene if r.get("cached"))
     timing_keys = sorted({k for r in results_per_scene for k in r["timings"]})
     out["mean_seconds_per_scene"] = {k: float(np.mean([r["timings"][k] for r in results_per_scene if k in r["timings"]]))
                                      for k in timing_keys}
@@ -347,6 +357,12 @@ def run(args: argparse.Namespace) -> int:
         if name in out:
             s = out[name]
             print(f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)")
+    if "same_subset" in out:
+        print(f"on the same first {out['same_subset']['scenes']} scenes:")
+        for name in ORDER:
+            if name in out["same_subset"]:
+                s = out["same_subset"][name]
+                print(f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}")
     for key, b in out["bootstrap"].items():
         print(f"{key} mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
               f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes")
@@ -378,6 +394,14 @@ def markdown_tables(out: dict) -> str:
         lines.append(f"| {key.replace('_minus_', ' − ')} | **{b['delta_miou']:+.2f} pp** | "
                      f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] ({b['scenes']} scenes, {b['resamples']} resamples) |")
     lines.append("")
+    same = out.get("same_subset")
+    if same:
+        lines += [f"On the same first {same['scenes']} scenes (where N = 4 and N = 1 + D₄ ran):", "",
+                  "| variant | mIoU | completion IoU | precision | recall |", "|---|---|---|---|---|"]
+        for v in (v for v in ORDER if v in same):
+            s = same[v]
+            lines.append(f"| {v} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |")
+        lines.append("")
     lines += ["| class | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
     for name in out["base"]["per_class"]:
         lines.append(f"| {name} | " + " | ".join(f(out[v]["per_class"][name]) for v in variants) + " |")
