@@ -88,12 +88,12 @@ def check_refiner_card(card, model_dir) -> None:
                           f"SemanticKITTI files need {GRID_SHAPE}")
 
 
-EXECUTION_PATH_ENV = "GSSC_EXECUTION_PATH"  # the same setting as the service's
-
-
 def default_execution_path() -> str:
-    """``$GSSC_EXECUTION_PATH`` or ``auto`` (the fastest path the refiner's stored fidelity gate allows)."""
-    return os.environ.get(EXECUTION_PATH_ENV) or "auto"
+    """``$GSSC_EXECUTION_PATH`` (the service's setting, ``models.backends.paths.EXECUTION_PATH_SETTING``)
+    or ``auto`` (the fastest path the refiner's stored fidelity gate allows)."""
+    from models.backends.paths import AUTO, EXECUTION_PATH_SETTING
+
+    return os.environ.get(EXECUTION_PATH_SETTING) or AUTO
 
 
 def resolve_execution_path(name: str | None, card, device: str) -> str:

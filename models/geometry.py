@@ -22,6 +22,15 @@ except ImportError:  # pragma: no cover
 Z_CONVENTIONS = ("v1.0", "v1.1")
 
 
+def parse_grid(text: str) -> tuple[int, int, int]:
+    """``"256x256x32"`` -> ``(256, 256, 32)``; anything else (not three positive integers joined by
+    ``x``) raises ValueError naming the text."""
+    parts = str(text).lower().split("x")
+    if len(parts) != 3 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"grid must look like 256x256x32, got {text!r}")
+    return tuple(int(p) for p in parts)  # type: ignore[return-value]
+
+
 def voxel_indices(points: np.ndarray, *, version: str = "v1.1",
                   grid_shape: tuple[int, int, int] = GRID_SHAPE) -> tuple[np.ndarray, np.ndarray]:
     """-> (voxel index ``[M, 3]`` int64, point index ``[M]`` int64) of the points of ``[N, >=3]`` that fall

@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable, NamedTuple
 
+from models.tta import TTA_MODES
 from service.batching import Batcher
 from service.codecs import DecodedInput, Grid
 from service.errors import NotReady, UnprocessableInput
@@ -20,7 +21,6 @@ from service.telemetry import Telemetry
 
 logger = logging.getLogger(__name__)
 
-TTA_MODES = ("none", "d4")
 
 
 class BatchKey(NamedTuple):

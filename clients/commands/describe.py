@@ -26,10 +26,13 @@ FULL_GRID = (256, 256, 32)
 
 
 def parse_grid(text: str) -> tuple[int, int, int]:
-    parts = text.lower().split("x")
-    if len(parts) != 3 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
-        raise argparse.ArgumentTypeError(f"grid must look like 256x256x32, got {text!r}")
-    return tuple(int(p) for p in parts)  # type: ignore[return-value]
+    """``--grid`` for argparse (its message shown as the usage error)."""
+    from models.geometry import parse_grid as parse
+
+    try:
+        return parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_parser(subparsers) -> None:

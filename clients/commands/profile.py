@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from models.geometry import parse_grid as _parse_grid
 from tqdm import tqdm
 
 log = logging.getLogger(__name__)
@@ -59,12 +61,9 @@ def reference_drift(first_call_s: float, rounds_s: list[float], tolerance: float
 
 def parse_grid(text: str) -> tuple[int, int, int]:
     try:
-        grid = tuple(int(v) for v in text.lower().split("x"))
+        return _parse_grid(text)
     except ValueError:
-        grid = ()
-    if len(grid) != 3 or min(grid) < 1:
-        raise ValueError(f"--grid must look like 256x256x32, got {text!r}")
-    return grid  # type: ignore[return-value]
+        raise ValueError(f"--grid must look like 256x256x32, got {text!r}") from None
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -464,7 +463,7 @@ def add_parser(subparsers) -> None:
                    "one for the CPU); the eager reference always runs")
     p.add_argument("--weights", default=None, help="checkpoint directory (config.json + safetensors)")
     p.add_argument("--widen-from", default=None, metavar="DIR",
-                   help="a trained refiner checkpoint (e.g. models/zoo/s2d2-tiny-ps3-demo) widened to --model's "
+                   help="a trained refiner checkpoint (e.g. models/legacy/s2d2-tiny-ps3-demo) widened to --model's "
                    "config, function-preserving: the full-size cost with trained logits (for configs without "
                    "trained weights)")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds; the median is reported (default 3)")
