@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repository", default=None, help="model repository (default: bundled models/zoo)")
     parser.add_argument("--refiner-config", default=None, help="build a temporary repository instead: the bundled "
                         "base named by --base plus a RANDOM-INIT refiner of this config (for timing only)")
-    parser.add_argument("--base", default="lmscnet-ps3-demo", help="bundled base for --refiner-config")
+    parser.add_argument("--base", default="lmscnet-ps3-v2", help="bundled base (models/zoo) for --refiner-config")
     parser.add_argument("--execution-path", default=None, help="GSSC_EXECUTION_PATH for the server (default: its setting)")
     parser.add_argument("--requests", type=int, default=5)
     parser.add_argument("--ready-timeout-s", type=float, default=900.0)

@@ -408,7 +408,7 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
 
     from clients.cli import main
 
-    zoo = Path(__file__).resolve().parents[2] / "models" / "zoo" / "s2d2-tiny-ps3-demo"
+    zoo = Path(__file__).resolve().parents[2] / "models" / "legacy" / "s2d2-tiny-ps3-demo"
     out = tmp_path / "profile.json"
     # the bundled (s2d2-tiny) refiner widened to s2d2-small: a trained function at twice the width
     assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--grid", "32x32x16",

@@ -170,7 +170,7 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
 
     from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
     from models.checkpoints import ModelCard
-    from models.deployment import ZOO_DIR
+    from models.deployment import LEGACY_DIR, ZOO_DIR
 
     import torch
 
@@ -178,7 +178,7 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
     from models.backends.paths import EXECUTION_PATHS
 
     gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
-    card = ModelCard.read(ZOO_DIR / "s2d2-tiny-ps3-demo")
+    card = ModelCard.read(LEGACY_DIR / "s2d2-tiny-ps3-demo")
     # as on a CPU with native bfloat16, where the gated bf16 paths are the fastest
     monkeypatch.setattr(paths, "native_bf16", lambda: (True, "native bfloat16 (test)"))
     chosen = resolve_execution_path("auto", card, "cpu")

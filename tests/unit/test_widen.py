@@ -14,7 +14,7 @@ from models.refiner.config import RefinerConfig
 from models.refiner.unet import S2D2Denoiser
 from models.refiner.widen import groupnorm_channel_map, widen_denoiser
 
-ZOO = Path(__file__).resolve().parents[2] / "models" / "zoo" / "s2d2-tiny-ps3-demo"
+ZOO = Path(__file__).resolve().parents[2] / "models" / "legacy" / "s2d2-tiny-ps3-demo"
 
 
 def _randomise(model: nn.Module, seed: int = 0) -> nn.Module:

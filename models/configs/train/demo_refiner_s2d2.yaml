@@ -1,7 +1,7 @@
 # Demo S2D2 refiner for the bundled deployment, trained on a 2-core CPU.
 # Conditioned on the frozen demo base (lmscnet-ps3-demo): its argmax predictions on PS³ frames the
 # base never trained on (frames 59..199 of seed 1000; the base used frames 0..58), written by
-#   gssc dump-base --model models/zoo/lmscnet-ps3-demo --root data/ps3_mine --sequences 00 \
+#   gssc dump-base --model models/legacy/lmscnet-ps3-demo --root data/ps3_mine --sequences 00 \
 #       --first 59 --limit 141 --out runs/base_demo/predictions
 # (frames 200..209 stay out of training: the run's checkpoints were checked on 200..203).
 # The objective is the SPEC §6 loss with two deviations, forced by the CPU budget (a few hundred steps
