@@ -9,6 +9,7 @@ Run it with ``gssc serve`` or ``uvicorn --factory service.app:create_app``.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import importlib
 import importlib.util
@@ -73,8 +74,16 @@ async def _load_models(state: ServiceState) -> None:
                                      device=settings.device, dtype=settings.dtype,
                                      execution_path=settings.execution_path, torch_threads=settings.torch_threads,
                                      compile_cache_dir=settings.compile_cache_dir)
-        await asyncio.to_thread(repository.load)
-        warm_up_s = await asyncio.to_thread(repository.warm_up, settings.warmup_runs, settings.max_batch_size)
+        # a thread of its own, not the loop's default executor: asyncio.run joins that one at exit, so a
+        # SIGTERM during a long warm-up (a compile) would wait for it; service.server exits without it
+        loading = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gssc-load")
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.run_in_executor(loading, repository.load)
+            warm_up_s = await loop.run_in_executor(loading, repository.warm_up, settings.warmup_runs,
+                                                   settings.max_batch_size)
+        finally:
+            loading.shutdown(wait=False)
         if settings.warmup_delay_s:
             await asyncio.sleep(settings.warmup_delay_s)
         for name in repository.refiner_names():

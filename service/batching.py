@@ -15,7 +15,11 @@ Requests with the same batch key (model, base, steps, TTA, outputs) are grouped,
   its batch already ran (a forward pass cannot be interrupted);
 - shutdown (:meth:`Batcher.close`) stops intake and drains within the drain timeout: queued work
   predicted not to finish by then gets 503 at once (and again before each batch starts), work still
-  queued at the timeout gets 503, a running batch always finishes;
+  queued at the timeout gets 503, a running batch finishes if it can by the timeout; one still
+  running then (it was longer than the whole drain timeout) is abandoned: its requests get a JSON 503
+  at the timeout and :attr:`Batcher.abandoned` tells the server to exit without waiting for the thread
+  (a forward pass cannot be interrupted, and an orchestrator would kill the process at its grace
+  period anyway);
 - every accepted request's future is resolved exactly once (result or error), and the number of
   outputs of a batch is checked against the number of inputs.
 """
@@ -25,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import logging
 import math
 import time
@@ -79,6 +84,8 @@ class Batcher:
         self._closing = False
         self._drain_deadline = math.inf
         self._running: tuple[Hashable, float] | None = None  # (key, start) of the batch in the executor
+        self._running_items: list[WorkItem] = []  # that batch's requests
+        self.abandoned = False  # a batch was still running at the drain timeout: its thread is left behind
         self._service_s: dict[Hashable, float] = {}  # moving average of one batch's duration per key
 
     # --- lifecycle
@@ -89,8 +96,9 @@ class Batcher:
 
     async def close(self, drain_timeout_s: float = 30.0) -> None:
         """Stop intake and drain: queued work predicted not to finish within ``drain_timeout_s``
-        gets 503 at once, the rest runs; work still queued at the timeout gets 503; the running
-        batch always finishes (a forward pass cannot be interrupted). Idempotent."""
+        gets 503 at once, the rest runs; work still queued at the timeout gets 503; a batch still
+        running at the timeout is abandoned (its requests get 503, :attr:`abandoned` is set; a forward
+        pass cannot be interrupted, so the caller exits without joining the pipeline thread). Idempotent."""
         if not self._closing:
             self._closing = True
             self._drain_deadline = time.monotonic() + drain_timeout_s
@@ -99,7 +107,7 @@ class Batcher:
                 logger.info("drain: %d queued requests cannot finish within %.1f s; they get 503", shed, drain_timeout_s)
         if self._wakeup is not None:
             self._wakeup.set()
-        if self._worker is not None:
+        if self._worker is not None and not self._worker.done():
             try:
                 await asyncio.wait_for(asyncio.shield(self._worker),
                                        max(0.0, self._drain_deadline - time.monotonic()))
@@ -108,8 +116,22 @@ class Batcher:
                                len(self._pending))
         while self._pending:
             self._resolve_error(self._pending.popleft(), self._draining_error())
-        if self._worker is not None:
-            await asyncio.shield(self._worker)  # the running batch finishes; its requests get their results
+        if self._worker is not None and not self._worker.done():
+            if self._running is not None:  # past the drain deadline: answer its requests, leave the thread
+                key, started = self._running
+                logger.warning("drain: the running batch of %d (%.1f s so far) outlasts the drain timeout; its "
+                               "requests get 503 and the pipeline thread is abandoned", len(self._running_items),
+                               time.monotonic() - started)
+                for item in self._running_items:
+                    self._resolve_error(item, NotReady(
+                        "the service is shutting down: this request was still running when its drain timeout "
+                        "passed; retry (another replica)"))
+                self.abandoned = True
+                self._worker.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._worker
+            else:  # between batches: nothing is left to run, the worker returns at once
+                await asyncio.shield(self._worker)
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     @property
@@ -285,7 +307,7 @@ class Batcher:
             if self._on_batch is not None:
                 self._on_batch(len(live))
             started = time.monotonic()
-            self._running = (first.key, started)
+            self._running, self._running_items = (first.key, started), live
             try:
                 results = await loop.run_in_executor(
                     self._executor, self._run_batch, first.key, [item.payload for item in live])
@@ -303,7 +325,7 @@ class Batcher:
                     if not item.future.done():
                         item.future.set_result(result)
             finally:
-                self._running = None
+                self._running, self._running_items = None, []
                 self.observe(first.key, time.monotonic() - started)
 
     def _draining_error(self) -> NotReady:

@@ -5,19 +5,27 @@ On SIGTERM (or SIGINT):
 1. readiness answers 503 at once (the signal handler marks the service as draining);
 2. the listener stays open while the batcher drains: new inference requests get a JSON 503 with
    ``Retry-After``, running batches finish, queued requests that cannot be served within
-   ``drain_timeout_s`` get a JSON 503 (:meth:`service.batching.Batcher.close`);
+   ``drain_timeout_s`` get a JSON 503 (:meth:`service.batching.Batcher.close`); a request still
+   uploading its body gets a JSON 503 at once (:func:`service.routes.deps.read_body`); a batch
+   still running at the drain timeout (longer than the whole timeout) is answered with a JSON 503
+   and left behind;
 3. then uvicorn's graceful shutdown closes the listener and waits for the answers being written,
    bounded by its own timeout (:func:`graceful_timeout_s`, above the drain timeout), so it never
    cancels a request the batcher is still answering;
 4. the process exits 0: a drained shutdown is a normal end (uvicorn would re-raise the signal and
-   end with 143 under Kubernetes).
+   end with 143 under Kubernetes). A pipeline thread left behind (an abandoned batch, a warm-up
+   still compiling) cannot be interrupted and would hold the interpreter's exit until it ends, so
+   then the process ends with ``os._exit(0)`` once the logs are flushed.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
+import sys
+import threading
 
 import uvicorn
 
@@ -64,3 +72,11 @@ def serve(app, settings: ServiceSettings) -> None:
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                             timeout_graceful_shutdown=graceful_timeout_s(settings))
     DrainingServer(config, app).run()
+    left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if left:  # an abandoned batch or a warm-up still in a forward pass: do not wait for it
+        logger.info("exiting without waiting for %d worker thread(s) still in a forward pass: %s", len(left),
+                    ", ".join(sorted(left)))
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)

@@ -25,8 +25,9 @@ spec:
         seccompProfile: {type: RuntimeDefault}
       # preStop sleep (5 s: the endpoint removal reaches the proxies while the pod still serves) + the
       # drain (GSSC_DRAIN_TIMEOUT_S, 30 s) + uvicorn's margin after it (service.server.SHUTDOWN_MARGIN_S, 5 s)
-      # + one batch already running at SIGTERM (5 s here), which always finishes
-      terminationGracePeriodSeconds: 45
+      # + 2 s for the process to end: a batch still running at the drain timeout is answered with a
+      # JSON 503 and left behind (service.batching.Batcher.close), so no batch length adds to this
+      terminationGracePeriodSeconds: 42
       nodeSelector:
         nvidia.com/gpu.present: "true"
       tolerations:

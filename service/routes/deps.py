@@ -17,7 +17,15 @@ from fastapi import Depends, Request, Response
 from starlette.requests import ClientDisconnect
 
 from service.codecs import decode_content
-from service.errors import BadInput, ClientGone, PayloadTooLarge, RequestTimeout, Unauthorized, UnsupportedMediaType
+from service.errors import (
+    BadInput,
+    ClientGone,
+    NotReady,
+    PayloadTooLarge,
+    RequestTimeout,
+    Unauthorized,
+    UnsupportedMediaType,
+)
 from service.inference import ServiceState
 
 MAX_JSON_DEPTH = 64
@@ -156,13 +164,9 @@ async def read_body(request: Request, state: ServiceState) -> tuple[bytes, float
     stream = request.stream()
     try:
         while True:
-            try:  # a stalled client (part of a body, then nothing) must not hold the request forever
-                chunk = await asyncio.wait_for(anext(stream), stall_s)
-            except StopAsyncIteration:
+            chunk = await _next_chunk(stream, state, stall_s, size)
+            if chunk is None:
                 break
-            except asyncio.TimeoutError:
-                raise RequestTimeout(f"the request body stalled: no bytes for {stall_s:g} s after {size:,} bytes "
-                                     "(setting body_read_timeout_s)") from None
             size += len(chunk)
             if size > limit:
                 raise PayloadTooLarge(f"body exceeds the limit of {limit:,} bytes")
@@ -172,6 +176,36 @@ async def read_body(request: Request, state: ServiceState) -> tuple[bytes, float
     body = decode_content(b"".join(chunks), request.headers.get("content-encoding"),
                           state.settings.max_decompressed_bytes)
     return body, time.monotonic() - started
+
+
+DRAIN_POLL_S = 0.1
+"""How often a body read that is waiting for bytes looks whether the service began to drain."""
+
+
+async def _next_chunk(stream, state: ServiceState, stall_s: float, size: int) -> bytes | None:
+    """The body's next chunk (None at its end). A stalled client (part of a body, then nothing) gets 408
+    after ``stall_s``; a body still uploading when the service begins to drain gets 503 at once (it is
+    not accepted work yet, and waiting for it would hold the shutdown up to ``stall_s``)."""
+    pending = asyncio.ensure_future(anext(stream))
+    stalled_at = time.monotonic() + stall_s
+    try:
+        while True:
+            if state.draining:
+                raise NotReady(f"the service is shutting down: the request body was still uploading "
+                               f"({size:,} bytes so far); retry (another replica)")
+            left = stalled_at - time.monotonic()
+            if left <= 0:
+                raise RequestTimeout(f"the request body stalled: no bytes for {stall_s:g} s after {size:,} bytes "
+                                     "(setting body_read_timeout_s)")
+            done, _ = await asyncio.wait({pending}, timeout=min(DRAIN_POLL_S, left))
+            if done:
+                try:
+                    return pending.result()
+                except StopAsyncIteration:
+                    return None
+    finally:
+        if not pending.done():
+            pending.cancel()
 
 
 async def off_loop(function, *args):

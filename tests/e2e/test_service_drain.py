@@ -2,7 +2,10 @@
 models, eager): SIGTERM with a drain timeout shorter than the work in flight. Readiness is 503 at
 once, a new request gets a JSON 503 with ``Retry-After``, every request in flight ends with 200 (the
 running batch, and queued work that fits the drain) or a JSON 503 (queued work that does not), no
-plain 500 and no traceback anywhere, and the process exits 0 within the drain timeout + 2 s."""
+plain 500 and no traceback anywhere, and the process exits 0 within the drain timeout + 2 s. The same
+bound holds when the one running batch is longer than the whole drain timeout (its request gets a
+JSON 503 at the timeout), when a body is still uploading (503 at once, no wait for the body read
+timeout) and when the service is stopped during a long warm-up."""
 
 from __future__ import annotations
 
@@ -94,3 +97,93 @@ def test_sigterm_while_idle_exits_0_at_once(start_service, tiny_repository_small
     assert service.stop(timeout_s=30) == 0
     assert time.monotonic() - started < 10  # nothing to drain: no wait for the 30 s timeout
     assert "Finished server process" in service.log()
+
+
+def wait_in_flight(service, count: int) -> None:
+    deadline = time.monotonic() + 60
+    while metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_requests_in_flight") < count:
+        assert time.monotonic() < deadline, "the requests were never in flight"
+        time.sleep(0.02)
+
+
+def assert_clean_exit(service, sigterm_at: float, drain_s: float) -> str:
+    code = service.process.wait(drain_s + 20)
+    elapsed = time.monotonic() - sigterm_at
+    log = service.log()
+    assert code == 0, log[-3000:]
+    assert elapsed <= drain_s + 2.0, (elapsed, log[-3000:])
+    assert "Traceback" not in log and 'HTTP/1.1" 500' not in log, log[-3000:]
+    return log
+
+
+def test_a_batch_longer_than_the_drain_timeout_gets_503_and_the_exit_keeps_the_timeout(
+        start_service, tiny_repository_small_grid, body):
+    """The running batch alone outlasts the drain: at the timeout its request gets a JSON 503 naming
+    that, and the process exits 0 without waiting for the forward pass (it would be killed at the
+    orchestrator's grace period anyway)."""
+    drain_s = 2.0
+    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, warmup_runs=1,
+                            torch_threads=1, drain_timeout_s=drain_s, request_deadline_s=300)
+    url = f"{service.url}/v1/complete"
+    calibrate = time.monotonic()
+    assert httpx.post(url, content=body, params={"steps": 4}, timeout=60).status_code == 200
+    long_steps = min(100, max(40, int(4 * 4 * drain_s / max(time.monotonic() - calibrate, 0.05))))
+    answers: list[httpx.Response] = []
+    thread = threading.Thread(target=lambda: answers.append(
+        httpx.post(url, content=body, params={"steps": long_steps}, timeout=300)))
+    thread.start()
+    wait_in_flight(service, 1)
+    time.sleep(0.3)  # the batch has started (max_wait_s is far shorter)
+    sigterm_at = time.monotonic()
+    service.process.send_signal(signal.SIGTERM)
+    log = assert_clean_exit(service, sigterm_at, drain_s)
+    thread.join(30)
+    assert len(answers) == 1
+    assert "still running when its drain timeout passed" in error_of(answers[0], 503)
+    assert int(answers[0].headers["retry-after"]) >= 1
+    assert "outlasts the drain timeout" in log and "exiting without waiting" in log, log[-3000:]
+
+
+def test_a_body_still_uploading_at_sigterm_gets_503_at_once(start_service, tiny_repository_small_grid, body):
+    """A client that sent half a body when the drain begins: not accepted work yet, so a JSON 503 at
+    once; the shutdown does not wait for the body read timeout (60 s here)."""
+    import socket
+
+    drain_s = 3.0
+    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
+                            drain_timeout_s=drain_s, body_read_timeout_s=60)
+    with socket.create_connection(("127.0.0.1", service.port), timeout=10) as sock:
+        sock.sendall((f"POST /v1/complete HTTP/1.1\r\nHost: 127.0.0.1:{service.port}\r\n"
+                      f"Content-Type: application/octet-stream\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+                     + body[: len(body) // 2])
+        time.sleep(0.5)  # the route is reading the body (gssc_requests_in_flight counts accepted work only)
+        sigterm_at = time.monotonic()
+        service.process.send_signal(signal.SIGTERM)
+        sock.settimeout(drain_s + 10)
+        answer = b""
+        while chunk := sock.recv(65536):
+            answer += chunk
+            if b"\r\n\r\n" in answer and answer.rstrip().endswith(b"}"):
+                break
+        answered_s = time.monotonic() - sigterm_at
+    assert answer.startswith(b"HTTP/1.1 503"), answer[:300]
+    assert b"retry-after" in answer.lower() and b"still uploading" in answer, answer[:500]
+    assert answered_s < 2.0, answered_s
+    assert_clean_exit(service, sigterm_at, drain_s)
+
+
+def test_sigterm_during_a_long_warm_up_exits_0_within_the_drain_timeout(start_service, tiny_repository_small_grid):
+    """The warm-up runs in a thread of its own (not asyncio's default executor, which asyncio.run
+    would join): a pod stopped while it still warms up exits 0 without waiting for it."""
+    drain_s = 2.0
+    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=400, torch_threads=1,
+                            drain_timeout_s=drain_s, wait_ready=False)
+    deadline = time.monotonic() + 120
+    while "loaded refiner" not in service.log():
+        assert time.monotonic() < deadline and service.process.poll() is None, service.log()[-3000:]
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert httpx.get(f"{service.url}/v2/health/ready", timeout=5).status_code == 503
+    sigterm_at = time.monotonic()
+    service.process.send_signal(signal.SIGTERM)
+    assert_clean_exit(service, sigterm_at, drain_s)

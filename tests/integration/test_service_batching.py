@@ -152,9 +152,10 @@ def test_a_batch_returning_the_wrong_number_of_outputs_fails_every_request_once(
     assert all(isinstance(o, RuntimeError) and "1 outputs for 2 inputs" in str(o) for o in outcomes)
 
 
-def test_close_sheds_at_once_what_cannot_finish_and_lets_the_running_batch_finish():
-    """Drain of 0.5 s with batches of 0.3 s (measured first): the running batch finishes past the
-    timeout if it must, the queued batch that cannot end by the deadline gets 503 at once."""
+def test_close_sheds_at_once_what_cannot_finish_and_abandons_a_batch_past_the_timeout():
+    """Drain of 0.5 s with batches of 0.3 s (measured first): the queued batch that cannot end by the
+    deadline gets 503 at once; the running batch, held past the timeout, is answered with a 503 at the
+    timeout and left behind (``abandoned``): close() returns without waiting for its thread."""
 
     async def main():
         gate = threading.Event()
@@ -166,19 +167,34 @@ def test_close_sheds_at_once_what_cannot_finish_and_lets_the_running_batch_finis
         running = batcher.submit("a", 1, 30)
         await asyncio.sleep(0.05)  # the worker takes it and blocks on the gate
         queued = [batcher.submit("a", i, 30) for i in (2, 3)]
+        started = time.monotonic()
         closing = asyncio.create_task(batcher.close(drain_timeout_s=0.5))
         await asyncio.sleep(0.01)
         shed_at_once = [it.future.done() for it in queued]
-        await asyncio.sleep(0.7)  # past the drain timeout: the running batch still runs
-        assert not closing.done() and not running.future.done()
-        gate.set()
         await closing
-        return shed_at_once, running.future.result(), [it.future.exception() for it in queued]
+        closed_after = time.monotonic() - started
+        abandoned = batcher.abandoned
+        gate.set()  # the abandoned thread ends on its own; its result goes nowhere
+        return shed_at_once, running.future.exception(), [it.future.exception() for it in queued], closed_after, abandoned
 
-    shed_at_once, result, errors = run(main())
+    shed_at_once, running_error, errors, closed_after, abandoned = run(main())
     assert shed_at_once == [True, True]  # behind the running batch, each queued 0.3 s batch ends past the 0.5 s deadline
-    assert result == 2
     assert all(isinstance(e, NotReady) and e.status == 503 and "drain timeout" in e.message for e in errors)
+    assert isinstance(running_error, NotReady) and "still running when its drain timeout passed" in running_error.message
+    assert abandoned and 0.45 <= closed_after < 2.0, closed_after
+
+
+def test_close_lets_a_running_batch_that_fits_the_timeout_finish():
+    async def main():
+        rec = Recorder(delay_s=0.3)
+        batcher = Batcher(rec, max_batch_size=1, max_wait_s=0.0, queue_size=8)
+        batcher.start()
+        running = batcher.submit("a", 4, 30)
+        await asyncio.sleep(0.05)
+        await batcher.close(drain_timeout_s=5)
+        return running.future.result(), batcher.abandoned
+
+    assert run(main()) == (8, False)
 
 
 def test_a_request_of_several_frames_is_admitted_whole_or_not_at_all():

@@ -100,8 +100,9 @@ def test_deployment_probes_and_ports_point_at_real_routes(name, get_routes, http
 @pytest.mark.parametrize("name", ["deployment.yaml", "deployment-gpu.yaml"])
 def test_termination_grace_covers_the_prestop_sleep_the_drain_and_uvicorns_margin(name):
     """SIGTERM comes after the preStop hook; the process then drains (GSSC_DRAIN_TIMEOUT_S) and
-    uvicorn finishes within its margin: the grace period must hold all three plus a running batch,
-    or the kubelet's SIGKILL cuts the promised answers."""
+    uvicorn finishes within its margin: the grace period must hold all three plus the process's end
+    (a batch still running at the drain timeout is answered and left behind, so no batch length
+    adds to it), or the kubelet's SIGKILL cuts the promised answers."""
     from service.server import SHUTDOWN_MARGIN_S, graceful_timeout_s
     from service.settings import ServiceSettings
 
@@ -117,7 +118,7 @@ def test_termination_grace_covers_the_prestop_sleep_the_drain_and_uvicorns_margi
     settings = ServiceSettings(drain_timeout_s=drain_s)
     assert graceful_timeout_s(settings) > drain_s
     grace = pod["terminationGracePeriodSeconds"]
-    assert grace >= pre_stop_s + drain_s + SHUTDOWN_MARGIN_S + 5, (grace, pre_stop_s, drain_s)
+    assert grace >= pre_stop_s + drain_s + SHUTDOWN_MARGIN_S + 2, (grace, pre_stop_s, drain_s)
     # probes fit inside it: readiness stops traffic before the grace runs out
     probe = c["readinessProbe"]
     assert probe["periodSeconds"] * probe["failureThreshold"] < grace
