@@ -86,7 +86,10 @@ def write_js3c(path: Path, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     state = {}
     for key, value in get_base("js3c").state_dict().items():
-        v = torch.randn(value.shape, generator=g) * 0.02 if value.is_floating_point() else torch.tensor(5)
+        if key.endswith("running_var"):  # BatchNorm statistics kept plausible (a negative variance is NaN)
+            v = torch.rand(value.shape, generator=g) + 0.5
+        else:
+            v = torch.randn(value.shape, generator=g) * 0.02 if value.is_floating_point() else torch.tensor(5)
         if key.startswith("seg_head.sparseModel") and v.dim() == 5:
             v = v.permute(1, 2, 3, 4, 0).reshape(-1, 1, v.shape[-1], v.shape[0])
         state[key] = v

@@ -1,8 +1,9 @@
 """The official release used as it ships (issue 15), built in the test from ../shared/reference/: the
 GSSC-S2D2 run directory (model_ema.safetensors + the trainer's config.json), the v1.0.0 .pt and the
-LMSCNet, SCPNet and JS3C-Net checkpoints, through `gssc describe`, `gssc import official`, `gssc refine`
-and a real uvicorn serving them from a model repository (labels equal to the in-process pipeline on a
-real sweep). The full-size refiner at the full grid: slow on CPU (one forward per check)."""
+LMSCNet, SCPNet and JS3C-Net checkpoints, through `gssc describe`, `gssc profile`, `gssc import
+official`, `gssc refine`, `gssc heldout` and a real uvicorn serving them from a model repository
+(labels equal to the in-process pipeline on a real sweep, or scan for the scan-based bases). The
+full-size refiner and SCPNet at the full grid: slow on CPU (one forward per check)."""
 
 from __future__ import annotations
 
@@ -89,6 +90,16 @@ def test_describe_reports_the_official_parameter_count(release, form, tmp_path):
     assert card["provenance"]["layout"] == "official"
     weights = Path(card["provenance"]["weights"])
     assert card["provenance"]["source_files"][weights.name] == sha256(weights)
+
+
+def test_profile_times_the_official_run_directory(release, tmp_path):
+    out = tmp_path / "profile.json"
+    gssc("profile", "--weights", str(release["run"]), "--grid", "32x32x16", "--paths", "eager", "--repeats", "1",
+         "--no-peaks", "--json", str(out), cwd=tmp_path)
+    report = json.loads(out.read_text())
+    assert sha256(release["run"] / "model_ema.safetensors")[:16] in report["model"]
+    (eager,) = report["paths"]
+    assert eager["name"] == "eager" and eager["seconds"] > 0 and eager["agreement"] == 1.0
 
 
 @pytest.mark.parametrize("name", ["lmscnet", "scpnet", "js3c"])
@@ -180,3 +191,87 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
         labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
         expected = in_process(repository / refiner_name, repository / "lmscnet-official", sweep)
         np.testing.assert_array_equal(labels, expected.labels)
+
+
+@pytest.fixture(scope="module")
+def scan_bases_repository(release, tmp_path_factory) -> Path:
+    """SCPNet's and JS3C-Net's official checkpoints, each alone in its folder, beside the official run."""
+    repository = tmp_path_factory.mktemp("official-scan-bases")
+    shutil.copytree(release["run"], repository / "s2d2-official")
+    for name in ("scpnet", "js3c"):
+        (repository / f"{name}-official").mkdir()
+        shutil.copyfile(release[name], repository / f"{name}-official" / release[name].name)
+    (repository / "deployment.json").write_text(json.dumps({"base": "js3c-official", "refiner": "s2d2-official"}))
+    return repository
+
+
+@pytest.fixture(scope="module")
+def scan(mini_root) -> np.ndarray:
+    return np.fromfile(mini_root / "sequences" / "08" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+
+
+def test_a_real_server_serves_the_official_scan_bases(release, scan_bases_repository, start_service, scan):
+    """SCPNet and JS3C-Net as they ship, each answering the real scan 08/000000 (input=scan, steps=0: the
+    base alone) with the labels of the official checkpoint loaded in-process. SCPNet's dense completion
+    block (7x7x7 convolutions at 256x256x32) costs about 100 s a forward on this CPU."""
+    from models.checkpoints import load_checkpoint
+
+    service = start_service(scan_bases_repository, execution_path="eager", warmup_runs=0, torch_threads=2)
+    listed = {m["name"]: m for m in httpx.get(f"{service.url}/v1/models", timeout=60).json()["models"]}
+    assert set(listed) == {"s2d2-official", "scpnet-official", "js3c-official"}
+    occupancy = torch.zeros(1, 1, *GRID_SHAPE)  # fixes batch and grid; these bases see the scan
+    for name in ("js3c", "scpnet"):
+        entry = listed[f"{name}-official"]
+        assert entry["kind"] == "base" and entry["provenance"]["layout"] == "official"
+        assert entry["provenance"]["source_files"] == {release[name].name: sha256(release[name])}
+        response = httpx.post(f"{service.url}/v1/complete", content=scan.tobytes(), timeout=TIMEOUT_S,
+                              params={"input": "scan", "outputs": "labels", "steps": 0, "base": f"{name}-official"})
+        assert response.status_code == 200, response.text
+        assert response.headers["x-gssc-base"] == f"{name}-official"
+        labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
+        module = load_checkpoint(release[name])[0]
+        torch.set_num_threads(2)
+        with torch.inference_mode():
+            expected = module(occupancy, scans=[torch.from_numpy(scan)]).argmax(dim=1)[0].numpy()
+        np.testing.assert_array_equal(labels, expected)
+        assert len(np.unique(labels)) > 1  # random weights still vary over the grid
+
+
+def test_heldout_with_an_official_run_directory_and_base_checkpoint(release, tmp_path):
+    """`gssc heldout --refiner RUN_DIR --base LMSCNet.pth`: the official files as they ship, scored on one
+    fresh scene; its refined score equals the pipeline composed here from the same files on the
+    cached scene, scored with the official semantics. The run directory has the trainer's config.json
+    with base_channels 8 (a smaller official configuration, read from that file), so the full-grid
+    scene costs seconds, not minutes."""
+    from safetensors.torch import save_file
+
+    from models.metrics import SSCConfusion, SSCScores
+    from models.refiner import RefinerConfig, S2D2Denoiser
+    from models.semkitti import train_to_raw
+    from support_official import OFFICIAL_TRAINER_CONFIG
+
+    run = tmp_path / "gssc_small" / "step1000"
+    run.mkdir(parents=True)
+    g = torch.Generator().manual_seed(3)
+    module = S2D2Denoiser(RefinerConfig(base_channels=8))
+    save_file({k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v.clone())
+               for k, v in module.state_dict().items()}, str(run / "model_ema.safetensors"))
+    (run / "config.json").write_text(json.dumps({**OFFICIAL_TRAINER_CONFIG, "base_channels": 8}, indent=2))
+    out, cache = tmp_path / "heldout.json", tmp_path / "cache"
+    gssc("heldout", "--scenes", "1", "--seed", "31337", "--subset", "0", "--bootstrap", "20", "--refiner", str(run),
+         "--base", str(release["lmscnet"]), "--cache", str(cache), "--json", str(out), cwd=tmp_path)
+    res = json.loads(out.read_text())
+    assert res["refined_n1"]["frames"] == 1 and res["base"]["frames"] == 1
+    (scene,) = sorted(cache.glob("seed31337_*.npz"))
+    with np.load(scene) as z:
+        shape = tuple(z["shape"])
+        occupancy = np.unpackbits(z["occupancy"])[: np.prod(shape)].reshape(shape).astype(bool)
+        invalid = np.unpackbits(z["invalid"])[: np.prod(shape)].reshape(shape).astype(bool)
+        target = train_to_raw(z["labels"])
+    expected = in_process(run, release["lmscnet"], occupancy)
+    for variant, labels in (("base", expected.base_labels), ("refined_n1", expected.labels)):
+        confusion = SSCConfusion()
+        confusion.add_raw(train_to_raw(np.asarray(labels, dtype=np.uint8)), target, invalid)
+        want = SSCScores.from_confusion(confusion.matrix).to_dict()
+        assert res[variant]["miou"] == pytest.approx(want["miou"], abs=1e-9), variant
+        assert res[variant]["completion_iou"] == pytest.approx(want["completion_iou"], abs=1e-9), variant
