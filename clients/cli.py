@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "serve",
     "train",
     "profile",
+    "gate_base",
     "dump_base",
     "heldout",
     "baselines",

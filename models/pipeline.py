@@ -197,7 +197,7 @@ class RefinementPipeline:
             if occupancy is None:
                 raise ValueError(f"{who}: the base needs the sweep's occupancy")
             if getattr(self.base, "needs_scan", False) and req.scan is None:
-                raise ValueError(f"{who}: base {type(self.base).__name__} needs the raw scan")
+                raise ValueError(f"{who}: base {type(getattr(self.base, 'module', self.base)).__name__} needs the raw scan")
         if req.steps >= 1 and occupancy is None:
             raise ValueError(f"{who}: the refiner conditions on the sweep: occupancy is required when steps >= 1")
         if grid is None:

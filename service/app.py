@@ -73,7 +73,8 @@ async def _load_models(state: ServiceState) -> None:
         repository = ModelRepository(settings.model_repository, grid_shape=settings.grid_shape,
                                      device=settings.device, dtype=settings.dtype,
                                      execution_path=settings.execution_path, torch_threads=settings.torch_threads,
-                                     compile_cache_dir=settings.compile_cache_dir)
+                                     compile_cache_dir=settings.compile_cache_dir,
+                                     base_execution_path=settings.base_execution_path)
         # a thread of its own, not the loop's default executor: asyncio.run joins that one at exit, so a
         # SIGTERM during a long warm-up (a compile) would wait for it; service.server exits without it
         loading = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gssc-load")

@@ -102,8 +102,7 @@ def card_summary(model: LoadedModel, default: bool, execution_path: str | None =
     a refiner, the execution path it runs on (``None`` until its backend is built)."""
     card = dataclasses.asdict(model.card) if dataclasses.is_dataclass(model.card) else dict(vars(model.card))
     card["default"] = default
-    if model.kind == "refiner":
-        card["execution_path"] = execution_path
+    card["execution_path"] = execution_path  # refiners and bases alike
     vru = validated_vru_iou(model.card)
     card["validated_vru_iou"] = list(vru) if vru is not None else None
     return json.loads(json.dumps(card, default=str))
@@ -114,7 +113,7 @@ class ModelRepository:
 
     def __init__(self, root: Path | None, *, grid_shape: tuple[int, int, int], device: str = "cpu",
                  dtype: str = "float32", execution_path: str = "eager", torch_threads: int | None = None,
-                 compile_cache_dir: Path | None = None):
+                 compile_cache_dir: Path | None = None, base_execution_path: str = "auto"):
         self.torch_threads = torch_threads
         self.compile_cache_dir = compile_cache_dir  # None: models.backends.compile_cache's default
         self.root = Path(root) if root is not None else BUNDLED_REPOSITORY
@@ -122,11 +121,14 @@ class ModelRepository:
         self.device = device
         self.dtype = dtype
         self.execution_path = execution_path
+        # eager means exact float32 for every stage; otherwise the bases' own setting (auto: gated)
+        self.base_execution_path = "eager" if execution_path == "eager" else base_execution_path
         self.models: dict[str, LoadedModel] = {}
         self.default_base: str | None = None
         self.default_refiner: str | None = None
         self._pipelines: dict[tuple[str, str], Any] = {}
         self._backends: dict[str, tuple[str, Any]] = {}  # refiner -> (resolved path name, backend)
+        self._base_runners: dict[str, Any] = {}  # base -> models.bases.paths.BaseRunner (.path: its path)
         self._lock = threading.Lock()
 
     # --- loading
@@ -216,10 +218,43 @@ class ModelRepository:
                 self._pipelines[key] = self._build_pipeline(refiner, base)
             return self._pipelines[key]
 
-    def execution_path_of(self, refiner: str) -> str | None:
-        """The path ``refiner`` runs on (``auto`` resolved), or None before its backend is built."""
-        entry = self._backends.get(refiner)
+    def execution_path_of(self, name: str) -> str | None:
+        """The path refiner or base ``name`` runs on (``auto`` resolved), or None before it is built."""
+        if name in self._base_runners:
+            return self._base_runners[name].path
+        entry = self._backends.get(name)
         return entry[0] if entry else None
+
+    def _base_runner(self, base: str):
+        """The base on its execution path, built once and shared by all its pipelines. ``auto``: the
+        fastest path its gate record (``gate.json`` beside its weights, for these weights' sha256)
+        measured and passed; no record: exact float32 eager."""
+        if base not in self._base_runners:
+            from models.bases.gate import load_base_gate, weights_sha256_of
+            from models.bases.paths import BASE_PATHS, build_base_runner, resolve_base_path
+
+            model = self.models[base]
+            gate = load_base_gate(model.directory, weights_sha256_of(model.card))
+            try:
+                path = resolve_base_path(self.base_execution_path, model.module, gate, self.device)
+                if BASE_PATHS.get(path).compiles:
+                    from models.backends.compile_cache import use_compile_cache
+
+                    use_compile_cache(self.compile_cache_dir)
+                runner = build_base_runner(path, model.module, self.device)
+            except ValueError as exc:
+                raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
+            logger.info("base %s runs on execution path %s (%s)", base, path,
+                        f"gate record: {', '.join(n for n, r in gate.items() if r.get('passed'))} passed"
+                        if gate else "no gate record for these weights")
+            self._base_runners[base] = runner
+        return self._base_runners[base]
+
+    def base_compiles(self, base: str) -> bool:
+        from models.bases.paths import BASE_PATHS
+
+        path = self.execution_path_of(base)
+        return bool(path and BASE_PATHS.get(path).compiles)
 
     def _backend(self, refiner: str):
         """The refiner's backend, built once and shared by all its pipelines (one compilation); the
@@ -262,7 +297,7 @@ class ModelRepository:
         card = self.models[refiner].card
         backend = self._backend(refiner)
         schedule = DiffusionSchedule.from_dict(card.schedule)
-        base_module = None if base == CLIENT_BASE else self.models[base].module
+        base_module = None if base == CLIENT_BASE else self._base_runner(base)
         return RefinementPipeline(backend, base_module, schedule, device=self.device)
 
     def apply_threads(self) -> None:
@@ -301,7 +336,7 @@ class ModelRepository:
                     else:
                         pipe(occupancy=occupancy, steps=steps)
                     timings[(refiner, base, steps)] = time.monotonic() - started
-                if self.compiles(refiner):
+                if self.compiles(refiner) or (base != CLIENT_BASE and self.base_compiles(base)):
                     from models.pipeline import PipelineRequest
 
                     one = PipelineRequest(occupancy=occupancy, steps=steps,

@@ -37,6 +37,10 @@ class ServiceSettings(BaseSettings):
     execution_path: str = Field(
         "auto", description="refiner execution path (models.backends.EXECUTION_PATHS); auto = the fastest "
         "path the refiner's stored fidelity gate allows (exact float32 paths need no gate)")
+    base_execution_path: str = Field(
+        "auto", description="base execution path (models.bases.paths.BASE_PATHS); auto = the fastest path the "
+        "base's gate record (gate.json beside its weights, for their sha256) measured and passed, else eager; "
+        "execution_path=eager makes every stage eager")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch default")
     grid_shape: tuple[int, int, int] = Field(
         (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share")

@@ -1,6 +1,7 @@
 """The main job as the README starts it: a real uvicorn process on the bundled models/zoo with every
 setting at its default, so the refiner runs on ``auto``: the fastest path its stored fidelity gate
-(models/configs/fidelity/<card name>.json) lets through, compiled at warm-up. On a real sweep its
+(models/configs/fidelity/<card name>.json) lets through, compiled at warm-up, and the base on the
+fastest path its gate record (gate.json beside its weights) passed. On a real sweep the served
 labels agree with the eager float32 reference in this process at least as well as the gate demands
 (SPEC §10 / issue 8: >= 99.9 %), and a later-step request (the second compiled graph) is answered."""
 
@@ -51,6 +52,19 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     assert f"runs on execution path {path}" in default_service.log()
     metrics = httpx.get(f"{default_service.url}/metrics", timeout=30).text
     assert metric_value(metrics, "gssc_refiner_execution_path", model=refiner["name"], path=path) == 1
+
+    # the base runs on the fastest path its gate record (gate.json beside its weights) measured and passed
+    from models.bases.gate import load_base_gate, weights_sha256_of
+    from models.bases.paths import paths_for, select_base_path
+    from models.checkpoints import load_checkpoint as load
+
+    base_entry = next(m for m in described["models"] if m["name"] == described["default_base"])
+    base_dir = BUNDLED_REPOSITORY / json.loads((BUNDLED_REPOSITORY / DEPLOYMENT_FILE).read_text())["base"]
+    base_module, base_card = load(base_dir)
+    record = load_base_gate(base_dir, weights_sha256_of(base_card))
+    assert record, "the bundled base carries a gate record for its weights"
+    assert base_entry["execution_path"] == select_base_path(record, paths_for(base_module)) != "eager"
+    assert f"base {base_entry['name']} runs on execution path {base_entry['execution_path']}" in default_service.log()
 
     response = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
                           params={"outputs": "labels", "steps": 1}, timeout=TIMEOUT_S)

@@ -1,0 +1,131 @@
+"""Execution paths of the bases (the ``BASE_PATHS`` registry), gated like the refiner's.
+
+A base path turns a float32 base module (``forward(occupancy [B,1,X,Y,Z], scans) -> float32 logits``)
+into a :class:`BaseRunner` with the same call. Paths:
+
+- ``eager``: the module as it is, float32 (the reference);
+- ``channels_last``: the module's 3D heads on channels-last activations (bases that offer
+  ``use_channels_last``; float32, the same function up to summation order);
+- ``compile``: ``torch.compile`` of the float32 module (static shapes: one graph per batch size);
+- ``bf16_autocast``: CPU autocast to bfloat16 (convolutions and matmuls in bf16, logits back to float32);
+- ``compile_bf16``: ``torch.compile`` under the same autocast.
+
+``eager``, ``channels_last`` and ``compile`` compute in float32 (``exact``) and may be used without a
+gate; the bf16 paths only where a gate record for the very weights loaded says they passed
+(:mod:`models.bases.gate`: >= 99.9 % label agreement and |ΔmIoU| <= 0.05 pp against ``eager`` on real
+sweeps and synthetic scenes). ``auto`` (:func:`select_base_path`) takes the fastest path that the
+record measured and passed; with no record, ``eager``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from models.registry import Registry
+
+log = logging.getLogger(__name__)
+
+AUTO = "auto"
+REFERENCE = "eager"
+
+
+class BaseRunner:
+    """A base on one execution path: ``runner(occupancy, scans=None) -> float32 logits``; every other
+    attribute (``needs_scan``, ``config``, ...) is the module's."""
+
+    def __init__(self, module: nn.Module, path: str, call: Callable[..., torch.Tensor] | None = None):
+        self.module, self.path = module, path
+        self._call = module if call is None else call
+
+    def __call__(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor:
+        return self._call(occupancy, scans).float()
+
+    def eval(self) -> "BaseRunner":
+        self.module.eval()
+        return self
+
+    def __getattr__(self, name: str) -> Any:  # only for what the runner itself does not have
+        return getattr(self.__dict__["module"], name)
+
+
+@dataclass(frozen=True)
+class BasePath:
+    """``build(module) -> callable(occupancy, scans)``. ``exact``: float32 arithmetic (usable without a
+    gate). ``compiles``: a compilation per input shape on first use."""
+
+    name: str
+    build: Callable[[nn.Module], Callable[..., torch.Tensor]]
+    description: str
+    exact: bool = False
+    compiles: bool = False
+    applies: Callable[[nn.Module], bool] = lambda module: True
+
+
+def _autocast_bf16(call):
+    def run(occupancy, scans=None):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return call(occupancy, scans)
+    return run
+
+
+def _channels_last(module: nn.Module):
+    return copy.deepcopy(module).use_channels_last(True)
+
+
+BASE_PATHS: Registry[BasePath] = Registry("base execution path")
+BASE_PATHS.register("eager", BasePath("eager", lambda m: m, "float32, the reference", exact=True))
+BASE_PATHS.register("channels_last", BasePath(
+    "channels_last", _channels_last, "float32, 3D heads on channels-last activations", exact=True,
+    applies=lambda m: hasattr(m, "use_channels_last")))
+BASE_PATHS.register("compile", BasePath("compile", lambda m: torch.compile(m, dynamic=False),
+                                        "float32 torch.compile", exact=True, compiles=True))
+BASE_PATHS.register("bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m),
+                                              "CPU autocast to bfloat16, float32 logits"))
+BASE_PATHS.register("compile_bf16", BasePath(
+    "compile_bf16", lambda m: _autocast_bf16(torch.compile(m, dynamic=False)),
+    "torch.compile under CPU bfloat16 autocast", compiles=True))
+
+
+def paths_for(module: nn.Module) -> list[str]:
+    """The registered paths that apply to ``module`` (``channels_last`` needs ``use_channels_last``)."""
+    return [name for name in BASE_PATHS.names() if BASE_PATHS.get(name).applies(module)]
+
+
+def build_base_runner(name: str, module: nn.Module, device: str = "cpu") -> BaseRunner:
+    """``module`` (float32, eval) on path ``name`` (a registered name, not ``auto``)."""
+    if name not in BASE_PATHS:
+        raise ValueError(f"unknown base execution path {name!r}; known: {', '.join(BASE_PATHS.names())} or {AUTO}")
+    path = BASE_PATHS.get(name)
+    if not path.applies(module):
+        raise ValueError(f"base execution path {name!r} does not apply to {type(module).__name__}")
+    if torch.device(device).type != "cpu" and name != REFERENCE:
+        raise ValueError(f"base execution path {name!r} is a CPU path; on {device} bases run eager")
+    module = module.eval()
+    call = path.build(module)
+    return BaseRunner(module, name, None if call is module else call)
+
+
+def select_base_path(gate: dict | None, available: list[str]) -> str:
+    """``auto``: the fastest path the gate record (``{path: result}`` for these weights) measured and
+    passed, among ``available``; ``eager`` without a record."""
+    passed = {name: r for name, r in (gate or {}).items()
+              if r.get("passed") and name in available and r.get("seconds")}
+    if not passed:
+        return REFERENCE
+    return min(passed, key=lambda name: passed[name]["seconds"])
+
+
+def resolve_base_path(setting: str, module: nn.Module, gate: dict | None, device: str = "cpu") -> str:
+    """The path the setting means for this base: a registered name is itself (``eager``: exact float32),
+    ``auto`` is :func:`select_base_path` (always ``eager`` off the CPU)."""
+    if setting == AUTO:
+        return select_base_path(gate, paths_for(module)) if torch.device(device).type == "cpu" else REFERENCE
+    if setting not in BASE_PATHS:
+        raise ValueError(f"unknown base execution path {setting!r}; known: {', '.join(BASE_PATHS.names())} or {AUTO}")
+    return setting
