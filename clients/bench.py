@@ -327,3 +327,79 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
     json_path = out_dir / "bench.json"
     json_path.write_text(json.dumps(report, indent=2))
     return json_path, write_plot(report, out_dir / "bench.png")
+
+
+def run_paired(candidate: str, reference: str, payloads: list[dict], pairs: int, *, steps: int | None = None,
+               model: str | None = None, token: str | None = None, timeout_s: float = 600.0,
+               progress: bool = True) -> dict:
+    """The same request on two servers, one at a time and interleaved (pair i sends to the candidate
+    first when i is even, to the reference first when odd, so neither always runs on a machine the other
+    just warmed or left busy). Per pair the ratio of the client-side latencies (candidate / reference);
+    the report gives their median and spread and each server's mean per stage (``Server-Timing``)."""
+    from tqdm import tqdm
+
+    if pairs < 1:
+        raise ValueError("pairs must be >= 1")
+    if not payloads:
+        raise ValueError("no request payloads")
+    clients = {"candidate": GSSCClient(candidate, token=token, timeout_s=timeout_s),
+               "reference": GSSCClient(reference, token=token, timeout_s=timeout_s)}
+    described = {}
+    rows = []
+    try:
+        for name, client in clients.items():
+            client.wait_ready(timeout_s=timeout_s)
+            described[name] = client.models()
+        for i in tqdm(range(pairs), desc="paired requests", unit="pair", disable=not progress):
+            payload = payloads[i % len(payloads)]
+            order = ("candidate", "reference") if i % 2 == 0 else ("reference", "candidate")
+            row = {"pair": i, "first": order[0]}
+            for name in order:
+                result = clients[name].complete(**payload, steps=steps, model=model, outputs=("labels",))
+                row[name] = {"latency_s": result.latency_s, "stages_s": result.timings_s}
+            row["ratio"] = row["candidate"]["latency_s"] / row["reference"]["latency_s"]
+            rows.append(row)
+    finally:
+        for client in clients.values():
+            client.close()
+    ratios = np.array([r["ratio"] for r in rows])
+
+    def stage_means(name: str) -> dict[str, float]:
+        keys = sorted({k for r in rows for k in r[name]["stages_s"]})
+        return {k: float(np.mean([r[name]["stages_s"].get(k, 0.0) for r in rows])) for k in keys}
+
+    def paths(name: str) -> dict[str, str | None]:
+        return {m["name"]: m.get("execution_path") for m in described[name]["models"]}
+
+    return {
+        "candidate": {"server": candidate, "execution_paths": paths("candidate"), "stages_mean_s": stage_means("candidate"),
+                      "latency_median_s": float(np.median([r["candidate"]["latency_s"] for r in rows]))},
+        "reference": {"server": reference, "execution_paths": paths("reference"), "stages_mean_s": stage_means("reference"),
+                      "latency_median_s": float(np.median([r["reference"]["latency_s"] for r in rows]))},
+        "pairs": len(rows), "steps": steps,
+        "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()), "ratio_max": float(ratios.max()),
+        "ratio_iqr": [float(np.percentile(ratios, 25)), float(np.percentile(ratios, 75))],
+        "rows": rows,
+    }
+
+
+def paired_summary_lines(report: dict) -> list[str]:
+    lines = [f"{report['pairs']} interleaved pairs: candidate / reference latency, median {report['ratio_median']:.3f} "
+             f"(min {report['ratio_min']:.3f}, max {report['ratio_max']:.3f}, IQR {report['ratio_iqr'][0]:.3f}-"
+             f"{report['ratio_iqr'][1]:.3f})"]
+    stages = sorted(set(report["candidate"]["stages_mean_s"]) | set(report["reference"]["stages_mean_s"]))
+    lines.append(f"{'stage':10s} {'candidate ms':>13s} {'share':>6s} {'reference ms':>13s} {'share':>6s}")
+    for side in ("candidate", "reference"):
+        report[side]["total_s"] = report[side]["stages_mean_s"].get("total") or sum(report[side]["stages_mean_s"].values())
+    for stage in stages:
+        if stage == "total":
+            continue
+        cells = []
+        for side in ("candidate", "reference"):
+            value = report[side]["stages_mean_s"].get(stage, 0.0)
+            cells.append(f"{1000 * value:13.1f} {100 * value / report[side]['total_s']:5.1f}%")
+        lines.append(f"{stage:10s} " + " ".join(cells))
+    lines.append(f"{'total':10s} {1000 * report['candidate']['total_s']:13.1f} {'':6s} {1000 * report['reference']['total_s']:13.1f}")
+    for side in ("candidate", "reference"):
+        lines.append(f"{side} execution paths: " + ", ".join(f"{k} {v}" for k, v in report[side]["execution_paths"].items()))
+    return lines

@@ -39,6 +39,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--grpc", default=None, metavar="grpc://HOST:PORT",
                    help="the gRPC server for --protocol grpc (default: --server's host, port 8001)")
     p.add_argument("--out", type=Path, default=Path("bench"), help="folder for bench.json and bench.png (default ./bench)")
+    p.add_argument("--reference", default=None, metavar="URL",
+                   help="compare --server with this server instead: the same requests one at a time, interleaved "
+                        "(--requests pairs); writes paired.json with the median latency ratio and the per-stage table")
     p.set_defaults(func=run)
 
 
@@ -81,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = BenchConfig(server=args.server, concurrency=args.concurrency, requests=args.requests,
                       duration_s=args.duration, rate=args.rate, steps=args.steps, tta=args.tta, model=args.model,
                       token=args.token, protocol=args.protocol, grpc_url=_grpc_url(args))
+    if args.reference:
+        return run_paired_command(args)
     try:
         cfg.validate()
         with GSSCClient(args.server, token=args.token) as c:
@@ -95,3 +100,29 @@ def run(args: argparse.Namespace) -> int:
     json_path, png_path = write_report(report, args.out)
     print(json.dumps({"json": str(json_path), "plot": str(png_path)}))
     return 0 if report["server_count_matches"] else 1
+
+
+def run_paired_command(args: argparse.Namespace) -> int:
+    from clients.bench import paired_summary_lines, run_paired
+    from clients.client import GSSCClient, GSSCError
+
+    if args.protocol != "rest" or args.rate or args.duration or (args.concurrency or 1) != 1:
+        print("gssc bench: error: --reference compares REST requests one at a time: no --protocol, --rate, "
+              "--duration or --concurrency", file=sys.stderr)
+        return 2
+    try:
+        with GSSCClient(args.server, token=args.token) as c:
+            c.wait_ready(timeout_s=600)
+            grid = tuple(c.models()["grid"])
+        report = run_paired(args.server, args.reference, _payloads(args, grid), args.requests, steps=args.steps,
+                            model=args.model, token=args.token)
+    except (ValueError, GSSCError, TimeoutError, FileNotFoundError) as exc:
+        print(f"gssc bench: error: {exc}", file=sys.stderr)
+        return 2
+    for line in paired_summary_lines(report):
+        print(line)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "paired.json"
+    path.write_text(json.dumps(report, indent=2))
+    print(json.dumps({"json": str(path), "ratio_median": report["ratio_median"]}))
+    return 0

@@ -75,3 +75,24 @@ def test_open_loop_at_a_rate(small_service, tmp_path):
     assert report["config"]["mode"] == "open-loop" and report["sent"] == 4
     assert completed_requests(small_service.url) - before == 4
     assert "open-loop" in stdout
+
+
+def test_paired_comparison_of_two_servers(small_service, start_service, tiny_repository_small_grid, tmp_path):
+    """`--reference URL`: the same requests to both servers, one at a time, interleaved: one row per
+    pair, each server's own counter rises by exactly the pairs, the ratio is the rows' latencies'."""
+    other = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0)
+    before = (completed_requests(small_service.url), completed_requests(other.url))
+    cmd = [sys.executable, "-m", "clients.cli", "bench", "--server", small_service.url, "--reference", other.url,
+           "--synthetic", "0.05", "--requests", "4", "--steps", "1", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((tmp_path / "paired.json").read_text())
+    assert report["pairs"] == 4 and [r["first"] for r in report["rows"]] == ["candidate", "reference"] * 2
+    ratios = [r["candidate"]["latency_s"] / r["reference"]["latency_s"] for r in report["rows"]]
+    assert report["ratio_median"] == pytest.approx(sorted(ratios)[1] / 2 + sorted(ratios)[2] / 2)
+    assert (completed_requests(small_service.url), completed_requests(other.url)) == (before[0] + 4, before[1] + 4)
+    assert {"base", "refiner", "decode", "encode"} <= set(report["candidate"]["stages_mean_s"])
+    assert "interleaved pairs" in proc.stdout and "refiner" in proc.stdout
+    bad = subprocess.run(cmd[:-2] + ["--concurrency", "2", "--out", str(tmp_path)], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and "one at a time" in bad.stderr
