@@ -147,19 +147,20 @@ def in_process(refiner_dir: Path, base_path: Path | None, occupancy, base_labels
     return pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
 
 
-def test_refine_with_the_official_run_directory(release, mini_root, tmp_path):
+@pytest.mark.parametrize("form", ["run", "v1"])  # the run directory, and the v1.0.0 .pt file as it ships
+def test_refine_with_the_official_release(release, mini_root, tmp_path, form):
     from support_refine import make_base_predictions, make_dataset
 
     dataset, base = tmp_path / "kitti", tmp_path / "base"
     keys = make_dataset(mini_root, dataset, {"08": 1})
     make_base_predictions(dataset, base, keys)
     gssc("refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output", str(tmp_path / "out"),
-         "--sequences", "08", "--model", str(release["run"]), "--execution-path", "eager", "--threads", "1",
+         "--sequences", "08", "--model", str(release[form]), "--execution-path", "eager", "--threads", "2",
          cwd=tmp_path)
     refined = read_labels(tmp_path / "out" / "sequences" / "08" / "predictions" / "000000.label")
     occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
     base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label"))
-    expected = in_process(release["run"], None, occupancy, base_labels.reshape(GRID_SHAPE))
+    expected = in_process(release[form], None, occupancy, base_labels.reshape(GRID_SHAPE))
     np.testing.assert_array_equal(raw_to_train(refined).reshape(GRID_SHAPE), expected.labels)
 
 
@@ -171,7 +172,7 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
     (repository / "s2d2-v1").mkdir()  # the v1.0.0 .pt alone in its folder
     shutil.copyfile(release["v1"], repository / "s2d2-v1" / release["v1"].name)
     (repository / "deployment.json").write_text(json.dumps({"base": "lmscnet-official", "refiner": "s2d2-official"}))
-    service = start_service(repository, execution_path="eager", warmup_runs=0, torch_threads=1)
+    service = start_service(repository, execution_path="eager", warmup_runs=0, torch_threads=2)
     listed = {m["name"]: m for m in httpx.get(f"{service.url}/v1/models", timeout=60).json()["models"]}
     assert set(listed) == {"s2d2-official", "s2d2-v1", "lmscnet-official"}
     assert listed["s2d2-v1"]["provenance"]["source_files"] == {release["v1"].name: sha256(release["v1"])}
@@ -182,7 +183,7 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
         "model_ema.safetensors": sha256(release["run"] / "model_ema.safetensors"),
         "config.json": sha256(release["run"] / "config.json")}
     assert listed["lmscnet-official"]["provenance"]["source_files"] == {release["lmscnet"].name: sha256(release["lmscnet"])}
-    torch.set_num_threads(1)
+    torch.set_num_threads(2)
     for refiner_name in ("s2d2-official", "s2d2-v1"):
         response = httpx.post(f"{service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
                               params={"outputs": "labels", "steps": 1, "model": refiner_name}, timeout=TIMEOUT_S)
