@@ -389,17 +389,18 @@ def paired_summary_lines(report: dict) -> list[str]:
              f"{report['ratio_iqr'][1]:.3f})"]
     stages = sorted(set(report["candidate"]["stages_mean_s"]) | set(report["reference"]["stages_mean_s"]))
     lines.append(f"{'stage':10s} {'candidate ms':>13s} {'share':>6s} {'reference ms':>13s} {'share':>6s}")
-    for side in ("candidate", "reference"):
-        report[side]["total_s"] = report[side]["stages_mean_s"].get("total") or sum(report[side]["stages_mean_s"].values())
+    sides = ("candidate", "reference")
+    total = {side: report[side]["stages_mean_s"].get("total") or sum(report[side]["stages_mean_s"].values())
+             for side in sides}
     for stage in stages:
         if stage == "total":
             continue
         cells = []
-        for side in ("candidate", "reference"):
+        for side in sides:
             value = report[side]["stages_mean_s"].get(stage, 0.0)
-            cells.append(f"{1000 * value:13.1f} {100 * value / report[side]['total_s']:5.1f}%")
+            cells.append(f"{1000 * value:13.1f} {100 * value / total[side]:5.1f}%")
         lines.append(f"{stage:10s} " + " ".join(cells))
-    lines.append(f"{'total':10s} {1000 * report['candidate']['total_s']:13.1f} {'':6s} {1000 * report['reference']['total_s']:13.1f}")
+    lines.append(f"{'total':10s} {1000 * total['candidate']:13.1f} {'':6s} {1000 * total['reference']:13.1f}")
     for side in ("candidate", "reference"):
         lines.append(f"{side} execution paths: " + ", ".join(f"{k} {v}" for k, v in report[side]["execution_paths"].items()))
     return lines

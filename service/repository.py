@@ -237,10 +237,11 @@ class ModelRepository:
             gate = load_base_gate(model.directory, weights_sha256_of(model.card))
             try:
                 path = resolve_base_path(self.base_execution_path, model.module, gate, self.device)
-                if BASE_PATHS.get(path).compiles:
-                    from models.backends.compile_cache import use_compile_cache
-
-                    use_compile_cache(self.compile_cache_dir)
+            except ValueError as exc:
+                raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
+            if BASE_PATHS.get(path).compiles:
+                self._use_compile_cache()
+            try:
                 runner = build_base_runner(path, model.module, self.device)
             except ValueError as exc:
                 raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
@@ -249,6 +250,16 @@ class ModelRepository:
                         if gate else "no gate record for these weights")
             self._base_runners[base] = runner
         return self._base_runners[base]
+
+    def _use_compile_cache(self) -> None:
+        """A persistent compile cache (refiners and bases alike): a restart reuses the kernels compiled
+        at the last warm-up."""
+        from models.backends.compile_cache import use_compile_cache
+
+        try:
+            use_compile_cache(self.compile_cache_dir)
+        except ValueError as exc:
+            raise RepositoryError(f"setting compile_cache_dir: {exc}") from None
 
     def base_compiles(self, base: str) -> bool:
         from models.bases.paths import BASE_PATHS
@@ -267,12 +278,7 @@ class ModelRepository:
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
             path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), card, self.device)
             if EXECUTION_PATHS.get(path).compiles:
-                from models.backends.compile_cache import use_compile_cache
-
-                try:  # a persistent cache: a restart reuses the kernels compiled at the last warm-up
-                    use_compile_cache(self.compile_cache_dir)
-                except ValueError as exc:
-                    raise RepositoryError(f"setting compile_cache_dir: {exc}") from None
+                self._use_compile_cache()
             backend = build_backend(path, self.models[refiner].module, self.device)
             if self.device == "cpu" and self.execution_path == "auto":
                 from models.backends.paths import native_bf16

@@ -36,7 +36,7 @@ def run(args) -> int:
     import torch
 
     from models.bases.gate import GATE_FILE, gate_scenes, run_base_gate, save_base_gate, weights_sha256_of
-    from models.bases.paths import BASE_PATHS, paths_for
+    from models.bases.paths import paths_for
     from models.checkpoints import load_checkpoint
 
     if args.threads:
@@ -51,7 +51,7 @@ def run(args) -> int:
         return 2
     applicable = paths_for(module)
     paths = applicable if args.paths is None else [p.strip() for p in args.paths.split(",") if p.strip()]
-    unknown = [p for p in paths if p not in BASE_PATHS or p not in applicable]
+    unknown = [p for p in paths if p not in applicable]
     if unknown:
         print(f"gssc gate-base: paths {unknown} are unknown or do not apply to {card.name}; "
               f"known here: {', '.join(applicable)}", file=sys.stderr)

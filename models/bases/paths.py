@@ -10,11 +10,10 @@ into a :class:`BaseRunner` with the same call. Paths:
 - ``bf16_autocast``: CPU autocast to bfloat16 (convolutions and matmuls in bf16, logits back to float32);
 - ``compile_bf16``: ``torch.compile`` under the same autocast.
 
-``eager``, ``channels_last`` and ``compile`` compute in float32 (``exact``) and may be used without a
-gate; the bf16 paths only where a gate record for the very weights loaded says they passed
-(:mod:`models.bases.gate`: >= 99.9 % label agreement and |ΔmIoU| <= 0.05 pp against ``eager`` on real
-sweeps and synthetic scenes). ``auto`` (:func:`select_base_path`) takes the fastest path that the
-record measured and passed; with no record, ``eager``.
+``auto`` (:func:`select_base_path`) takes the fastest path that a gate record for the very weights
+loaded measured and passed (:mod:`models.bases.gate`: >= 99.9 % label agreement and |ΔmIoU| <= 0.05 pp
+against ``eager`` on real sweeps and synthetic scenes); with no record, ``eager``. A path named
+explicitly (the setting ``base_execution_path``) is used as named.
 """
 
 from __future__ import annotations
@@ -56,13 +55,12 @@ class BaseRunner:
 
 @dataclass(frozen=True)
 class BasePath:
-    """``build(module) -> callable(occupancy, scans)``. ``exact``: float32 arithmetic (usable without a
-    gate). ``compiles``: a compilation per input shape on first use."""
+    """``build(module) -> callable(occupancy, scans)``. ``compiles``: a compilation per input shape on
+    first use."""
 
     name: str
     build: Callable[[nn.Module], Callable[..., torch.Tensor]]
     description: str
-    exact: bool = False
     compiles: bool = False
     applies: Callable[[nn.Module], bool] = lambda module: True
 
@@ -79,12 +77,12 @@ def _channels_last(module: nn.Module):
 
 
 BASE_PATHS: Registry[BasePath] = Registry("base execution path")
-BASE_PATHS.register("eager", BasePath("eager", lambda m: m, "float32, the reference", exact=True))
+BASE_PATHS.register("eager", BasePath("eager", lambda m: m, "float32, the reference"))
 BASE_PATHS.register("channels_last", BasePath(
-    "channels_last", _channels_last, "float32, 3D heads on channels-last activations", exact=True,
+    "channels_last", _channels_last, "float32, 3D heads on channels-last activations",
     applies=lambda m: hasattr(m, "use_channels_last")))
 BASE_PATHS.register("compile", BasePath("compile", lambda m: torch.compile(m, dynamic=False),
-                                        "float32 torch.compile", exact=True, compiles=True))
+                                        "float32 torch.compile", compiles=True))
 BASE_PATHS.register("bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m),
                                               "CPU autocast to bfloat16, float32 logits"))
 BASE_PATHS.register("compile_bf16", BasePath(
