@@ -181,6 +181,12 @@ def max_message_bytes(settings: ServiceSettings) -> tuple[int, int]:
 # The service
 
 
+# The client's own timer fires first: the deadline travels as a relative ``grpc-timeout``, so the
+# server's copy ends one request latency later, and the client's cancel can arrive while a few
+# milliseconds remain here. A cancel this close to the deadline is the deadline passing.
+DEADLINE_SLACK_S = 0.5
+
+
 class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     """``inference.GRPCInferenceService`` on the service state the HTTP routes use."""
 
@@ -212,8 +218,8 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             return await handler()
         except asyncio.CancelledError:  # the client left or its deadline passed: its queued work is skipped
             remaining = context.time_remaining()
-            code = grpc.StatusCode.DEADLINE_EXCEEDED if remaining is not None and remaining <= 0 \
-                else grpc.StatusCode.CANCELLED
+            code = grpc.StatusCode.DEADLINE_EXCEEDED \
+                if remaining is not None and remaining <= DEADLINE_SLACK_S else grpc.StatusCode.CANCELLED
             raise
         except Exception as exc:
             error = grpc_error(exc)
