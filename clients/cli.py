@@ -1,4 +1,14 @@
-"""The `gssc` command line: a thin dispatcher over `clients.commands.<name>` modules."""
+"""The `gssc` command line: a thin dispatcher over `clients.commands.<name>` modules.
+
+Exit codes, the same for every sub-command:
+
+- 0: the job succeeded;
+- 1: the job ran and failed (a check or gate that did not pass, frames that kept failing);
+- 2: bad usage or bad input (an unknown flag or a flag value out of range, a missing or malformed input
+  file, a model of the wrong kind, an unloadable checkpoint). The sub-command raises
+  :class:`clients.errors.UsageError` (or a load fails with ``CheckpointError``) and ``main`` prints one
+  line ``gssc <command>: <message>`` on stderr, no traceback.
+"""
 
 from __future__ import annotations
 
@@ -52,11 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from clients.errors import UsageError
     from models.bases.interface import CheckpointError
 
     try:
         code = args.func(args)
-    except CheckpointError as exc:  # every load failure of every model: one line naming the file, exit 2
+    except (UsageError, CheckpointError) as exc:  # bad input, or any load failure of any model: one line, exit 2
         print(f"gssc {args.command}: {exc}", file=sys.stderr)
         return 2
     return int(code or 0)

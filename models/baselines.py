@@ -8,6 +8,8 @@
   for the fitting data, and it never fills a voxel the sweep did not observe.
 - :func:`empty_base`: the all-empty base prediction, the input of the ablation "the same refiner on an
   empty base" (a refiner that scores the same on it as on its base does not use its base).
+- :func:`trivial_predictions`: the trivial rules on one sweep; :func:`ablation_prediction`: that
+  ablation run through a refinement pipeline.
 
 All take and return ``[X, Y, Z]`` grids of train ids (uint8) or occupancy (bool).
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -23,6 +26,8 @@ import numpy as np
 from models.semkitti import CLASS_NAMES, NUM_CLASSES
 
 ROAD = 9
+# the height-band rule fitted on the validation seed (`gssc fit-bands`)
+DEFAULT_BANDS = Path(__file__).resolve().parent / "configs" / "baselines" / "height_bands.json"
 
 
 def all_road(occupancy: np.ndarray) -> np.ndarray:
@@ -88,3 +93,18 @@ class HeightBandRule:
     def read(cls, path) -> "HeightBandRule":
         with open(path) as fh:
             return cls.from_dict(json.load(fh))
+
+
+def trivial_predictions(occupancy: np.ndarray, bands: HeightBandRule | None) -> dict[str, np.ndarray]:
+    """The trivial rules on one sweep (``occupancy`` bool ``[X, Y, Z]``): ``trivial_all_road`` and (with
+    a fitted rule) ``trivial_height_bands``, each uint8 train ids ``[X, Y, Z]``."""
+    out = {"trivial_all_road": all_road(occupancy)}
+    if bands is not None:
+        out["trivial_height_bands"] = bands(occupancy)
+    return out
+
+
+def ablation_prediction(pipe, occupancy: np.ndarray) -> np.ndarray:
+    """The refiner of ``pipe`` (a ``RefinementPipeline``) at N = 1 on an all-empty base prediction (its
+    BEV empty too): uint8 train ids ``[X, Y, Z]`` for ``occupancy`` bool ``[X, Y, Z]``."""
+    return pipe(occupancy=occupancy, base_labels=empty_base(occupancy.shape), steps=1, tta="none").labels

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.errors import UsageError
+
 log = logging.getLogger("gssc.baselines")
 
 REAL_DEFAULT = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
@@ -48,10 +50,14 @@ def run_fit(args: argparse.Namespace) -> int:
     from models.baselines import HeightBandRule
     from models.semkitti import list_frames, raw_to_train, read_bits, read_labels
 
-    frames = list_frames(args.root, "train", args.sequences or sorted(p.name for p in (args.root / "sequences").iterdir()),
-                         require=["occupancy", "label"])
+    try:
+        frames = list_frames(args.root, "train",
+                             args.sequences or sorted(p.name for p in (args.root / "sequences").iterdir()),
+                             require=["occupancy", "label"])
+    except (FileNotFoundError, ValueError) as exc:  # no such root or sequence, a frame without labels
+        raise UsageError(str(exc)) from None
     if not frames:
-        raise SystemExit(f"no labelled frames under {args.root}")
+        raise UsageError(f"no labelled frames under {args.root}")
 
     def pairs():
         for fr in tqdm(frames, desc="fit-bands", unit="frame"):
@@ -76,20 +82,18 @@ REAL_VARIANTS = ("base", "refined_n1", "refined_n1_empty_base", "trivial_height_
 def run_realscans(args: argparse.Namespace) -> int:
     import torch
 
-    from clients.commands.heldout import DEFAULT_BANDS, ablation_prediction, trivial_predictions
-    from models.baselines import HeightBandRule
+    from models.baselines import DEFAULT_BANDS, HeightBandRule, ablation_prediction, trivial_predictions
     from models.checkpoints import load_checkpoint
     from models.deployment import deployment_model_dir
     from models.pipeline import RefinementPipeline
     from models.point_eval import PointConfusion, labelled_scans, point_voxels
-    from models.schedulers import DiffusionSchedule
     from models.semkitti import RAW_TO_TRAIN
 
     if not args.real.is_dir():
-        raise SystemExit(f"real data root not found: {args.real} (pass --real)")
+        raise UsageError(f"real data root not found: {args.real} (pass --real)")
     scans = labelled_scans(args.real, version=args.z_convention)
     if not scans:
-        raise SystemExit(f"no labelled scans (velodyne + labels + voxels) under {args.real}")
+        raise UsageError(f"no labelled scans (velodyne + labels + voxels) under {args.real}")
     bands = HeightBandRule.read(args.bands or DEFAULT_BANDS)
     # the oracle: the same kind of rule fitted on these very scans' labelled points (an upper bound of
     # the rule, not a fair baseline; reported to show how much the height alone explains)
@@ -107,8 +111,8 @@ def run_realscans(args: argparse.Namespace) -> int:
     refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
     base, base_card = load_checkpoint(base_dir, use_ema=True)
     refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
-    schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
-    pipe = RefinementPipeline(refiner, base=base, schedule=schedule)
+    pipe = RefinementPipeline.from_pretrained(refiner_dir, card=refiner_card, module=refiner, base=base,
+                                              execution_path="eager")
     confs = {v: PointConfusion() for v in REAL_VARIANTS}
     for s in scans:
         with torch.inference_mode():

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.errors import UsageError
+
 log = logging.getLogger(__name__)
 
 
@@ -74,6 +76,17 @@ def _grpc_url(args) -> str | None:
     return f"grpc://{urlsplit(args.server).hostname or '127.0.0.1'}:8001"
 
 
+def _server_failure(exc: Exception) -> int:
+    """A server that refused the request's input (HTTP 4xx: a bad token, model or step count) is a usage
+    error (exit 2); one that never became ready or failed (timeout, HTTP 5xx) failed the run (exit 1)."""
+    from clients.client import GSSCError
+
+    if isinstance(exc, GSSCError) and 400 <= exc.status < 500:
+        raise UsageError(str(exc)) from None
+    print(f"gssc bench: {exc}", file=sys.stderr)
+    return 1
+
+
 def run(args: argparse.Namespace) -> int:
     from clients.bench import BenchConfig, run_bench, summary_lines, write_report
     from clients.client import GSSCClient, GSSCError
@@ -92,9 +105,10 @@ def run(args: argparse.Namespace) -> int:
             c.wait_ready(timeout_s=120)
             grid = tuple(c.models()["grid"])
         report = run_bench(cfg, _payloads(args, grid))
-    except (ValueError, GSSCError, TimeoutError, FileNotFoundError) as exc:
-        print(f"gssc bench: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+    except (GSSCError, TimeoutError) as exc:
+        return _server_failure(exc)
     for line in summary_lines(report):
         print(line)
     json_path, png_path = write_report(report, args.out)
@@ -107,18 +121,18 @@ def run_paired_command(args: argparse.Namespace) -> int:
     from clients.client import GSSCClient, GSSCError
 
     if args.protocol != "rest" or args.rate or args.duration or (args.concurrency or 1) != 1:
-        print("gssc bench: error: --reference compares REST requests one at a time: no --protocol, --rate, "
-              "--duration or --concurrency", file=sys.stderr)
-        return 2
+        raise UsageError("--reference compares REST requests one at a time: no --protocol, --rate, "
+                         "--duration or --concurrency")
     try:
         with GSSCClient(args.server, token=args.token) as c:
             c.wait_ready(timeout_s=600)
             grid = tuple(c.models()["grid"])
         report = run_paired(args.server, args.reference, _payloads(args, grid), args.requests, steps=args.steps,
                             model=args.model, token=args.token)
-    except (ValueError, GSSCError, TimeoutError, FileNotFoundError) as exc:
-        print(f"gssc bench: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+    except (GSSCError, TimeoutError) as exc:
+        return _server_failure(exc)
     for line in paired_summary_lines(report):
         print(line)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from clients.errors import UsageError
 
 logger = logging.getLogger(__name__)
 
@@ -308,7 +309,6 @@ def run(args) -> int:
         report = describe(args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops,
                           lidar_path=args.lidar)
     except (ValueError, KeyError) as exc:
-        print(f"gssc describe: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     print(json.dumps(report, indent=2) if args.json else format_text(report))
     return 0

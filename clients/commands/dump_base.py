@@ -13,6 +13,8 @@ import logging
 import os
 from pathlib import Path
 
+from clients.errors import UsageError
+
 log = logging.getLogger("gssc.dump_base")
 
 
@@ -44,21 +46,24 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from models.checkpoints import load_checkpoint
-    from models.semkitti import list_frames, read_bits, train_to_raw, write_labels
-    from models.training.datasets import base_prediction_paths
     from models.deployment import deployment_model_dir
+    from models.semkitti import MissingFilesError, list_frames, read_bits, train_to_raw, write_labels
+    from models.training.datasets import base_prediction_paths
 
     if args.first < 0 or (args.limit is not None and args.limit < 1):
-        raise SystemExit("--first must be >= 0 and --limit >= 1")
+        raise UsageError("--first must be >= 0 and --limit >= 1")
     sequences = [s.strip() for s in args.sequences.split(",")] if args.sequences else None
-    frames = list_frames(args.root, args.split, sequences, require=("occupancy",))
+    try:
+        frames = list_frames(args.root, args.split, sequences, require=("occupancy",))
+    except (MissingFilesError, ValueError) as exc:  # a missing root or sequence, an unknown split
+        raise UsageError(str(exc)) from None
     frames = frames[args.first: None if args.limit is None else args.first + args.limit]
     if not frames:
-        raise SystemExit(f"no frames to dump under {args.root}")
+        raise UsageError(f"no frames to dump under {args.root}")
     model_dir = Path(args.model) if args.model else deployment_model_dir("base")
     base, card = load_checkpoint(model_dir, use_ema=not args.no_ema)
     if card.kind != "base":
-        raise SystemExit(f"{model_dir} holds a {card.kind!r} model, not a base")
+        raise UsageError(f"{model_dir} holds a {card.kind!r} model, not a base")
     log.info("dump-base: %s (%s) over %d frames of %s -> %s", card.name, model_dir, len(frames), args.root, args.out)
     done = 0
     for frame in tqdm(frames, desc="dump-base", unit="frame"):
@@ -68,8 +73,8 @@ def run(args: argparse.Namespace) -> int:
         occupancy = torch.from_numpy(read_bits(frame.occupancy_path)).float()[None, None]
         with torch.inference_mode():
             pred = base(occupancy).argmax(dim=1)[0].to(torch.uint8).numpy()
-        atomic_save(npy_path, lambda p: np.save(open(p, "wb"), pred, allow_pickle=False))
-        atomic_save(label_path, lambda p: write_labels(p, train_to_raw(pred)))
+        atomic_save(npy_path, lambda p, pred=pred: np.save(open(p, "wb"), pred, allow_pickle=False))
+        atomic_save(label_path, lambda p, pred=pred: write_labels(p, train_to_raw(pred)))
         done += 1
     print(f"dump-base: wrote {done} frames ({len(frames) - done} already present) to {args.out}")
     return 0

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
+from clients.errors import UsageError
 from models.metrics import dw_iou, dw_vru_iou
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
 
@@ -54,8 +54,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = compute(args.iou, args.rate, args.windows)
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+        raise UsageError(str(err)) from None
     if args.json:
         print(json.dumps(report, indent=2))
         return 0

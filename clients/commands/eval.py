@@ -7,9 +7,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
 
+from clients.errors import UsageError
 from models.metrics import evaluate_predictions, load_sc_tiers
 from models.semkitti import SPLITS, FormatError, MissingFilesError
 
@@ -70,9 +70,8 @@ def run_points(args: argparse.Namespace) -> int:
             pred = raw_to_train(read_labels(fr.prediction_path(pred_root)), strict=True,
                                 source=str(fr.prediction_path(pred_root)))
             conf.add(pred, points, semantic, args.z_convention)
-    except (FormatError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except (FormatError, FileNotFoundError, ValueError) as err:  # missing or malformed input files
+        raise UsageError(str(err)) from None
     report = conf.scores()
     for name, v in report["per_class"].items():
         print(f"point IoU {name:>14} = " + ("absent" if v is None else f"{v:.2f}"))
@@ -94,9 +93,8 @@ def run(args: argparse.Namespace) -> int:
             args.dataset, args.predictions, split=args.split, sequences=args.sequences,
             sc_tiers=tiers, progress=not args.no_progress,
         )
-    except (MissingFilesError, FormatError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except (MissingFilesError, FormatError, FileNotFoundError, ValueError) as err:  # missing or malformed input files
+        raise UsageError(str(err)) from None
     print(RESULTS_BANNER)
     print("\n".join(scores.official_lines()))
     path = scores.write_scores_txt(args.output)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+
+from clients.errors import UsageError
 
 
 def add_parser(subparsers) -> None:
@@ -29,15 +30,13 @@ def run_triton(args: argparse.Namespace) -> int:
     from clients.triton import export_triton_repository
 
     if args.max_batch_size < 1:
-        print("gssc export triton: error: --max-batch-size must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError("--max-batch-size must be >= 1")
     try:
         folder = export_triton_repository(args.model, args.out, name=args.name, max_batch_size=args.max_batch_size,
                                           kind="KIND_GPU" if args.gpu else "KIND_CPU",
                                           max_queue_delay_us=args.max_queue_delay_us)
     except (ValueError, FileNotFoundError) as exc:
-        print(f"gssc export triton: error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     print(json.dumps({"model": str(folder), "onnx": str(folder / "1" / "model.onnx"),
                       "config": str(folder / "config.pbtxt")}))
     return 0

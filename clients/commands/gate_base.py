@@ -15,6 +15,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from clients.errors import UsageError
+
 logger = logging.getLogger(__name__)
 
 
@@ -43,19 +45,15 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     module, card = load_checkpoint(args.weights)
     if card.kind != "base":
-        print(f"gssc gate-base: {args.weights} holds a {card.kind}, not a base", file=sys.stderr)
-        return 2
+        raise UsageError(f"{args.weights} holds a {card.kind}, not a base")
     if getattr(module, "needs_scan", False):
-        print(f"gssc gate-base: {card.name} works on raw scans; the base gate covers occupancy bases only",
-              file=sys.stderr)
-        return 2
+        raise UsageError(f"{card.name} works on raw scans; the base gate covers occupancy bases only")
     applicable = paths_for(module)
     paths = applicable if args.paths is None else [p.strip() for p in args.paths.split(",") if p.strip()]
     unknown = [p for p in paths if p not in applicable]
     if unknown:
-        print(f"gssc gate-base: paths {unknown} are unknown or do not apply to {card.name}; "
-              f"known here: {', '.join(applicable)}", file=sys.stderr)
-        return 2
+        raise UsageError(f"paths {unknown} are unknown or do not apply to {card.name}; "
+                         f"known here: {', '.join(applicable)}")
     scenes = gate_scenes(args.real_root, synthetic=args.synthetic, grid=tuple(card.grid))
     logger.info("gate-base %s: paths %s on %d scenes", card.name, paths, len(scenes))
     results = run_base_gate(module, paths, scenes)

@@ -21,13 +21,20 @@ of a finished command only re-aggregates)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import logging
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from clients.errors import UsageError
+from models.baselines import DEFAULT_BANDS, HeightBandRule, ablation_prediction, trivial_predictions
+from models.heldout import paired_bootstrap, update_cards
 
 log = logging.getLogger("gssc.heldout")
 
@@ -44,7 +51,6 @@ ORDER = ("base", "refined_n1", "refined_n4", "refined_n1_d4", ABLATION) + TRIVIA
 # paired bootstrap intervals (a - b) reported by the command
 COMPARISONS = (("refined_n1", "base"), ("refined_n1", ABLATION), ("base", "trivial_height_bands"),
                ("base", "trivial_all_road"))
-DEFAULT_BANDS = Path(__file__).resolve().parents[2] / "models" / "configs" / "baselines" / "height_bands.json"
 
 
 def add_parser(subparsers) -> None:
@@ -72,34 +78,148 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-_STATE: dict = {}
+@dataclasses.dataclass
+class SceneScorer:
+    """Everything scoring a scene needs, loaded once per process (:meth:`load`): the base module
+    (occupancy ``[1, 1, X, Y, Z]`` float -> logits ``[1, 20, X, Y, Z]``), the refinement pipeline (None
+    with ``prepare_only``), the cache folder, the height-band rule, and the 12-hex-digit fingerprints
+    of the generator and the weights that key the cache."""
+
+    base: Any
+    base_hash: str
+    generator_hash: str
+    cache: Path | None = None
+    prepare_only: bool = False
+    bands: HeightBandRule | None = None
+    pipe: Any = None
+    refiner_hash: str | None = None
+
+    @classmethod
+    def load(cls, base_dir: str, refiner_dir: str, threads: int | None, cache: str | None = None,
+             prepare_only: bool = False, bands: str | None = None) -> "SceneScorer":
+        """Load the base (EMA weights) and, unless ``prepare_only``, the refiner's pipeline; ``threads``:
+        torch threads of this process (None: torch's default)."""
+        import torch
+
+        from models.checkpoints import load_checkpoint
+        from models.pipeline import RefinementPipeline
+
+        if threads:
+            torch.set_num_threads(threads)
+        base, base_card = load_checkpoint(base_dir, use_ema=True)
+        scorer = cls(
+            base=base,
+            base_hash=base_card.files.get("model_ema.safetensors", base_card.files.get("model.safetensors", ""))[:12],
+            generator_hash=generator_fingerprint(),
+            cache=Path(cache) if cache else None,
+            prepare_only=prepare_only,
+            bands=HeightBandRule.read(bands) if bands else None,
+        )
+        if not prepare_only:
+            refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
+            # exact float32 eager: the held-out numbers are the reference's
+            scorer.pipe = RefinementPipeline.from_pretrained(refiner_dir, card=refiner_card, module=refiner, base=base,
+                                                             execution_path="eager")
+            scorer.refiner_hash = refiner_card.files.get("model_ema.safetensors",
+                                                         refiner_card.files.get("model.safetensors", ""))[:12]
+        return scorer
+
+    def scene_and_base(self, seed: int, index: int,
+                       timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(labels uint8, occupancy bool, invalid bool, base_labels uint8), each ``[X, Y, Z]``, of scene
+        ``index``, from the cache when present, else generated and run through the base (and cached);
+        ``timings`` gets the seconds of ``generate`` and ``base`` when they ran."""
+        import torch
+
+        from models.synthesis.pairs import generate_pair
+
+        cache = self.cache
+        key = f"seed{seed}_{index:06d}_gen{self.generator_hash}_base{self.base_hash}"
+        path = cache / f"{key}.npz" if cache else None
+        if path is not None and path.exists():
+            with np.load(path) as z:
+                shape = tuple(z["shape"])
+                unpack = lambda a: np.unpackbits(a)[: int(np.prod(shape))].reshape(shape).astype(bool)  # noqa: E731
+                return z["labels"], unpack(z["occupancy"]), unpack(z["invalid"]), z["base_labels"]
+        t = time.perf_counter()
+        pair = generate_pair(seed, index)
+        timings["generate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        with torch.inference_mode():
+            occ = torch.from_numpy(pair.occupancy).float()[None, None]
+            base_labels = self.base(occ).argmax(dim=1)[0].to(torch.uint8).numpy()
+        timings["base"] = time.perf_counter() - t
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".tmp.npz")
+            np.savez_compressed(tmp, labels=pair.labels, occupancy=np.packbits(pair.occupancy),
+                                invalid=np.packbits(pair.invalid), base_labels=base_labels,
+                                shape=np.array(pair.labels.shape))
+            os.replace(tmp, path)
+        return pair.labels, pair.occupancy, pair.invalid, base_labels
+
+    def score_scene(self, job: tuple[int, int, bool]) -> dict:
+        """Generate scene ``index`` of ``seed`` (``job`` = (seed, index, all_variants)), run every variant,
+        return per-variant confusion matrices (int64 ``[20, 20]``) and timings (seconds)."""
+        import torch
+
+        from models.metrics import SSCConfusion
+        from models.semkitti import train_to_raw
+
+        seed, index, all_variants = job
+        out: dict = {"index": index, "confusion": {}, "timings": {}}
+        cache = self.cache
+        scores_path = None
+        if cache is not None and not self.prepare_only:
+            # per-scene scores of this (base, refiner) pair, so an interrupted run loses nothing
+            scores_path = cache / (f"scores_seed{seed}_{index:06d}_gen{self.generator_hash}"
+                                   f"_base{self.base_hash}_ref{self.refiner_hash}.json")
+            if scores_path.exists():
+                saved = json.loads(scores_path.read_text())
+                wanted = (set(VARIANTS) | set(ALWAYS)) if all_variants else set(ALWAYS)
+                if wanted <= set(saved["confusion"]):
+                    saved["confusion"] = {k: np.asarray(saved["confusion"][k], dtype=np.int64) for k in wanted}
+                    saved["cached"] = True
+                    return saved
+        labels, occupancy, invalid, base_labels = self.scene_and_base(seed, index, out["timings"])
+        if self.prepare_only:
+            return out
+        pipe = self.pipe
+        target_raw = train_to_raw(labels)
+
+        def score(name: str, pred: np.ndarray) -> None:
+            conf = SSCConfusion()
+            conf.add_raw(train_to_raw(pred), target_raw, invalid, source=f"scene {index} ({name})")
+            out["confusion"][name] = conf.matrix
+
+        score("base", base_labels)
+        for name, pred in trivial_predictions(occupancy, self.bands).items():
+            score(name, pred)
+        with torch.inference_mode():
+            for name, (steps, tta) in VARIANTS.items():
+                if name != "refined_n1" and not all_variants:
+                    continue
+                t = time.perf_counter()
+                res = pipe(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
+                out["timings"][name] = time.perf_counter() - t
+                score(name, res.labels)
+            score(ABLATION, ablation_prediction(pipe, occupancy))
+        if scores_path is not None:
+            tmp = scores_path.with_name(scores_path.name + ".tmp")
+            tmp.write_text(json.dumps({**out, "confusion": {k: v.tolist() for k, v in out["confusion"].items()}}))
+            os.replace(tmp, scores_path)
+        return out
 
 
-def _init_worker(base_dir: str, refiner_dir: str, threads: int | None, cache: str | None = None,
-                 prepare_only: bool = False, bands: str | None = None) -> None:
-    import torch
+@functools.lru_cache(maxsize=1)
+def _process_scorer(spec: tuple) -> SceneScorer:
+    """This worker process's scorer for ``spec`` (the arguments of :meth:`SceneScorer.load`), loaded on
+    its first scene and kept for the next ones."""
+    return SceneScorer.load(*spec)
 
-    from models.baselines import HeightBandRule
 
-    from models.checkpoints import load_checkpoint
-    from models.pipeline import RefinementPipeline
-    from models.schedulers import DiffusionSchedule
-
-    if threads:
-        torch.set_num_threads(threads)
-    base, base_card = load_checkpoint(base_dir, use_ema=True)
-    _STATE["base"] = base
-    _STATE["base_hash"] = base_card.files.get("model_ema.safetensors", base_card.files.get("model.safetensors", ""))[:12]
-    _STATE["cache"] = Path(cache) if cache else None
-    _STATE["prepare_only"] = prepare_only
-    _STATE["generator_hash"] = generator_fingerprint()
-    _STATE["bands"] = HeightBandRule.read(bands) if bands else None
-    if not prepare_only:
-        refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
-        schedule = DiffusionSchedule.from_dict(refiner_card.schedule) if refiner_card.schedule else DiffusionSchedule()
-        _STATE["pipe"] = RefinementPipeline(refiner, base=base, schedule=schedule)
-        _STATE["refiner_hash"] = refiner_card.files.get("model_ema.safetensors",
-                                                        refiner_card.files.get("model.safetensors", ""))[:12]
+def _score_in_worker(spec: tuple, job: tuple[int, int, bool]) -> dict:
+    return _process_scorer(spec).score_scene(job)
 
 
 def generator_fingerprint() -> str:
@@ -112,131 +232,6 @@ def generator_fingerprint() -> str:
     for path in sorted(Path(models.synthesis.__file__).parent.glob("*.py")):
         digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:12]
-
-
-def _scene_and_base(seed: int, index: int, timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(labels uint8, occupancy bool, invalid bool, base_labels uint8) of scene ``index``, from the
-    cache when present, else generated and run through the base (and cached)."""
-    import torch
-
-    from models.synthesis.pairs import generate_pair
-
-    cache: Path | None = _STATE["cache"]
-    key = f"seed{seed}_{index:06d}_gen{_STATE['generator_hash']}_base{_STATE['base_hash']}"
-    path = cache / f"{key}.npz" if cache else None
-    if path is not None and path.exists():
-        with np.load(path) as z:
-            shape = tuple(z["shape"])
-            unpack = lambda a: np.unpackbits(a)[: int(np.prod(shape))].reshape(shape).astype(bool)  # noqa: E731
-            return z["labels"], unpack(z["occupancy"]), unpack(z["invalid"]), z["base_labels"]
-    t = time.perf_counter()
-    pair = generate_pair(seed, index)
-    timings["generate"] = time.perf_counter() - t
-    t = time.perf_counter()
-    with torch.inference_mode():
-        occ = torch.from_numpy(pair.occupancy).float()[None, None]
-        base_labels = _STATE["base"](occ).argmax(dim=1)[0].to(torch.uint8).numpy()
-    timings["base"] = time.perf_counter() - t
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, labels=pair.labels, occupancy=np.packbits(pair.occupancy),
-                            invalid=np.packbits(pair.invalid), base_labels=base_labels,
-                            shape=np.array(pair.labels.shape))
-        os.replace(tmp, path)
-    return pair.labels, pair.occupancy, pair.invalid, base_labels
-
-
-def score_scene(job: tuple[int, int, bool]) -> dict:
-    """Generate scene ``index`` of ``seed``, run every variant, return per-variant confusion matrices."""
-    import torch
-
-    from models.metrics import SSCConfusion
-    from models.semkitti import train_to_raw
-
-    seed, index, all_variants = job
-    out: dict = {"index": index, "confusion": {}, "timings": {}}
-    cache: Path | None = _STATE["cache"]
-    scores_path = None
-    if cache is not None and not _STATE["prepare_only"]:
-        # per-scene scores of this (base, refiner) pair, so an interrupted run loses nothing
-        scores_path = cache / (f"scores_seed{seed}_{index:06d}_gen{_STATE['generator_hash']}"
-                               f"_base{_STATE['base_hash']}_ref{_STATE['refiner_hash']}.json")
-        if scores_path.exists():
-            saved = json.loads(scores_path.read_text())
-            wanted = (set(VARIANTS) | set(ALWAYS)) if all_variants else set(ALWAYS)
-            if wanted <= set(saved["confusion"]):
-                saved["confusion"] = {k: np.asarray(saved["confusion"][k], dtype=np.int64) for k in wanted}
-                saved["cached"] = True
-                return saved
-    labels, occupancy, invalid, base_labels = _scene_and_base(seed, index, out["timings"])
-    if _STATE["prepare_only"]:
-        return out
-    pipe = _STATE["pipe"]
-    target_raw = train_to_raw(labels)
-
-    def score(name: str, pred: np.ndarray) -> None:
-        conf = SSCConfusion()
-        conf.add_raw(train_to_raw(pred), target_raw, invalid, source=f"scene {index} ({name})")
-        out["confusion"][name] = conf.matrix
-
-    score("base", base_labels)
-    for name, pred in trivial_predictions(occupancy, _STATE["bands"]).items():
-        score(name, pred)
-    with torch.inference_mode():
-        for name, (steps, tta) in VARIANTS.items():
-            if name != "refined_n1" and not all_variants:
-                continue
-            t = time.perf_counter()
-            res = pipe(occupancy=occupancy, base_labels=base_labels, steps=steps, tta=tta)
-            out["timings"][name] = time.perf_counter() - t
-            score(name, res.labels)
-        score(ABLATION, ablation_prediction(pipe, occupancy))
-    if scores_path is not None:
-        tmp = scores_path.with_name(scores_path.name + ".tmp")
-        tmp.write_text(json.dumps({**out, "confusion": {k: v.tolist() for k, v in out["confusion"].items()}}))
-        os.replace(tmp, scores_path)
-    return out
-
-
-def trivial_predictions(occupancy: np.ndarray, bands) -> dict[str, np.ndarray]:
-    """The trivial rules on one sweep: ``trivial_all_road`` and (with a fitted rule)
-    ``trivial_height_bands``."""
-    from models.baselines import all_road
-
-    out = {"trivial_all_road": all_road(occupancy)}
-    if bands is not None:
-        out["trivial_height_bands"] = bands(occupancy)
-    return out
-
-
-def ablation_prediction(pipe, occupancy: np.ndarray) -> np.ndarray:
-    """The refiner at N = 1 on an all-empty base prediction (its BEV empty too)."""
-    from models.baselines import empty_base
-
-    return pipe(occupancy=occupancy, base_labels=empty_base(occupancy.shape), steps=1, tta="none").labels
-
-
-def paired_bootstrap(base: np.ndarray, refined: np.ndarray, resamples: int, seed: int) -> dict:
-    """95 % percentile interval of mIoU(refined) − mIoU(base) over scenes resampled with replacement.
-
-    ``base``, ``refined``: per-scene confusion matrices ``[S, 20, 20]`` int64 (same scenes, same order).
-    Each resample sums the drawn scenes' matrices (the official global confusion) for both models."""
-    from models.metrics import SSCScores
-
-    def miou(conf: np.ndarray) -> float:
-        return SSCScores.from_confusion(conf).miou
-
-    n = base.shape[0]
-    rng = np.random.default_rng(seed)
-    deltas = np.empty(resamples)
-    for r in range(resamples):
-        idx = rng.integers(0, n, size=n)
-        deltas[r] = miou(refined[idx].sum(axis=0)) - miou(base[idx].sum(axis=0))
-    point = miou(refined.sum(axis=0)) - miou(base.sum(axis=0))
-    lo, hi = np.percentile(deltas, [2.5, 97.5])
-    return {"delta_miou": point * 100.0, "ci95": [lo * 100.0, hi * 100.0], "resamples": resamples,
-            "scenes": n, "excludes_zero": bool(lo > 0 or hi < 0)}
 
 
 def per_class_plot(results: dict, path: Path) -> Path:
@@ -270,17 +265,17 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from models.checkpoints import ModelCard
-    from models.metrics import SSCScores
     from models.deployment import deployment_model_dir
+    from models.metrics import SSCScores
 
     if args.scenes < 1 or args.seed < 0:
-        raise SystemExit("--scenes must be >= 1 and --seed >= 0")
+        raise UsageError("--scenes must be >= 1 and --seed >= 0")
     if args.subset is not None and not 0 <= args.subset <= args.scenes:
-        raise SystemExit("--subset must lie in 0..--scenes (0: N=1 only)")
+        raise UsageError("--subset must lie in 0..--scenes (0: N=1 only)")
     if args.workers < 1:
-        raise SystemExit("--workers must be >= 1")
+        raise UsageError("--workers must be >= 1")
     if args.prepare_only and args.cache is None:
-        raise SystemExit("--prepare-only needs --cache DIR")
+        raise UsageError("--prepare-only needs --cache DIR")
     base_dir = Path(args.base) if args.base else deployment_model_dir("base")
     base_card = ModelCard.read(base_dir)
     if args.prepare_only:
@@ -298,18 +293,17 @@ def run(args: argparse.Namespace) -> int:
     cache = str(args.cache) if args.cache else None
     bands = str(args.bands) if args.bands else None
     if bands and not Path(bands).is_file():
-        raise SystemExit(f"--bands {bands}: no such file (fit one with `gssc fit-bands`)")
+        raise UsageError(f"--bands {bands}: no such file (fit one with `gssc fit-bands`)")
     if args.workers == 1:
-        _init_worker(str(base_dir), str(refiner_dir), None, cache, args.prepare_only, bands)
-        iterator = map(score_scene, jobs)
+        scorer = SceneScorer.load(str(base_dir), str(refiner_dir), None, cache, args.prepare_only, bands)
+        iterator = map(scorer.score_scene, jobs)
         pool = None
     else:
         from concurrent.futures import ProcessPoolExecutor
 
-        pool = ProcessPoolExecutor(args.workers, initializer=_init_worker,
-                                   initargs=(str(base_dir), str(refiner_dir), threads, cache, args.prepare_only,
-                                             bands))
-        iterator = pool.map(score_scene, jobs)
+        pool = ProcessPoolExecutor(args.workers)
+        spec = (str(base_dir), str(refiner_dir), threads, cache, args.prepare_only, bands)
+        iterator = pool.map(functools.partial(_score_in_worker, spec), jobs)
     try:
         for res in tqdm(iterator, total=len(jobs), desc="heldout", unit="scene"):
             results_per_scene.append(res)
@@ -326,8 +320,6 @@ def run(args: argparse.Namespace) -> int:
                  "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
                          f"official scoring with each scene's .invalid mask"}
     if bands:
-        from models.baselines import HeightBandRule
-
         out["height_bands"] = HeightBandRule.read(bands).to_dict()
     for name in ORDER:
         mats = [r["confusion"][name] for r in results_per_scene if name in r["confusion"]]
@@ -378,6 +370,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.markdown}")
     if args.update_cards:
         update_cards(out, base_dir, refiner_dir)
+        print(f"updated the model cards of {base_dir} and {refiner_dir}")
     return 0
 
 
@@ -406,28 +399,3 @@ def markdown_tables(out: dict) -> str:
     for name in out["base"]["per_class"]:
         lines.append(f"| {name} | " + " | ".join(f(out[v]["per_class"][name]) for v in variants) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _metrics_of(scores: dict) -> dict:
-    return {k: scores[k] for k in ("miou", "completion_iou", "precision", "recall", "per_class", "vru_iou", "frames")}
-
-
-def update_cards(out: dict, base_dir: Path, refiner_dir: Path) -> None:
-    """Record the held-out scores in the two model cards' ``metrics`` (the weights' sha256 in
-    ``files`` are untouched, so the checkpoints still verify)."""
-    from models.checkpoints import CARD_FILE, ModelCard
-
-    data = out["data"]
-    base = ModelCard.read(base_dir)
-    base.metrics = {**_metrics_of(out["base"]), "units": "percent", "data": data}
-    (base_dir / CARD_FILE).write_text(json.dumps(base.to_dict(), indent=2) + "\n")
-    refiner = ModelCard.read(refiner_dir)
-    refiner.metrics = {
-        **_metrics_of(out["refined_n1"]), "units": "percent", "steps": 1, "tta": "none",
-        "base": out["base_model"], "base_miou": out["base"]["miou"],
-        "refined_n1_minus_base": out["bootstrap_refined_n1_minus_base"],
-        "variants": {k: _metrics_of(out[k]) for k in ("refined_n4", "refined_n1_d4") if k in out},
-        "data": data,
-    }
-    (refiner_dir / CARD_FILE).write_text(json.dumps(refiner.to_dict(), indent=2) + "\n")
-    print(f"updated the model cards of {base_dir} and {refiner_dir}")

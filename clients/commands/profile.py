@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from models.geometry import parse_grid as _parse_grid
 from tqdm import tqdm
+
+from clients.errors import UsageError
+from models.geometry import parse_grid as _parse_grid
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,13 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
                 repeats: int = 3, measure_peaks: bool = True, widen_from: str | None = None) -> dict:
     """Measure and return the profile dict (the ``--json`` content)."""
     from models.backends.paths import (
-        EXECUTION_PATHS, REFERENCE_PATH, build_backend, compute_dtype_of, is_exact, native_bf16, paths_for,
+        EXECUTION_PATHS,
+        REFERENCE_PATH,
+        build_backend,
+        compute_dtype_of,
+        is_exact,
+        native_bf16,
+        paths_for,
         select_default_path,
     )
     from models.backends.peak import measure_peaks as _measure_peaks
@@ -260,7 +267,7 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             with PeakRSS() as mem:
                 backends[name] = build_backend(name, model, device, grid=grid)
                 called = time.perf_counter()
-                outputs[name] = backends[name](*inputs)
+                outputs[name] = backends[name].first_step(inputs[2], inputs[1], inputs[3], inputs[4])
             first_call[name] = time.perf_counter() - called
             warmup[name] = time.perf_counter() - start
             rss[name] = mem.growth_mb
@@ -277,13 +284,13 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         # every path once per round (ABAB...), the starting path rotated so none always follows the same one
         for name in order[r % len(order):] + order[: r % len(order)]:
             backend = backends[name]
-            fresh = [v.clone() for v in inputs]  # a new request each call: no path may reuse conditioning
+            _, t, x_src, bev, lidar = (v.clone() for v in inputs)  # a new request each call: prepared afresh
             with PeakRSS() as mem:
                 start = time.perf_counter()
-                out = backend(*fresh)
+                out = backend.first_step(x_src, t, bev, lidar)
                 times[name].append(time.perf_counter() - start)
             rss[name] = max(rss[name], mem.growth_mb)
-            del out, fresh
+            del out, t, x_src, bev, lidar
 
     ref_seconds = statistics.median(times[reference])
     ref_best = min(times[reference])
@@ -347,7 +354,12 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
 
     from models.backends.paths import EXECUTION_PATHS, REFERENCE_PATH, build_backend, paths_for
     from models.fidelity import (
-        GateScene, heldout_scenes, real_scene, run_gate, save_gate_results, train_copy_stand_in,
+        GateScene,
+        heldout_scenes,
+        real_scene,
+        run_gate,
+        save_gate_results,
+        train_copy_stand_in,
     )
 
     key = model_name
@@ -408,33 +420,26 @@ def _main(args) -> int:
     try:
         grid = parse_grid(args.grid)
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     paths = [p.strip() for p in args.paths.split(",") if p.strip()] if args.paths else None
     if paths:
-        from models.backends.paths import EXECUTION_PATHS, _ensure_registered
+        from models.backends.paths import EXECUTION_PATHS
 
-        _ensure_registered()
         unknown = [p for p in paths if p not in EXECUTION_PATHS]
         if unknown:
-            print(f"error: unknown execution path(s) {', '.join(unknown)}; known: {', '.join(EXECUTION_PATHS.names())}",
-                  file=sys.stderr)
-            return 2
+            raise UsageError(f"unknown execution path(s) {', '.join(unknown)}; "
+                             f"known: {', '.join(EXECUTION_PATHS.names())}")
     if args.repeats < 1:
-        print("error: --repeats must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError("--repeats must be >= 1")
     if args.widen_from and (args.weights or args.stand_in_steps):
-        print("error: --widen-from builds the weights itself; drop --weights / --stand-in-steps", file=sys.stderr)
-        return 2
+        raise UsageError("--widen-from builds the weights itself; drop --weights / --stand-in-steps")
     try:
         divisor = grid_divisor_of(args.model, args.weights)
     except Exception as exc:  # unknown config name, unreadable card
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     if any(g % divisor for g in grid):
-        print(f"error: --grid {args.grid}: every axis must be divisible by {divisor} for this refiner "
-              f"(one factor 2 per down-sampling level), e.g. 64x64x16 or 256x256x32", file=sys.stderr)
-        return 2
+        raise UsageError(f"--grid {args.grid}: every axis must be divisible by {divisor} for this refiner "
+                         f"(one factor 2 per down-sampling level), e.g. 64x64x16 or 256x256x32")
     if args.gate:
         data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps, args.widen_from)
         print(f"fidelity gate for {data['model']} ({data['weights']}) at {'x'.join(map(str, grid))}:")

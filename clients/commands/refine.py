@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+from clients.errors import UsageError
+
 log = logging.getLogger(__name__)
 
 
@@ -92,8 +94,7 @@ def run(args: argparse.Namespace) -> int:
                                        threads=args.threads, execution_path=args.execution_path, bev=args.bev)
             report = run_refine(job, refiner)
     except (RefineError, MissingFilesError, FormatError, FileNotFoundError, ValueError) as exc:
-        print(f"gssc refine: error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     summary = report.to_dict()
     if args.report:
         args.report.write_text(json.dumps(summary, indent=2))

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+
+from clients.errors import UsageError
 
 
 def add_parser(subparsers) -> None:
@@ -72,7 +73,6 @@ def run(args: argparse.Namespace) -> int:
             arrays.setdefault("base", result.base_labels)
         written = write_panels(render_panels(scale=args.scale, **arrays), args.out)
     except (ValueError, FormatError, FileNotFoundError) as exc:
-        print(f"gssc render: error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     print(json.dumps({name: str(path) for name, path in written.items()}))
     return 0

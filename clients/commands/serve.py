@@ -11,6 +11,8 @@ import logging
 import os
 from pathlib import Path
 
+from clients.errors import UsageError
+
 log = logging.getLogger(__name__)
 
 
@@ -50,8 +52,7 @@ def run(args) -> int:
                      if v is not None}
         settings = ServiceSettings(**overrides)
     except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
-        log.error("cannot start the service: %s", exc)
-        return 2
+        raise UsageError(f"cannot start the service: {exc}") from None
     log.info("serving on http://%s:%d (model repository: %s)", settings.host, settings.port,
              settings.model_repository or "bundled models/zoo")
     if settings.grpc_port:

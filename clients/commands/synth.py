@@ -11,6 +11,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from clients.errors import UsageError
+
 log = logging.getLogger("gssc.synth")
 
 from models.synthesis.pairs import GENERATOR_VERSION as GENERATOR_NAME  # noqa: E402
@@ -76,13 +78,15 @@ def run_pools(args: argparse.Namespace) -> int:
 
     from models.synthesis.writer import pool_digest
 
+    if not Path(args.pools).is_file():
+        raise UsageError(f"--pools {args.pools}: no such file")
     spec = yaml.safe_load(Path(args.pools).read_text())
     if spec.get("generator") != GENERATOR_NAME:
-        raise SystemExit(f"{args.pools} describes generator {spec.get('generator')!r}; this code is {GENERATOR_NAME!r}")
+        raise UsageError(f"{args.pools} describes generator {spec.get('generator')!r}; this code is {GENERATOR_NAME!r}")
     names = args.only or list(spec["pools"])
     unknown = sorted(set(names) - set(spec["pools"]))
     if unknown:
-        raise SystemExit(f"unknown pools {unknown}; known: {sorted(spec['pools'])}")
+        raise UsageError(f"unknown pools {unknown}; known: {sorted(spec['pools'])}")
     repo = POOLS_FILE.parents[2]
     failed = []
     for name in names:
@@ -92,7 +96,10 @@ def run_pools(args: argparse.Namespace) -> int:
             run(argparse.Namespace(scenes=int(pool["scenes"]), seed=int(pool["seed"]), out=out,
                                    split_name=str(pool["split_name"]), start=0, workers=args.workers,
                                    overwrite=False, ready_file=True))
-        digest = pool_digest(out, str(pool["split_name"]), int(pool["scenes"]))
+        try:
+            digest = pool_digest(out, str(pool["split_name"]), int(pool["scenes"]))
+        except FileNotFoundError as exc:  # --verify of a pool that was never generated, or only in part
+            raise UsageError(str(exc)) from None
         expected = pool.get("sha256")
         status = "recorded" if args.record else ("ok" if digest == expected else "MISMATCH")
         print(f"{name}: {out} seed {pool['seed']} scenes {pool['scenes']}: sha256 {digest} {status}")
@@ -122,7 +129,7 @@ def run_realism(args: argparse.Namespace) -> int:
 
     real = args.real or Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
     if not Path(real).is_dir():
-        raise SystemExit(f"real data root not found: {real} (pass --real)")
+        raise UsageError(f"real data root not found: {real} (pass --real)")
     report = compare(real, args.scenes, args.seed)
     print(report.markdown())
     bad = report.failing_rings()
@@ -161,15 +168,15 @@ def run(args: argparse.Namespace) -> int:
     from models.synthesis.writer import frame_complete, frame_for, split_sequences, write_manifest
 
     if args.scenes < 1:
-        raise SystemExit("--scenes must be at least 1")
+        raise UsageError("--scenes must be at least 1")
     if args.seed < 0 or args.start < 0:
-        raise SystemExit("--seed and --start must be non-negative")
+        raise UsageError("--seed and --start must be non-negative")
     if args.workers < 1:
-        raise SystemExit("--workers must be at least 1")
+        raise UsageError("--workers must be at least 1")
     try:
         seqs = split_sequences(args.split_name)
     except ValueError as exc:
-        raise SystemExit(str(exc)) from None
+        raise UsageError(str(exc)) from None
     log.info("synth: %d scenes from index %d, seed %d -> %s (split %s: sequences %s)",
              args.scenes, args.start, args.seed, args.out, args.split_name, ",".join(seqs))
     indices = range(args.start, args.start + args.scenes)
@@ -184,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
         })
     except ValueError as exc:
         if not args.overwrite:
-            raise SystemExit(str(exc)) from None
+            raise UsageError(str(exc)) from None
     (Path(args.out) / "READY").unlink(missing_ok=True)
     jobs = [(str(args.out), args.split_name, args.seed, i) for i in todo]
     t0 = time.perf_counter()

@@ -10,6 +10,8 @@ import logging
 
 import yaml
 
+from clients.errors import UsageError
+
 log = logging.getLogger(__name__)
 
 
@@ -50,9 +52,12 @@ def run(args) -> int:
     from models.training.config import load_config
     from models.training.trainer import Trainer
 
-    cfg = load_config(args.config, dict(args.overrides))
+    try:
+        cfg = load_config(args.config, dict(args.overrides))
+    except (FileNotFoundError, ValueError) as exc:  # no such config, or one that does not validate
+        raise UsageError(str(exc)) from None
     if cfg.task != args.task:
-        raise SystemExit(f"{args.config} is a {cfg.task!r} config, not {args.task!r}")
+        raise UsageError(f"{args.config} is a {cfg.task!r} config, not {args.task!r}")
     log.info("training %s %s for %d steps (global batch %d) -> %s", cfg.task, cfg.name, cfg.optim.steps,
              cfg.optim.batch_size, cfg.output.dir)
     trainer = Trainer(cfg, resume=not args.fresh, show_progress=not args.no_progress)
@@ -60,7 +65,7 @@ def run(args) -> int:
         from models.training.export import export_trained
 
         if trainer.step == 0:
-            raise SystemExit(f"--export-only: no trained state under {cfg.output.dir}")
+            raise UsageError(f"--export-only: no trained state under {cfg.output.dir}")
         export_dir = cfg.output.export_dir or f"{cfg.output.dir}/export"
         export = export_trained(trainer, export_dir, completed=trainer.step >= cfg.optim.steps)
     else:

@@ -28,8 +28,7 @@ def main(argv=None) -> int:
     import torch
     from tqdm import tqdm
 
-    from clients.commands.heldout import DEFAULT_BANDS, ablation_prediction, trivial_predictions
-    from models.baselines import HeightBandRule
+    from models.baselines import DEFAULT_BANDS, HeightBandRule, ablation_prediction, trivial_predictions
     from models.metrics import SSCConfusion, SSCScores
     from models.semkitti import list_frames, read_bits, read_labels, train_to_raw
     from models.training.datasets import read_base_prediction
@@ -54,14 +53,12 @@ def main(argv=None) -> int:
     if args.refiner is not None:
         from models.checkpoints import load_checkpoint
         from models.pipeline import RefinementPipeline
-        from models.schedulers import DiffusionSchedule
 
         refiner, card = load_checkpoint(args.refiner, use_ema=not args.live)
-        pipe = RefinementPipeline(refiner, schedule=DiffusionSchedule.from_dict(card.schedule)
-                                  if card.schedule else DiffusionSchedule())
+        pipe = RefinementPipeline.from_pretrained(args.refiner, card=card, module=refiner, execution_path="eager")
     elif args.state is not None:
+        from models.checkpoints import ModelCard
         from models.pipeline import RefinementPipeline
-        from models.schedulers import DiffusionSchedule
         from models.training.tasks import build_model
 
         state = torch.load(args.state, map_location="cpu", weights_only=True)
@@ -75,7 +72,10 @@ def main(argv=None) -> int:
                                     if "shadow" in state["ema"] else {**refiner.state_dict(), **state["ema"]})
         refiner.eval()
         print(f"{args.state}: step {state['step']} ({'live' if args.live else 'EMA'} weights)")
-        pipe = RefinementPipeline(refiner, schedule=DiffusionSchedule.from_dict(saved.get("schedule") or {}))
+        card = ModelCard(name=Path(args.state).stem, kind="refiner", architecture=saved["model"]["architecture"],
+                         config=saved["model"]["config"], schedule=saved.get("schedule") or {},
+                         notes="a training state, not an exported model")
+        pipe = RefinementPipeline.from_pretrained(card=card, module=refiner, execution_path="eager")
     confs: dict[str, SSCConfusion] = {}
     for fr in tqdm(frames, desc="validation", unit="scene"):
         occ = read_bits(fr.occupancy_path)

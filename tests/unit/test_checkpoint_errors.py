@@ -254,7 +254,7 @@ def test_every_command_exits_2_with_one_line_and_no_traceback(tmp_path, mini_roo
         assert "Traceback" not in result.stderr, (name, result.stderr[-2000:])
         lines = [ln for ln in result.stderr.splitlines() if str(evil / "checkpoint.pt") in ln]
         assert len(lines) == 1, (name, result.stderr[-2000:])
-        assert lines[0].startswith((f"gssc {name}:", "error:")) and "weights-only" in lines[0], (name, lines)
+        assert lines[0].startswith(f"gssc {name}: ") and "weights-only" in lines[0], (name, lines)
     assert not marker.exists()
 
 

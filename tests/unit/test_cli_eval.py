@@ -139,7 +139,7 @@ def test_missing_predictions_are_all_listed_before_scoring(tiny, tmp_path, capsy
     out = tmp_path / "out"
     rc = main(["eval", "-d", str(data), "-p", str(tmp_path / "preds"), "--output", str(out)])
     err = capsys.readouterr()
-    assert rc == 1 and err.out == ""
+    assert rc == 2 and err.out == ""
     assert "3 missing prediction files" in err.err
     for fid in ("000000", "000010", "000015"):
         assert f"sequences/08/predictions/{fid}.label" in err.err
@@ -150,7 +150,7 @@ def test_missing_predictions_are_all_listed_before_scoring(tiny, tmp_path, capsy
 def test_lmscnet_misspelled_folder_hint(tiny, tmp_path, capsys):
     wrong = tmp_path / "preds" / "sequences" / "08" / "predicitons"
     wrong.mkdir(parents=True)
-    assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path)]) == 1
+    assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path)]) == 2
     assert "rename it to 'predictions/'" in capsys.readouterr().err
 
 
@@ -159,7 +159,7 @@ def test_wrong_size_and_train_id_predictions_fail_clearly(tiny, tmp_path, capsys
     preds.mkdir(parents=True)
     (preds / "000000.label").write_bytes(b"\0" * 100)
     (preds / "000005.label").write_bytes(b"\0" * 100)
-    assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path)]) == 1
+    assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "2 prediction files do not hold 4194304 bytes" in err and "000005.label: 100 bytes" in err
     train = np.zeros(sk.GRID_SHAPE, np.uint16)
@@ -167,7 +167,7 @@ def test_wrong_size_and_train_id_predictions_fail_clearly(tiny, tmp_path, capsys
     for fid in ("000000", "000005"):
         sk.write_labels(preds / f"{fid}.label", train)
     assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path),
-                 "--no-progress"]) == 1
+                 "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "000000.label" in err and "TRAIN ids" in err and "train_to_raw" in err
     assert not (tmp_path / "scores.txt").exists()
@@ -184,7 +184,7 @@ def test_ground_truth_ids_beyond_the_official_table_fail_naming_the_file_and_ids
     sk.write_labels(label, target)
     rc = main(["eval", "-d", str(data), "-p", str(tiny[1]), "--output", str(tmp_path / "out"), "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 1
+    assert rc == 2
     line = next(ln for ln in err.splitlines() if "ground-truth raw ids" in ln)
     assert str(label) in line and "found 359, 4000" in line and "0..358" in line
     assert not (tmp_path / "out" / "scores.txt").exists()
@@ -194,9 +194,9 @@ def test_ground_truth_ids_beyond_the_official_table_fail_naming_the_file_and_ids
 
 
 def test_split_without_ground_truth_fails_clearly(tiny, tmp_path, capsys):
-    assert main(["eval", "-d", str(tiny[0]), "--split", "test", "--output", str(tmp_path)]) == 1
+    assert main(["eval", "-d", str(tiny[0]), "--split", "test", "--output", str(tmp_path)]) == 2
     assert "11 missing sequence voxel directories" in capsys.readouterr().err
-    assert main(["eval", "-d", str(tiny[0]), "--sequences", "09", "--output", str(tmp_path)]) == 1
+    assert main(["eval", "-d", str(tiny[0]), "--sequences", "09", "--output", str(tmp_path)]) == 2
 
 
 # --- gssc dwiou -----------------------------------------------------------------------------------
@@ -225,13 +225,13 @@ def test_dwiou_table_and_errors(capsys):
     assert main(["dwiou", "--iou", "50", "0", "0", "--rate", "2", "--windows", "1"]) == 0
     out = capsys.readouterr().out
     assert "DW-VRU-IoU" in out and out.splitlines()[-1].split() == ["1", "75.0", "0.0", "0.0", "25.0"]
-    assert main(["dwiou", "--iou", "0.2", "150", "0", "--rate", "2"]) == 1
+    assert main(["dwiou", "--iou", "0.2", "150", "0", "--rate", "2"]) == 2
     assert "percent in [0, 100]" in capsys.readouterr().err
-    assert main(["dwiou", "--iou", "20", "20", "20", "--rate", "0"]) == 1
+    assert main(["dwiou", "--iou", "20", "20", "20", "--rate", "0"]) == 2
     assert "rate_fps" in capsys.readouterr().err
 
 
 def test_dataset_without_voxel_labels_fails_clearly(mini_root, tmp_path, capsys):
     # the real mini dataset ships .bin/.invalid/.occluded but no voxel .label files
-    assert main(["eval", "-d", str(mini_root), "--output", str(tmp_path)]) == 1
+    assert main(["eval", "-d", str(mini_root), "--output", str(tmp_path)]) == 2
     assert "no ground-truth voxel labels" in capsys.readouterr().err

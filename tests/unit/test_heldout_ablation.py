@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from clients.commands.heldout import ablation_prediction, trivial_predictions
-from models.baselines import HeightBandRule
+from models.baselines import HeightBandRule, ablation_prediction, trivial_predictions
 from models.pipeline import RefinementPipeline
 from models.refiner import S2D2Denoiser
 

@@ -25,7 +25,7 @@ def test_split_names_map_to_the_official_sequences():
 
 
 @pytest.mark.slow
-def test_synth_writes_frames_the_readers_accept_and_scene_i_does_not_depend_on_n(tmp_path):
+def test_synth_writes_frames_the_readers_accept_and_scene_i_does_not_depend_on_n(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["synth", "--scenes", "2", "--seed", "4", "--out", str(a), "--split-name", "valid"]) == 0
     assert main(["synth", "--scenes", "1", "--start", "1", "--seed", "4", "--out", str(b), "--split-name", "valid"]) == 0
@@ -45,13 +45,15 @@ def test_synth_writes_frames_the_readers_accept_and_scene_i_does_not_depend_on_n
     assert scan.shape[0] == pair.points.shape[0] and (sem != 0).all()
     manifest = json.loads((a / "synth.json").read_text())
     assert manifest["seed"] == 4 and manifest["sequences"] == ["08"] and manifest["z_convention"] == "v1.1"
-    # a second run with another seed into the same root is refused
-    with pytest.raises(SystemExit, match="seed"):
-        main(["synth", "--scenes", "1", "--seed", "5", "--out", str(a), "--split-name", "valid"])
+    # a second run with another seed into the same root is refused (bad input: exit 2, one line)
+    capsys.readouterr()
+    assert main(["synth", "--scenes", "1", "--seed", "5", "--out", str(a), "--split-name", "valid"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gssc synth: ") and "seed" in err
 
 
-def test_bad_arguments_are_refused(tmp_path):
-    with pytest.raises(SystemExit, match="at least 1"):
-        main(["synth", "--scenes", "0", "--seed", "1", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="unknown split name"):
-        main(["synth", "--scenes", "1", "--seed", "1", "--out", str(tmp_path), "--split-name", "nope"])
+def test_bad_arguments_are_refused(tmp_path, capsys):
+    assert main(["synth", "--scenes", "0", "--seed", "1", "--out", str(tmp_path)]) == 2
+    assert "at least 1" in capsys.readouterr().err
+    assert main(["synth", "--scenes", "1", "--seed", "1", "--out", str(tmp_path), "--split-name", "nope"]) == 2
+    assert "unknown split name" in capsys.readouterr().err
