@@ -24,4 +24,5 @@ serve: install
 	$(BIN)/gssc serve
 
 test: install-test browser
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest

@@ -299,7 +299,10 @@ def write_plot(report: dict, path: str | os.PathLike) -> Path:
 
 def summary_lines(report: dict) -> list[str]:
     lat = report["latency_s"]
-    ms = (lambda v: f"{v * 1000:.1f} ms" if v is not None else "n/a")
+
+    def ms(v):
+        return f"{v * 1000:.1f} ms" if v is not None else "n/a"
+
     lines = [
         f"{report['config']['mode']}: sent {report['sent']} requests in {report['wall_s']:.2f} s "
         f"(concurrency {report['config']['concurrency'] or '-'}" + (f", rate {report['config']['rate']}/s" if report['config']['rate'] else "")

@@ -59,7 +59,9 @@ class CompletionResult:
     or None; ``base_labels`` uint8 [X,Y,Z] or None. ``timings_s``: stage -> seconds (queue, decode,
     base, bev, refiner, tta, encode, total) as the server measured them; ``latency_s``: this
     client's wall time for the request (retries included); ``end_to_end_fps`` the server's rolling
-    rate; ``dw_vru_iou``: reaction window (s, as text) -> DW-VRU-IoU fraction."""
+    rate; ``dw_vru_iou``: reaction window (s, as text) -> DW-VRU-IoU fraction. ``outputs``: every
+    output the server sent, by name (:mod:`models.outputs` defines them; the named fields above are
+    the four it always had)."""
 
     labels: np.ndarray
     bev: np.ndarray | None = None
@@ -74,6 +76,7 @@ class CompletionResult:
     dw_vru_iou: dict[str, float] | None = None
     latency_s: float = 0.0
     attempts: int = 1
+    outputs: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def raw_labels(self) -> np.ndarray:
@@ -169,7 +172,7 @@ def parse_complete_response(response: httpx.Response) -> CompletionResult:
     for entry in spec.split(","):
         name, dtype, shape_text = entry.strip().split(":")
         shape = tuple(int(s) for s in shape_text.split("x"))
-        dt = np.dtype(OUTPUT_DTYPES.get(dtype, dtype))
+        dt = np.dtype(OUTPUT_DTYPES.get(dtype, dtype)).newbyteorder("<")  # the wire is little-endian
         size = int(np.prod(shape)) * dt.itemsize
         if offset + size > len(body):
             raise GSSCError(response.status_code, f"response body too short for output {entry!r}", str(response.url))
@@ -188,7 +191,7 @@ def parse_complete_response(response: httpx.Response) -> CompletionResult:
         steps=int(h["x-gssc-steps"]) if h.get("x-gssc-steps") else None, tta=h.get("x-gssc-tta"),
         timings_s=parse_server_timing(h.get("server-timing")),
         end_to_end_fps=float(h["x-gssc-end-to-end-fps"]) if h.get("x-gssc-end-to-end-fps") else None,
-        dw_vru_iou=dw,
+        dw_vru_iou=dw, outputs=arrays,
     )
 
 
@@ -256,7 +259,7 @@ def v2_completion_result(arrays: dict[str, np.ndarray]) -> CompletionResult:
     """Batch-of-one inference-protocol outputs -> :class:`CompletionResult` (telemetry aside)."""
     first = {name: a[0] for name, a in arrays.items()}
     return CompletionResult(labels=first["labels"], bev=first.get("bev"), confidence=first.get("confidence"),
-                            base_labels=first.get("base_labels"))
+                            base_labels=first.get("base_labels"), outputs=first)
 
 
 def _error_message(response: httpx.Response) -> str:

@@ -20,11 +20,20 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.refine import (
-    LocalRefiner, RefineError, RefineJob, RefineReport, check_refiner_card, finish_zip, plan_frames, refine_frame,
-    refiner_identity, resolve_execution_path, with_retries,
+    LocalRefiner,
+    RefineError,
+    RefineJob,
+    RefineReport,
+    check_refiner_card,
+    finish_zip,
+    plan_frames,
+    refine_frame,
+    refiner_identity,
+    resolve_execution_path,
+    with_retries,
 )
-from models.checkpoints import ModelCard, verify_files
 from models.bases.precomputed import PredictionFolder
+from models.checkpoints import ModelCard, verify_files
 from models.semkitti import Frame
 
 log = logging.getLogger(__name__)
@@ -50,7 +59,7 @@ class RefineActor:
             frame = Frame(self.dataset, str(seq), str(fid))
             keys.append(frame.key)
             try:
-                sha = with_retries(lambda: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
+                sha = with_retries(lambda frame=frame: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
                                self.retries, self.backoff_s, frame.key)
                 hashes.append(sha)
                 errors.append("")

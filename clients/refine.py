@@ -32,7 +32,6 @@ import numpy as np
 from tqdm import tqdm
 
 from models.bases.precomputed import PredictionFolder
-from models.deployment import ZOO_DIR, deployment_model_dir
 from models.semkitti import GRID_SHAPE, LABEL_BYTES, FormatError, Frame, list_frames, read_bits, train_to_raw
 
 log = logging.getLogger(__name__)
@@ -61,22 +60,14 @@ class FrameRefiner(Protocol):
 
 def resolve_model_dir(model: str | None, repository: str | os.PathLike | None = None) -> Path:
     """A checkpoint directory from ``model``: an existing directory path, or a name inside the
-    model repository, or (``None``) the refiner named by the repository's ``deployment.json``."""
-    from models.checkpoints import is_model_folder
+    model repository, or (``None``) the refiner named by the repository's ``deployment.json``
+    (:func:`models.deployment.resolve_model_dir`; its errors as :class:`RefineError`)."""
+    from models.deployment import resolve_model_dir as resolve
 
-    repo = Path(repository) if repository else ZOO_DIR
-    if model and (Path(model).is_dir() or Path(model).is_file()):
-        return Path(model)  # a project checkpoint, an official run directory or an official checkpoint file
-    if model is None:
-        try:
-            return deployment_model_dir("refiner", repo)
-        except (FileNotFoundError, ValueError) as exc:
-            raise RefineError(f"no --model given and no usable default refiner: {exc}") from None
-    candidate = repo / model
-    if not is_model_folder(candidate):
-        known = sorted(p.name for p in repo.iterdir() if is_model_folder(p)) if repo.is_dir() else []
-        raise RefineError(f"unknown model {model!r} in {repo}; known: {', '.join(known) or '(none)'}")
-    return candidate
+    try:
+        return resolve(model, "refiner", repository)
+    except ValueError as exc:
+        raise RefineError(str(exc).replace("no refiner given", "no --model given", 1)) from None
 
 
 def check_refiner_card(card, model_dir) -> None:
@@ -129,11 +120,9 @@ class LocalRefiner:
                  execution_path: str | None = None, bev: str = "base"):
         import torch
 
-        from models.backends import build_backend
         from models.backends.paths import EXECUTION_PATHS
         from models.checkpoints import load_checkpoint
         from models.pipeline import RefinementPipeline
-        from models.schedulers import DiffusionSchedule
 
         if threads is not None:
             if threads < 1:
@@ -145,14 +134,10 @@ class LocalRefiner:
         self.execution_path = resolve_execution_path(execution_path, card, device)
         log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
         try:
-            if EXECUTION_PATHS.get(self.execution_path).compiles:
-                from models.backends.compile_cache import use_compile_cache
-
-                use_compile_cache()  # persistent: the next run reuses the kernels compiled here
-            backend = build_backend(self.execution_path, module, device)
+            self.pipeline = RefinementPipeline.from_pretrained(model_dir, card=card, module=module,
+                                                               execution_path=self.execution_path, device=device)
         except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
             raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
-        self.pipeline = RefinementPipeline(backend, None, DiffusionSchedule.from_dict(card.schedule), device=device)
         self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
         self.identity = refiner_identity(card, device, torch.get_num_threads(), self.execution_path)
         from models.pipeline import BEV_MODES

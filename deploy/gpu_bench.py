@@ -28,7 +28,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 GPU_PATHS = ["cuda_fp32", "cuda_fp16_graph", "cuda_bf16_graph", "cuda_fast_bf16", "ort_cuda", "ort_tensorrt"]
@@ -111,11 +110,13 @@ def main(argv=None) -> int:
         try:
             t0 = time.perf_counter()
             backend = build_backend(name, model, DEVICE, grid=grid)
-            out = backend(*inputs)
-            out = backend(*inputs)  # second warm-up (graph capture, autotuning)
+            _, t, x_src, bev, lidar = inputs
+            out = backend.first_step(x_src, t, bev, lidar)
+            out = backend.first_step(x_src, t, bev, lidar)  # second warm-up (graph capture, autotuning)
             _sync()
             warm = time.perf_counter() - t0
-            times = time_calls(lambda: backend(*[v.clone() for v in inputs]), args.repeats, 60.0)
+            times = time_calls(lambda b=backend, a=(x_src, t, bev, lidar): b.first_step(*[v.clone() for v in a]),
+                               args.repeats, 60.0)
         except Exception as exc:  # report and go on with the other paths
             rows.append({"name": name, "error": f"{type(exc).__name__}: {exc}"})
             print(f"{name:<18} failed: {type(exc).__name__}: {exc}", flush=True)
@@ -150,7 +151,11 @@ def main(argv=None) -> int:
         else:
             torch.manual_seed(0)
             base = get_base("lmscnet", {"grid": list(grid)})
-        pipe = RefinementPipeline(fastest[2], base.to(DEVICE).eval(), device=DEVICE)
+        from models.checkpoints import ModelCard
+
+        model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})  # default schedule
+        pipe = RefinementPipeline.from_pretrained(card=model_card, module=model, backend=fastest[2],
+                                                  base=base.to(DEVICE).eval(), device=DEVICE)
         pipe(occupancy=occupancy, steps=1)  # warm-up
         _sync()
         times = time_calls(lambda: pipe(occupancy=occupancy, steps=1), max(5, args.repeats // 2), 60.0)

@@ -135,6 +135,12 @@ def _miou_pp(pred: np.ndarray, target: np.ndarray) -> float:
     return 100.0 * float(conf.compute().miou)
 
 
+def _first_step(backend, scene: "GateScene", num_classes: int) -> torch.Tensor:
+    """The N = 1 step of ``scene`` as the pipeline runs it: a fresh request prepared, then its first step."""
+    _, t, x_src, bev, lidar = denoiser_inputs(scene.base_labels, scene.occupancy, num_classes)
+    return backend.first_step(x_src, t, bev, lidar).float()
+
+
 def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: int = 20,
              min_agreement: float = MIN_AGREEMENT, max_miou_delta_pp: float = MAX_MIOU_DELTA_PP) -> dict[str, PathResult]:
     """Gate every backend (``{path name: backend}``) against ``reference`` (the float32 eager backend)
@@ -146,7 +152,7 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
     ref_labels, ref_logits = [], []
     for scene in scenes:
         with torch.inference_mode():
-            logits = reference(*denoiser_inputs(scene.base_labels, scene.occupancy, num_classes)).float()
+            logits = _first_step(reference, scene, num_classes)
         ref_logits.append(logits)
         ref_labels.append(logits.argmax(1)[0].numpy().astype(np.uint8))
     scored = [i for i, s in enumerate(scenes) if s.target is not None]
@@ -159,7 +165,7 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
             for scene, r_lab, r_log in zip(scenes, ref_labels, ref_logits):
                 start = time.perf_counter()
                 with torch.inference_mode():
-                    logits = backend(*denoiser_inputs(scene.base_labels, scene.occupancy, num_classes)).float()
+                    logits = _first_step(backend, scene, num_classes)
                 seconds += time.perf_counter() - start
                 lab = logits.argmax(1)[0].numpy().astype(np.uint8)
                 same = int((lab == r_lab).sum())
@@ -241,8 +247,9 @@ def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, 
     the base labels. Not a useful refiner; it only puts the logits in the confident regime a trained
     refiner is in (which decides how many labels a bf16 rounding can flip), so the fidelity of
     reduced-precision paths can be measured on the full-size architecture. Returns the eval module."""
-    from models.refiner import S2D2Denoiser
     from tqdm import tqdm
+
+    from models.refiner import S2D2Denoiser
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

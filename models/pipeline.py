@@ -10,6 +10,7 @@ tensors inside. Grids of any size divisible by the refiner's ``grid_divisor`` wo
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -112,10 +113,30 @@ def _as_tensor(value, name: str) -> torch.Tensor:
     raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(value).__name__}")
 
 
+def build_refiner_backend(card, module, execution_path: str = "auto", device: str = "cpu",
+                          compile_cache_dir: str | os.PathLike | None = None) -> tuple[str, object]:
+    """(the concrete path name, the backend) of ``execution_path`` for the refiner ``module`` of model
+    card ``card`` (``auto``: the fastest path its stored fidelity gate, for these weights, allows). A
+    compiling path first points inductor at the persistent compile cache. ``ValueError`` names an
+    unknown path, ``RuntimeError`` one unavailable here."""
+    from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
+
+    path = path_for_card(execution_path, card, device)
+    if EXECUTION_PATHS.get(path).compiles:
+        from models.backends.compile_cache import use_compile_cache
+
+        use_compile_cache(compile_cache_dir)  # the next process reuses the kernels compiled here
+    backend = build_backend(path, module, device)
+    backend.execution_path = path
+    return path, backend
+
+
 class RefinementPipeline:
     """``RefinementPipeline(refiner, base=None, schedule=None, device="cpu")``.
 
-    ``refiner``: a DenoiserBackend (or an ``S2D2Denoiser``, wrapped in the eager torch backend);
+    ``refiner``: a :class:`~models.backends.base.DenoiserBackend` (or an ``S2D2Denoiser``, wrapped in the
+    eager torch backend); the pipeline holds each view's conditioning (``refiner.prepare``) for its
+    correction steps (``refiner.step``, ``first=True`` on the first, where the state is the one-hot base);
     ``base``: an ``SSCBase`` (``forward(occupancy [B,1,X,Y,Z], scans) -> logits``) or None when base labels
     always come from the client."""
 
@@ -132,6 +153,47 @@ class RefinementPipeline:
         config = getattr(refiner, "config", None)
         self.num_classes = int(num_classes or getattr(config, "num_classes", NUM_CLASSES_DEFAULT))
         self.grid_divisor = int(getattr(config, "grid_divisor", 16))
+
+    @classmethod
+    def from_pretrained(cls, refiner: str | os.PathLike | None = None, *, repository: str | os.PathLike | None = None,
+                        base=None, execution_path: str = "auto", device: str = "cpu", card=None, module=None,
+                        backend=None, compile_cache_dir: str | os.PathLike | None = None) -> "RefinementPipeline":
+        """The one way a pipeline is assembled (the service, ``gssc refine``, ``gssc heldout``,
+        ``gssc profile``'s end-to-end run and ``deploy/gpu_bench.py`` all come here).
+
+        ``refiner``: a model directory (a project folder with ``config.json``, or an official run
+        directory / checkpoint file), a model name in ``repository`` (default the bundled
+        ``models/zoo``), or None for the refiner its ``deployment.json`` names. ``card`` and ``module``:
+        that refiner already loaded (the service loads its repository once); else it is loaded here
+        (hashes verified, EMA weights). ``base``: None (base labels come with each request), a base
+        module or runner (used as is), or a directory / name in ``repository`` / ``"default"`` (the
+        deployment's base, loaded here). ``execution_path``: a name in
+        :data:`models.backends.paths.EXECUTION_PATHS` or ``auto`` (the fastest path this refiner's stored
+        fidelity gate allows on ``device``); ``backend``: an already built backend to share instead (one
+        compilation for several pipelines). A compiling path gets the persistent compile cache
+        (``compile_cache_dir``, default the user cache). The pipeline's ``card``, ``execution_path`` and
+        ``model_dir`` say what was assembled. Raises ``ValueError`` naming the problem (unknown model,
+        not a refiner, unknown or unavailable path)."""
+        from models.checkpoints import load_checkpoint
+        from models.deployment import resolve_model_dir
+
+        model_dir = None if card is not None and module is not None else resolve_model_dir(refiner, "refiner", repository)
+        if card is None or module is None:
+            module, card = load_checkpoint(model_dir, device=device)
+        if card.kind != "refiner":
+            raise ValueError(f"{model_dir or card.name}: model {card.name!r} is a {card.kind!r}, not a refiner")
+        path = getattr(backend, "execution_path", None)
+        if backend is None:
+            path, backend = build_refiner_backend(card, module, execution_path, device, compile_cache_dir)
+        if isinstance(base, (str, os.PathLike)):
+            base_dir = resolve_model_dir(None if base == "default" else base, "base", repository)
+            base_module, base_card = load_checkpoint(base_dir, device=device)
+            if base_card.kind != "base":
+                raise ValueError(f"{base_dir}: model {base_card.name!r} is a {base_card.kind!r}, not a base")
+            base = base_module.to(device)
+        pipe = cls(backend, base, DiffusionSchedule.from_dict(card.schedule or {}), device=device)
+        pipe.card, pipe.execution_path, pipe.model_dir = card, path, model_dir
+        return pipe
 
     # -- public API ---------------------------------------------------------------------------
     def __call__(self, occupancy=None, base_labels=None, scan=None, steps: int = 1, tta: str = "none",
@@ -241,9 +303,13 @@ class RefinementPipeline:
         lidar = view.lidar.to(self.device)
         x = x_src
         batch = x_src.shape[0]
-        for t in scheduler.timesteps:
-            start = time.perf_counter()
-            logits = self.refiner(x, torch.full((batch,), t, dtype=torch.int64, device=self.device), x_src, bev, lidar)
+        start = time.perf_counter()
+        cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
+        for i, t in enumerate(scheduler.timesteps):
+            if i:
+                start = time.perf_counter()  # the first step's time includes preparing the conditioning
+            logits = self.refiner.step(x, torch.full((batch,), t, dtype=torch.int64, device=self.device), cond,
+                                       first=i == 0)
             step_times.append(time.perf_counter() - start)
             x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
         return x

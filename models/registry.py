@@ -48,6 +48,16 @@ class Registry(Generic[T]):
     def names(self) -> list[str]:
         return sorted(self._items)
 
+    def in_order(self) -> list[str]:
+        """The names in registration order."""
+        return list(self._items)
+
+    def unregister(self, name: str) -> T:
+        """Remove ``name`` (what registered it at run time takes it back); returns its item."""
+        item = self.get(name)
+        del self._items[name]
+        return item
+
     def __contains__(self, name: object) -> bool:
         return name in self._items
 

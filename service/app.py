@@ -28,7 +28,12 @@ from service.inference import BatchKey, ServiceState, run_pipeline_batch
 from service.repository import ModelRepository, validated_vru_iou
 from service.routes import health, oip, v1
 from service.security import (
-    CORS_EXPOSED_HEADERS, CORS_METHODS, CORS_REQUEST_HEADERS, HostPolicy, RequestGuard, redact_tokens_in_access_log,
+    CORS_EXPOSED_HEADERS,
+    CORS_METHODS,
+    CORS_REQUEST_HEADERS,
+    HostPolicy,
+    RequestGuard,
+    redact_tokens_in_access_log,
 )
 from service.settings import ServiceSettings, get_settings
 from service.telemetry import METRICS_CONTENT_TYPE, Telemetry

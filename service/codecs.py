@@ -24,14 +24,13 @@ import numpy as np
 import zstandard
 
 from models.geometry import voxelize
-from models.semkitti import KNOWN_RAW_IDS, NUM_CLASSES, RAW_TO_TRAIN, TRAIN_TO_RAW
-from service.errors import BadInput, PayloadTooLarge, UnsupportedMediaType
+from models.outputs import LABEL_ENCODINGS, OUTPUTS, OutputUnavailable, output_names
+from models.semkitti import KNOWN_RAW_IDS, NUM_CLASSES, RAW_TO_TRAIN
+from service.errors import BadInput, PayloadTooLarge, UnprocessableInput, UnsupportedMediaType
 
 INPUT_KINDS = ("occupancy", "scan", "base")
 OCCUPANCY_DTYPES = ("packed", "uint8")
 BASE_DTYPES = ("uint16", "uint8")
-LABEL_ENCODINGS = ("train", "raw")  # uint8 train ids | uint16 raw ids
-OUTPUT_NAMES = ("labels", "bev", "confidence", "base_labels")
 SCAN_VOXEL_CONVENTION = "v1.1"
 _IGNORED_RAW = frozenset(int(r) for r in KNOWN_RAW_IDS if RAW_TO_TRAIN[r] == 255)
 
@@ -242,13 +241,20 @@ def decode_binary_input(data: bytes, grid: Grid, kind: str, dtype: str | None, m
 # Outputs
 
 
-def encode_labels(labels: np.ndarray, encoding: str) -> np.ndarray:
-    """uint8 train ids -> the requested encoding: uint8 train ids or uint16 raw ids."""
-    if encoding == "train":
-        return np.ascontiguousarray(labels, dtype=np.uint8)
-    if encoding == "raw":
-        return np.ascontiguousarray(TRAIN_TO_RAW[labels.astype(np.int64)], dtype="<u2")
-    raise BadInput(f"unknown label encoding {encoding!r}; use one of {LABEL_ENCODINGS}")
+def check_encoding(encoding: str) -> str:
+    """``encoding`` if it is a label encoding (:data:`models.outputs.LABEL_ENCODINGS`), else 400."""
+    if encoding not in LABEL_ENCODINGS:
+        raise BadInput(f"unknown label encoding {encoding!r}; use one of {LABEL_ENCODINGS}")
+    return encoding
+
+
+def encode_output(name: str, output, encoding: str) -> np.ndarray:
+    """One frame's output ``name`` (see :mod:`models.outputs`) as sent; 422 when this request cannot
+    give it (confidence with steps = 0)."""
+    try:
+        return OUTPUTS.get(name).encode(output, check_encoding(encoding))
+    except OutputUnavailable as exc:
+        raise UnprocessableInput(str(exc)) from None
 
 
 def parse_outputs(value: str | list[str] | None) -> tuple[str, ...]:
@@ -256,7 +262,8 @@ def parse_outputs(value: str | list[str] | None) -> tuple[str, ...]:
     if value is None or value == "" or value == []:
         return ("labels",)
     names = [v.strip() for v in (value.split(",") if isinstance(value, str) else value) if v.strip()]
-    unknown = [n for n in names if n not in OUTPUT_NAMES]
+    known = output_names()
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise BadInput(f"unknown outputs {unknown}; choose from {list(OUTPUT_NAMES)}")
+        raise BadInput(f"unknown outputs {unknown}; choose from {list(known)}")
     return tuple(dict.fromkeys(names))

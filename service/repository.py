@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.deployment import DEPLOYMENT_FILE, ZOO_DIR as BUNDLED_REPOSITORY
+from models.deployment import DEPLOYMENT_FILE, read_deployment
+from models.deployment import ZOO_DIR as BUNDLED_REPOSITORY
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
 from service.errors import BadInput, NotFound
 
@@ -133,18 +134,15 @@ class ModelRepository:
 
     # --- loading
     def load(self) -> None:
-        from models.checkpoints import is_model_folder, load_checkpoint
         import models.bases  # noqa: F401  registers the base architectures
         import models.refiner  # noqa: F401  registers the refiner architecture
+        from models.checkpoints import is_model_folder, load_checkpoint
 
         deployment_path = self.root / DEPLOYMENT_FILE
-        if not deployment_path.is_file():
-            raise RepositoryError(f"model repository {self.root}: {DEPLOYMENT_FILE} is missing "
-                                  "(it names the default base and refiner)")
         try:
-            deployment = json.loads(deployment_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise RepositoryError(f"{deployment_path}: not valid JSON ({exc})") from None
+            deployment = read_deployment(self.root)
+        except (FileNotFoundError, ValueError) as exc:
+            raise RepositoryError(f"model repository {self.root}: {exc}") from None
         # project folders (<name>/config.json) and official run directories as they ship
         directories = sorted(p for p in self.root.iterdir() if p.is_dir() and is_model_folder(p))
         if not directories:
@@ -170,10 +168,7 @@ class ModelRepository:
         by_directory = {m.directory.name: name for name, m in self.models.items()}
 
         def default(kind: str) -> str | None:
-            # a model name or its folder name; {"name": ...} is accepted too
-            value = deployment.get(kind)
-            if isinstance(value, dict):
-                value = value.get("name")
+            value = deployment[kind]  # a model name or its folder name
             return by_directory.get(value, value) if value not in self.models else value
 
         self.default_base = default("base")
@@ -271,15 +266,15 @@ class ModelRepository:
         """The refiner's backend, built once and shared by all its pipelines (one compilation); the
         pipelines run one at a time (the batcher's single worker, or warm-up before it starts)."""
         if refiner not in self._backends:
-            from models.backends import build_backend
             from models.backends.paths import EXECUTION_PATHS, path_for_card
+            from models.pipeline import build_refiner_backend
 
-            card = self.models[refiner].card
+            loaded = self.models[refiner]
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
-            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), card, self.device)
+            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), loaded.card, self.device)
             if EXECUTION_PATHS.get(path).compiles:
-                self._use_compile_cache()
-            backend = build_backend(path, self.models[refiner].module, self.device)
+                self._use_compile_cache()  # a bad directory: a RepositoryError naming the setting
+            path, backend = build_refiner_backend(loaded.card, loaded.module, path, self.device, self.compile_cache_dir)
             if self.device == "cpu" and self.execution_path == "auto":
                 from models.backends.paths import native_bf16
 
@@ -298,13 +293,11 @@ class ModelRepository:
 
     def _build_pipeline(self, refiner: str, base: str):
         from models.pipeline import RefinementPipeline
-        from models.schedulers import DiffusionSchedule
 
-        card = self.models[refiner].card
-        backend = self._backend(refiner)
-        schedule = DiffusionSchedule.from_dict(card.schedule)
+        loaded = self.models[refiner]
         base_module = None if base == CLIENT_BASE else self._base_runner(base)
-        return RefinementPipeline(backend, base_module, schedule, device=self.device)
+        return RefinementPipeline.from_pretrained(loaded.directory, card=loaded.card, module=loaded.module,
+                                                  backend=self._backend(refiner), base=base_module, device=self.device)
 
     def apply_threads(self) -> None:
         """Apply the torch thread setting in the calling thread (OpenMP settings are per thread)."""

@@ -1,35 +1,59 @@
-"""The dense S2D2 forward restructured for whole-graph compilation (the ``compile_bf16`` path).
+"""The dense S2D2 pieces written for whole-graph compilation (the ``compile_bf16`` path).
 
-:class:`DenseCompileRunner` computes exactly :meth:`models.refiner.S2D2Denoiser.forward` (same function; only
-the float summation order differs) with three changes that inductor cannot find by itself:
+:class:`DenseCompilePieces` plugs into the one U-Net walk (:func:`models.refiner.unet.unet_step`) and
+computes exactly :meth:`models.refiner.S2D2Denoiser.forward` (same function; only the float summation
+order differs) with three changes that inductor cannot find by itself:
 
 - **BEV along z** (as in :mod:`models.backends.fast_denoiser`): the one-hot BEV broadcast along z makes
   ``bev_embed`` z-constant except the two boundary layers, so it runs on a 3-layer stack, its avg-pooled
   levels stay :class:`~models.backends.fast_denoiser.ZProfile`\\ s, and every block's ``bev_proj`` runs on
   at most 5 layers; the gather back to Z layers fuses into the block's addition.
-- **First step**: where ``x_t == x_src`` (the first correction step), ``voxel_embed(x_t) + ssc_embed(x_src)``
-  is one conv with the summed kernels (decided outside the graph: ``first_step`` is a Python bool, one
-  graph per value).
-- **GroupNorm** through :func:`~models.backends.fast_denoiser.channel_stats_group_norm` (the module's
-  GroupNorms are swapped by the path builder): per-channel sums that inductor vectorises.
+- **First step**: where ``x_t`` is ``x_src`` (the first correction step; the caller says so),
+  ``voxel_embed(x_t) + ssc_embed(x_src)`` is one conv with the summed kernels (``first`` is a Python
+  bool: one graph per value).
+- **GroupNorm** through :func:`~models.backends.fast_denoiser.channel_stats_group_norm`: per-channel
+  sums that inductor vectorises.
 
-The LiDAR encoder stays as it is (its sparse sizes change per scene; the builder keeps it out of the graph).
+:meth:`DenseCompilePieces.prepare` (the BEV levels and the LiDAR encoder, whose sparse sizes change per
+scene) runs eagerly once per request; :meth:`DenseCompilePieces.step` is what the path compiles.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.backends.fast_denoiser import ZProfile, _axis_index, z_gather, zprofile_avg_pool2, zprofile_conv3
-from models.refiner.unet import S2D2Denoiser, timestep_embedding
+from models.backends.fast_denoiser import (
+    ZProfile,
+    _axis_index,
+    channel_stats_group_norm,
+    z_gather,
+    zprofile_avg_pool2,
+    zprofile_conv3,
+)
+from models.refiner.unet import S2D2Denoiser, strided_conv3d, timestep_embedding, unet_step
 
 
-class DenseCompileRunner(nn.Module):
-    """``forward(x_t, t, x_src, bev, lidar, first_step=False) -> logits`` of the wrapped ``net`` (an
-    :class:`S2D2Denoiser`, any dtype / memory format; inputs already in them). ``first_step=True``
-    asserts ``x_t == x_src`` (the caller checks)."""
+@dataclass
+class DenseConditioning:
+    """One request's shared inputs: ``x_src`` in the network's dtype and layout, the BEV embedding's
+    levels as ZProfiles (``num_levels + 1``), the LiDAR encoder's levels."""
+
+    x_src: torch.Tensor
+    bev_levels: list[ZProfile]
+    lidar_embs: list[torch.Tensor]
+
+
+def _norm(norm: nn.GroupNorm, x: torch.Tensor) -> torch.Tensor:
+    return channel_stats_group_norm(x, norm.num_groups, norm.weight, norm.bias, norm.eps)
+
+
+class DenseCompilePieces(nn.Module):
+    """The pieces on the wrapped ``net`` (an :class:`S2D2Denoiser` in any dtype / memory format; it is
+    not modified). ``reference``: the float32 network whose kernels the first-step embedding sums."""
 
     def __init__(self, net: S2D2Denoiser, reference: S2D2Denoiser | None = None):
         super().__init__()
@@ -48,54 +72,58 @@ class DenseCompileRunner(nn.Module):
         return self.net.config
 
     @property
-    def lidar_encoder(self) -> nn.Module:
-        return self.net.lidar_encoder
+    def dtype(self) -> torch.dtype:
+        return self.net.voxel_embed.weight.dtype
 
-    def _block(self, name: str, x, t_emb, bev: ZProfile, lidar_emb):
+    def _format(self, x: torch.Tensor) -> torch.Tensor:
+        return x.to(self.dtype).contiguous(memory_format=self.net.activation_memory_format)
+
+    @torch.no_grad()
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> DenseConditioning:
+        """Inputs as :meth:`S2D2Denoiser.forward` takes them (float32, or already in the net's dtype)."""
+        net, cfg = self.net, self.config
+        if bev.ndim == 3:
+            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2)
+        nz = x_src.shape[-1]
+        # bev_embed of the z-broadcast one-hot on min(Z, 3) layers, pooled as ZProfiles
+        short = self._format(bev.unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3)))
+        bev_levels = [ZProfile(net.bev_embed(short), tuple(_axis_index(nz)))]
+        for _ in range(cfg.num_levels):  # pooled in float32 like the reference (no bf16 avg_pool3d on CPU)
+            bev_levels.append(zprofile_avg_pool2(bev_levels[-1].to(torch.float32)).to(self.dtype))
+        lidar_embs = list(net.lidar_encoder(self._format(lidar)))
+        return DenseConditioning(self._format(x_src), bev_levels, lidar_embs)
+
+    def time(self, t: torch.Tensor) -> torch.Tensor:
+        net, cfg = self.net, self.config
+        return net.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(net.time_mlp[0].weight.dtype))
+
+    def embed(self, x_t: torch.Tensor, cond: DenseConditioning, first: bool) -> torch.Tensor:
+        if first:
+            return F.conv3d(cond.x_src, self.first_step_weight, self.first_step_bias, padding=1)
+        return self.net.voxel_embed(self._format(x_t)) + self.net.ssc_embed(cond.x_src)
+
+    def block(self, name: str, level: int, x: torch.Tensor, temb: torch.Tensor, cond: DenseConditioning) -> torch.Tensor:
         block = getattr(self.net, name)
-        h = block.conv1(F.silu(block.norm1(x)))
-        proj = zprofile_conv3(bev, block.bev_proj.weight, block.bev_proj.bias)
+        h = block.conv1(F.silu(_norm(block.norm1, x)))
+        proj = zprofile_conv3(cond.bev_levels[level], block.bev_proj.weight, block.bev_proj.bias)
         index = torch.tensor(proj.index, dtype=torch.long, device=x.device)
-        h = h + z_gather(proj.values, index) + block.lidar_proj(lidar_emb)
-        h = block.norm2(h)
-        scale, shift = block.time_fc(t_emb).chunk(2, dim=-1)
+        h = h + z_gather(proj.values, index) + block.lidar_proj(cond.lidar_embs[level])
+        h = _norm(block.norm2, h)
+        scale, shift = block.time_fc(temb).chunk(2, dim=-1)
         h = scale[:, :, None, None, None] * h + shift[:, :, None, None, None]
         h = block.conv2(F.silu(h))
         return h + block.skip(x)
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
-                lidar: torch.Tensor, first_step: bool = False) -> torch.Tensor:
-        net = self.net
-        cfg = net.config
-        levels = cfg.num_levels
-        dtype = net.voxel_embed.weight.dtype
-        if bev.ndim == 3:
-            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(dtype)
-        fmt = net.activation_memory_format
-        nz = x_t.shape[-1]
-        t_emb = net.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(net.time_mlp[0].weight.dtype))
+    def down(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        return strided_conv3d(getattr(self.net, f"down{i}"), h)
 
-        # (BEV along z) bev_embed of the z-broadcast one-hot on min(Z, 3) layers, pooled as ZProfiles
-        short = bev.to(dtype).unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3)).contiguous(memory_format=fmt)
-        bev_levels = [ZProfile(net.bev_embed(short), tuple(_axis_index(nz)))]
-        for _ in range(levels):  # pooled in float32 like the reference (no bf16 avg_pool3d on CPU)
-            pooled = zprofile_avg_pool2(bev_levels[-1].to(torch.float32))
-            bev_levels.append(pooled.to(dtype))
-        lidar_embs = net.lidar_encoder(lidar)
+    def up(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        return getattr(self.net, f"up{i}")(h)
 
-        if first_step:
-            h = F.conv3d(x_t, self.first_step_weight, self.first_step_bias, padding=1)
-        else:
-            h = net.voxel_embed(x_t) + net.ssc_embed(x_src)
-        skips = []
-        for i in range(levels):
-            h = self._block(f"enc{i}", h, t_emb, bev_levels[i], lidar_embs[i])
-            skips.append(h)
-            h = getattr(net, f"down{i}")(h)
-        for j in range(cfg.num_mid_blocks):
-            h = self._block(f"mid{j}", h, t_emb, bev_levels[levels], lidar_embs[levels])
-        for i in reversed(range(levels)):
-            h = getattr(net, f"up{i}")(h)
-            h = torch.cat([h, skips[i]], dim=1)
-            h = self._block(f"dec{i}", h, t_emb, bev_levels[i], lidar_embs[i])
-        return net.out_conv(h)
+    def head(self, h: torch.Tensor) -> torch.Tensor:
+        norm, act, conv = self.net.out_conv
+        return conv(act(_norm(norm, h)))
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: DenseConditioning, first: bool = False) -> torch.Tensor:
+        """Logits ``[B, K, X, Y, Z]`` in the net's dtype; ``first``: ``x_t`` is ``x_src``."""
+        return unet_step(self, x_t, t, cond, first)

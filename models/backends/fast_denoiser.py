@@ -20,9 +20,12 @@
     ``w*(g*n + beta) + b = (w*g)*n + (w*beta + b)``.
 (d) **Per-request conditioning once.** Everything that depends only on ``(x_src, bev, lidar)`` (the BEV
     ZProfiles and their projections, the LiDAR corrections, ``ssc_embed(x_src)``) is computed once per
-    request in :meth:`FastS2D2Denoiser.prepare` and reused across the N correction steps; on the first
-    step, where ``x_t == x_src`` (one-hot of the base), ``voxel_embed(x_t) + ssc_embed(x_src)`` is one
-    conv with the summed kernels.
+    request by :meth:`FastS2D2Denoiser.prepare`; the caller holds it and passes it to each of the N
+    correction steps. On the first step (the caller says so: ``x_t`` is the one-hot base ``x_src``),
+    ``voxel_embed(x_t) + ssc_embed(x_src)`` is one conv with the summed kernels.
+
+These are pieces of the one U-Net walk :func:`models.refiner.unet.unet_step`; the walk itself is not
+copied here.
 
 The dense convs run in ``compute_dtype`` (float32 or bfloat16) and channels-last 3D. In bfloat16 a
 stride-2 Conv3d whose output's last dimension is 1 runs in float32: oneDNN's AMX kernel returns garbage
@@ -40,9 +43,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.refiner.lidar_encoder import (
-    SparseLiDAREncoder, downsample_mask, gather_rows, lidar_active_mask, make_sites, sparse_conv,
+    SparseLiDAREncoder,
+    downsample_mask,
+    gather_rows,
+    lidar_active_mask,
+    make_sites,
+    sparse_conv,
 )
-from models.refiner.unet import S2D2Denoiser, timestep_embedding
+from models.refiner.unet import S2D2Denoiser, check_step_inputs, timestep_embedding, unet_step
 
 log = logging.getLogger(__name__)
 
@@ -329,24 +337,6 @@ def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor 
     return out.to(x.dtype)
 
 
-class ChannelStatsGroupNorm(nn.GroupNorm):
-    """An ``nn.GroupNorm`` (same parameters, same state_dict) that normalises through
-    :func:`channel_stats_group_norm`; swapped in where a network is compiled (``compile_bf16``)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return channel_stats_group_norm(x, self.num_groups, self.weight, self.bias, self.eps)
-
-    @classmethod
-    def swap_into(cls, module: nn.Module) -> int:
-        """Turn every ``nn.GroupNorm`` under ``module`` into this class in place; returns how many."""
-        count = 0
-        for sub in module.modules():
-            if type(sub) is nn.GroupNorm:
-                sub.__class__ = cls
-                count += 1
-        return count
-
-
 def norm_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
     """``SiLU(GroupNorm(x))`` (a block's norm1 + activation)."""
     return F.silu(stable_group_norm(x, groups, weight, bias, eps))
@@ -397,12 +387,14 @@ def _compiled(fn):
 
 @dataclass
 class Conditioning:
-    """Per-request conditioning (everything that does not depend on x_t or t), computed once.
+    """Per-request conditioning (everything that does not depend on x_t or t), computed once by
+    :meth:`FastS2D2Denoiser.prepare` and held by the caller for that request's steps.
 
     ``addends[name]``: the block's ``bev_proj(bev_emb) + lidar_proj(bias field)`` as a ZProfile in the
     compute dtype with ``sparse[name]`` (targets, values) its LiDAR correction, or, on small / densely
-    active levels, the block's full ``bev_proj(bev_emb) + lidar_proj(lidar_feat)`` tensor; ``x_src`` kept to detect
-    the first step; ``ssc`` = ``ssc_embed(x_src)``, computed on first need."""
+    active levels, the block's full ``bev_proj(bev_emb) + lidar_proj(lidar_feat)`` tensor; ``x_src``
+    the request's one-hot base; ``ssc`` = ``ssc_embed(x_src)``, computed on the first later step
+    (the first step does not need it)."""
 
     x_src: torch.Tensor
     addends: dict[str, "ZProfile | torch.Tensor"]
@@ -412,8 +404,11 @@ class Conditioning:
 
 
 class FastS2D2Denoiser(nn.Module):
-    """Same ``forward(x_t, t, x_src, bev, lidar) -> logits`` as :class:`S2D2Denoiser` (shapes and dtypes
-    identical: float32 logits ``[B, K, X, Y, Z]``), with less arithmetic (module docstring).
+    """The pieces of the one U-Net walk (:func:`models.refiner.unet.unet_step`) computed with less
+    arithmetic (module docstring): ``prepare(x_src, bev, lidar) -> Conditioning`` once per request,
+    ``step(x_t, t, cond, first) -> logits`` per correction step, and ``forward(x_t, t, x_src, bev,
+    lidar)`` with :class:`S2D2Denoiser`'s semantics (shapes and dtypes identical: float32 logits
+    ``[B, K, X, Y, Z]``). It holds no per-request state: threads may share it.
 
     ``reference`` is not modified (its weights are copied). ``compute_dtype`` float32 or bfloat16 for
     the dense convs and activations; conditioning is prepared in float32 and cast."""
@@ -444,10 +439,6 @@ class FastS2D2Denoiser(nn.Module):
             w = torch.cat([blk.bev_proj.weight, blk.lidar_proj.weight], dim=1).detach()
             self._stacked_cond_weights[name] = (w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST),
                                                 (blk.bev_proj.bias + blk.lidar_proj.bias).detach().to(compute_dtype))
-        self._time_cache: dict[tuple, dict[str, tuple[torch.Tensor, torch.Tensor]]] = {}
-        # the last request: ((x_src, bev, lidar), their versions, its Conditioning), replaced as one
-        # object (strong references: ids cannot be reused while held)
-        self._request: tuple | None = None
 
     # -- names --------------------------------------------------------------------------------------
     def _block_names(self) -> list[tuple[str, int]]:
@@ -502,27 +493,34 @@ class FastS2D2Denoiser(nn.Module):
 
     # -- (c) time ------------------------------------------------------------------------------------
     @torch.no_grad()
-    def time_modulation(self, t: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    def time(self, t: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """Per block ``(scale, shift)`` ``[B, C_out, 1, 1, 1]`` in the compute dtype with GroupNorm2's
-        affine folded in; cached per timestep tuple."""
-        key = tuple(int(v) for v in t.tolist())
-        if key not in self._time_cache:
-            ref = self.reference
-            t_emb = ref.time_mlp(timestep_embedding(t, self.config.base_channels, self.config.max_period))
-            mods = {}
-            for name, _ in self._block_names():
-                block = getattr(ref, name)
-                w, b = block.time_fc(t_emb).chunk(2, dim=-1)
-                scale = w * block.norm2.weight
-                shift = w * block.norm2.bias + b
-                mods[name] = tuple(v[:, :, None, None, None].to(self.compute_dtype) for v in (scale, shift))
-            if len(self._time_cache) > 256:
-                self._time_cache.clear()
-            self._time_cache[key] = mods
-        return self._time_cache[key]
+        affine folded in (a few small matrix products per step)."""
+        ref = self.reference
+        t_emb = ref.time_mlp(timestep_embedding(t, self.config.base_channels, self.config.max_period))
+        mods = {}
+        for name, _ in self._block_names():
+            block = getattr(ref, name)
+            w, b = block.time_fc(t_emb).chunk(2, dim=-1)
+            scale = w * block.norm2.weight
+            shift = w * block.norm2.bias + b
+            mods[name] = tuple(v[:, :, None, None, None].to(self.compute_dtype) for v in (scale, shift))
+        return mods
 
-    # -- the network ---------------------------------------------------------------------------------
-    def _block(self, name: str, x: torch.Tensor, cond: Conditioning, mods) -> torch.Tensor:
+
+    # -- the pieces ----------------------------------------------------------------------------------
+    def embed(self, x_t: torch.Tensor, cond: Conditioning, first: bool) -> torch.Tensor:
+        """``voxel_embed(x_t) + ssc_embed(x_src)``; on the first step (``x_t`` is ``x_src``) one conv
+        with the summed kernels."""
+        dt = self.compute_dtype
+        if first:
+            return F.conv3d(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST), self.first_step_weight,
+                            self.first_step_bias, padding=1)
+        if cond.ssc is None:
+            cond.ssc = self.net.ssc_embed(cond.x_src.to(dt).contiguous(memory_format=CHANNELS_LAST))
+        return self.net.voxel_embed(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST)) + cond.ssc
+
+    def block(self, name: str, level: int, x: torch.Tensor, mods, cond: Conditioning) -> torch.Tensor:
         block = getattr(self.net, name)
         n1 = block.norm1
         h = block.conv1(self._norm_silu(x, n1.weight, n1.bias, n1.num_groups, n1.eps))
@@ -540,63 +538,30 @@ class FastS2D2Denoiser(nn.Module):
         out = block.conv2(h)
         return out.add_(block.skip(x))  # in place: no new full-size buffer (page faults) per block
 
-    def _strided(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        conv = getattr(self.net, name)
-        ref = getattr(self.reference, name)
+    def down(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        conv = getattr(self.net, f"down{i}")
+        ref = getattr(self.reference, f"down{i}")
         return conv3d_guarded(x, conv.weight, conv.bias, conv.stride, conv.padding, ref.weight, ref.bias)
 
-    @torch.no_grad()
-    def forward_prepared(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
-        """One denoiser evaluation with prepared conditioning: ``x_t`` ``[B, K, X, Y, Z]`` float32,
-        ``t`` ``[B]`` int64 -> logits ``[B, K, X, Y, Z]`` float32."""
-        net, n = self.net, self.config.num_levels
-        mods = self.time_modulation(t)
-        dt = self.compute_dtype
-        if x_t is cond.x_src or torch.equal(x_t, cond.x_src):
-            h = F.conv3d(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST), self.first_step_weight,
-                         self.first_step_bias, padding=1)
-        else:
-            if cond.ssc is None:
-                cond.ssc = net.ssc_embed(cond.x_src.to(dt).contiguous(memory_format=CHANNELS_LAST))
-            h = net.voxel_embed(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST)) + cond.ssc
-        skips = []
-        for i in range(n):
-            h = self._block(f"enc{i}", h, cond, mods)
-            skips.append(h)
-            h = self._strided(f"down{i}", h)
-        for j in range(self.config.num_mid_blocks):
-            h = self._block(f"mid{j}", h, cond, mods)
-        for i in reversed(range(n)):
-            h = getattr(net, f"up{i}")(h)
-            h = torch.cat([h, skips[i]], dim=1)
-            h = self._block(f"dec{i}", h, cond, mods)
-        norm, _, conv = net.out_conv
+    def up(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        return getattr(self.net, f"up{i}")(x)
+
+    def head(self, h: torch.Tensor) -> torch.Tensor:
+        norm, _, conv = self.net.out_conv
         h = self._norm_silu(h, norm.weight, norm.bias, norm.num_groups, norm.eps)  # act is SiLU
         return conv(h).to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
+    # -- the denoiser --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning, first: bool = False) -> torch.Tensor:
+        """One denoiser evaluation with prepared conditioning: ``x_t`` ``[B, K, X, Y, Z]`` float32,
+        ``t`` ``[B]`` int64 -> logits ``[B, K, X, Y, Z]`` float32. ``first``: ``x_t`` is ``cond.x_src``
+        (the caller knows; the first correction step)."""
+        check_step_inputs(x_t, t, tuple(cond.x_src.shape))
+        return unet_step(self, x_t, t, cond, first)
+
     @torch.no_grad()
     def forward(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
-        """``S2D2Denoiser.forward`` semantics; the conditioning is prepared once per request and reused
-        across correction steps. A request is the identity of the ``(x_src, bev, lidar)`` tensors (held
-        until the next request, so an id cannot be reused) plus, outside inference mode, their version
-        counters (an in-place change prepares again; inference tensors have no counter, so change them
-        only by passing new tensors)."""
+        """``S2D2Denoiser.forward`` semantics: the request prepared, then one step."""
         self.reference._check_inputs(x_t, t, x_src, bev, lidar)
-        inputs = (x_src, bev, lidar)
-        versions = tuple(None if v.is_inference() else v._version for v in inputs)
-        # Read the shared cache once and use only what this call read or prepared: threads that share
-        # this module (``gssc refine --workers N``) may replace it at any point between two lines.
-        held = self._request
-        if held is None or any(a is not b for a, b in zip(held[0], inputs)) or held[1] != versions:
-            self._request = None  # free the previous request's tensors first
-            cond = self.prepare(x_src, bev, lidar)
-            self._request = (inputs, versions, cond)
-        else:
-            cond = held[2]
-        return self.forward_prepared(x_t, t, cond)
-
-    @property
-    def _cond(self) -> Conditioning | None:
-        """The conditioning of the last request prepared (for inspection; ``forward`` never reads it)."""
-        held = self._request
-        return None if held is None else held[2]
+        return unet_step(self, x_t, t, self.prepare(x_src, bev, lidar), False)

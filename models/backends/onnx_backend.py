@@ -6,18 +6,21 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from models.backends.base import StepBackend
 
 log = logging.getLogger(__name__)
 
 
-class OnnxBackend:
-    """``OnnxBackend(onnx_path, threads=None, providers=None)``; ``__call__(x_t, t, x_src, bev, lidar)
-    -> logits`` ``[B, K, X, Y, Z]`` float32 torch tensor. The grid is the one the file was exported at."""
+class OnnxBackend(StepBackend):
+    """``OnnxBackend(onnx_path, threads=None, providers=None)``: ``prepare`` / ``step`` of
+    :mod:`models.backends.base`, logits ``[B, K, X, Y, Z]`` float32 torch tensors. The grid is the one
+    the file was exported at."""
 
     def __init__(self, onnx_path, threads: int | None = None, providers: list[str] | None = None):
         import onnxruntime as ort
@@ -39,16 +42,20 @@ class OnnxBackend:
         self.grid = tuple(shape[2:]) if all(isinstance(s, int) for s in shape[2:]) else None
         self.name = "onnxruntime"
 
-    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
-        if self.grid is not None and tuple(x_t.shape[2:]) != self.grid:
-            raise ValueError(f"this ONNX model was exported at grid {self.grid}, got {tuple(x_t.shape[2:])}")
+    def prepare(self, x_src, bev, lidar) -> dict[str, np.ndarray]:
+        """The request's feeds (``x_src``, ``bev`` one-hot, ``lidar``) as float32 numpy arrays."""
+        if self.grid is not None and tuple(x_src.shape[2:]) != self.grid:
+            raise ValueError(f"this ONNX model was exported at grid {self.grid}, got {tuple(x_src.shape[2:])}")
         if not bev.is_floating_point():
-            bev = torch.nn.functional.one_hot(bev.long(), x_t.shape[1]).permute(0, 3, 1, 2)
-        feeds = {
-            "x_t": x_t.detach().cpu().float().numpy(), "t": t.detach().cpu().long().numpy(),
-            "x_src": x_src.detach().cpu().float().numpy(), "bev": bev.detach().cpu().float().numpy(),
-            "lidar": lidar.detach().cpu().float().numpy(),
-        }
+            bev = torch.nn.functional.one_hot(bev.long(), x_src.shape[1]).permute(0, 3, 1, 2)
+        return {name: value.detach().cpu().float().numpy() for name, value in
+                (("x_src", x_src), ("bev", bev), ("lidar", lidar))}
+
+    def step(self, x_t, t, cond: dict[str, np.ndarray], first: bool = False) -> torch.Tensor:
+        if tuple(x_t.shape) != cond["x_src"].shape:
+            raise ValueError(f"x_t shape {tuple(x_t.shape)} differs from the prepared x_src shape {cond['x_src'].shape}")
+        feeds = dict(cond, x_t=cond["x_src"] if first else x_t.detach().cpu().float().numpy(),
+                     t=t.detach().cpu().long().numpy())
         logits = self.session.run(None, feeds)[0]
         return torch.from_numpy(np.ascontiguousarray(logits))
 
@@ -56,14 +63,14 @@ class OnnxBackend:
         return f"OnnxBackend({str(self.onnx_path)!r})"
 
 
-def _build_onnx(module, device="cpu"):
+def build_onnx(module, device="cpu"):
     """Export ``module`` lazily, once per grid, and run it under onnxruntime (CPU provider)."""
     if str(device) != "cpu":
         raise ValueError("the onnxruntime path runs on the CPU provider; use device='cpu'")
     return LazyOnnxBackend(module)
 
 
-class LazyOnnxBackend:
+class LazyOnnxBackend(StepBackend):
     """Exports ``module`` to a temporary ONNX file on the first call at each grid and runs it there."""
 
     def __init__(self, module, threads: int | None = None, workdir=None):
@@ -73,26 +80,23 @@ class LazyOnnxBackend:
         self.name = "onnxruntime"
         self.config = getattr(module, "config", None)
         self._backends: dict[tuple, OnnxBackend] = {}
+        self._lock = threading.Lock()  # threads sharing this backend export each grid once
 
-    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+    def _backend(self, grid: tuple[int, ...]) -> OnnxBackend:
         from models.checkpoints import export_onnx
 
-        grid = tuple(int(s) for s in x_t.shape[2:])
-        if grid not in self._backends:
+        with self._lock:
+            if grid in self._backends:
+                return self._backends[grid]
             path = self.workdir / f"refiner_step_{'x'.join(map(str, grid))}.onnx"
             export_onnx(self.module, path, grid)
-            self._backends[grid] = OnnxBackend(path, threads=self.threads)
-        return self._backends[grid](x_t, t, x_src, bev, lidar)
+            self._backends[grid] = backend = OnnxBackend(path, threads=self.threads)
+            return backend
 
+    def prepare(self, x_src, bev, lidar):
+        grid = tuple(int(v) for v in x_src.shape[2:])
+        return grid, self._backend(grid).prepare(x_src, bev, lidar)
 
-def _register_path() -> None:
-    from models.backends.paths import EXECUTION_PATHS, ExecutionPath
-    
-    if "onnxruntime" in EXECUTION_PATHS:
-        return
-    EXECUTION_PATHS.register("onnxruntime", ExecutionPath(
-        name="onnxruntime", description="onnxruntime CPU provider, full graph optimisation", device="cpu",
-        compute_dtype=torch.float32, exact=True, build=_build_onnx, available=lambda: (True, "")))
-
-
-_register_path()
+    def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
+        grid, feeds = cond
+        return self._backend(grid).step(x_t, t, feeds, first)

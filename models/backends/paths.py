@@ -1,26 +1,28 @@
 """Selectable execution paths of the S2D2 denoiser (the ``EXECUTION_PATHS`` registry), and the default
 choice per device.
 
-An execution path turns a float32 :class:`models.refiner.S2D2Denoiser` into a backend with the
-denoiser's call signature ``backend(x_t, t, x_src, bev, lidar) -> logits`` (inputs as the denoiser
-takes them, float32 ``[B, K, X, Y, Z]`` logits out) and a ``.name``. The service reads the path from
-the setting ``GSSC_EXECUTION_PATH`` (``auto`` = :func:`select_default_path`), the command line from
-``--path`` / ``--paths``; both go through :func:`build_backend`.
+An execution path turns a float32 :class:`models.refiner.S2D2Denoiser` into a backend: a stateless
+step (:mod:`models.backends.base`: ``prepare(x_src, bev, lidar) -> cond`` once per request view,
+``step(x_t, t, cond, first=...) -> logits`` per correction step) with a ``.name``. The service reads
+the path from the setting ``GSSC_EXECUTION_PATH`` (``auto`` = :func:`select_default_path`), the
+command line from ``--path`` / ``--paths``; both go through :func:`build_backend`.
 
-CPU paths: ``eager`` (float32, the reference), ``channels_last``, ``bf16_autocast``, ``bf16`` and
-``compile`` (float32 ``torch.compile``) come from :mod:`models.backends.torch_backend`, ``onnxruntime``
-from :mod:`models.backends.onnx_backend`; this module adds ``compile_bf16`` (``torch.compile`` of the
-pure bf16 channels-last network, SPEC §10's fastest dense path), ``fast`` (the exact reformulation of
-:mod:`models.backends.fast_denoiser`, float32), ``fast_bf16`` (the same in bfloat16) and
-``fast_bf16_compile`` / ``fast_compile`` (its element-wise block tails compiled, bf16 / float32).
+Every path is declared in one list in this module with its traits (reference, exact float32 or gated,
+compute dtype, compiles or not, device); importing other modules registers nothing. The variants'
+code lives in :mod:`models.backends.torch_backend` (eager, channels_last, bf16_autocast, bf16,
+compile, compile_bf16 through :mod:`models.backends.compiled_dense`), :mod:`models.backends.onnx_backend`
+(onnxruntime) and :mod:`models.backends.fast_denoiser` (``fast``: the exact reformulation, float32;
+``fast_bf16``; ``fast_compile`` / ``fast_bf16_compile``: its element-wise block tails compiled); each
+plugs its pieces into the one U-Net walk :func:`models.refiner.unet.unet_step`.
 GPU paths (only where CUDA is available): ``cuda_fp32``, ``cuda_fp16_graph``, ``cuda_bf16_graph``
 (half precision + a captured CUDA graph of the dense U-Net; the sparse LiDAR encoder runs before it,
 outside the graph), ``cuda_fast_bf16`` (the reformulation on the GPU), ``ort_cuda`` and ``ort_tensorrt``
 (onnxruntime providers, when the onnxruntime build has them).
 
-Every bfloat16 path guards oneDNN's stride-2 Conv3d bug (SPEC §10) by running such layers in float32.
-A path that is not exact float32 arithmetic is chosen by default only after it passed the fidelity gate
-(:mod:`models.fidelity`) for that model; :func:`select_default_path` reads the stored gate results.
+Every bfloat16 path guards oneDNN's stride-2 Conv3d bug (docs/method.md) by running such layers in
+float32. A path that is not exact float32 arithmetic is chosen by default only after it passed the
+fidelity gate (:mod:`models.fidelity`) for that model; :func:`select_default_path` reads the stored
+gate results.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from models.backends.fast_denoiser import ChannelStatsGroupNorm, FastS2D2Denoiser
+from models.backends.base import StepBackend
+from models.backends.fast_denoiser import FastS2D2Denoiser
 from models.registry import Registry
 
 log = logging.getLogger(__name__)
@@ -69,25 +72,16 @@ class ExecutionPath:
     compiles: bool = False
 
 
-EXECUTION_PATHS: Registry[ExecutionPath] = Registry("execution path")
-
-# Compute dtype / exactness of paths registered by other modules with the plain fields only.
-_TRAITS = {
-    "eager": (torch.float32, True), "channels_last": (torch.float32, True), "compile": (torch.float32, True),
-    "onnxruntime": (torch.float32, True), "bf16_autocast": (torch.bfloat16, False), "bf16": (torch.bfloat16, False),
-}
-
-
 def compute_dtype_of(name: str) -> torch.dtype:
-    path = EXECUTION_PATHS.get(name)
-    return _TRAITS.get(name, (path.compute_dtype, path.exact))[0]
+    """What path ``name``'s dense convolutions compute in."""
+    return EXECUTION_PATHS.get(name).compute_dtype
 
 
 def is_exact(name: str) -> bool:
     """Float32 arithmetic of the same function (eager, channels-last, fp32 compile, onnxruntime fp32,
-    the float32 reformulation)."""
+    the float32 reformulation): only the summation order differs from the reference."""
     path = EXECUTION_PATHS.get(name)
-    return path.reference or _TRAITS.get(name, (path.compute_dtype, path.exact))[1]
+    return path.reference or path.exact
 
 
 def _cuda() -> tuple[bool, str]:
@@ -125,42 +119,12 @@ def _eval_copy(model: nn.Module, device: str) -> nn.Module:
 
 
 # ---------------------------------------------------------------------------------------------------
-# paths added here
+# the backends this module builds (the torch and onnxruntime ones live in their modules)
 
 
-class _FirstStepDispatch:
-    """Calls a :class:`~models.backends.compiled_dense.DenseCompileRunner` with ``first_step`` decided
-    outside the compiled graph (``x_t`` is, or equals, ``x_src``)."""
-
-    def __init__(self, runner):
-        self.runner = runner
-
-    def __call__(self, x_t, t, x_src, bev, lidar):
-        first = x_t is x_src or (x_t.shape == x_src.shape and bool(torch.equal(x_t, x_src)))
-        return self.runner(x_t, t, x_src, bev, lidar, first)
-
-
-def _build_compile_bf16(module, device="cpu", **_):
-    from models.backends.compiled_dense import DenseCompileRunner
-    from models.backends.torch_backend import TorchBackend
-
-    backend = TorchBackend(copy.deepcopy(module), device, "bf16")
-    # GroupNorm through per-channel statistics (independent sums + fusable element-wise code): inductor's
-    # own GroupNorm kernels took as long as all the convolutions (fast_denoiser.channel_stats_group_norm)
-    ChannelStatsGroupNorm.swap_into(backend._runner)
-    # BEV along z and the merged first-step embedding (compiled_dense), same function
-    runner = DenseCompileRunner(backend._runner, reference=module)
-    # the sparse LiDAR encoder has data-dependent sizes (a recompile per scene): keep it eager
-    encoder = runner.lidar_encoder
-    encoder.forward = torch.compiler.disable(encoder.forward)
-    backend._runner = _FirstStepDispatch(torch.compile(runner, dynamic=False))
-    backend.name = "torch-compile_bf16"
-    return backend
-
-
-class FastBackend:
-    """Runs a :class:`FastS2D2Denoiser` (conditioning prepared once per request, reused across steps).
-    ``__call__(x_t, t, x_src, bev, lidar) -> logits`` ``[B, K, X, Y, Z]`` float32 on ``device``."""
+class FastBackend(StepBackend):
+    """Runs a :class:`FastS2D2Denoiser`: ``prepare`` / ``step`` of :mod:`models.backends.base`, logits
+    ``[B, K, X, Y, Z]`` float32 on ``device``."""
 
     def __init__(self, name: str, module: nn.Module, device: str = "cpu", dtype: torch.dtype = torch.float32,
                  compile_tails: bool = False):
@@ -168,10 +132,14 @@ class FastBackend:
         self.fast = FastS2D2Denoiser(_eval_copy(module, str(self.device)), dtype, compile_tails=compile_tails)
         self.config = getattr(module, "config", None)
 
-    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+    def prepare(self, x_src, bev, lidar):
         d = self.device
         with torch.inference_mode():
-            return self.fast(x_t.to(d), t.to(d), x_src.to(d), bev.to(d), lidar.to(d))
+            return self.fast.prepare(x_src.to(d), bev.to(d), lidar.to(d))
+
+    def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.fast.step(x_t.to(self.device), t.to(self.device), cond, first)
 
     def __repr__(self) -> str:
         return f"FastBackend(name={self.name!r}, dtype={self.fast.compute_dtype}, device={str(self.device)!r})"
@@ -195,15 +163,17 @@ class _StaticLidar(nn.Module):
         return self.static_outputs
 
 
-class CudaGraphBackend:
+class CudaGraphBackend(StepBackend):
     """Half-precision reference network with the dense U-Net captured in a CUDA graph per input shape.
 
-    The LiDAR encoder (data-dependent sparse sites) runs eagerly in float32 first; its outputs are copied
-    into static buffers that a :class:`_StaticLidar` hands to the captured network. Written for a GPU
+    ``prepare`` runs the LiDAR encoder (data-dependent sparse sites) eagerly in float32 once per
+    request; each ``step`` copies its outputs and the inputs into static buffers that a
+    :class:`_StaticLidar` hands to the captured network, and replays the graph. Written for a GPU
     machine; this development machine has none, so it is exercised only by ``deploy/gpu_bench.py``."""
 
     def __init__(self, name: str, module: nn.Module, dtype: torch.dtype):
         self.name, self.dtype = name, dtype
+        self.config = getattr(module, "config", None)
         self.encoder = _eval_copy(module.lidar_encoder, "cuda")
         self.net = _eval_copy(module, "cuda").to(dtype)
         self._graphs: dict[tuple, tuple] = {}
@@ -224,11 +194,15 @@ class CudaGraphBackend:
             static_out = self.net(*static_in, dummy)
         return graph, static_in, static_lidar, static_out
 
-    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
+    def prepare(self, x_src, bev, lidar):
         with torch.inference_mode():
             lidar_embs = [e.to(self.dtype) for e in self.encoder(lidar.to("cuda").float())]
-            inputs = (x_t.to("cuda", self.dtype), t.to("cuda"), x_src.to("cuda", self.dtype),
-                      bev.to("cuda", self.dtype))
+            return x_src.to("cuda", self.dtype), bev.to("cuda", self.dtype), lidar_embs
+
+    def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
+        x_src, bev, lidar_embs = cond
+        with torch.inference_mode():
+            inputs = (x_src if first else x_t.to("cuda", self.dtype), t.to("cuda"), x_src, bev)
             key = tuple(tuple(v.shape) for v in inputs)
             if key not in self._graphs:
                 self._graphs[key] = self._capture(inputs, lidar_embs)
@@ -247,10 +221,20 @@ def _cuda_graph(name: str, dtype: torch.dtype):
     return build
 
 
-def _build_cuda_fp32(module, device="cuda", **_):
-    from models.backends.torch_backend import TorchBackend
+def _torch(path: str, device: str | None = None):
+    """Builder of a :class:`TorchBackend` variant; on another device than the module's, a copy moves."""
+    def build(module, device_=None, **_):
+        from models.backends.torch_backend import TorchBackend
 
-    return TorchBackend(copy.deepcopy(module), "cuda", "eager")
+        target = device or device_ or "cpu"
+        return TorchBackend(module if target == "cpu" else copy.deepcopy(module), target, path)
+    return build
+
+
+def _build_onnx(module, device="cpu", **_):
+    from models.backends.onnx_backend import build_onnx
+
+    return build_onnx(module, device)
 
 
 def _ort_gpu(name: str, providers: list[str]):
@@ -271,22 +255,39 @@ def _ort_gpu(name: str, providers: list[str]):
     return build
 
 
+# ---------------------------------------------------------------------------------------------------
+# every path, declared here and only here
+
 _F32, _BF16, _F16 = torch.float32, torch.bfloat16, torch.float16
+
+EXECUTION_PATHS: Registry[ExecutionPath] = Registry("execution path")
 for _path in (
-    ExecutionPath("compile_bf16", _build_compile_bf16, "torch.compile of the pure bfloat16 channels-last network",
-                  compute_dtype=_BF16, available=_compile_ok, compiles=True),
+    # CPU, exact float32 (same function, only the summation order differs)
+    ExecutionPath("eager", _torch("eager"), "torch eager float32, the reference", reference=True, exact=True),
+    ExecutionPath("channels_last", _torch("channels_last"), "torch float32, channels-last 3D", exact=True),
+    ExecutionPath("compile", _torch("compile"), "torch.compile of the float32 step", exact=True,
+                  available=_compile_ok, compiles=True),
+    ExecutionPath("onnxruntime", _build_onnx, "onnxruntime CPU provider, full graph optimisation", exact=True),
     ExecutionPath("fast", _fast("fast", _F32), "exact reformulation (z-profile BEV, sparse LiDAR, folded "
                   "time, per-request conditioning), float32 channels-last", exact=True),
     ExecutionPath("fast_compile", _fast("fast_compile", _F32, compile_tails=True),
                   "the exact reformulation in float32, element-wise block tails compiled", exact=True,
                   available=_compile_ok, compiles=True),
+    # CPU, bfloat16 (gated)
+    ExecutionPath("bf16_autocast", _torch("bf16_autocast"), "torch CPU autocast bfloat16 + channels-last 3D",
+                  compute_dtype=_BF16),
+    ExecutionPath("bf16", _torch("bf16"), "torch bfloat16 weights and activations + channels-last 3D",
+                  compute_dtype=_BF16),
+    ExecutionPath("compile_bf16", _torch("compile_bf16"), "torch.compile of the pure bfloat16 channels-last network",
+                  compute_dtype=_BF16, available=_compile_ok, compiles=True),
     ExecutionPath("fast_bf16", _fast("fast_bf16", _BF16), "the reformulation in bfloat16, channels-last",
                   compute_dtype=_BF16),
     ExecutionPath("fast_bf16_compile", _fast("fast_bf16_compile", _BF16, compile_tails=True),
                   "the reformulation in bfloat16, element-wise block tails compiled", compute_dtype=_BF16,
                   available=_compile_ok, compiles=True),
-    ExecutionPath("cuda_fp32", _build_cuda_fp32, "CUDA float32 eager (the GPU reference)", reference=True,
-                  device="cuda", available=_cuda),
+    # CUDA
+    ExecutionPath("cuda_fp32", _torch("eager", "cuda"), "CUDA float32 eager (the GPU reference)", reference=True,
+                  device="cuda", exact=True, available=_cuda),
     ExecutionPath("cuda_fp16_graph", _cuda_graph("cuda_fp16_graph", _F16),
                   "CUDA float16 + CUDA graph of the dense U-Net", device="cuda", compute_dtype=_F16, available=_cuda),
     ExecutionPath("cuda_bf16_graph", _cuda_graph("cuda_bf16_graph", _BF16),
@@ -337,15 +338,8 @@ def native_bf16() -> tuple[bool, str]:
     return False, "no native bfloat16 on this CPU (neither AVX-512-BF16 nor AMX): bf16 paths are emulated"
 
 
-def _ensure_registered() -> None:
-    """Import the modules that register the torch and onnxruntime paths (they import this module)."""
-    import models.backends.onnx_backend  # noqa: F401
-    import models.backends.torch_backend  # noqa: F401
-
-
 def paths_for(device: str) -> list[str]:
     """Names of the registered paths for ``device`` ("cpu" or "cuda"), available or not."""
-    _ensure_registered()
     kind = torch.device(device).type
     return [n for n in EXECUTION_PATHS.names() if EXECUTION_PATHS.get(n).device == kind]
 
@@ -363,7 +357,6 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     On a CPU without native bfloat16 (``native_bf16_cpu``, detected by :func:`native_bf16` when None)
     the bfloat16 CPU paths are skipped: emulated, they are slower than float32.
     Never returns a path that failed the gate or, unless exact, was never gated."""
-    _ensure_registered()
     kind = torch.device(device).type
     if gate_results is None:
         from models.fidelity import load_gate_results
@@ -393,7 +386,6 @@ def path_for_card(name: str, card: Any, device: str = "cpu") -> str:
     """The concrete path setting ``name`` means for the refiner of model card ``card``: ``auto`` is
     :func:`select_default_path` by the card's name and the sha256 of the weights ``load_checkpoint``
     loads (so only a gate measured on these weights counts); any other name must be registered."""
-    _ensure_registered()
     if name == AUTO:
         from models.fidelity import card_weights_sha256
 
@@ -408,7 +400,6 @@ def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str 
     """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device``, the model
     card name ``model`` and its weights' ``weights_sha256``) for the float32 ``module``; raises with the
     reason if it is unavailable."""
-    _ensure_registered()
     if name == AUTO:
         name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None),
                                    weights_sha256=weights_sha256)

@@ -1,47 +1,33 @@
-"""The torch backend: one denoiser step in eager fp32 (the reference) or a faster path.
+"""The torch backend: one denoiser step in eager fp32 (the reference) or a faster torch variant.
 
-Paths: ``eager`` (fp32, the reference), ``channels_last`` (fp32, channels-last 3D), ``bf16_autocast``
+Variants: ``eager`` (fp32, the reference), ``channels_last`` (fp32, channels-last 3D), ``bf16_autocast``
 (autocast to bfloat16 + channels-last; logits returned as float32), ``bf16`` (weights and activations
-bfloat16), ``compile`` (``torch.compile`` of the eager module). On CPU, bf16 stride-2 Conv3d layers
-whose output has Z = 1 run in fp32: oneDNN's AMX kernel returns garbage there (SPEC §10).
+bfloat16), ``compile`` (``torch.compile`` of the eager step), ``compile_bf16`` (``torch.compile`` of the
+bfloat16 channels-last network through :class:`~models.backends.compiled_dense.DenseCompilePieces`).
+On CPU, bf16 stride-2 Conv3d layers whose output has Z = 1 run in fp32: oneDNN's kernel returns
+garbage there (:func:`models.refiner.unet.strided_conv3d`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 
 import torch
 from torch import nn
 
+from models.backends.base import StepBackend
 
 log = logging.getLogger(__name__)
 
-TORCH_PATHS = ("eager", "channels_last", "bf16_autocast", "bf16", "compile")
+TORCH_PATHS = ("eager", "channels_last", "bf16_autocast", "bf16", "compile", "compile_bf16")
 
 
-def _guard_bf16_stride2(module: nn.Module) -> None:
-    """Run stride-2 Conv3d in fp32 when its output's last spatial size would be 1 (oneDNN bf16 bug)."""
-    for conv in module.modules():
-        if isinstance(conv, nn.Conv3d) and conv.stride[-1] == 2:
-            original = conv.forward
-
-            def guarded(x, _conv=conv, _original=original):
-                z_out = (x.shape[-1] + 2 * _conv.padding[-1] - _conv.kernel_size[-1]) // _conv.stride[-1] + 1
-                if z_out == 1 and (x.dtype == torch.bfloat16 or torch.is_autocast_enabled("cpu")):
-                    with torch.autocast("cpu", enabled=False):
-                        w = _conv.weight.float()
-                        b = None if _conv.bias is None else _conv.bias.float()
-                        out = nn.functional.conv3d(x.float(), w, b, _conv.stride, _conv.padding, _conv.dilation, _conv.groups)
-                    return out.to(x.dtype) if x.dtype == torch.bfloat16 else out
-                return _original(x)
-
-            conv.forward = guarded
-
-
-class TorchBackend:
-    """``TorchBackend(module, device="cpu", path="eager")``; ``__call__(x_t, t, x_src, bev, lidar) ->
-    logits`` ``[B, K, X, Y, Z]`` float32 on ``device`` (inputs are moved there)."""
+class TorchBackend(StepBackend):
+    """``TorchBackend(module, device="cpu", path="eager")``: ``prepare`` / ``step`` of
+    :mod:`models.backends.base` on the float32 ``module`` (not modified: a path that changes dtype or
+    layout works on a copy); logits ``[B, K, X, Y, Z]`` float32 on ``device``."""
 
     def __init__(self, module: nn.Module, device: str | torch.device = "cpu", path: str = "eager"):
         if path not in TORCH_PATHS:
@@ -52,25 +38,27 @@ class TorchBackend:
         self.module = module.to(self.device).eval()
         self.config = getattr(module, "config", None)
         self._autocast = path == "bf16_autocast"
-        self._dtype = torch.bfloat16 if path == "bf16" else torch.float32
-        self._channels_last = path in ("channels_last", "bf16_autocast", "bf16")
-        runner = self.module
-        if path in ("bf16", "bf16_autocast"):
-            runner = copy.deepcopy(self.module)
-            if path == "bf16":
-                runner = runner.to(torch.bfloat16)
-            if self.device.type == "cpu":
-                _guard_bf16_stride2(runner)
+        self._dtype = torch.bfloat16 if path in ("bf16", "compile_bf16") else torch.float32
+        self._channels_last = path in ("channels_last", "bf16_autocast", "bf16", "compile_bf16")
+        net = self.module
+        if self._dtype != torch.float32 or self._channels_last:
+            net = copy.deepcopy(self.module).to(self._dtype)
         if self._channels_last:
-            if runner is self.module:
-                runner = copy.deepcopy(self.module)
-            runner = runner.to(memory_format=torch.channels_last_3d)
-            runner.activation_memory_format = torch.channels_last_3d  # the denoiser keeps this layout
-        if path == "compile":
-            runner = torch.compile(runner)
-        self._runner = runner
+            net = net.to(memory_format=torch.channels_last_3d)
+            net.activation_memory_format = torch.channels_last_3d  # the denoiser keeps this layout
+        pieces = net
+        if path == "compile_bf16":
+            from models.backends.compiled_dense import DenseCompilePieces
 
-    def _prepare(self, x: torch.Tensor, floating: bool = True) -> torch.Tensor:
+            pieces = DenseCompilePieces(net, reference=self.module)
+        self._pieces = pieces
+        # whether the pieces compute the first step differently (else one compiled graph serves all steps)
+        self._first_matters = path == "compile_bf16"
+        self._step = pieces.step
+        if path in ("compile", "compile_bf16"):
+            self._step = torch.compile(pieces.step, dynamic=False)
+
+    def _input(self, x: torch.Tensor, floating: bool = True) -> torch.Tensor:
         x = x.to(self.device)
         if floating:
             x = x.to(self._dtype)
@@ -78,41 +66,21 @@ class TorchBackend:
                 x = x.contiguous(memory_format=torch.channels_last_3d)
         return x
 
-    def __call__(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:
-        src = self._prepare(x_src)
-        state = src if x_t is x_src else self._prepare(x_t)  # the first step passes one tensor twice
-        inputs = (state, self._prepare(t, floating=False), src,
-                  self._prepare(bev, floating=bev.is_floating_point()), self._prepare(lidar))
-        with torch.inference_mode():
-            if self._autocast:
-                with torch.autocast(self.device.type, dtype=torch.bfloat16):
-                    logits = self._runner(*inputs)
-            else:
-                logits = self._runner(*inputs)
+    def _context(self):
+        if self._autocast:
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def prepare(self, x_src, bev, lidar):
+        with torch.inference_mode(), self._context():
+            return self._pieces.prepare(self._input(x_src), self._input(bev, floating=bev.is_floating_point()),
+                                        self._input(lidar))
+
+    def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
+        state = cond.x_src if first else self._input(x_t)  # on the first step x_t is x_src
+        with torch.inference_mode(), self._context():
+            logits = self._step(state, self._input(t, floating=False), cond, first and self._first_matters)
         return logits.to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     def __repr__(self) -> str:
         return f"TorchBackend(path={self.path!r}, device={str(self.device)!r})"
-
-
-def _register_paths() -> None:
-    """Register the torch paths in EXECUTION_PATHS unless models.backends.paths already did."""
-    from models.backends.paths import EXECUTION_PATHS, ExecutionPath
-    
-    specs = {
-        "eager": ("torch eager float32, the reference", torch.float32, True, False),
-        "channels_last": ("torch float32, channels-last 3D", torch.float32, True, False),
-        "bf16_autocast": ("torch CPU autocast bfloat16 + channels-last 3D", torch.bfloat16, False, False),
-        "bf16": ("torch bfloat16 weights and activations + channels-last 3D", torch.bfloat16, False, False),
-        "compile": ("torch.compile of the float32 module", torch.float32, True, True),
-    }
-    for path, (description, dtype, exact, compiles) in specs.items():
-        if path in EXECUTION_PATHS:
-            continue
-        EXECUTION_PATHS.register(path, ExecutionPath(
-            name=path, description=description, device="cpu", compute_dtype=dtype, exact=exact,
-            build=lambda module, device="cpu", _path=path: TorchBackend(module, device, _path),
-            available=lambda: (True, ""), compiles=compiles))
-
-
-_register_paths()

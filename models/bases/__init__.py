@@ -13,13 +13,17 @@ from models.bases.interface import BaseSpec, CheckpointError, SSCBase, check_occ
 from models.bases.js3c import JS3CNet, build_js3c, load_official_js3c
 from models.bases.lmscnet import (
     OFFICIAL_PARAMETERS as _LMSCNET_PARAMETERS,
+)
+from models.bases.lmscnet import (
     LMSCNet,
     build_lmscnet,
     build_lmscnet_ss,
     load_official_lmscnet,
 )
-from models.bases.precomputed import LAYOUTS as PREDICTION_LAYOUTS, PrecomputedBase, PredictionFolder, build_precomputed
-from models.bases.scpnet import OFFICIAL_PARAMETERS as _SCPNET_PARAMETERS, SCPNet, build_scpnet, load_official_scpnet
+from models.bases.precomputed import LAYOUTS as PREDICTION_LAYOUTS
+from models.bases.precomputed import PrecomputedBase, PredictionFolder, build_precomputed
+from models.bases.scpnet import OFFICIAL_PARAMETERS as _SCPNET_PARAMETERS
+from models.bases.scpnet import SCPNet, build_scpnet, load_official_scpnet
 from models.bases.sgsc import SGSC, build_sgsc
 from models.registry import ARCHITECTURES, Registry
 

@@ -49,7 +49,6 @@ from models.bases.sparse import (
 )
 from models.semkitti import GRID_MIN_M, GRID_SHAPE, NUM_CLASSES, VOXEL_SIZE_M
 
-
 SEG_CLASSES = 19
 SEG_SCALE = 20  # segmentation voxels per metre (5 cm)
 SEG_FULL_SCALE = 4096

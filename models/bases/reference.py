@@ -27,7 +27,6 @@ def _shape(text: str) -> tuple[int, ...]:
 def parse_layout_line(line: str) -> dict[str, tuple[int, ...]]:
     """One listing line -> ``{key: shape}``; raises ``ValueError`` for a line it cannot read."""
     line = line.strip()
-    extra: dict[str, tuple[int, ...]] = {}
     m_extra = re.search(r"\s\+(\w+)\s+" + _SHAPE + r"\s*$", line)
     if m_extra:
         extra_name, extra_shape = m_extra.group(1), _shape(m_extra.group(2))

@@ -7,7 +7,7 @@ model card stores; ``RefinerConfig.from_dict()`` rebuilds it (unknown keys raise
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from models.registry import Registry
 

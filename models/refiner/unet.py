@@ -2,12 +2,17 @@
 LiDAR sweep and the timestep (SPEC §6.1; module names, order and data flow follow
 reference/gssc_s2d2_state_dict.md exactly, so the official checkpoint loads with strict key matching).
 
-The network's ``forward`` is one denoiser evaluation: no loop, no schedule.
+The network's ``forward`` is one denoiser evaluation: no loop, no schedule. It is
+``step(x_t, t, prepare(x_src, bev, lidar))``: :meth:`S2D2Denoiser.prepare` computes what a request's
+correction steps share once, :meth:`S2D2Denoiser.step` runs the U-Net walk :func:`unet_step` on the
+reference's pieces. Faster execution paths plug their own pieces into the same walk.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -35,6 +40,81 @@ def _avg_pool2(x: torch.Tensor) -> torch.Tensor:
 
 def _group_norm(channels: int, num_groups: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(num_groups, channels), channels)
+
+
+def strided_conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)`` for a stride-2 down-sampling Conv3d, in float32 where oneDNN's bfloat16 kernel is
+    known to return garbage on CPU (bfloat16 input or CPU autocast, a stride > 1 and an output whose
+    last spatial size is 1: docs/method.md, "bfloat16 on CPU"); the result keeps ``x``'s dtype."""
+    z_out = (x.shape[-1] + 2 * conv.padding[-1] - conv.kernel_size[-1]) // conv.stride[-1] + 1
+    if z_out == 1 and conv.stride[-1] > 1 and x.device.type == "cpu" and \
+            (x.dtype == torch.bfloat16 or torch.is_autocast_enabled("cpu")):
+        with torch.autocast("cpu", enabled=False):
+            bias = None if conv.bias is None else conv.bias.float()
+            out = F.conv3d(x.float(), conv.weight.float(), bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+        return out.to(x.dtype) if x.dtype == torch.bfloat16 else out
+    return conv(x)
+
+
+@dataclass
+class StepConditioning:
+    """What the reference pieces derive once per request (:meth:`S2D2Denoiser.prepare`): ``x_src``
+    ``[B, K, X, Y, Z]``, ``bev_embs`` the BEV embedding at every level (``num_levels + 1``), and
+    ``lidar_embs`` the LiDAR encoder's levels."""
+
+    x_src: torch.Tensor
+    bev_embs: list[torch.Tensor]
+    lidar_embs: list[torch.Tensor]
+
+
+class UNetPieces(Protocol):
+    """The pieces :func:`unet_step` plugs into the one U-Net walk. The reference
+    (:class:`S2D2Denoiser`), the exact reformulation (``models.backends.fast_denoiser``) and the
+    whole-graph compiled variant (``models.backends.compiled_dense``) implement them; ``cond`` is what
+    the implementation's own ``prepare`` returned, ``temb`` what its ``time`` returned."""
+
+    config: RefinerConfig
+
+    def time(self, t: torch.Tensor) -> Any: ...
+    def embed(self, x_t: torch.Tensor, cond: Any, first: bool) -> torch.Tensor: ...
+    def block(self, name: str, level: int, h: torch.Tensor, temb: Any, cond: Any) -> torch.Tensor: ...
+    def down(self, i: int, h: torch.Tensor) -> torch.Tensor: ...
+    def up(self, i: int, h: torch.Tensor) -> torch.Tensor: ...
+    def head(self, h: torch.Tensor) -> torch.Tensor: ...
+
+
+def unet_step(pieces: UNetPieces, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor:
+    """The denoiser's forward, written once: embed the state, ``num_levels`` encoder blocks each
+    followed by a stride-2 down-sampling, the bottleneck blocks, and ``num_levels`` decoder blocks each
+    after an up-sampling and the concatenated skip, then the output head. Block names (``enc{i}``,
+    ``mid{j}``, ``dec{i}``) are the state_dict's; a block's ``level`` is its resolution (``num_levels``
+    for the bottleneck)."""
+    cfg = pieces.config
+    levels = cfg.num_levels
+    temb = pieces.time(t)
+    h = pieces.embed(x_t, cond, first)
+    skips = []
+    for i in range(levels):
+        h = pieces.block(f"enc{i}", i, h, temb, cond)
+        skips.append(h)
+        h = pieces.down(i, h)
+    for j in range(cfg.num_mid_blocks):
+        h = pieces.block(f"mid{j}", levels, h, temb, cond)
+    for i in reversed(range(levels)):
+        h = pieces.up(i, h)
+        h = torch.cat([h, skips[i]], dim=1)
+        h = pieces.block(f"dec{i}", i, h, temb, cond)
+    return pieces.head(h)
+
+
+def check_step_inputs(x_t: torch.Tensor, t: torch.Tensor, shape: tuple[int, ...]) -> None:
+    """``x_t`` must have the prepared request's shape ``shape`` and ``t`` be ``[B]`` integers."""
+    if not isinstance(x_t, torch.Tensor) or tuple(x_t.shape) != tuple(shape):
+        raise ValueError(f"x_t shape {tuple(getattr(x_t, 'shape', ()))} differs from the prepared x_src shape {tuple(shape)}")
+    if not isinstance(t, torch.Tensor) or t.ndim != 1 or t.shape[0] != shape[0]:
+        raise ValueError(f"t must be a [B={shape[0]}] integer tensor, got {tuple(getattr(t, 'shape', ()))}")
+    if t.is_floating_point():
+        raise ValueError(f"t must hold integer timesteps, got {t.dtype}")
 
 
 class ResidualBlock3D(nn.Module):
@@ -134,44 +214,62 @@ class S2D2Denoiser(nn.Module):
         else:
             raise ValueError(f"bev must be [B, {k}, X, Y] one-hot or [B, X, Y] labels, got {tuple(bev.shape)}")
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
-                lidar: torch.Tensor) -> torch.Tensor:
-        if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
-            self._check_inputs(x_t, t, x_src, bev, lidar)
+    # -- the reference pieces of the one forward (:func:`unet_step`) -------------------------------
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> StepConditioning:
+        """Everything one request's steps share: the BEV embedding and its pooled levels, the LiDAR
+        encoder's levels, ``x_src`` (in the activation layout). Inputs as :meth:`forward` takes them."""
         cfg = self.config
-        levels = cfg.num_levels
         if bev.ndim == 3:
-            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(x_t.dtype)
+            bev = F.one_hot(bev.long(), cfg.num_classes).permute(0, 3, 1, 2).to(x_src.dtype)
         # Callers build the one-hot grids as F.one_hot(...).permute(...), i.e. classes innermost in memory;
         # a conv on such strides hands channels-last activations to every later layer, and torch's CPU
         # GroupNorm in that layout loses precision on large grids (logit errors ~1 at 256x256x32 against
         # ~4e-6 contiguous). So the network runs in ``activation_memory_format``: contiguous (NCDHW)
         # unless an execution path asks for channels-last on purpose (models.backends.torch_backend).
         fmt = self.activation_memory_format
-        x_t, x_src, lidar = (v.contiguous(memory_format=fmt) for v in (x_t, x_src, lidar))
-        bev = bev.contiguous()
-        nz = x_t.shape[-1]
-        t_emb = self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(self.time_mlp[0].weight.dtype))
-
-        bev_3d = bev.unsqueeze(-1).expand(-1, -1, -1, -1, nz).contiguous(memory_format=fmt)
+        x_src, lidar = (v.contiguous(memory_format=fmt) for v in (x_src, lidar))
+        nz = x_src.shape[-1]
+        bev_3d = bev.contiguous().unsqueeze(-1).expand(-1, -1, -1, -1, nz).contiguous(memory_format=fmt)
         bev_embs = [self.bev_embed(bev_3d)]
-        for _ in range(levels):
+        for _ in range(cfg.num_levels):
             bev_embs.append(_avg_pool2(bev_embs[-1]))
-        lidar_embs = self.lidar_encoder(lidar)
+        return StepConditioning(x_src=x_src, bev_embs=bev_embs, lidar_embs=list(self.lidar_encoder(lidar)))
 
-        h = self.voxel_embed(x_t) + self.ssc_embed(x_src)
-        skips = []
-        for i in range(levels):
-            h = getattr(self, f"enc{i}")(h, t_emb, bev_embs[i], lidar_embs[i])
-            skips.append(h)
-            h = getattr(self, f"down{i}")(h)
-        for j in range(cfg.num_mid_blocks):
-            h = getattr(self, f"mid{j}")(h, t_emb, bev_embs[levels], lidar_embs[levels])
-        for i in reversed(range(levels)):
-            h = getattr(self, f"up{i}")(h)
-            h = torch.cat([h, skips[i]], dim=1)
-            h = getattr(self, f"dec{i}")(h, t_emb, bev_embs[i], lidar_embs[i])
+    def time(self, t: torch.Tensor) -> torch.Tensor:
+        """The timestep embedding ``[B, time_emb_dim]`` every block modulates with."""
+        cfg = self.config
+        return self.time_mlp(timestep_embedding(t, cfg.base_channels, cfg.max_period).to(self.time_mlp[0].weight.dtype))
+
+    def embed(self, x_t: torch.Tensor, cond: StepConditioning, first: bool) -> torch.Tensor:
+        """``voxel_embed(x_t) + ssc_embed(x_src)`` (the reference computes it the same way on every step)."""
+        return self.voxel_embed(x_t.contiguous(memory_format=self.activation_memory_format)) + self.ssc_embed(cond.x_src)
+
+    def block(self, name: str, level: int, h: torch.Tensor, temb: torch.Tensor, cond: StepConditioning) -> torch.Tensor:
+        return getattr(self, name)(h, temb, cond.bev_embs[level], cond.lidar_embs[level])
+
+    def down(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        return strided_conv3d(getattr(self, f"down{i}"), h)
+
+    def up(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        return getattr(self, f"up{i}")(h)
+
+    def head(self, h: torch.Tensor) -> torch.Tensor:
         return self.out_conv(h)
+
+    # -- the denoiser ------------------------------------------------------------------------------
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: StepConditioning, first: bool = False) -> torch.Tensor:
+        """One denoiser evaluation on prepared conditioning (:meth:`prepare`): ``x_t`` ``[B, K, X, Y, Z]``
+        and ``t`` ``[B]`` as :meth:`forward` takes them. ``first``: ``x_t`` is the one-hot ``x_src``
+        (the first correction step), which some execution paths exploit; the reference ignores it."""
+        if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+            check_step_inputs(x_t, t, tuple(cond.x_src.shape))
+        return unet_step(self, x_t, t, cond, first)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
+                lidar: torch.Tensor) -> torch.Tensor:
+        if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+            self._check_inputs(x_t, t, x_src, bev, lidar)
+        return unet_step(self, x_t, t, self.prepare(x_src, bev, lidar), False)
 
 
 def build_s2d2(config: dict | None = None) -> S2D2Denoiser:

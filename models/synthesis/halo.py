@@ -25,7 +25,7 @@ import dataclasses
 
 import numpy as np
 
-from models.semkitti import GRID_SHAPE, SENSOR_VOXEL, VOXEL_SIZE_M
+from models.semkitti import SENSOR_VOXEL, VOXEL_SIZE_M
 
 # degrees, laser-id order (SPEC §8)
 HDL64E_ELEVATIONS_DEG: tuple[float, ...] = (

@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from models.semkitti import GRID_SHAPE, SENSOR_VOXEL
+from models.semkitti import GRID_SHAPE
 from models.synthesis.drive import DriveConfig, Pose, drive_masks, drive_poses
 from models.synthesis.halo import KITTI_EGO_BOX_M, HaloConfig, render_sweep
 from models.synthesis.scenes import SceneConfig, generate_street

@@ -24,7 +24,14 @@ from typing import Sequence
 import numpy as np
 
 from models.semkitti import (
-    IGNORE_INDEX, Frame, FormatError, NUM_CLASSES, list_frames, raw_to_train, read_bits, read_labels,
+    IGNORE_INDEX,
+    NUM_CLASSES,
+    FormatError,
+    Frame,
+    list_frames,
+    raw_to_train,
+    read_bits,
+    read_labels,
 )
 from models.training.augment import apply_to_sample, random_crop_xy, random_d4_element
 

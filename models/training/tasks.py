@@ -23,9 +23,14 @@ from models.registry import ARCHITECTURES
 from models.semkitti import NUM_CLASSES
 from models.training.datasets import sample_seed
 from models.training.losses import (
-    DiffusionLossConfig, class_balanced_weights, diffusion_objective, draw_training_state, enet_class_weights,
+    DiffusionLossConfig,
+    class_balanced_weights,
+    diffusion_objective,
+    draw_training_state,
+    enet_class_weights,
     lmscnet_class_weights,
-    lmscnet_loss, one_hot_grid,
+    lmscnet_loss,
+    one_hot_grid,
 )
 
 log = logging.getLogger(__name__)

@@ -23,13 +23,22 @@ import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
+from models.outputs import LABEL_ENCODINGS, OUTPUTS, output_names
 from service import codecs
 from service.codecs import DecodedInput
-from service.errors import BadInput, NotFound, UnprocessableInput
+from service.errors import BadInput, NotFound
 from service.inference import BatchKey, InferenceResult, finish, resolve_key, run_inferences
 from service.routes.deps import (
-    State, json_array, json_bytes, json_response, label_model, off_loop, parse_json_object, read_body,
-    refuse_simple_content_types, require_token,
+    State,
+    json_array,
+    json_bytes,
+    json_response,
+    label_model,
+    off_loop,
+    parse_json_object,
+    read_body,
+    refuse_simple_content_types,
+    require_token,
 )
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol v2"], dependencies=[Depends(require_token)])
@@ -52,7 +61,6 @@ _PARAMETER_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
 }
 MAX_DIMS = 8  # the inputs are at most [B, X, Y, Z]
 MAX_DIM = 2**31 - 1
-_OUTPUT_DATATYPE = {"train": "UINT8", "raw": "UINT16"}
 
 
 def _server_version() -> str:
@@ -90,12 +98,7 @@ async def model_metadata(name: str, state: State, version: str | None = None) ->
             {"name": "scan", "datatype": "FP32", "shape": [-1, 4]},
             {"name": "base_labels", "datatype": "UINT8", "shape": [-1, x, y, z]},
         ],
-        "outputs": [
-            {"name": "labels", "datatype": "UINT8", "shape": [-1, x, y, z]},
-            {"name": "bev", "datatype": "UINT8", "shape": [-1, x, y]},
-            {"name": "base_labels", "datatype": "UINT8", "shape": [-1, x, y, z]},
-            {"name": "confidence", "datatype": "FP32", "shape": [-1, x, y, z]},
-        ],
+        "outputs": [OUTPUTS.get(n).metadata(state.grid.shape) for n in output_names()],
     }
 
 
@@ -311,7 +314,7 @@ def _check_header(header: dict) -> dict:
         if value is not None and (not isinstance(value, types) or (bool not in types and isinstance(value, bool))):
             raise BadInput(f"parameter {key} must be {what}, got {_short(value)}")
     encoding = parameters.get("encoding", "train")
-    if encoding not in _OUTPUT_DATATYPE:
+    if encoding not in LABEL_ENCODINGS:
         raise BadInput(f"parameter encoding must be 'train' or 'raw', got {_short(encoding)}")
     return parameters
 
@@ -379,20 +382,12 @@ async def run_prepared(state, prepared: PreparedInference, decode_s: float,
 
 
 def output_tensors(results: list[InferenceResult], prepared: PreparedInference) -> list[tuple[str, str, np.ndarray, bool]]:
-    """(name, datatype, array ``[B, ...]``, as binary) of every requested output; 422 for confidence
-    without a refiner step."""
+    """(name, datatype, array ``[B, ...]``, as binary) of every requested output
+    (:mod:`models.outputs`); 422 for one the request cannot give (confidence without a refiner step)."""
     tensors = []
     for out_name, as_binary in prepared.outputs:
-        if out_name == "confidence":
-            if any(r.output.confidence is None for r in results):
-                raise UnprocessableInput("confidence needs at least one refiner step (steps >= 1)")
-            array = np.stack([np.asarray(r.output.confidence, dtype="<f4") for r in results])
-            datatype = "FP32"
-        else:
-            array = np.stack([codecs.encode_labels(np.asarray(getattr(r.output, out_name)), prepared.encoding)
-                              for r in results])
-            datatype = _OUTPUT_DATATYPE[prepared.encoding]
-        tensors.append((out_name, datatype, array, as_binary))
+        array = np.stack([codecs.encode_output(out_name, r.output, prepared.encoding) for r in results])
+        tensors.append((out_name, OUTPUTS.get(out_name).datatype(prepared.encoding), array, as_binary))
     return tensors
 
 

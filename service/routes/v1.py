@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from models.metrics import SSCConfusion, dw_iou, dw_vru_iou
+from models.outputs import encode_labels
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
 from service import codecs
 from service.codecs import DecodedInput
@@ -27,8 +28,16 @@ from service.errors import BadInput, UnprocessableInput
 from service.inference import finish, resolve_key, run_inference
 from service.repository import card_summary
 from service.routes.deps import (
-    State, json_response, label_model, media_type, off_loop, parse_json_object, read_body, refuse_simple_content_types,
-    reject_unknown_query, require_token,
+    State,
+    json_response,
+    label_model,
+    media_type,
+    off_loop,
+    parse_json_object,
+    read_body,
+    refuse_simple_content_types,
+    reject_unknown_query,
+    require_token,
 )
 from service.telemetry import DW_WINDOWS_S, window_label
 
@@ -101,15 +110,8 @@ def _validate(model_cls, data: dict):
 
 
 def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[str, np.ndarray]]:
-    arrays = []
-    for name in names:
-        if name == "confidence":
-            if output.confidence is None:
-                raise UnprocessableInput("confidence needs at least one refiner step (steps >= 1)")
-            arrays.append((name, np.ascontiguousarray(output.confidence, dtype="<f4")))
-        else:
-            arrays.append((name, codecs.encode_labels(np.asarray(getattr(output, name)), encoding)))
-    return arrays
+    """(name, array) of each requested output (:mod:`models.outputs`), in request order."""
+    return [(name, codecs.encode_output(name, output, encoding)) for name in names]
 
 
 def _json_outputs(arrays: list[tuple[str, np.ndarray]]) -> dict[str, dict]:
@@ -249,7 +251,7 @@ async def evaluate(request: Request, state: State) -> JSONResponse:
     result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
     encode_started = time.monotonic()
     confusion = SSCConfusion()
-    prediction_raw = codecs.encode_labels(np.asarray(result.output.labels), "raw")
+    prediction_raw = encode_labels(np.asarray(result.output.labels), "raw")
     try:
         confusion.add_raw(prediction_raw, target, invalid, source="target")
     except ValueError as exc:  # FormatError: a target that the official semantics cannot score

@@ -29,7 +29,8 @@ from support_service import REFINER_NAME, SMALL_GRID, metric_value, sparse_occup
 
 pytestmark = pytest.mark.slow
 tritonclient_grpc = pytest.importorskip("tritonclient.grpc", reason="tritonclient[grpc] is a test extra")
-from tritonclient.grpc import service_pb2 as pb, service_pb2_grpc as pb_grpc  # noqa: E402
+from tritonclient.grpc import service_pb2 as pb  # noqa: E402
+from tritonclient.grpc import service_pb2_grpc as pb_grpc  # noqa: E402
 from tritonclient.utils import InferenceServerException  # noqa: E402
 
 TIMEOUT_S = 300
@@ -283,9 +284,9 @@ def test_the_token_is_enforced(small_service, small_input):
         assert client.is_server_live() and client.is_server_ready()  # health stays open, as on HTTP
         for headers, message in ((None, "missing bearer token"), ({"authorization": "Bearer wrong"}, "invalid bearer token"),
                                  ({"authorization": TOKEN}, "missing bearer token")):
-            for call in (lambda: client.get_model_metadata(REFINER_NAME, headers=headers),
-                         lambda: client.get_server_metadata(headers=headers),
-                         lambda: client.infer(REFINER_NAME, [small_input()], headers=headers, client_timeout=60)):
+            for call in (lambda h=headers: client.get_model_metadata(REFINER_NAME, headers=h),
+                         lambda h=headers: client.get_server_metadata(headers=h),
+                         lambda h=headers: client.infer(REFINER_NAME, [small_input()], headers=h, client_timeout=60)):
                 with pytest.raises(InferenceServerException) as err:
                     call()
                 assert status_of(err.value) == "UNAUTHENTICATED" and message in err.value.message()

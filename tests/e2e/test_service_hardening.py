@@ -29,8 +29,8 @@ import zlib
 import httpx
 import numpy as np
 import pytest
-import zstandard
 import schemathesis
+import zstandard
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 

@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import logging
 import threading
 import time
-
-import logging
 
 import httpx
 import numpy as np

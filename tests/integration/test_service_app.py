@@ -18,8 +18,14 @@ from models.semkitti import TRAIN_TO_RAW
 from service.app import create_app
 from service.settings import ServiceSettings
 from support_service import (
-    BASE_NAME, FIXTURE_VRU_IOU_PERCENT, REFINER_NAME, SMALL_GRID, build_tiny_repository, metric_value,
-    sparse_occupancy, wait_until_ready,
+    BASE_NAME,
+    FIXTURE_VRU_IOU_PERCENT,
+    REFINER_NAME,
+    SMALL_GRID,
+    build_tiny_repository,
+    metric_value,
+    sparse_occupancy,
+    wait_until_ready,
 )
 
 PACKED = SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8

@@ -6,7 +6,6 @@ on the path its gate record allows, eager when told or when the record is for ot
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -11,18 +11,17 @@ import json
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
+from models.backends.base import ForwardBackend
 from models.pipeline import RefinementPipeline
 
 GRID = (16, 16, 16)
 
 
-class RecordingRefiner(nn.Module):
+class RecordingRefiner(ForwardBackend):
     """Returns the base labels as logits (so the labels are the base's) and records each BEV input."""
 
     def __init__(self):
-        super().__init__()
         self.bevs: list[torch.Tensor] = []
 
     def forward(self, x_t, t, x_src, bev, lidar):

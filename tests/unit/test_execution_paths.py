@@ -11,12 +11,25 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from models.backends.base import StepBackend
 from models.backends.fast_denoiser import (
-    ChannelStatsGroupNorm, FastS2D2Denoiser, SparseLevel, ZProfile, channel_stats_group_norm, conv3d_guarded,
-    onednn_bf16_hazard, sparse_lidar_levels, zprofile_avg_pool2, zprofile_conv3,
+    FastS2D2Denoiser,
+    SparseLevel,
+    ZProfile,
+    channel_stats_group_norm,
+    conv3d_guarded,
+    onednn_bf16_hazard,
+    sparse_lidar_levels,
+    zprofile_avg_pool2,
+    zprofile_conv3,
 )
 from models.backends.paths import (
-    EXECUTION_PATHS, build_backend, compute_dtype_of, is_exact, paths_for, select_default_path,
+    EXECUTION_PATHS,
+    build_backend,
+    compute_dtype_of,
+    is_exact,
+    paths_for,
+    select_default_path,
 )
 from models.fidelity import GateScene, denoiser_inputs, load_gate_results, run_gate, save_gate_results
 from models.refiner import S2D2Denoiser
@@ -30,7 +43,7 @@ def trained_like(config: str = "s2d2-small", seed: int = 0) -> S2D2Denoiser:
     model = S2D2Denoiser(config).eval()
     gen = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
-        for name, p in model.named_parameters():
+        for _name, p in model.named_parameters():
             if p.ndim == 1:
                 p.add_(0.2 * torch.randn(p.shape, generator=gen))
         for name, b in model.named_buffers():
@@ -127,30 +140,40 @@ def test_lidar_levels_are_bias_plus_sparse_part_of_the_encoder(small_model, smal
 # the reformulated network against the eager reference
 
 
+def _later_state(x_src: torch.Tensor, seed: int = 4) -> torch.Tensor:
+    """A soft state of a later correction step (not the one-hot base)."""
+    return torch.softmax(torch.randn(x_src.shape, generator=torch.Generator().manual_seed(seed)), dim=1)
+
+
 def test_fast_fp32_equals_eager_on_first_and_later_steps(small_model, small_inputs, reference_logits):
     fast = FastS2D2Denoiser(small_model, torch.float32)
-    out = fast(*small_inputs)
+    _, t, x_src, bev, lidar = small_inputs
+    cond = fast.prepare(x_src, bev, lidar)
+    out = fast.step(x_src, t, cond, first=True)
     scale = reference_logits.abs().max()
     torch.testing.assert_close(out, reference_logits, rtol=0, atol=1e-5 * float(scale))
-    # a later correction step: soft state, t = 33, same request -> conditioning reused
-    x_t = torch.softmax(torch.randn(small_inputs[0].shape, generator=torch.Generator().manual_seed(4)), dim=1)
-    t = torch.tensor([33])
-    cond = fast._cond
-    out2 = fast(x_t, t, *small_inputs[2:])
-    assert fast._cond is cond
+    # a later correction step of the same request: soft state, t = 33, the same prepared conditioning
+    x_t, t2 = _later_state(x_src), torch.tensor([33])
+    out2 = fast.step(x_t, t2, cond, first=False)
     with torch.inference_mode():
-        expected = small_model(x_t, t, *small_inputs[2:])
+        expected = small_model(x_t, t2, x_src, bev, lidar)
     torch.testing.assert_close(out2, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
+    torch.testing.assert_close(fast(x_t, t2, x_src, bev, lidar), out2, rtol=0, atol=0)  # forward = prepare + step
 
 
-def test_fast_prepares_again_for_a_new_request(small_model, small_inputs):
-    fast = FastS2D2Denoiser(small_model, torch.float32)
-    fast(*small_inputs)
+def test_two_requests_prepared_at_once_each_get_their_own_answer(small_model, small_inputs):
+    """The step holds no state: two requests' conditionings held together and their steps interleaved
+    give each request the reference's answer for it (what threads sharing a backend do)."""
     other = denoiser_inputs(*scene(seed=7))
-    out = fast(*other)
-    with torch.inference_mode():
-        expected = small_model(*other)
-    torch.testing.assert_close(out, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
+    for name in ("eager", "fast"):
+        backend = build_backend(name, small_model, "cpu")
+        conds = [backend.prepare(*inputs[2:]) for inputs in (small_inputs, other)]
+        for inputs, cond in zip((other, small_inputs), conds[::-1]):
+            x_t = _later_state(inputs[2], seed=5)
+            out = backend.step(x_t, torch.tensor([50]), cond, first=False)
+            with torch.inference_mode():
+                expected = small_model(x_t, torch.tensor([50]), *inputs[2:])
+            torch.testing.assert_close(out, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
 
 
 def test_fast_rejects_bad_input_like_the_reference(small_model, small_inputs):
@@ -171,17 +194,24 @@ CHEAP_CPU_PATHS = ["eager", "channels_last", "bf16_autocast", "bf16", "fast", "f
 @pytest.mark.parametrize("name", CHEAP_CPU_PATHS)
 def test_path_matches_eager_fp32(name, small_model, small_inputs, reference_logits):
     backend = build_backend(name, small_model, "cpu")
-    out = backend(*[v.clone() for v in small_inputs])
-    assert out.dtype == torch.float32 and out.shape == reference_logits.shape
-    assert torch.isfinite(out).all()
-    scale = float(reference_logits.abs().max())
-    err = float((out - reference_logits).abs().max())
-    agreement = float((out.argmax(1) == reference_logits.argmax(1)).float().mean())
-    if is_exact(name):
-        assert err <= 1e-5 * scale, (name, err)
-    else:  # bfloat16: 8-bit mantissa; random weights give small logit margins, so some labels flip
-        assert err <= 0.05 * scale, (name, err)
-        assert agreement >= 0.95, (name, agreement)
+    _, t, x_src, bev, lidar = (v.clone() for v in small_inputs)
+    cond = backend.prepare(x_src, bev, lidar)
+    x_later, t_later = _later_state(x_src), torch.tensor([33])
+    with torch.inference_mode():
+        reference_later = small_model(x_later, t_later, x_src, bev, lidar)
+    # the first step (the pipeline's x_t = x_src, first=True), then a later one on the same conditioning
+    for out, reference in ((backend.step(x_src, t, cond, first=True), reference_logits),
+                           (backend.step(x_later, t_later, cond, first=False), reference_later)):
+        assert out.dtype == torch.float32 and out.shape == reference.shape
+        assert torch.isfinite(out).all()
+        scale = float(reference.abs().max())
+        err = float((out - reference).abs().max())
+        agreement = float((out.argmax(1) == reference.argmax(1)).float().mean())
+        if is_exact(name):
+            assert err <= 1e-5 * scale, (name, err)
+        else:  # bfloat16: 8-bit mantissa; random weights give small logit margins, so some labels flip
+            assert err <= 0.05 * scale, (name, err)
+            assert agreement >= 0.95, (name, agreement)
 
 
 @pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
@@ -198,14 +228,6 @@ def test_channel_stats_group_norm_equals_float64_group_norm(layout):
     assert float((out.double() - ref).abs().max()) < 2e-4
     no_affine = channel_stats_group_norm(x, 4, None, None, 1e-5)
     assert float((no_affine.double() - F.group_norm(x.double(), 4, eps=1e-5)).abs().max()) < 2e-4
-    module = torch.nn.GroupNorm(4, 16)
-    with torch.no_grad():
-        module.weight.copy_(weight)
-        module.bias.copy_(bias)
-    holder = torch.nn.Sequential(module)
-    assert ChannelStatsGroupNorm.swap_into(holder) == 1 and isinstance(holder[0], ChannelStatsGroupNorm)
-    assert set(holder.state_dict()) == {"0.weight", "0.bias"}
-    torch.testing.assert_close(holder(x), out)
 
 
 @pytest.mark.slow
@@ -224,22 +246,19 @@ def test_channel_stats_group_norm_stays_accurate_on_a_large_mostly_constant_grid
 
 
 @pytest.mark.parametrize("first_step", [True, False])
-def test_dense_compile_runner_is_the_same_function_in_float32(small_model, small_inputs, reference_logits, first_step):
-    import copy
+def test_dense_compile_pieces_are_the_same_function_in_float32(small_model, small_inputs, reference_logits, first_step):
+    from models.backends.compiled_dense import DenseCompilePieces
 
-    from models.backends.compiled_dense import DenseCompileRunner
-
-    net = copy.deepcopy(small_model)
-    assert ChannelStatsGroupNorm.swap_into(net) == 21
-    runner = DenseCompileRunner(net, reference=small_model)
-    x_t, t, x_src, bev, lidar = small_inputs
+    pieces = DenseCompilePieces(small_model, reference=small_model)
+    _, t, x_src, bev, lidar = small_inputs
     with torch.inference_mode():
+        cond = pieces.prepare(x_src, bev, lidar)
         if first_step:
-            out = runner(x_t, t, x_src, bev, lidar, first_step=True)
+            out = pieces.step(x_src, t, cond, first=True)
             expected = reference_logits
         else:  # a later step: another state and timestep
-            state = F.one_hot(torch.roll(x_t.argmax(1), 3, dims=1), 20).permute(0, 4, 1, 2, 3).float()
-            out = runner(state, torch.tensor([33]), x_src, bev, lidar)
+            state = F.one_hot(torch.roll(x_src.argmax(1), 3, dims=1), 20).permute(0, 4, 1, 2, 3).float()
+            out = pieces.step(state, torch.tensor([33]), cond)
             expected = small_model(state, torch.tensor([33]), x_src, bev, lidar)
     assert float((out - expected).abs().max()) <= 1e-5 * float(expected.abs().max())
 
@@ -249,16 +268,21 @@ def test_dense_compile_runner_is_the_same_function_in_float32(small_model, small
 def test_compiled_paths_match_eager_fp32(name):
     model = trained_like("s2d2-tiny")
     inputs = denoiser_inputs(*scene(grid=(32, 32, 16)))
+    _, t, x_src, bev, lidar = inputs
+    x_later, t_later = _later_state(x_src), torch.tensor([33])
     with torch.inference_mode():
-        reference = model(*inputs)
-    out = build_backend(name, model, "cpu")(*[v.clone() for v in inputs])
-    scale = float(reference.abs().max())
-    err = float((out - reference).abs().max())
-    if is_exact(name):
-        assert err <= 1e-5 * scale, (name, err)
-    else:
-        assert err <= 0.05 * scale, (name, err)
-        assert float((out.argmax(1) == reference.argmax(1)).float().mean()) >= 0.95
+        references = (model(*inputs), model(x_later, t_later, x_src, bev, lidar))
+    backend = build_backend(name, model, "cpu")
+    cond = backend.prepare(x_src, bev, lidar)
+    outs = (backend.step(x_src, t, cond, first=True), backend.step(x_later, t_later, cond, first=False))
+    for out, reference in zip(outs, references):
+        scale = float(reference.abs().max())
+        err = float((out - reference).abs().max())
+        if is_exact(name):
+            assert err <= 1e-5 * scale, (name, err)
+        else:
+            assert err <= 0.05 * scale, (name, err)
+            assert float((out.argmax(1) == reference.argmax(1)).float().mean()) >= 0.95
 
 
 @pytest.mark.slow
@@ -373,11 +397,15 @@ def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_pa
     reference = build_backend("eager", small_model)
     fast = build_backend("fast", small_model)
 
-    def noisy(*args):  # flips ~half the labels: must fail
-        out = reference(*args)
-        return out + 10.0 * torch.randn(out.shape, generator=torch.Generator().manual_seed(0))
+    class Noisy(StepBackend):  # flips ~half the labels: must fail
+        name = "noisy"
+        prepare = reference.prepare
 
-    results = run_gate({"fast": fast, "noisy": noisy}, reference, scenes)
+        def step(self, x_t, t, cond, first=False):
+            out = reference.step(x_t, t, cond, first)
+            return out + 10.0 * torch.randn(out.shape, generator=torch.Generator().manual_seed(0))
+
+    results = run_gate({"fast": fast, "noisy": Noisy()}, reference, scenes)
     assert results["fast"].passed and results["fast"].agreement >= 0.999
     assert abs(results["fast"].miou_delta_pp) <= 0.05
     assert not results["noisy"].passed and results["noisy"].agreement < 0.9
@@ -463,14 +491,17 @@ def test_profile_flags_a_reference_that_drifts_after_the_other_paths_are_built(m
         backend = real_build(name, module, device, **options)
         if name != "eager":
             return backend
-        calls = []
 
-        def drifting(*args):
-            calls.append(1)
-            if len(calls) > 1:
-                _time.sleep(0.3)
-            return backend(*args)
-        return drifting
+        class Drifting(StepBackend):
+            calls = 0
+            prepare = backend.prepare
+
+            def step(self, *args, **kwargs):
+                Drifting.calls += 1
+                if Drifting.calls > 1:
+                    _time.sleep(0.3)
+                return backend.step(*args, **kwargs)
+        return Drifting()
 
     monkeypatch.setattr(paths, "build_backend", build)
     result = run_profile("s2d2-tiny", (32, 32, 16), paths=["fast"], repeats=3, measure_peaks=False)

@@ -21,15 +21,20 @@ def scene(seed=0, grid=GRID):
 
 
 class Recorder:
-    """A stand-in refiner that records every call and returns fixed-seed logits."""
+    """A stand-in refiner that records every prepare and step and returns fixed-seed logits."""
 
     name = "recorder"
 
     def __init__(self):
         self.calls = []
+        self.prepared = []
 
-    def __call__(self, x_t, t, x_src, bev, lidar):
-        self.calls.append({"t": t.tolist(), "batch": x_t.shape[0], "x_t": x_t.clone()})
+    def prepare(self, x_src, bev, lidar):
+        self.prepared.append(x_src.clone())
+        return len(self.prepared) - 1
+
+    def step(self, x_t, t, cond, first=False):
+        self.calls.append({"t": t.tolist(), "batch": x_t.shape[0], "x_t": x_t.clone(), "cond": cond, "first": first})
         g = torch.Generator().manual_seed(int(t[0]))
         return torch.randn(x_t.shape, generator=g) * 2
 
@@ -85,6 +90,10 @@ def test_the_loop_calls_the_refiner_once_per_scheduled_step(steps, expected_t):
     first = recorder.calls[0]["x_t"]
     assert torch.equal(first.argmax(1)[0], torch.from_numpy(labels.astype(np.int64)))
     assert torch.equal(first.sum(1), torch.ones_like(first.sum(1)))
+    # one conditioning per view, prepared from the one-hot base, used by every step; only the first says so
+    assert len(recorder.prepared) == 1 and torch.equal(recorder.prepared[0], first)
+    assert [c["cond"] for c in recorder.calls] == [0] * steps
+    assert [c["first"] for c in recorder.calls] == [True] + [False] * (steps - 1)
 
 
 def test_run_batch_is_one_forward_per_step_and_equals_single_requests(tiny):

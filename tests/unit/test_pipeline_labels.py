@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.backends.base import ForwardBackend
 from models.geometry import bev_topmost
 from models.pipeline import PipelineRequest, RefinementPipeline, labels_and_confidence, one_hot_channels
 from support_refiner import small_scene
@@ -70,12 +71,12 @@ def test_float64_and_nan_and_many_classes_follow_the_reference():
     assert_same(torch.softmax(torch.randn(1, 300, 2, 2, 2, generator=g), dim=1))  # labels beyond uint8
 
 
-class RandomLogits:
+class RandomLogits(ForwardBackend):
     """A stand-in refiner: fixed-seed logits of the input's shape."""
 
     name = "random-logits"
 
-    def __call__(self, x_t, t, x_src, bev, lidar):
+    def forward(self, x_t, t, x_src, bev, lidar):
         g = torch.Generator().manual_seed(int(t[0]))
         return torch.randn(x_t.shape, generator=g) * 2
 

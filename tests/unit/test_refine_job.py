@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from clients.refine import RefineError, RefineJob, run_refine
-from models.semkitti import MissingFilesError, RAW_TO_TRAIN, read_labels
+from models.semkitti import RAW_TO_TRAIN, MissingFilesError, read_labels
 from support_refine import make_base_predictions, make_dataset
 
 
@@ -168,14 +168,13 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
     an unknown name is refused with the known ones; the environment setting is the default."""
     from types import SimpleNamespace
 
-    from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
-    from models.checkpoints import ModelCard
-    from models.deployment import LEGACY_DIR, ZOO_DIR
-
     import torch
 
     import models.backends.paths as paths
+    from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
     from models.backends.paths import EXECUTION_PATHS
+    from models.checkpoints import ModelCard
+    from models.deployment import LEGACY_DIR, ZOO_DIR
 
     gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
     card = ModelCard.read(LEGACY_DIR / "s2d2-tiny-ps3-demo")

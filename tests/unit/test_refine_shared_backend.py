@@ -1,19 +1,18 @@
 """``gssc refine --workers N`` shares one refiner backend across its threads. The ``fast`` path
-(``FastS2D2Denoiser``) caches a request's conditioning between correction steps; a thread must never
-refine its frame with the conditioning another thread prepared.
+(``FastS2D2Denoiser``) prepares a request's conditioning once and reuses it across the correction
+steps; a thread must never refine its frame with the conditioning another thread prepared.
 
-The race is forced, not hoped for: a hook holds the first thread that has prepared its conditioning at
-its next write to the module (the cache update), until another thread has prepared its own and
-finished a forward. Under that interleaving two workers must write the same bytes as one. The same
-hook against the caching the module had before (kept below, ``_old_caching_forward``) does produce a
-wrong frame, so the test can fail."""
+The race is forced, not hoped for: a hook holds the first thread that has prepared its conditioning
+between preparing and using it, until another thread has prepared its own and finished a step. Under
+that interleaving two workers must write the same bytes as one. The same hook against the caching the
+module once had (the conditioning kept on the module and read back from it, kept below as
+``OldCaching``) does produce a wrong frame, so the test can fail."""
 
 from __future__ import annotations
 
 import threading
 
 import pytest
-import torch
 
 from clients.refine import LocalRefiner, RefineJob, run_refine
 from models.backends.fast_denoiser import FastS2D2Denoiser
@@ -32,53 +31,52 @@ def setup(tmp_path_factory, mini_root):
 
 class HoldAfterPrepare:
     """Installed on FastS2D2Denoiser: see the module docstring. ``held`` says whether the forced
-    interleaving happened (the other thread finished while the first was held)."""
+    interleaving happened (the other thread finished a step while the first was held)."""
 
     def __init__(self, monkeypatch):
         self.lock = threading.Lock()
         self.first: int | None = None
-        self.armed = False
         self.other_done = threading.Event()
         self.held = False
-        prepare, forward, setattr_ = FastS2D2Denoiser.prepare, FastS2D2Denoiser.forward, FastS2D2Denoiser.__setattr__
+        prepare, step = FastS2D2Denoiser.prepare, FastS2D2Denoiser.step
 
         def hooked_prepare(module, *args):
             cond = prepare(module, *args)
             with self.lock:
-                if self.first is None:
-                    self.first, self.armed = threading.get_ident(), True
+                hold = self.first is None
+                if hold:
+                    self.first = threading.get_ident()
+            if hold:
+                self.held = self.other_done.wait(timeout=60)
             return cond
 
-        def hooked_setattr(module, name, value):
-            setattr_(module, name, value)
-            if self.armed and threading.get_ident() == self.first:
-                self.armed = False
-                self.held = self.other_done.wait(timeout=60)
-
-        def hooked_forward(module, *args):
-            out = forward(module, *args)
+        def hooked_step(module, *args, **kwargs):
+            out = step(module, *args, **kwargs)
             if self.first is not None and threading.get_ident() != self.first:
                 self.other_done.set()
             return out
 
         monkeypatch.setattr(FastS2D2Denoiser, "prepare", hooked_prepare)
-        monkeypatch.setattr(FastS2D2Denoiser, "__setattr__", hooked_setattr)
-        monkeypatch.setattr(FastS2D2Denoiser, "forward", hooked_forward)
+        monkeypatch.setattr(FastS2D2Denoiser, "step", hooked_step)
 
 
-@torch.no_grad()
-def _old_caching_forward(self, x_t, t, x_src, bev, lidar):
-    """The module's caching before the fix: the conditioning kept in an attribute and read back from
-    it after preparing (another thread can replace it in between)."""
-    self.reference._check_inputs(x_t, t, x_src, bev, lidar)
-    inputs = (x_src, bev, lidar)
-    versions = tuple(None if v.is_inference() else v._version for v in inputs)
-    held = getattr(self, "_old_inputs", None)
-    if held is None or any(a is not b for a, b in zip(held[0], inputs)) or held[1] != versions:
-        self._old_cond = self._old_inputs = None
-        self._old_cond = self.prepare(x_src, bev, lidar)
-        self._old_inputs = (inputs, versions)
-    return self.forward_prepared(x_t, t, self._old_cond)
+class OldCaching:
+    """The caching the module had before its step became stateless: ``prepare`` kept the conditioning
+    on the module and each step read it back from there (another thread can replace it in between)."""
+
+    def __init__(self, monkeypatch):
+        prepare, step = FastS2D2Denoiser.prepare, FastS2D2Denoiser.step
+
+        def old_prepare(module, *args):
+            module.__dict__["_old_cond"] = prepare(module, *args)
+            return None
+
+        def old_step(module, x_t, t, cond, first=False):
+            held = module.__dict__["_old_cond"]
+            return step(module, held.x_src if first else x_t, t, held, first)
+
+        monkeypatch.setattr(FastS2D2Denoiser, "prepare", old_prepare)
+        monkeypatch.setattr(FastS2D2Denoiser, "step", old_step)
 
 
 def _refine(tmp, model_dir, workers: int, name: str) -> dict[str, bytes]:
@@ -100,7 +98,7 @@ def test_two_workers_on_the_fast_path_match_one_under_a_forced_interleaving(setu
 
 def test_the_forced_interleaving_breaks_the_old_caching(setup, monkeypatch):
     tmp, model_dir = setup
-    monkeypatch.setattr(FastS2D2Denoiser, "forward", _old_caching_forward)
+    OldCaching(monkeypatch)
     one = _refine(tmp, model_dir, 1, "old-one")
     hook = HoldAfterPrepare(monkeypatch)
     two = _refine(tmp, model_dir, 2, "old-two")

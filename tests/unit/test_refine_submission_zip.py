@@ -15,6 +15,7 @@ from clients.submission import SubmissionError, check_submission_zip, frames_by_
 from models.semkitti import Frame
 from support_refine import TEST_SEQUENCES, validator_problems
 
+
 def _predictions(root: Path, keys: list[str]) -> list[Frame]:
     frames = []
     for key in keys:

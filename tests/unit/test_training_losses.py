@@ -10,8 +10,15 @@ import torch
 
 from models.schedulers import DiffusionSchedule
 from models.training.losses import (
-    DiffusionLossConfig, class_balanced_weights, diffusion_objective, downsample_labels, draw_training_state,
-    lmscnet_class_weights, lmscnet_loss, lovasz_softmax_flat, one_hot_grid,
+    DiffusionLossConfig,
+    class_balanced_weights,
+    diffusion_objective,
+    downsample_labels,
+    draw_training_state,
+    lmscnet_class_weights,
+    lmscnet_loss,
+    lovasz_softmax_flat,
+    one_hot_grid,
 )
 
 # SPEC §6 frequency table and SPEC §3 voxel counts, typed in again here (not imported from the code).

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 
 from models.checkpoints import load_checkpoint
-from models.training.tasks import build_model
 from models.deployment import DEPLOYMENT_FILE, ZOO_DIR, deployment_model_dir
+from models.training.tasks import build_model
 
 
 def test_deployment_names_loadable_trained_models():

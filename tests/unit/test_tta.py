@@ -8,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from models.backends.base import ForwardBackend
 from models.geometry import bev_topmost
 from models.pipeline import RefinementPipeline
 from models.tta import fuse_views, invert_probs, make_view, tta_elements
@@ -16,13 +17,13 @@ from support_refiner import small_scene
 GRID = (16, 16, 16)  # small: the CPU is shared; the pipeline is generic over grids
 
 
-class EquivariantStandIn:
+class EquivariantStandIn(ForwardBackend):
     """Per-voxel terms, a symmetric 3x3x3 average (zero padded), and a z-dependent factor: commutes with
     every flip / rot90 of the x-y plane (z is never transformed)."""
 
     name = "equivariant-stand-in"
 
-    def __call__(self, x_t, t, x_src, bev, lidar):
+    def forward(self, x_t, t, x_src, bev, lidar):
         z = torch.linspace(1.0, 2.0, x_t.shape[-1])
         bev3 = bev.unsqueeze(-1).expand_as(x_t)
         smooth = F.avg_pool3d(x_t, 3, stride=1, padding=1, count_include_pad=True)
@@ -35,8 +36,8 @@ class EquivariantStandIn:
 class XRampStandIn(EquivariantStandIn):
     """Breaks the symmetry: a logit ramp along x for class 1."""
 
-    def __call__(self, x_t, t, x_src, bev, lidar):
-        logits = super().__call__(x_t, t, x_src, bev, lidar)
+    def forward(self, x_t, t, x_src, bev, lidar):
+        logits = super().forward(x_t, t, x_src, bev, lidar)
         ramp = torch.linspace(-4.0, 4.0, x_t.shape[2]).view(1, -1, 1, 1)
         logits[:, 1] = logits[:, 1] + ramp
         return logits

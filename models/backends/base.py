@@ -1,0 +1,61 @@
+"""What every execution path's backend is: a stateless denoiser step.
+
+``cond = backend.prepare(x_src, bev, lidar)`` computes, once per request view, everything its correction
+steps share; ``backend.step(x_t, t, cond, first=...)`` runs one denoiser evaluation. The caller (the
+pipeline) holds ``cond`` and knows whether a step is the first (``x_t`` is then ``x_src``, the one-hot
+base); the backend keeps no per-request state, so threads may share it. Inputs are as
+:class:`models.refiner.S2D2Denoiser` takes them; ``step`` returns float32 logits ``[B, K, X, Y, Z]``
+on the backend's device.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+
+
+@runtime_checkable
+class DenoiserBackend(Protocol):
+    name: str
+
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> Any: ...
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor: ...
+
+
+class StepBackend:
+    """Shared conveniences over ``prepare`` / ``step`` (subclasses define both and ``name``)."""
+
+    name = "backend"
+    config = None
+
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> Any:
+        raise NotImplementedError
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __call__(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
+                 lidar: torch.Tensor) -> torch.Tensor:
+        """One evaluation of a one-off request (the denoiser's ``forward`` signature)."""
+        return self.step(x_t, t, self.prepare(x_src, bev, lidar), first=False)
+
+    def first_step(self, x_src: torch.Tensor, t: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
+        """The first correction step of a fresh request (``x_t = x_src``), as the pipeline runs it."""
+        return self.step(x_src, t, self.prepare(x_src, bev, lidar), first=True)
+
+
+class ForwardBackend(StepBackend):
+    """A backend over a plain ``forward(x_t, t, x_src, bev, lidar) -> logits`` (a stand-in, a network
+    without prepared conditioning): ``prepare`` keeps the request's tensors, ``step`` calls ``forward``."""
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
+                lidar: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def prepare(self, x_src, bev, lidar):
+        return x_src, bev, lidar
+
+    def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
+        return self.forward(x_t, t, *cond)
