@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from models.bases.precomputed import PredictionFolder
 from models.semkitti import GRID_SHAPE, LABEL_BYTES, FormatError, Frame, list_frames, read_bits, train_to_raw
+from models.tta import TTA_MODES
 
 log = logging.getLogger(__name__)
 
@@ -87,13 +88,13 @@ def default_execution_path() -> str:
     return os.environ.get(EXECUTION_PATH_SETTING) or AUTO
 
 
-def resolve_execution_path(name: str | None, card, device: str) -> str:
+def resolve_execution_path(name: str | None, card, device: str, model_dir=None) -> str:
     """The concrete execution path ``name`` (None: :func:`default_execution_path`) means for this
     refiner (``auto``: by its card's stored gate, :func:`models.backends.paths.path_for_card`)."""
     from models.backends.paths import path_for_card
 
     try:
-        return path_for_card(name or default_execution_path(), card, device)
+        return path_for_card(name or default_execution_path(), card, device, model_dir)
     except ValueError as exc:
         raise RefineError(str(exc)) from None
 
@@ -131,7 +132,7 @@ class LocalRefiner:
         module, card = load_checkpoint(Path(model_dir))
         check_refiner_card(card, model_dir)
         self.card = card
-        self.execution_path = resolve_execution_path(execution_path, card, device)
+        self.execution_path = resolve_execution_path(execution_path, card, device, model_dir)
         log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
         try:
             self.pipeline = RefinementPipeline.from_pretrained(model_dir, card=card, module=module,
@@ -376,7 +377,7 @@ def finish_zip(job: RefineJob, frames: list[Frame], report: RefineReport) -> Non
 
 def run_refine(job: RefineJob, refiner: FrameRefiner) -> RefineReport:
     """Run ``job`` with ``refiner`` on a thread pool of ``job.workers``; see the module docstring."""
-    if job.tta not in ("none", "d4"):
+    if job.tta not in TTA_MODES:
         raise RefineError(f"--tta must be 'none' or 'd4', got {job.tta!r}")
     if job.steps < 1:
         raise RefineError(f"--steps must be >= 1, got {job.steps}")

@@ -3,12 +3,15 @@
 A fast path is allowed as a default only if, on held-out scenes, its N = 1 labels agree with the
 float32 eager reference's on >= 99.9 % of the voxels and the mIoU it reaches differs from the
 reference's by at most 0.05 percentage points (where the scenes carry a target). Results are stored
-as JSON per model in ``models/configs/fidelity/<model>.json`` (``{"model", "weights", "scenes",
-"thresholds", "paths": {name: {"passed", "agreement", "miou_delta_pp", ...}}}``) and read back by
-:func:`load_gate_results`, which :func:`models.backends.paths.select_default_path` uses.
+as JSON (``{"model", "weights", "weights_sha256", "scenes", "thresholds", "paths": {name: {"passed",
+"agreement", "miou_delta_pp", ...}}}``) beside the weights they measured, ``<model dir>/gate.json``,
+so any model repository carries its own; gates of weights without a directory (a configuration's
+random initialisation) go to ``models/configs/fidelity/<model>.json``. :func:`load_gate_results` reads
+them back for :func:`models.backends.paths.select_default_path`; a record counts only for the weights
+whose sha256 it names.
 
-N = 1 labels are ``argmax f(one-hot x_src, t = 99, x_src, BEV, LiDAR)`` (SPEC §6: the last step's
-``softmax`` keeps the argmax), so the gate calls each backend directly with those inputs.
+N = 1 labels are ``argmax f(one-hot x_src, t = 99, x_src, BEV, LiDAR)`` (the last step's ``softmax``
+keeps the argmax: docs/method.md, "Discrete diffusion"), so the gate calls each backend directly with those inputs.
 """
 
 from __future__ import annotations
@@ -30,9 +33,10 @@ from models.metrics import SSCConfusion
 log = logging.getLogger(__name__)
 
 RESULTS_DIR = Path(__file__).resolve().parent / "configs" / "fidelity"
+GATE_FILE = "gate.json"  # beside the weights: <model dir>/gate.json
 MIN_AGREEMENT = 0.999
 MAX_MIOU_DELTA_PP = 0.05
-FIRST_STEP_T = 99  # N = 1: timesteps = [99] (SPEC §6)
+FIRST_STEP_T = 99  # N = 1: timesteps = [99] (docs/method.md, "Discrete diffusion")
 
 
 @dataclass
@@ -186,15 +190,22 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
     return results
 
 
+def gate_file(model: str, directory: Path | None = None, model_dir: Path | None = None) -> Path:
+    """Where the gate of ``model`` lives: ``<model_dir>/gate.json`` for weights in a model directory,
+    else ``<directory>/<model>.json`` (default :data:`RESULTS_DIR`)."""
+    if model_dir is not None:
+        return Path(model_dir) / GATE_FILE
+    return Path(directory or RESULTS_DIR) / f"{model}.json"
+
+
 def save_gate_results(model: str, results: dict[str, PathResult], weights: str, scenes: list[GateScene],
                       grid: tuple[int, int, int], directory: Path | None = None,
-                      weights_sha256: str | None = None) -> Path:
-    """Write (merge into) ``<directory>/<model>.json``; ``weights`` describes the weights gated (e.g.
+                      weights_sha256: str | None = None, model_dir: Path | None = None) -> Path:
+    """Write (merge into) :func:`gate_file`; ``weights`` describes the weights gated (e.g.
     ``"random-init seed 0"``), ``weights_sha256`` is the sha256 of the checkpoint file they were loaded
     from (the model card's ``files`` entry), when they came from one. Returns the file path."""
-    directory = Path(directory or RESULTS_DIR)
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{model}.json"
+    path = gate_file(model, directory, model_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(path.read_text()) if path.is_file() else {}
     if (data.get("weights") != weights or data.get("weights_sha256") != weights_sha256
             or tuple(data.get("grid", ())) != tuple(grid)):
@@ -211,13 +222,16 @@ def save_gate_results(model: str, results: dict[str, PathResult], weights: str, 
 
 
 def load_gate_results(model: str | None, directory: Path | None = None, weights: str | None = None,
-                      weights_sha256: str | None = None) -> dict:
-    """``{path name: result dict}`` stored for ``model`` ({} if none). With ``weights`` (the description)
-    or ``weights_sha256`` (the checkpoint file's sha256) given, results recorded for other weights, or
-    with no sha256 on record, are ignored: a gate speaks only for the weights it measured."""
+                      weights_sha256: str | None = None, model_dir: Path | None = None) -> dict:
+    """``{path name: result dict}`` stored for ``model`` ({} if none): the record beside the weights
+    (``model_dir``) when there is one, else the one under ``directory``. With ``weights`` (the
+    description) or ``weights_sha256`` (the checkpoint file's sha256) given, results recorded for other
+    weights, or with no sha256 on record, are ignored: a gate speaks only for the weights it measured."""
     if not model:
         return {}
-    path = Path(directory or RESULTS_DIR) / f"{model}.json"
+    path = gate_file(model, directory, model_dir)
+    if model_dir is not None and not path.is_file():
+        path = gate_file(model, directory)  # no record beside the weights: the package's, if any
     if not path.is_file():
         return {}
     data = json.loads(path.read_text())

@@ -114,14 +114,16 @@ def _as_tensor(value, name: str) -> torch.Tensor:
 
 
 def build_refiner_backend(card, module, execution_path: str = "auto", device: str = "cpu",
-                          compile_cache_dir: str | os.PathLike | None = None) -> tuple[str, object]:
+                          compile_cache_dir: str | os.PathLike | None = None,
+                          model_dir: str | os.PathLike | None = None) -> tuple[str, object]:
     """(the concrete path name, the backend) of ``execution_path`` for the refiner ``module`` of model
-    card ``card`` (``auto``: the fastest path its stored fidelity gate, for these weights, allows). A
+    card ``card`` (``auto``: the fastest path its fidelity gate, ``<model_dir>/gate.json`` for these
+    weights, allows). A
     compiling path first points inductor at the persistent compile cache. ``ValueError`` names an
     unknown path, ``RuntimeError`` one unavailable here."""
     from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
 
-    path = path_for_card(execution_path, card, device)
+    path = path_for_card(execution_path, card, device, model_dir)
     if EXECUTION_PATHS.get(path).compiles:
         from models.backends.compile_cache import use_compile_cache
 
@@ -177,14 +179,14 @@ class RefinementPipeline:
         from models.checkpoints import load_checkpoint
         from models.deployment import resolve_model_dir
 
-        model_dir = None if card is not None and module is not None else resolve_model_dir(refiner, "refiner", repository)
+        model_dir = None if refiner is None and card is not None else resolve_model_dir(refiner, "refiner", repository)
         if card is None or module is None:
             module, card = load_checkpoint(model_dir, device=device)
         if card.kind != "refiner":
             raise ValueError(f"{model_dir or card.name}: model {card.name!r} is a {card.kind!r}, not a refiner")
         path = getattr(backend, "execution_path", None)
         if backend is None:
-            path, backend = build_refiner_backend(card, module, execution_path, device, compile_cache_dir)
+            path, backend = build_refiner_backend(card, module, execution_path, device, compile_cache_dir, model_dir)
         if isinstance(base, (str, os.PathLike)):
             base_dir = resolve_model_dir(None if base == "default" else base, "base", repository)
             base_module, base_card = load_checkpoint(base_dir, device=device)

@@ -271,10 +271,12 @@ class ModelRepository:
 
             loaded = self.models[refiner]
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
-            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), loaded.card, self.device)
+            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), loaded.card, self.device,
+                                 loaded.directory)
             if EXECUTION_PATHS.get(path).compiles:
                 self._use_compile_cache()  # a bad directory: a RepositoryError naming the setting
-            path, backend = build_refiner_backend(loaded.card, loaded.module, path, self.device, self.compile_cache_dir)
+            path, backend = build_refiner_backend(loaded.card, loaded.module, path, self.device, self.compile_cache_dir,
+                                                  loaded.directory)
             if self.device == "cpu" and self.execution_path == "auto":
                 from models.backends.paths import native_bf16
 

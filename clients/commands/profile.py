@@ -112,43 +112,10 @@ class PeakRSS:
 
 
 def nominal_gflop(model: torch.nn.Module, grid: tuple[int, int, int]) -> float:
-    """GFLOP of one dense forward of ``model`` at ``grid``: 2 x multiply-accumulates of every Conv3d,
-    ConvTranspose3d and Linear outside the sparse LiDAR encoder, plus the encoder's dense 1x1x1
-    projections (as the official network evaluates them). Counted by hooks on one forward at the
-    smallest valid grid and scaled by the voxel ratio (every level scales by the same factor)."""
-    from torch import nn
+    """The refiner's nominal dense GFLOP per forward at ``grid`` (:func:`models.flops.nominal_refiner_gflop`)."""
+    from models.flops import nominal_refiner_gflop
 
-    divisor = model.config.grid_divisor
-    small = (divisor, divisor, divisor)
-    macs = {"scaled": 0.0, "fixed": 0.0}
-
-    def hook(module, inputs, output):
-        if isinstance(module, nn.Linear):
-            macs["fixed"] += module.in_features * module.out_features * output.shape[0]
-            return
-        k = int(np.prod(module.kernel_size))
-        if isinstance(module, nn.ConvTranspose3d):
-            per_out = module.in_channels * k / int(np.prod(module.stride))  # taps landing on an output voxel
-        else:
-            per_out = module.in_channels * k / module.groups
-        macs["scaled"] += output.numel() * per_out
-
-    handles = [m.register_forward_hook(hook) for name, m in model.named_modules()
-               if isinstance(m, (nn.Conv3d, nn.ConvTranspose3d, nn.Linear))
-               and (not name.startswith("lidar_encoder.") or name.split(".")[-1].startswith("proj"))]
-    try:
-        from models.fidelity import denoiser_inputs
-
-        base = np.zeros(small, dtype=np.uint8)
-        occupancy = np.zeros(small, dtype=bool)
-        occupancy[0, 0, 0] = True
-        with torch.inference_mode():
-            model(*denoiser_inputs(base, occupancy, model.config.num_classes))
-    finally:
-        for h in handles:
-            h.remove()
-    ratio = (grid[0] * grid[1] * grid[2]) / float(np.prod(small))
-    return 2.0 * (macs["scaled"] * ratio + macs["fixed"]) / 1e9
+    return nominal_refiner_gflop(model, grid)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -226,6 +193,11 @@ def weights_sha256_of(weights: str | None) -> str | None:
     from models.fidelity import card_weights_sha256
 
     return card_weights_sha256(ModelCard.read(Path(weights)))
+
+
+def _model_dir(weights: str | None) -> Path | None:
+    """The model directory of ``weights`` (where its gate record lives), None for a single file."""
+    return Path(weights) if weights and Path(weights).is_dir() else None
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -325,11 +297,12 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
             "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
         })
     sha256 = weights_sha256_of(weights) if weights and not widen_from else None
-    gates = load_gate_results(model_name, weights_sha256=sha256)
+    gates = load_gate_results(model_name, weights_sha256=sha256, model_dir=_model_dir(weights) if sha256 else None)
     allowed = [r for r in rows if "error" not in r and (
         gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))]
     return {
-        "default": select_default_path(device, model=model_name, weights_sha256=sha256),
+        "default": select_default_path(device, model=model_name, weights_sha256=sha256,
+                                       model_dir=_model_dir(weights) if sha256 else None),
         # what this run's times say the default should be (SPEED_ORDER is kept in line with it)
         "fastest_allowed": min(allowed, key=lambda r: r["seconds"])["name"] if allowed else None,
         "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
@@ -383,7 +356,9 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
         except Exception as exc:
             log.warning("path %s unavailable for the gate: %s", name, exc)
     results = run_gate(backends, build_backend(reference, model, "cpu"), scenes)
-    path = save_gate_results(key, results, weights_id, scenes, grid, weights_sha256=sha256)
+    # beside the weights when they come from a model directory; a configuration's own record otherwise
+    path = save_gate_results(key, results, weights_id, scenes, grid, weights_sha256=sha256,
+                             model_dir=_model_dir(weights) if sha256 else None)
     log.info("gate results for %s written to %s", key, path)
     return json.loads(path.read_text())
 

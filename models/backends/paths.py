@@ -306,11 +306,11 @@ for _path in (
 
 REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 
-# Fastest first, as measured on this kind of machine (docs/performance.md; `gssc profile` re-measures).
+# Fastest first, as measured on this kind of machine (docs/perf/log.md; `gssc profile` re-measures).
 # The CPU order holds where the CPU computes bfloat16 natively (AVX-512-BF16 or AMX: the Xeon the gates
-# and profiles of docs/performance.md were taken on). Elsewhere (AVX2 only, e.g. AMD Zen 3) oneDNN
-# emulates bfloat16 and every bf16 path is far slower than float32 (compile_bf16 took 122 s per
-# full-grid forward against eager float32's 4.3 s on an EPYC with AVX2): the automatic selection then
+# and profiles of docs/perf/log.md were taken on). Elsewhere (AVX2 only, e.g. AMD Zen 3) oneDNN
+# emulates bfloat16 and every bf16 path is far slower than float32 (fast_bf16 took 120.9 s per
+# full-grid forward against eager float32's 6.5 s on an EPYC with AVX2): the automatic selection then
 # skips them (see :func:`native_bf16`), and they stay available by name.
 SPEED_ORDER = {
     "cpu": ["compile_bf16", "fast_bf16_compile", "fast_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
@@ -346,7 +346,7 @@ def paths_for(device: str) -> list[str]:
 
 def select_default_path(device: str = "cpu", model: str | None = None, gate_results: dict | None = None,
                         speed_order: list[str] | None = None, weights_sha256: str | None = None,
-                        native_bf16_cpu: bool | None = None) -> str:
+                        native_bf16_cpu: bool | None = None, model_dir=None) -> str:
     """The fastest path for ``device`` that is available and allowed for ``model``.
 
     Allowed: an exact float32 path (:func:`is_exact`) unless a stored gate result says it failed; any
@@ -361,7 +361,7 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     if gate_results is None:
         from models.fidelity import load_gate_results
 
-        gate_results = load_gate_results(model, weights_sha256=weights_sha256) if model else {}
+        gate_results = load_gate_results(model, weights_sha256=weights_sha256, model_dir=model_dir) if model else {}
     if kind == "cpu" and native_bf16_cpu is None:
         native_bf16_cpu = native_bf16()[0]
     for name in speed_order or SPEED_ORDER.get(kind, []):
@@ -382,14 +382,16 @@ def select_default_path(device: str = "cpu", model: str | None = None, gate_resu
     return REFERENCE_PATH.get(kind, "eager")
 
 
-def path_for_card(name: str, card: Any, device: str = "cpu") -> str:
-    """The concrete path setting ``name`` means for the refiner of model card ``card``: ``auto`` is
-    :func:`select_default_path` by the card's name and the sha256 of the weights ``load_checkpoint``
-    loads (so only a gate measured on these weights counts); any other name must be registered."""
+def path_for_card(name: str, card: Any, device: str = "cpu", model_dir=None) -> str:
+    """The concrete path setting ``name`` means for the refiner of model card ``card`` (loaded from
+    ``model_dir``, whose ``gate.json`` holds its gate): ``auto`` is :func:`select_default_path` by the
+    card's name and the sha256 of the weights ``load_checkpoint`` loads (so only a gate measured on these
+    weights counts); any other name must be registered."""
     if name == AUTO:
         from models.fidelity import card_weights_sha256
 
-        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card))
+        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card),
+                                   model_dir=model_dir)
     if name not in EXECUTION_PATHS:
         raise ValueError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or {AUTO}")
     return name

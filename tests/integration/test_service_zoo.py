@@ -30,12 +30,15 @@ def test_bundled_deployment_loads_with_its_named_defaults():
 
 def test_auto_execution_path_uses_the_refiners_own_gate():
     # GSSC_EXECUTION_PATH=auto: the bundled refiner gets the path its stored fidelity gate allows
-    # (models/configs/fidelity/<card name>.json), not the gate-less default of its config
+    # (gate.json beside its weights, when it has one), not the gate-less default of its config
     from models.backends.paths import select_default_path
+    from models.fidelity import card_weights_sha256
 
     repository = ModelRepository(None, grid_shape=GRID_SHAPE, execution_path="auto")
     repository.load()
     refiner = repository.default_refiner
-    expected = select_default_path("cpu", model=repository.models[refiner].card.name)
+    loaded = repository.models[refiner]
+    expected = select_default_path("cpu", model=loaded.card.name, weights_sha256=card_weights_sha256(loaded.card),
+                                   model_dir=loaded.directory)
     backend = repository.pipeline(refiner, repository.default_base).refiner  # compiled lazily, not run here
     assert expected != "eager" and backend.name.endswith(expected), (expected, backend.name)

@@ -110,3 +110,22 @@ def test_from_pretrained_names_the_problem(tmp_path):
     assert pipe.card.name == REFINER_NAME and pipe.model_dir == repo / REFINER_NAME and pipe.base is not None
     out = pipe(occupancy=np.zeros(SMALL_GRID, dtype=bool), steps=1)
     assert out.labels.shape == SMALL_GRID
+
+
+def test_the_gate_record_travels_with_the_weights(tmp_path):
+    """auto reads ``gate.json`` beside the refiner's weights: a repository that carries a record failing
+    ``fast_compile`` gets the next exact path; the same weights without it get ``fast_compile``."""
+    import shutil
+
+    from models.checkpoints import ModelCard
+    from models.fidelity import GATE_FILE, PathResult, card_weights_sha256, save_gate_results
+
+    gated = build_tiny_repository(tmp_path / "gated")
+    plain = tmp_path / "plain"
+    shutil.copytree(gated, plain)
+    card = ModelCard.read(gated / REFINER_NAME)
+    path = save_gate_results(card.name, {"fast_compile": PathResult(passed=False, agreement=0.5)}, "test weights",
+                             [], SMALL_GRID, weights_sha256=card_weights_sha256(card), model_dir=gated / REFINER_NAME)
+    assert path == gated / REFINER_NAME / GATE_FILE
+    assert RefinementPipeline.from_pretrained(repository=gated).execution_path == "fast"
+    assert RefinementPipeline.from_pretrained(repository=plain).execution_path == "fast_compile"

@@ -62,7 +62,8 @@ def test_writes_raw_ids_of_the_refined_labels(dataset):
     base_train = RAW_TO_TRAIN[read_labels(tmp / "base" / "sequences" / seq / "predictions" / f"{fid}.label")]
     out_raw = read_labels(tmp / "out" / "sequences" / seq / "predictions" / f"{fid}.label")
     occ = base_train > 0
-    # raw ids per SPEC §3's inverse map: train 9 (road) + 1 = 10 (parking) -> raw 44; 13 + 1 -> 14 (fence) -> 51
+    # raw ids per the inverse map (docs/method.md, "Label map"): train 9 (road) + 1 = 10 (parking) -> raw 44;
+    # 13 + 1 -> 14 (fence) -> 51
     assert set(np.unique(out_raw[occ])) <= {11, 44, 51}
     assert (out_raw[~occ] == 0).all()  # the stand-in leaves voxels outside the sweep empty
     assert not list((tmp / "out").rglob("*.tmp"))
@@ -174,20 +175,23 @@ def test_execution_path_resolution_follows_the_stored_gate(monkeypatch):
     from clients.refine import default_execution_path, refiner_identity, resolve_execution_path
     from models.backends.paths import EXECUTION_PATHS
     from models.checkpoints import ModelCard
-    from models.deployment import LEGACY_DIR, ZOO_DIR
+    from models.deployment import LEGACY_DIR
 
-    gate = json.loads((ZOO_DIR.parent / "configs" / "fidelity" / "s2d2-tiny-ps3-demo.json").read_text())["paths"]
-    card = ModelCard.read(LEGACY_DIR / "s2d2-tiny-ps3-demo")
+    model_dir = LEGACY_DIR / "s2d2-tiny-ps3-demo"
+    gate = json.loads((model_dir / "gate.json").read_text())["paths"]  # the record beside the weights
+    card = ModelCard.read(model_dir)
     # as on a CPU with native bfloat16, where the gated bf16 paths are the fastest
     monkeypatch.setattr(paths, "native_bf16", lambda: (True, "native bfloat16 (test)"))
-    chosen = resolve_execution_path("auto", card, "cpu")
+    chosen = resolve_execution_path("auto", card, "cpu", model_dir)
     assert chosen != "eager" and gate[chosen]["passed"] and EXECUTION_PATHS.get(chosen).compute_dtype == torch.bfloat16
+    # the same weights elsewhere, without their record: no gate speaks for them
+    assert EXECUTION_PATHS.get(resolve_execution_path("auto", card, "cpu")).compute_dtype == torch.float32
     # the same name with other weights (say, retrained): the stored gate does not speak for them
     retrained = SimpleNamespace(name=card.name, files={k: "0" * 64 for k in card.files})
-    assert resolve_execution_path("auto", retrained, "cpu") != chosen
+    assert resolve_execution_path("auto", retrained, "cpu", model_dir) != chosen
     # a CPU that emulates bfloat16: an exact float32 path, gate or not
     monkeypatch.setattr(paths, "native_bf16", lambda: (False, "no native bfloat16 (test)"))
-    assert EXECUTION_PATHS.get(resolve_execution_path("auto", card, "cpu")).compute_dtype == torch.float32
+    assert EXECUTION_PATHS.get(resolve_execution_path("auto", card, "cpu", model_dir)).compute_dtype == torch.float32
 
     ungated = resolve_execution_path("auto", SimpleNamespace(name="no-gate-stored-for-this"), "cpu")
     # never a reduced-precision path without a gate result
