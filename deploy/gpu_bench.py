@@ -30,7 +30,10 @@ sys.path.insert(0, str(REPO))
 
 import torch  # noqa: E402
 
-GPU_PATHS = ["cuda_fp32", "cuda_fp16_graph", "cuda_bf16_graph", "cuda_fast_bf16", "ort_cuda", "ort_tensorrt"]
+from models.backends.paths import REFERENCE_PATH, paths_for  # noqa: E402
+
+# every declared CUDA path, the float32 reference first
+GPU_PATHS = [REFERENCE_PATH["cuda"]] + [p for p in paths_for("cuda") if p != REFERENCE_PATH["cuda"]]
 DRY_RUN_PATHS = ["eager", "fast", "channels_last"]  # CPU stand-ins, eager float32 first (the reference)
 DEVICE = "cuda"
 

@@ -18,6 +18,8 @@ import yaml
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
+from models.tta import TTA_MODES
+
 ENV_PREFIX = "GSSC_"
 CONFIG_FILE_ENV = "GSSC_CONFIG_FILE"
 MIB = 1 << 20
@@ -46,7 +48,7 @@ class ServiceSettings(BaseSettings):
         (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share")
     default_steps: int = Field(1, ge=1, le=100, description="refiner steps N when a request names none")
     max_steps: int = Field(100, ge=1, le=100, description="largest N a request may ask for")
-    default_tta: Literal["none", "d4"] = Field("none", description="test-time augmentation when a request names none")
+    default_tta: Literal[TTA_MODES] = Field("none", description="test-time augmentation when a request names none")
     warmup_runs: int = Field(1, ge=0, description="dummy forwards per model before the service reports ready")
     compile_cache_dir: Path | None = Field(
         None, description="persistent torch.compile (inductor) cache of the compiling execution paths; None = "

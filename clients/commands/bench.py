@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.errors import UsageError
+from models.tta import TTA_MODES
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--rate", type=float, default=None, help="open loop: requests per second (default: closed loop)")
     p.add_argument("--model", default=None, help="refiner name (default: the server's)")
     p.add_argument("--steps", type=int, default=None, help="refiner steps N")
-    p.add_argument("--tta", default=None, choices=("none", "d4"))
+    p.add_argument("--tta", default=None, choices=TTA_MODES)
     p.add_argument("--sweep", type=Path, nargs="+", help="packed sweep file(s) voxels/NNNNNN.bin to send")
     p.add_argument("--dataset", type=Path, help="send the sweeps of this SemanticKITTI root instead (--split)")
     p.add_argument("--split", default="valid", help="split of --dataset (default valid)")

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from clients.errors import UsageError
+from models.flops import CONV_TYPES, count_macs
 
 logger = logging.getLogger(__name__)
 
@@ -105,40 +106,6 @@ def parameter_summary(module: nn.Module) -> dict:
         "per_module": per_module,
     }
 
-
-CONV_TYPES = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
-
-
-def count_macs(module: nn.Module, run, layer_types: tuple = CONV_TYPES + (nn.Linear,)) -> dict[str, int]:
-    """Multiply-accumulates per top-level module of every layer of ``layer_types`` (Conv/ConvTranspose/
-    Linear) during ``run()``."""
-    macs: dict[str, int] = {}
-    handles = []
-
-    def hook_for(top: str):
-        def hook(layer, inputs, output):
-            x = inputs[0]
-            if isinstance(layer, nn.Linear):
-                n = output.numel() * layer.in_features
-            elif isinstance(layer, (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)):
-                kernel = int(torch.tensor(layer.kernel_size).prod())
-                n = x.numel() * (layer.out_channels // layer.groups) * kernel
-            else:
-                kernel = int(torch.tensor(layer.kernel_size).prod())
-                n = output.numel() * (layer.in_channels // layer.groups) * kernel
-            macs[top] = macs.get(top, 0) + int(n)
-        return hook
-
-    for name, layer in module.named_modules():
-        if isinstance(layer, layer_types):
-            handles.append(layer.register_forward_hook(hook_for(name.split(".", 1)[0] or name)))
-    try:
-        with torch.no_grad():
-            run()
-    finally:
-        for h in handles:
-            h.remove()
-    return macs
 
 
 def _small_grid(grid, divisor: int) -> tuple[int, int, int]:

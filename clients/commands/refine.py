@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from clients.errors import UsageError
+from models.tta import TTA_MODES
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +35,7 @@ def add_parser(subparsers) -> None:
                    help="refiner: a checkpoint directory or a name in --model-repo (default: deployment.json's refiner)")
     p.add_argument("--model-repo", type=Path, default=None, help="model repository (default: the bundled models/zoo)")
     p.add_argument("--steps", type=int, default=1, help="correction steps N (default 1)")
-    p.add_argument("--tta", default="none", choices=("none", "d4"), help="test-time augmentation (default none)")
+    p.add_argument("--tta", default="none", choices=TTA_MODES, help="test-time augmentation (default none)")
     p.add_argument("--bev", default="base", choices=("base", "zero"),
                    help="the refiner's BEV condition: base = derived from the base prediction (default, the documented "
                    "rule), zero = all zeros, as the official no-TTA script scripts/infer.py conditions (docs/bases.md)")

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from models.metrics import SSCConfusion, dw_iou, dw_vru_iou
 from models.outputs import encode_labels
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
+from models.tta import TTA_MODES
 from service import codecs
 from service.codecs import DecodedInput
 from service.errors import BadInput, UnprocessableInput
@@ -60,7 +61,7 @@ class CompleteJSONRequest(BaseModel):
     model: str | None = None
     base: str | None = None
     steps: int | None = Field(None, ge=0, le=100)
-    tta: Literal["none", "d4"] | None = None
+    tta: Literal[TTA_MODES] | None = None
     bev: Literal["base", "zero"] | None = None
     outputs: list[str] | None = None
     encoding: Literal["train", "raw"] | None = None
@@ -159,7 +160,7 @@ async def complete(
     model: Annotated[str | None, Query(description="refiner name (GET /v1/models); default from deployment.json")] = None,
     base: Annotated[str | None, Query(description="base name, or 'client' with a base prediction in the body")] = None,
     steps: Annotated[int | None, Query(ge=0, le=100, description="refiner steps N (0 = base only)")] = None,
-    tta: Annotated[Literal["none", "d4"] | None, Query(description="test-time augmentation")] = None,
+    tta: Annotated[Literal[TTA_MODES] | None, Query(description="test-time augmentation")] = None,
     bev: Annotated[Literal["base", "zero"] | None, Query(
         description="the refiner's BEV condition: base (derived from the base, the default) or zero (all zeros, as "
                     "the official no-TTA script conditions)")] = None,
@@ -230,8 +231,8 @@ async def list_models(state: State) -> dict:
              openapi_extra={"requestBody": {"content": {"application/json": {
                  "schema": EvaluateRequest.model_json_schema()}}, "required": True}})
 async def evaluate(request: Request, state: State) -> JSONResponse:
-    """Per-frame IoU, mIoU, completion IoU and DW-IoU (SPEC §4-5) of the refined labels. Scores
-    are percent; DW values use the measured end-to-end rate."""
+    """Per-frame IoU, mIoU, completion IoU and DW-IoU (docs/method.md, "Official scoring", "Metrics
+    (DW-IoU)") of the refined labels. Scores are percent; DW values use the measured end-to-end rate."""
     started = time.monotonic()
     body, _ = await read_body(request, state)
     req = _validate(EvaluateRequest, parse_json_object(body, "/v1/evaluate"))

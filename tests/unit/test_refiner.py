@@ -1,5 +1,5 @@
 """The S2D2 denoiser: configuration, shapes, input checks, the timestep embedding, and the gather-based
-sparse LiDAR encoder against a brute-force masked dense reference (SPEC §6.1)."""
+sparse LiDAR encoder against a brute-force masked dense reference (docs/method.md, "The S2D2 denoiser")."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def test_config_rejects_inconsistent_values():
 def test_full_config_counts():
     model = S2D2Denoiser("s2d2-full")
     state = model.state_dict()
-    assert sum(p.numel() for p in model.parameters()) == 34_714_724  # SPEC §6.1
+    assert sum(p.numel() for p in model.parameters()) == 34_714_724  # docs/method.md, "The S2D2 denoiser"
     assert len(state) == 278
     assert sum(1 for _ in model.parameters()) == 233
     assert sum(1 for _ in model.buffers()) == 45
@@ -217,8 +217,9 @@ def test_describe_full_reports_the_official_counts(capsys):
 
 
 def test_describe_flops_scaling_equals_a_direct_count():
-    from clients.commands.describe import count_macs, refiner_flops
+    from clients.commands.describe import refiner_flops
     from models.checkpoints import example_inputs
+    from models.flops import count_macs
 
     model = S2D2Denoiser("s2d2-tiny").eval()
     scaled = refiner_flops(model, (32, 32, 32), 0.01)
@@ -243,7 +244,7 @@ def test_describe_registered_base_architecture(capsys):
         pytest.skip("the LMSCNet base is not registered in this checkout")
     assert main(["describe", "lmscnet", "--json", "--no-flops"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["parameters"] == 393_128  # SPEC §9
+    assert report["parameters"] == 393_128  # docs/method.md, "Bases"
 
 
 def test_describe_unknown_name_lists_known_ones(capsys):
