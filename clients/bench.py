@@ -17,7 +17,7 @@ per answered request (base, BEV, refiner steps, TTA from ``/metrics``) and ``ove
 mean client latency beyond it as a ratio to it: what the protocol, queueing and coding add. Figures: latency
 p50/p95/p99 of the answered (200) requests, throughput, status counts, the per-stage mean latency
 from the increase of ``gssc_stage_latency_seconds_{sum,count}`` over the run, and DW-VRU-IoU
-(SPEC §5) from the refiner card's validated VRU IoUs at the measured throughput.
+(docs/method.md, "Metrics (DW-IoU)") from the refiner card's validated VRU IoUs at the measured throughput.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Leaderboard submission zips (SPEC §2): writing one and checking it against the validator's rules.
+"""Leaderboard submission zips: writing one and checking it against the validator's rules
+(docs/method.md, "Grid and files").
 
 The SemanticKITTI SSC leaderboard's validator accepts a zip with explicit directory entries
 ``sequences/``, ``sequences/XX/`` and ``sequences/XX/predictions/`` for every sequence of the split,

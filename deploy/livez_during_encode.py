@@ -1,6 +1,6 @@
 """/livez latency while the service encodes a large JSON answer, before and after the off-loop encoding.
 
-Issue 18 measured /livez at 1.3 s while a 44 MB JSON-output answer was encoded: the OIP JSON tensors
+Before the off-loop encoding /livez took 1.3 s while a 44 MB JSON-output answer was encoded: the OIP JSON tensors
 (``tolist()``) and the JSON serialisation ran on the event loop. This starts two real uvicorn
 processes (``uvicorn --factory service.app:create_app``) on the same tiny full-grid repository (random weights, eager, one torch thread):
 

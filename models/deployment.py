@@ -9,8 +9,8 @@ import json
 from pathlib import Path
 
 ZOO_DIR = Path(__file__).resolve().parent / "zoo"
-# Earlier bundled models kept for the measurements made with them (docs/performance.md, the fidelity
-# gates of models/configs/fidelity): loadable by directory, never a default.
+# Earlier bundled models kept for the measurements made with them (docs/perf/log.md; a gate record
+# beside the weights): loadable by directory, never a default.
 LEGACY_DIR = Path(__file__).resolve().parent / "legacy"
 DEPLOYMENT_FILE = "deployment.json"
 

@@ -108,7 +108,7 @@ def bev_topmost(labels):
 
 
 # ---------------------------------------------------------------------------------------------
-# The D4 group acting on the x-y plane (SPEC §6): element e in 0..7 is
+# The D4 group acting on the x-y plane (docs/method.md, "D4 test-time augmentation"): element e in 0..7 is
 # flip x if e & 1, then flip y if e & 2, then rot90 in the x-y plane if e & 4. z never changes.
 
 D4_NAMES: tuple[str, ...] = (

@@ -1,5 +1,6 @@
-"""SSC scoring exactly as the official SemanticKITTI ``evaluate_completion.py`` (SPEC §4), plus the
-project's extra metrics: VRU-IoU, SC-mIoU (configurable hazard tiers) and DW-IoU (SPEC §5).
+"""SSC scoring exactly as the official SemanticKITTI ``evaluate_completion.py`` (docs/method.md,
+"Official scoring"), plus the project's extra metrics: VRU-IoU, SC-mIoU (configurable hazard tiers) and
+DW-IoU (docs/method.md, "Metrics (DW-IoU)").
 
 Official semantics, in short:
 
@@ -368,7 +369,7 @@ def sc_miou(per_class_iou, tiers: Sequence[SCTier] = DEFAULT_SC_TIERS) -> float:
 
 
 # ---------------------------------------------------------------------------------------------
-# DW-IoU (SPEC §5)
+# DW-IoU (docs/method.md, "Metrics (DW-IoU)")
 
 
 def dw_iou(iou, rate_fps: float, window_s: float = 1.0):

@@ -1,5 +1,5 @@
 """SemanticKITTI formats: packed-bit grids, uint16 voxel labels, velodyne scans, point labels,
-the label maps of the dataset (SPEC §3), colours, the official splits and a dataset walker.
+the label maps of the dataset (docs/method.md, "Label map"), colours, the official splits and a dataset walker.
 
 Grids are numpy arrays indexed ``[x, y, z]`` with shape ``GRID_SHAPE`` (C order, z fastest).
 Packed-bit files store one bit per voxel, most significant bit first (numpy's default bit order).
@@ -31,7 +31,7 @@ CLASS_NAMES: tuple[str, ...] = (
 )
 VRU_CLASSES: tuple[int, ...] = (6, 7, 8)
 
-# raw id -> (name, train id or None for "ignore", BGR colour), as in semantic-kitti.yaml (SPEC §3).
+# raw id -> (name, train id or None for "ignore", BGR colour), as in semantic-kitti.yaml (docs/method.md, "Label map").
 RAW_CLASSES: dict[int, tuple[str, int | None, tuple[int, int, int]]] = {
     0: ("unlabeled", 0, (0, 0, 0)),
     1: ("outlier", None, (0, 0, 255)),
@@ -187,7 +187,7 @@ def read_labels(path: str | os.PathLike, *, strict: bool = False) -> np.ndarray:
 
 def check_raw_ids(raw: np.ndarray, *, source: str = "labels") -> None:
     """Raise :class:`FormatError` naming ``source`` and the ids if ``raw`` holds ids that are not
-    SemanticKITTI raw ids (SPEC §3)."""
+    SemanticKITTI raw ids (docs/method.md, "Label map")."""
     present = np.unique(np.asarray(raw))
     unknown = [int(v) for v in present if int(v) not in KNOWN_RAW_IDS]
     if unknown:

@@ -1,8 +1,8 @@
-"""D4 test-time augmentation (SPEC §6): the 8 views {identity, flip x, flip y, flip both} x {no
-rotation, rot90 in the x-y plane}, z never flipped. Each view transforms the base labels and the LiDAR
-grid, re-derives the BEV from the transformed base, runs the sampler, and maps the probabilities back
-(rotate back first, then un-flip y, then un-flip x). The fused result is the average of the views'
-probability grids."""
+"""D4 test-time augmentation (docs/method.md, "D4 test-time augmentation"): the 8 views {identity, flip
+x, flip y, flip both} x {no rotation, rot90 in the x-y plane}, z never flipped. Each view transforms the
+base labels and the LiDAR grid, re-derives the BEV from the transformed base, runs the sampler, and maps
+the probabilities back (rotate back first, then un-flip y, then un-flip x). The fused result is the
+average of the views' probability grids."""
 
 from __future__ import annotations
 

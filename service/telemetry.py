@@ -9,7 +9,7 @@
 - ``gssc_end_to_end_fps``: the rolling end-to-end rate, 1 / mean total latency of the last
   ``window`` answered inference requests (the rate one sensor stream gets when it sends its next
   sweep as soon as the previous answer arrives);
-- ``gssc_dw_vru_iou{model,window_s}``: DW-VRU-IoU (SPEC §5, a fraction) from the model card's
+- ``gssc_dw_vru_iou{model,window_s}``: DW-VRU-IoU (a fraction, docs/method.md, "Metrics (DW-IoU)") from the model card's
   validated person / bicyclist / motorcyclist IoUs at that rate, per reaction window;
 - ``gssc_validated_vru_iou{model,class_name}``: those validated IoUs (fractions) themselves.
 

@@ -74,8 +74,9 @@ def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
 
 
 def validator_problems(zip_path: Path, expected: dict[str, list[str]]) -> list[str]:
-    """SPEC §2: explicit entries sequences/, sequences/11/..21/ and each predictions/; one
-    4,194,304-byte file per test frame; nothing else but an optional description.txt."""
+    """The validator's rules (docs/method.md, "Grid and files"): explicit entries sequences/,
+    sequences/11/..21/ and each predictions/; one 4,194,304-byte file per test frame; nothing else but an
+    optional description.txt."""
     problems = []
     with zipfile.ZipFile(zip_path) as zf:
         infos = {i.filename: i for i in zf.infolist()}

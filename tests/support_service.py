@@ -2,8 +2,9 @@
 
 The models here have RANDOM weights: they exercise the real loading, pipeline and HTTP paths, they
 are not trained models and their outputs mean nothing. Their cards say so in ``notes``. The
-fixture card of the refiner carries the per-class VRU IoUs of the paper's Table VIII (S2D2, SPEC §5)
-under ``metrics``, labelled as fixture values, so the DW-VRU-IoU telemetry has numbers to work with.
+fixture card of the refiner carries the per-class VRU IoUs of the paper's Table VIII (S2D2;
+docs/method.md, "Metrics (DW-IoU)") under ``metrics``, labelled as fixture values, so the DW-VRU-IoU
+telemetry has numbers to work with.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ SMALL_GRID = (32, 32, 16)
 FULL_GRID = (256, 256, 32)
 BASE_NAME = "lmscnet-test"
 REFINER_NAME = "s2d2-test"
-# Table VIII of the paper (SPEC §5): S2D2 N=1 per-class VRU IoUs, percent.
+# Table VIII of the paper (docs/method.md, "Metrics (DW-IoU)"): S2D2 N=1 per-class VRU IoUs, percent.
 FIXTURE_VRU_IOU_PERCENT = {"person": 23.2, "bicyclist": 23.3, "motorcyclist": 12.4}
 RANDOM_WEIGHTS_NOTE = "random weights for tests; not a trained model"
 # The narrowest S2D2 the config allows (about 10k parameters): same topology, so the full grid stays
@@ -53,7 +54,7 @@ def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *
     save_checkpoint(root / REFINER_NAME, refiner, ModelCard(
         name=REFINER_NAME, kind="refiner", architecture="s2d2", config=refiner_config, grid=grid,
         class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
-        metrics={"per_class": per_class, "data": "fixture values (SPEC §5 Table VIII), not measured on these weights"},
+        metrics={"per_class": per_class, "data": "fixture values (the paper's Table VIII), not measured on these weights"},
         notes=RANDOM_WEIGHTS_NOTE))
     (root / "deployment.json").write_text(json.dumps({"base": BASE_NAME, "refiner": REFINER_NAME}) + "\n")
     return root

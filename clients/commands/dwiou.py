@@ -1,4 +1,5 @@
-"""`gssc dwiou`: deployment-weighted VRU IoU, DW-IoU_c = 1 - (1 - IoU_c)^(R * T_w) (SPEC §5)."""
+"""`gssc dwiou`: deployment-weighted VRU IoU, DW-IoU_c = 1 - (1 - IoU_c)^(R * T_w)
+(docs/method.md, "Metrics (DW-IoU)")."""
 
 from __future__ import annotations
 

@@ -15,8 +15,8 @@
     expanded) ``+ conv(delta_k)`` with ``delta_k = W_proj x_k`` non-zero only at the active sites
     (~0.6 % of L0). The sparse conv is evaluated in scatter form: ``[N, C] @ [C, 27*C_out]`` and an
     index-add into the block's activations.
-(c) **Time.** The time embedding and every block's ``(scale, shift)`` are cached per timestep tuple, and
-    GroupNorm2's affine is folded into the time modulation:
+(c) **Time.** The time embedding and every block's ``(scale, shift)`` are computed once per step (a few
+    small matrix products), with GroupNorm2's affine folded into the time modulation:
     ``w*(g*n + beta) + b = (w*g)*n + (w*beta + b)``.
 (d) **Per-request conditioning once.** Everything that depends only on ``(x_src, bev, lidar)`` (the BEV
     ZProfiles and their projections, the LiDAR corrections, ``ssc_embed(x_src)``) is computed once per
@@ -29,7 +29,7 @@ copied here.
 
 The dense convs run in ``compute_dtype`` (float32 or bfloat16) and channels-last 3D. In bfloat16 a
 stride-2 Conv3d whose output's last dimension is 1 runs in float32: oneDNN's AMX kernel returns garbage
-there (SPEC §10; see :func:`conv3d_guarded`).
+there (docs/method.md, "bfloat16 on CPU"; see :func:`conv3d_guarded`).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ CHANNELS_LAST = torch.channels_last_3d
 
 def onednn_bf16_hazard(dtype: torch.dtype, stride, out_last_dim: int) -> bool:
     """True where oneDNN's bf16 AMX Conv3d kernel is known to return garbage: bfloat16, a stride > 1
-    and an output whose last spatial dimension is 1 (SPEC §10)."""
+    and an output whose last spatial dimension is 1 (docs/method.md, "bfloat16 on CPU")."""
     strided = any(s > 1 for s in (stride if isinstance(stride, (tuple, list)) else (stride,)))
     return dtype == torch.bfloat16 and strided and out_last_dim == 1
 

@@ -1,8 +1,8 @@
 """Measured compute peaks of this machine: a large matmul and a large Conv3d, fp32 and bf16.
 
 The profile reports each execution path's achieved GFLOP/s as a fraction of these, measured in the same
-run (the machine's speed drifts, SPEC §10). Each figure is the best of a few repetitions (a peak, not a
-typical value), in GFLOP/s = 2 * multiply-accumulates / seconds / 1e9.
+run (the machine's speed drifts: docs/method.md, "Timing on CPU"). Each figure is the best of a few
+repetitions (a peak, not a typical value), in GFLOP/s = 2 * multiply-accumulates / seconds / 1e9.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""SGSC: semantic scene completion from noise (SPEC §7) with the shared S2D2 denoiser architecture.
+"""SGSC: semantic scene completion from noise (docs/method.md, "SGSC") with the shared S2D2 denoiser architecture.
 
 Multinomial diffusion (Hoogeboom et al.) over the 20 classes: the source is uniform 1/K, the state
 starts as a one-hot draw from uniform, and for every timestep t = T-1 .. 0 (T = 100 network
@@ -74,7 +74,8 @@ class SGSCOutput:
 class SGSC(SSCBase):
     """Completion from noise. ``config``: ``denoiser`` (a RefinerConfig dict or preset name; ``{}``
     = the official headline architecture), ``bev_width`` (64), ``grid`` ((256, 256, 32)),
-    ``schedule`` (DiffusionSchedule keyword arguments; defaults = SPEC §6's schedule, T = 100).
+    ``schedule`` (DiffusionSchedule keyword arguments; defaults = the schedule of docs/method.md,
+    "Discrete diffusion", T = 100).
 
     ``sample(occupancy [B,1,X,Y,Z], seed=0, num_steps=None) -> SGSCOutput``: ``num_steps=None``
     visits every timestep (T network evaluations); fewer steps use the scheduler's jump posterior.

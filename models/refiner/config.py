@@ -1,4 +1,5 @@
-"""Configuration of the S2D2 denoiser (SPEC §6.1): every width, depth, group count and embedding size.
+"""Configuration of the S2D2 denoiser (docs/method.md, "The S2D2 denoiser"): every width, depth, group
+count and embedding size.
 
 A different width or depth is a config change, not a code change. ``RefinerConfig.to_dict()`` is what a
 model card stores; ``RefinerConfig.from_dict()`` rebuilds it (unknown keys raise).

@@ -1,4 +1,5 @@
-"""The sparse LiDAR encoder of the S2D2 denoiser (SPEC §6.1; reference/gssc_s2d2_state_dict.md).
+"""The sparse LiDAR encoder of the S2D2 denoiser (docs/method.md, "The S2D2 denoiser";
+reference/gssc_s2d2_state_dict.md).
 
 Submanifold sparse convolutions over the occupied voxels of one sweep, BatchNorm1d and ReLU on the
 active-site features only, stride-2 regular sparse convolutions between levels (the active set dilates

@@ -1,5 +1,5 @@
 """The S2D2 denoiser: a dense 3D U-Net conditioned on the state, the base prediction, the BEV map, the
-LiDAR sweep and the timestep (SPEC §6.1; module names, order and data flow follow
+LiDAR sweep and the timestep (docs/method.md, "The S2D2 denoiser"; module names, order and data flow follow
 reference/gssc_s2d2_state_dict.md exactly, so the official checkpoint loads with strict key matching).
 
 The network's ``forward`` is one denoiser evaluation: no loop, no schedule. It is

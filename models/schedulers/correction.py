@@ -1,5 +1,6 @@
-"""The S2D2 correction sampler (SPEC §6) as a diffusers-style scheduler: ``set_timesteps(N)`` then
-``step(model_logits, t, sample, x_src)`` once per timestep. Deterministic: no randomness anywhere."""
+"""The S2D2 correction sampler (docs/method.md, "Discrete diffusion") as a diffusers-style scheduler:
+``set_timesteps(N)`` then ``step(model_logits, t, sample, x_src)`` once per timestep. Deterministic: no
+randomness anywhere."""
 
 from __future__ import annotations
 

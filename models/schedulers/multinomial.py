@@ -1,4 +1,4 @@
-"""The SGSC multinomial sampler (SPEC §7): start from uniform 1/K, draw x_{t−1} ~ p_θ(x_{t−1} | x_t)
+"""The SGSC multinomial sampler (docs/method.md, "SGSC"): start from uniform 1/K, draw x_{t−1} ~ p_θ(x_{t−1} | x_t)
 at every timestep with a seeded generator, argmax of the final draw. p_θ is the S2D2 posterior with
 x_src = uniform and x_0 = softmax(logits)."""
 

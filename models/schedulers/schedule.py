@@ -1,4 +1,4 @@
-"""The S2D2 diffusion schedule and posterior (SPEC §6): the one place this math lives.
+"""The S2D2 diffusion schedule and posterior (docs/method.md, "Discrete diffusion"): the one place this math lives.
 
 β_t linear from 1e-4 to 0.1 over T = 100 steps (indices 0..T-1), α_t = 1 − β_t, ᾱ_t = Π_{s≤t} α_s,
 ᾱ_prev(t) = ᾱ_{t−1} with 1.0 before index 0. The trainer and both samplers call
@@ -68,7 +68,7 @@ def posterior_log(x_t: torch.Tensor, x_0: torch.Tensor, x_src: torch.Tensor, alp
 
 def s2d2_posterior_log(x_t: torch.Tensor, x_0: torch.Tensor, x_src: torch.Tensor, t,
                        schedule: DiffusionSchedule) -> torch.Tensor:
-    """q(x_{t−1} | x_t, x_0, x_src) in log space (SPEC §6).
+    """q(x_{t−1} | x_t, x_0, x_src) in log space (docs/method.md, "Discrete diffusion").
 
     ``x_t``, ``x_0``, ``x_src``: ``[B, K, ...]`` float probabilities along dim 1 (one-hot or soft; the
     model's reverse passes softmax(logits) as ``x_0``; ``x_src`` = 1/K recovers multinomial diffusion).

@@ -1,8 +1,8 @@
-"""Scene filters of PS³ (SPEC §8): occupancy ratio, structure, gravity-consistent vertical layout,
-and the Jensen–Shannon divergence of the class histogram to a corpus prior (tau = 0.35), keeping the
-lowest-divergence half of the survivors.
+"""Scene filters of PS³ (docs/method.md, "PS3 synthetic data"): occupancy ratio, structure,
+gravity-consistent vertical layout, and the Jensen–Shannon divergence of the class histogram to a corpus
+prior (tau = 0.35), keeping the lowest-divergence half of the survivors.
 
-Definitions chosen here (SPEC gives the criteria, not their formulas):
+Definitions chosen here (the paper gives the criteria, not their formulas):
 - occupancy ratio = occupied voxels / all voxels, kept in [0.02, 0.12];
 - structure: road present plus at least one further structural (static) class;
 - gravity: every 26-connected component of non-ground occupied voxels has a voxel resting on the
@@ -26,7 +26,7 @@ JS_TAU: float = 0.35
 STRUCTURAL_CLASSES: tuple[int, ...] = (10, 11, 12, 13, 14, 15, 16, 17, 18, 19)  # static classes besides road
 SUPPORTED_FRACTION: float = 0.99
 
-# SPEC §3: voxel class frequencies of the SemanticKITTI training set (train ids 0..19)
+# docs/method.md, "Label map": voxel class frequencies of the SemanticKITTI training set (train ids 0..19)
 SEMANTIC_KITTI_PRIOR: np.ndarray = np.array([
     5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5, 2.83696e5,
     2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7, 1.5719652e7,

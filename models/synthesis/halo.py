@@ -1,14 +1,15 @@
-"""HALO: the HDL-64E observation model that turns a complete scene into the sparse sweep (SPEC §8).
+"""HALO: the HDL-64E observation model that turns a complete scene into the sparse sweep
+(docs/method.md, "PS3 synthetic data").
 
-Beam model, exactly as SPEC §8 gives it: 64 beams at the calibrated elevations, 2048 azimuths evenly
-over [-90°, +90°), origin at grid coordinate (0, 128, 10) (0 m in the LiDAR frame), march step
-0.05 m, range limit 80 m, at most 2 returns per beam; a return is a newly hit occupied voxel different
-from the previous return's voxel; after a return the beam skips 0.2 m and keeps marching (Alg. 1 read
-exactly: t <- t + 0.2 m, then the loop adds one march step before the next lookup, so the next
-candidate sample lies 0.25 m past the hit); each return
-gives 2 jittered samples (range sigma 0.03 m, angular sigma 0.002 rad on elevation and azimuth), and a
-sample marks its voxel only if that voxel is occupied. Outputs: the sparse mask X (the sweep
-``voxels/*.bin``), ``invalid = occupied & ~X`` and ``occluded``.
+Beam model, exactly as docs/method.md, "PS3 synthetic data" gives it: 64 beams at the calibrated
+elevations, 2048 azimuths evenly over [-90°, +90°), origin at grid coordinate (0, 128, 10) (0 m in the
+LiDAR frame), march step 0.05 m, range limit 80 m, at most 2 returns per beam; a return is a newly hit
+occupied voxel different from the previous return's voxel; after a return the beam skips 0.2 m and keeps
+marching (Alg. 1 read exactly: t <- t + 0.2 m, then the loop adds one march step before the next lookup,
+so the next candidate sample lies 0.25 m past the hit); each return gives 2 jittered samples (range sigma
+0.03 m, angular sigma 0.002 rad on elevation and azimuth), and a sample marks its voxel only if that
+voxel is occupied. Outputs: the sparse mask X (the sweep ``voxels/*.bin``), ``invalid = occupied & ~X``
+and ``occluded``.
 
 ``occluded`` follows the SemanticKITTI meaning (not visible from the current viewpoint): every voxel
 that no beam traversed as free space before its first return. Such voxels include every occupied
@@ -27,7 +28,7 @@ import numpy as np
 
 from models.semkitti import SENSOR_VOXEL, VOXEL_SIZE_M
 
-# degrees, laser-id order (SPEC §8)
+# degrees, laser-id order (docs/method.md, "PS3 synthetic data")
 HDL64E_ELEVATIONS_DEG: tuple[float, ...] = (
     -8.77, -8.36, 2.49, 2.98, -7.78, -7.27, -10.86, -10.36, -6.86, -6.26, -9.82, -9.34, -2.59,
     -2.06, -5.67, -5.19, -1.59, -1.15, -4.71, -4.17, -0.57, -0.22, -3.71, -3.19, 3.50, 4.00, 0.51, 0.98,
@@ -39,7 +40,7 @@ HDL64E_ELEVATIONS_DEG: tuple[float, ...] = (
 
 @dataclasses.dataclass(frozen=True)
 class HaloConfig:
-    """Beam-model parameters (defaults: SPEC §8)."""
+    """Beam-model parameters (defaults: docs/method.md, "PS3 synthetic data")."""
 
     elevations_deg: tuple[float, ...] = HDL64E_ELEVATIONS_DEG
     num_azimuths: int = 2048
@@ -55,7 +56,7 @@ class HaloConfig:
     steps_per_block: int = 32
     # The recording car itself, in metres in the LiDAR frame ((x0, x1), (y0, y1), (z0, z1)): a beam
     # that enters it stops without a return (real frames drop ego returns, labelled unlabelled, and
-    # the ground it shadows is never seen). None = the bare SPEC §8 model.
+    # the ground it shadows is never seen). None = the bare model of docs/method.md, "PS3 synthetic data".
     ego_box_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
 
 

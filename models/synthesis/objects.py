@@ -1,4 +1,4 @@
-"""The rare-class object bank and pasting (SPEC §8).
+"""The rare-class object bank and pasting (docs/method.md, "PS3 synthetic data").
 
 Bank: connected components (26-connectivity, 5 to 10,000 voxels) of the rare classes in label grids
 (real labelled scans voxelised, and synthetic scenes). Pasting: per scene the rare classes are visited
@@ -22,8 +22,8 @@ from models.synthesis.scenes import DRIVABLE_CLASSES
 
 log = logging.getLogger(__name__)
 
-# SPEC §8: bicycle, motorcycle, truck, other-vehicle, person, bicyclist, motorcyclist, trunk — the
-# fixed visiting order.
+# docs/method.md, "PS3 synthetic data": bicycle, motorcycle, truck, other-vehicle, person, bicyclist,
+# motorcyclist, trunk — the fixed visiting order.
 RARE_CLASSES: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8, 16)
 MIN_COMPONENT_VOXELS: int = 5
 MAX_COMPONENT_VOXELS: int = 10_000
@@ -164,9 +164,9 @@ def _orient(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def can_paste(labels: np.ndarray, mask: np.ndarray, x: int, y: int, z: int) -> bool:
-    """The SPEC §8 paste constraints for ``mask`` (bool [a, b, c]) with its min corner at (x, y, z):
-    fits the grid, every target voxel is empty, and every voxel of its lowest layer rests on road or
-    parking (the voxel directly below is drivable)."""
+    """The paste constraints (docs/method.md, "PS3 synthetic data") for ``mask`` (bool [a, b, c]) with
+    its min corner at (x, y, z): fits the grid, every target voxel is empty, and every voxel of its
+    lowest layer rests on road or parking (the voxel directly below is drivable)."""
     a, b, c = mask.shape
     X, Y, Z = labels.shape
     if x < 0 or y < 0 or z < 1 or x + a > X or y + b > Y or z + c > Z:

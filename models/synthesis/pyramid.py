@@ -1,4 +1,4 @@
-"""The PS³ scene generator of SPEC §8: pyramid multinomial diffusion over three levels
+"""The PS³ scene generator of docs/method.md, "PS3 synthetic data": pyramid multinomial diffusion over three levels
 32x32x4 -> 64x64x8 -> 256x256x32, each level conditioned on the upsampled scene of the level below,
 cosine noise schedule, T = 100.
 
@@ -9,7 +9,7 @@ loss is the KL between the true and the predicted posterior (t >= 2) and the x_0
 t = 1, with t drawn uniformly. Sampling runs all T steps per level with a seeded torch generator.
 
 Here it is small: a few dilated residual 3D convolutions per level, trainable on this CPU at reduced
-level shapes (``PyramidConfig(levels=...)``); the default shapes are the SPEC ones.
+level shapes (``PyramidConfig(levels=...)``); the default shapes are the paper's.
 """
 
 from __future__ import annotations

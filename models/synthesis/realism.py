@@ -130,7 +130,8 @@ class RealismReport:
         }
 
     def class_shares(self) -> tuple[np.ndarray, np.ndarray]:
-        """(synthetic, SPEC §3) percent of the occupied voxels per class 1..19."""
+        """(synthetic, the training-set prior of docs/method.md, "Label map") percent of the occupied voxels
+        per class 1..19."""
         syn = self.synthetic_class_counts[1:] / self.synthetic_class_counts[1:].sum()
         spec = SEMANTIC_KITTI_PRIOR[1:] / SEMANTIC_KITTI_PRIOR[1:].sum()
         return 100 * syn, 100 * spec
@@ -159,10 +160,11 @@ class RealismReport:
         syn, spec = self.class_shares()
         lines += [
             "",
-            f"Class shares of the occupied voxels of the complete synthetic scenes vs SPEC §3 (Jensen–Shannon "
+            f"Class shares of the occupied voxels of the complete synthetic scenes vs the SemanticKITTI training "
+            f"set's (docs/method.md, \"Label map\"; Jensen–Shannon "
             f"divergence {self.class_divergence():.3f}):",
             "",
-            "| class | synthetic % | SPEC % | ratio |",
+            "| class | synthetic % | training set % | ratio |",
             "|---|---:|---:|---:|",
         ]
         for name, a, b in zip(CLASS_NAMES[1:], syn, spec):

@@ -1,4 +1,4 @@
-"""Procedural street scenes on the SemanticKITTI SSC grid (SPEC §1, §3).
+"""Procedural street scenes on the SemanticKITTI SSC grid (docs/method.md, "Grid and files", "Label map").
 
 A scene is a uint8 train-id grid ``[256, 256, 32]`` (x forward, y left, z up; 0.2 m voxels) in the
 v1.1 z convention: the sensor sits at voxel (0, 128, 10), i.e. 0 m, and the road is the voxel layer
@@ -23,7 +23,7 @@ import numpy as np
 
 from models.semkitti import GRID_SHAPE
 
-# train ids (SPEC §1)
+# train ids (docs/method.md, "Label map")
 EMPTY, CAR, BICYCLE, MOTORCYCLE, TRUCK, OTHER_VEHICLE, PERSON, BICYCLIST, MOTORCYCLIST = range(9)
 ROAD, PARKING, SIDEWALK, OTHER_GROUND, BUILDING, FENCE, VEGETATION, TRUNK, TERRAIN, POLE, TRAFFIC_SIGN = range(9, 20)
 

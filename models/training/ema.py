@@ -1,4 +1,5 @@
-"""Exponential moving average of the trainable parameters (SPEC §6: decay 0.9999, every step)."""
+"""Exponential moving average of the trainable parameters (decay 0.9999, every step: docs/method.md,
+"Training objective")."""
 
 from __future__ import annotations
 

@@ -1,11 +1,11 @@
 """Training losses.
 
-- :func:`lmscnet_loss`: LMSCNet's objective (SPEC §9): the mean of the cross-entropies at scales
-  1:1, 1:2, 1:4, 1:8, class weights ``1 / ln(f + 0.001)`` over the training-set voxel counts of
-  SPEC §3, ignore index 255; coarse targets by :func:`downsample_labels`.
-- :func:`diffusion_objective`: the full S²D² objective of SPEC §6 (also used for SGSC with a uniform
-  source): the posterior KL weighted by focal, class-balanced, occupied and observed factors, two
-  Lovász-softmax terms and the scaled auxiliary cross-entropy.
+- :func:`lmscnet_loss`: LMSCNet's objective (docs/method.md, "Bases"): the mean of the cross-entropies
+  at scales 1:1, 1:2, 1:4, 1:8, class weights ``1 / ln(f + 0.001)`` over the training-set voxel counts
+  of docs/method.md, "Label map", ignore index 255; coarse targets by :func:`downsample_labels`.
+- :func:`diffusion_objective`: the full S²D² objective of docs/method.md, "Training objective" (also used
+  for SGSC with a uniform source): the posterior KL weighted by focal, class-balanced, occupied and
+  observed factors, two Lovász-softmax terms and the scaled auxiliary cross-entropy.
 
 Every loss is computed per sample and then averaged over the batch, so a DDP run with equal local
 batches averages to exactly the loss of one process holding the global batch.
@@ -21,14 +21,14 @@ import torch.nn.functional as F
 
 from models.semkitti import IGNORE_INDEX, NUM_CLASSES
 
-# Voxel counts per train id over the SemanticKITTI training set (SPEC §3), as LMSCNet uses them.
+# Voxel counts per train id over the SemanticKITTI training set (docs/method.md, "Label map"), as LMSCNet uses them.
 LMSCNET_CLASS_COUNTS = np.array([
     5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5, 2.83696e5,
     2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7, 1.5719652e7,
     1.58442623e8, 2.061623e6, 3.6970522e7, 1.151988e6, 3.34146e5,
 ], dtype=np.float64)
 
-# Class frequency table of the S²D² class-balanced weights (SPEC §6), train ids 0..19.
+# Class frequency table of the S²D² class-balanced weights (docs/method.md, "Training objective"), train ids 0..19.
 S2D2_CLASS_FREQUENCIES = np.array([
     .9501, .0053, .0001, .0001, .0001, .0005, .0005, .0001, .0001, .0109, .0010, .0108, .0001, .0037,
     .0002, .0076, .0010, .0081, .0004, .0003,
@@ -63,7 +63,7 @@ def class_balanced_weights(
     cap: float = 20.0,
     empty_weight: float = 0.02,
 ) -> torch.Tensor:
-    """Effective-number weights of SPEC §6, float32 ``[20]``.
+    """Effective-number weights of docs/method.md, "Training objective", float32 ``[20]``.
 
     n_c = frequency_c × total, w_c = (1 − β) / (1 − β^{n_c}), normalised by the mean over classes
     1..19, capped at ``cap``, and class 0 set to ``empty_weight``."""
@@ -164,12 +164,12 @@ def lovasz_softmax_flat(probs: torch.Tensor, labels: torch.Tensor,
 
 
 # ---------------------------------------------------------------------------------------------
-# The S²D² objective (SPEC §6)
+# The S²D² objective (docs/method.md, "Training objective")
 
 
 @dataclasses.dataclass
 class DiffusionLossConfig:
-    """Weights of the S²D² objective; the defaults are SPEC §6."""
+    """Weights of the S²D² objective; the defaults are those of docs/method.md, "Training objective"."""
 
     focal_gamma: float = 2.0
     cb_beta: float = 0.999
@@ -182,7 +182,7 @@ class DiffusionLossConfig:
     lovasz_occupied_weight: float = 0.3
     ce_weight: float = 0.0005
     # Not a loss weight but the timestep draw of the same objective: the probability of training at
-    # t = T − 1 (the N = 1 correction step) instead of t ~ uniform(0..T−1). SPEC §6: 0 (uniform).
+    # t = T − 1 (the N = 1 correction step) instead of t ~ uniform(0..T−1). The paper's recipe: 0 (uniform).
     t_final_fraction: float = 0.0
 
     def __post_init__(self):
@@ -205,7 +205,7 @@ def one_hot_grid(labels: torch.Tensor, num_classes: int = NUM_CLASSES) -> torch.
 
 def draw_training_state(x0: torch.Tensor, src: torch.Tensor, alpha_bar: torch.Tensor,
                         generator: torch.Generator) -> torch.Tensor:
-    """The hard categorical draw of SPEC §6 from x_t = ᾱ_t·x_0 + (1 − ᾱ_t)·x_src.
+    """The hard categorical draw (docs/method.md, "Discrete diffusion") from x_t = ᾱ_t·x_0 + (1 − ᾱ_t)·x_src.
 
     ``x0``, ``src`` ``[B, C, X, Y, Z]`` float32 probabilities (one-hot or uniform), ``alpha_bar``
     ``[B]`` float. Returns the one-hot draw ``[B, C, X, Y, Z]`` float32."""
@@ -228,7 +228,7 @@ def diffusion_objective(
     config: DiffusionLossConfig | None = None,
     class_weights: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The S²D² training loss of SPEC §6 for one batch.
+    """The S²D² training loss (docs/method.md, "Training objective") for one batch.
 
     - ``logits`` ``[B, 20, X, Y, Z]`` float32: the network's x̂_0 logits,
     - ``x_t`` ``[B, 20, X, Y, Z]`` float32: the (one-hot) training state the network saw,

@@ -2,8 +2,8 @@
 
 - ``base``: an SSC base (LMSCNet / LMSCNet-SS) on the input sweep, LMSCNet's multi-scale CE.
 - ``refiner``: S²D² conditioned on a frozen base's prediction (one-hot x_src, the base-derived
-  BEV, the sweep occupancy), the full objective of SPEC §6 on a hard draw from x_t.
-- ``sgsc``: the same denoiser with a uniform source (multinomial diffusion, SPEC §7), conditioned on
+  BEV, the sweep occupancy), the full objective of docs/method.md, "Training objective" on a hard draw from x_t.
+- ``sgsc``: the same denoiser with a uniform source (multinomial diffusion, docs/method.md, "SGSC"), conditioned on
   the BEV of the base prediction (or of the ground truth when the pool has no base predictions) and
   the sweep occupancy through the LiDAR encoder; the same objective.
 
@@ -41,7 +41,7 @@ def build_model(architecture: str, config: dict) -> nn.Module:
     import models.bases  # noqa: F401  (registers the bases)
     import models.refiner  # noqa: F401  (registers "s2d2")
     if architecture == "sgsc" and "sgsc" not in ARCHITECTURES:
-        # SGSC shares the denoiser architecture (SPEC §7: same network, separate weights)
+        # SGSC shares the denoiser architecture (same network, separate weights: docs/method.md, "SGSC")
         architecture = "s2d2"
     return ARCHITECTURES.get(architecture)(dict(config))
 

@@ -41,7 +41,7 @@ def _bench(url, out, *args):
 
 
 def _dw_vru(rate_fps: float, window_s: float) -> float:
-    """SPEC §5: mean over the three VRU classes of 1 - (1 - IoU)^(R * T_w)."""
+    """docs/method.md, "Metrics (DW-IoU)": mean over the three VRU classes of 1 - (1 - IoU)^(R * T_w)."""
     ious = [v / 100 for v in FIXTURE_VRU_IOU_PERCENT.values()]
     return sum(1 - (1 - i) ** (rate_fps * window_s) for i in ious) / len(ious)
 

@@ -1,9 +1,10 @@
-"""The official release used as it ships (issue 15), built in the test from ../shared/reference/: the
-GSSC-S2D2 run directory (model_ema.safetensors + the trainer's config.json), the v1.0.0 .pt and the
-LMSCNet, SCPNet and JS3C-Net checkpoints, through `gssc describe`, `gssc profile`, `gssc import
-official`, `gssc refine`, `gssc heldout` and a real uvicorn serving them from a model repository
-(labels equal to the in-process pipeline on a real sweep, or scan for the scan-based bases). The
-full-size refiner and SCPNet at the full grid: slow on CPU (one forward per check)."""
+"""The official release used as it ships (docs/bases.md, "Official checkpoints as they ship"), built in
+the test from ../shared/reference/: the GSSC-S2D2 run directory (model_ema.safetensors + the trainer's
+config.json), the v1.0.0 .pt and the LMSCNet, SCPNet and JS3C-Net checkpoints, through `gssc describe`,
+`gssc profile`, `gssc import official`, `gssc refine`, `gssc heldout` and a real uvicorn serving them
+from a model repository (labels equal to the in-process pipeline on a real sweep, or scan for the
+scan-based bases). The full-size refiner and SCPNet at the full grid: slow on CPU (one forward per
+check)."""
 
 from __future__ import annotations
 

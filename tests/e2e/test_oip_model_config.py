@@ -1,6 +1,6 @@
 """`GET /v2/models/{name}/config`: the official Triton client's `get_model_config` over HTTP against a
 real uvicorn reads a Triton model configuration whose batching follows the service's settings and whose
-tensors are the served grid's, and it is the configuration the gRPC `ModelConfig` answers (issue 15)."""
+tensors are the served grid's, and it is the configuration the gRPC `ModelConfig` answers."""
 
 from __future__ import annotations
 

@@ -3,7 +3,8 @@ setting at its default, so the refiner runs on ``auto``: the fastest path its st
 (models/configs/fidelity/<card name>.json) lets through, compiled at warm-up, and the base on the
 fastest path its gate record (gate.json beside its weights) passed. On a real sweep the served
 labels agree with the eager float32 reference in this process at least as well as the gate demands
-(SPEC §10 / issue 8: >= 99.9 %), and a later-step request (the second compiled graph) is answered."""
+(>= 99.9 %, the fidelity gate's threshold: docs/performance.md), and a later-step request (the second
+compiled graph) is answered."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from support_service import metric_value
 pytestmark = pytest.mark.slow
 TIMEOUT_S = 300
 GATE_DIR = BUNDLED_REPOSITORY.parent / "configs" / "fidelity"
-MIN_AGREEMENT = 0.999  # the gate's label-agreement threshold (issue 8)
+MIN_AGREEMENT = 0.999  # the gate's label-agreement threshold (models/fidelity.py)
 
 
 @pytest.fixture(scope="module")

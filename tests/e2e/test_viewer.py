@@ -1,6 +1,6 @@
 """The viewer page in headless Chromium against a real server: all panels render, and a screenshot
-shows the SemanticKITTI palette (SPEC §3, RGB = the dataset's BGR reversed) at known pixels of a
-known scene. Expected colours and pixel positions come from SPEC §3 and the orientation documented
+shows the SemanticKITTI palette (docs/method.md, "Label map", RGB = the dataset's BGR reversed) at known pixels of a
+known scene. Expected colours and pixel positions come from docs/method.md, "Label map" and the orientation documented
 in clients/render.py (row r <-> x = X-1-r//s, column c <-> y = Y-1-c//s), not from the page's code."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--no-first-run"]
 SCALE = 8
-# SPEC §3 colours (BGR in the dataset yaml) written here as RGB.
+# docs/method.md, "Label map": colours (BGR in the dataset yaml) written here as RGB.
 RGB = {"car": (100, 150, 245), "road": (255, 0, 255), "vegetation": (0, 175, 0), "person": (255, 30, 30),
        "building": (255, 200, 0), "empty": (0, 0, 0)}
 PALETTE_RGB = {(0, 0, 0), (100, 150, 245), (100, 230, 245), (30, 60, 150), (80, 30, 180), (0, 0, 255),

@@ -189,7 +189,8 @@ def test_evaluate_scores_like_a_brute_force_count(client, occupancy):
     response = client.post("/v1/evaluate", json=body)
     assert response.status_code == 200, response.text
     scores = response.json()["scores"]
-    # brute force: per class TP / FP / FN over the valid voxels (SPEC §4), mIoU over classes 1..19
+    # brute force: per class TP / FP / FN over the valid voxels, mIoU over classes 1..19
+    # (docs/method.md, "Official scoring")
     ious = []
     valid = ~invalid
     for c in range(1, 20):
@@ -299,7 +300,8 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
     assert metric_value(text, "gssc_refiner_execution_path", model=REFINER_NAME, path="eager") == 1
     rate = metric_value(text, "gssc_end_to_end_fps")
     assert rate > 0
-    # SPEC §5, computed here from the formula: mean over the VRU classes of 1 - (1 - IoU)^(R T)
+    # computed here from the formula: mean over the VRU classes of 1 - (1 - IoU)^(R T)
+    # (docs/method.md, "Metrics (DW-IoU)")
     for window in (0.5, 1.0, 2.0, 2.5):
         expected = np.mean([1 - (1 - v / 100) ** (rate * window) for v in FIXTURE_VRU_IOU_PERCENT.values()])
         got = metric_value(text, "gssc_dw_vru_iou", model=REFINER_NAME, window_s=f"{window:g}")

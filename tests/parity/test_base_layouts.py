@@ -6,7 +6,7 @@ Expected positions come from the semantics of the original libraries, not from o
   strided conv, in[stride * p + o - pad]), i.e. a dense cross-correlation restricted to the sites, with
   the 1.x kernel stored [k0, k1, k2, C_in, C_out];
 - spconv 1.x reused the pairs of the first layer of an indice key, so tap i of a later layer's flattened
-  kernel acts at offset i of the first layer's kernel (SPEC §9).
+  kernel acts at offset i of the first layer's kernel (docs/method.md, "Bases").
 """
 
 from __future__ import annotations

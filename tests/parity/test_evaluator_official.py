@@ -1,8 +1,8 @@
 """Parity of `gssc eval` with the official `evaluate_completion.py` procedure.
 
 The official script cannot be fetched here, so the reference below re-states its procedure step by
-step from SPEC §4 with none of our code: its 359-entry lookup table (max key 259 + 100, every id
-mapping to 0 except raw 0 becomes 255), a shift-based bit unpacking, the target-only mask, a
+step from docs/method.md, "Official scoring" with none of our code: its 359-entry lookup table (max key
+259 + 100, every id mapping to 0 except raw 0 becomes 255), a shift-based bit unpacking, the target-only mask, a
 ``np.add.at`` confusion matrix, iouEval's ``+1e-15`` union, the float32-eps precision/recall and its
 ``str(np.round(x * 100, 2))`` printing. Both run over full-size random frames written to disk.
 """
@@ -17,7 +17,7 @@ import yaml
 
 from clients.cli import main
 
-# SPEC §3 as the official yaml's learning_map (raw -> train).
+# docs/method.md, "Label map" as the official yaml's learning_map (raw -> train).
 LEARNING_MAP = {
     0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9, 44: 10,
     48: 11, 49: 12, 50: 13, 51: 14, 52: 0, 60: 9, 70: 15, 71: 16, 72: 17, 80: 18, 81: 19, 99: 0,

@@ -53,7 +53,7 @@ def test_parameter_count_follows_from_the_shipped_configuration():
     assert shipped == 4_843_953
     assert get_base("js3c").parameter_count() == shipped == BASES.get("js3c").official_parameter_count
     vgg = _unet_parameters(16, 7, residual=False) + _rest_parameters()
-    assert JS3CNet(block_residual=False).parameter_count() == vgg == 3_199_121  # SPEC's "about 3.2 M"
+    assert JS3CNet(block_residual=False).parameter_count() == vgg == 3_199_121  # docs/method.md, "Bases"
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ SS_DROPPED = ("seg_head_1_8.", "seg_head_1_4.", "seg_head_1_2.")
 
 
 def test_parameter_counts_are_the_published_ones():
-    # SPEC §9: 393,128 (LMSCNet) and 348,044 (LMSCNet-SS)
+    # docs/method.md, "Bases": 393,128 (LMSCNet) and 348,044 (LMSCNet-SS)
     assert get_base("lmscnet").parameter_count() == 393_128
     assert get_base("lmscnet-ss").parameter_count() == 348_044
     assert BASES.get("lmscnet").official_parameter_count == 393_128

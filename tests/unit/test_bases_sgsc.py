@@ -47,7 +47,7 @@ def test_uses_T_network_evaluations_over_every_timestep(tiny, occupancy):
         out = tiny.sample(occupancy, seed=0)
     finally:
         handle.remove()
-    assert len(calls) == 100 == out.num_evaluations  # SPEC §7: T = 100 network evaluations
+    assert len(calls) == 100 == out.num_evaluations  # T = 100 network evaluations (docs/method.md, "SGSC")
     assert [int(c[1][0]) for c in calls] == list(range(99, -1, -1)) == out.timesteps
     assert out.labels.shape == (2, 8, 8, 8) and out.labels.dtype == torch.uint8
     x_t, _, x_src, bev, lidar = calls[0]
@@ -75,7 +75,7 @@ def test_fewer_steps_mean_fewer_evaluations(tiny, occupancy):
         tiny.sample(occupancy, seed=0, num_steps=4)
     finally:
         handle.remove()
-    assert [int(c[1][0]) for c in calls] == [99, 66, 33, 0]  # SPEC §6's N = 4 timesteps
+    assert [int(c[1][0]) for c in calls] == [99, 66, 33, 0]  # N = 4 (docs/method.md, "Discrete diffusion")
 
 
 def test_official_configuration_and_registry():

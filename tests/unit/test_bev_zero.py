@@ -1,8 +1,8 @@
-"""``bev=zero`` (issue 15): the refiner is conditioned on an all-zero BEV, as the official no-TTA script
-(``scripts/infer.py`` -> ``generate_predictions --algo2`` without ``--bev_from_*``) does; the default
-stays the BEV derived from the base. Checked on a hand-built scene with a refiner that records its
-BEV input, then through the REST query parameter, the inference-protocol parameter and
-``gssc refine --bev zero``."""
+"""``bev=zero`` (docs/bases.md, "The BEV condition"): the refiner is conditioned on an all-zero BEV, as
+the official no-TTA script (``scripts/infer.py`` -> ``generate_predictions --algo2`` without
+``--bev_from_*``) does; the default stays the BEV derived from the base. Checked on a hand-built scene
+with a refiner that records its BEV input, then through the REST query parameter, the inference-protocol
+parameter and ``gssc refine --bev zero``."""
 
 from __future__ import annotations
 

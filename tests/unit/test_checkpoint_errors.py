@@ -1,4 +1,4 @@
-"""One error type for every load failure of every model kind (issue 15): a truncated, random or
+"""One error type for every load failure of every model kind (docs/bases.md, "One error type"): a truncated, random or
 header-flipped file, a pickle refused by ``weights_only`` (its payload never runs), a missing, extra,
 misshaped or wrongly typed key and an unreadable ``config.json`` are each one ``CheckpointError`` line
 naming the file; the ``module.`` prefix rule is the same for the refiner and the bases; the CLI exits 2

@@ -1,4 +1,5 @@
-"""`gssc eval` end to end on a tiny hand-made dataset, and `gssc dwiou` against Table VIII (SPEC §5)."""
+"""`gssc eval` end to end on a tiny hand-made dataset, and `gssc dwiou` against Table VIII
+(docs/method.md, "Metrics (DW-IoU)")."""
 
 from __future__ import annotations
 
@@ -201,7 +202,8 @@ def test_split_without_ground_truth_fails_clearly(tiny, tmp_path, capsys):
 
 # --- gssc dwiou -----------------------------------------------------------------------------------
 
-# SPEC §5 (Table VIII): (person, bicyclist, motorcyclist IoU %), FPS, DW-VRU-IoU at 0.5 / 1 / 2 / 2.5 s
+# Table VIII (docs/method.md, "Metrics (DW-IoU)"): (person, bicyclist, motorcyclist IoU %), FPS,
+# DW-VRU-IoU at 0.5 / 1 / 2 / 2.5 s
 TABLE_VIII = [
     ((22.0, 18.0, 4.1), 4.95, (31.5, 50.7, 70.4, 75.7)),
     ((23.2, 23.3, 12.4), 3.23, (29.6, 49.9, 73.7, 80.6)),

@@ -1,5 +1,6 @@
-"""`gssc render`: BEV PNGs whose pixels carry the SemanticKITTI palette (SPEC §3, RGB = BGR reversed)
-at the positions of the documented orientation (row r <-> x = X-1-r//s, column c <-> y = Y-1-c//s)."""
+"""`gssc render`: BEV PNGs whose pixels carry the SemanticKITTI palette (docs/method.md, "Label map";
+RGB = BGR reversed) at the positions of the documented orientation (row r <-> x = X-1-r//s,
+column c <-> y = Y-1-c//s)."""
 
 from __future__ import annotations
 

@@ -473,7 +473,7 @@ def test_paired_ratios_and_the_drift_check_by_hand():
         paired_ratios([1.0], [1.0, 2.0])
     steady = reference_drift(10.0, [10.5, 9.8, 11.0])
     assert not steady["flagged"] and steady["rounds_median_s"] == 10.5
-    drifted = reference_drift(16.4, [28.0, 27.8, 19.2])  # the pattern issue 19 reports
+    drifted = reference_drift(16.4, [28.0, 27.8, 19.2])  # a reference that slowed down after the first call
     assert drifted["flagged"] and drifted["drift"] == pytest.approx(27.8 / 16.4 - 1)
 
 

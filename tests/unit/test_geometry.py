@@ -1,5 +1,5 @@
 """Voxelisation against the official v1.0 files, the topmost BEV against a brute-force column scan,
-and the D4 group (SPEC §1, §2, §6)."""
+and the D4 group (docs/method.md, "Grid and files", "D4 test-time augmentation")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The evaluator against hand-computed values and an independent brute-force loop (SPEC §4, §5)."""
+"""The evaluator against hand-computed values and an independent brute-force loop (docs/method.md,
+"Official scoring", "Metrics (DW-IoU)")."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import torch
 from models import metrics as m
 from models.semkitti import FormatError
 
-# SPEC §3, written as train id -> raw ids (the brute-force reference's own copy of the table).
+# docs/method.md, "Label map", written as train id -> raw ids (the brute-force reference's own copy of the table).
 TRAIN_TO_RAWS = {
     0: [0], 1: [10, 252], 2: [11], 3: [15], 4: [18, 258], 5: [13, 16, 20, 256, 257, 259], 6: [30, 254],
     7: [31, 253], 8: [32, 255], 9: [40, 60], 10: [44], 11: [48], 12: [49], 13: [50], 14: [51], 15: [70],

@@ -58,7 +58,7 @@ def test_the_real_scans_voxelise_onto_their_own_sweep():
     assert sorted(s.key for s in scans) == ["00/000000", "00/000005", "08/000000", "08/000005"]
     for s in scans:
         # the labelled points in range lie in the occupied voxels of their frame's own .bin, but for
-        # the 1-5 extra voxels a frame's voxelisation gives (SPEC §2)
+        # the 1-5 extra voxels a frame's voxelisation gives (docs/method.md, "Grid and files")
         flat, which = point_voxels(s.points, "v1.0")
         labelled = flat[s.semantic[which] != 0]
         outside = np.unique(labelled[~s.occupancy.reshape(-1)[labelled]])

@@ -1,7 +1,8 @@
-"""The leaderboard zip: written with explicit directory entries, checked against SPEC §2's rules.
+"""The leaderboard zip: written with explicit directory entries, checked against the validator's rules
+(docs/method.md, "Grid and files").
 
-``support_refine.validator_problems`` re-implements the validator's rules from SPEC §2 directly on
-``zipfile``, independently of ``clients.submission``."""
+``support_refine.validator_problems`` re-implements the validator's rules from docs/method.md, "Grid and
+files" directly on ``zipfile``, independently of ``clients.submission``."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The S2D2 schedule, posterior and samplers against independent computations (SPEC §6)."""
+"""The S2D2 schedule, posterior and samplers against independent computations (docs/method.md,
+"Discrete diffusion")."""
 
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def test_alpha_bar_values_from_an_independent_product():
     assert schedule.alpha_bars.dtype == torch.float64 and schedule.alpha_bars.shape == (T,)
     np.testing.assert_allclose(schedule.alpha_bars.numpy(), reference, rtol=1e-12)
     assert reference[99] == pytest.approx(5.62e-3, abs=5e-6)
-    # SPEC's quoted values
+    # the values quoted in docs/method.md, "Discrete diffusion"
     assert schedule.alpha_bars[99].item() == pytest.approx(5.62e-3, abs=5e-6)
     assert schedule.alpha_bars[33].item() == pytest.approx(0.562, abs=5e-4)
     assert schedule.alpha_bars[50].item() == pytest.approx(0.269, abs=5e-4)
@@ -81,8 +82,9 @@ def _transition(alpha: float, source: np.ndarray) -> np.ndarray:
 
 def brute_force_posterior(t: int, x_t: int, x0_probs: np.ndarray, source: np.ndarray) -> np.ndarray:
     """Bayes over an explicit Markov chain: p(x_{t−1}=k | x_t, x_0) ∝ Q_t[k, x_t] · Σ_i π_i Q̄_{t−1}[i, k],
-    with Q̄_{t−1} the matrix product of the steps 0..t−1 (identity at t = 0). SPEC §6 adds 1e-10 to
-    each factor before taking logs; the same is done here so near-zero factors compare exactly."""
+    with Q̄_{t−1} the matrix product of the steps 0..t−1 (identity at t = 0). The posterior of
+    docs/method.md, "Discrete diffusion" adds 1e-10 to each factor before taking logs; the same is done
+    here so near-zero factors compare exactly."""
     betas = [1e-4 + (0.1 - 1e-4) * i / (T - 1) for i in range(T)]
     k = source.shape[0]
     cumulative = np.eye(k)
@@ -109,8 +111,9 @@ def test_posterior_with_uniform_source_is_multinomial_diffusion_bayes(t):
 @pytest.mark.parametrize("t", [1, 33, 99])
 def test_posterior_with_one_hot_source_hand_derived(t):
     # x_src = e_s, x_t = e_j, x_0 = e_i: the two factors are f1 = α_t·e_j + (1−α_t)·e_s and
-    # f2 = ᾱ_{t−1}·e_i + (1−ᾱ_{t−1})·e_s; q ∝ (f1 + 1e-10)(f2 + 1e-10) (SPEC §6). With j = i ≠ s this is
-    # (up to the epsilon) q_j ∝ α_t·ᾱ_{t−1}, q_s ∝ (1−α_t)(1−ᾱ_{t−1}); with j, i, s distinct, q ≈ e_s.
+    # f2 = ᾱ_{t−1}·e_i + (1−ᾱ_{t−1})·e_s; q ∝ (f1 + 1e-10)(f2 + 1e-10) (docs/method.md, "Discrete
+    # diffusion"). With j = i ≠ s this is (up to the epsilon) q_j ∝ α_t·ᾱ_{t−1}, q_s ∝ (1−α_t)(1−ᾱ_{t−1});
+    # with j, i, s distinct, q ≈ e_s.
     k, s = 5, 3
     schedule = DiffusionSchedule()
     alpha = 1.0 - (1e-4 + (0.1 - 1e-4) * t / (T - 1))

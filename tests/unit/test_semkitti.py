@@ -1,4 +1,5 @@
-"""SemanticKITTI formats against the real files (expected values from MANIFEST.tsv) and SPEC §2-3."""
+"""SemanticKITTI formats against the real files (expected values from MANIFEST.tsv) and docs/method.md,
+"Grid and files", "Label map"."""
 
 from __future__ import annotations
 
@@ -177,7 +178,7 @@ def test_point_label_halves():
     assert sem.tolist() == [252, 40] and inst.tolist() == [7, 0]
 
 
-# --- label maps (expected values typed in from SPEC §3) -----------------------------------------
+# --- label maps (expected values typed in from docs/method.md, "Label map") --------------------------
 
 SPEC_RAW_TO_TRAIN = {
     0: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9, 44: 10, 48: 11,

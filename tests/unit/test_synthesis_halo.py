@@ -1,4 +1,5 @@
-"""HALO (SPEC §8): the beam model's parameters, its invariants and known-answer geometry."""
+"""HALO (docs/method.md, "PS3 synthetic data"): the beam model's parameters, its invariants and
+known-answer geometry."""
 
 from __future__ import annotations
 

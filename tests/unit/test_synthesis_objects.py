@@ -1,4 +1,5 @@
-"""Rare-class object bank (cc3d components) and pasting under the SPEC §8 constraints."""
+"""Rare-class object bank (cc3d components) and pasting under the constraints of docs/method.md,
+"PS3 synthetic data"."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Pyramid multinomial diffusion (SPEC §8): schedule, posterior, training reduces the loss,
+"""Pyramid multinomial diffusion (docs/method.md, "PS3 synthetic data"): schedule, posterior, training reduces the loss,
 seeded sampling."""
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from models.semkitti import CLASS_NAMES, GRID_SHAPE
 from models.synthesis import generate_pair, scene_seed_sequence
 from models.synthesis.scenes import GROUND_CLASSES, generate_scene
 
-# SPEC §3: voxel class frequencies over the SemanticKITTI training set (train ids 0..19)
+# docs/method.md, "Label map": voxel class frequencies over the SemanticKITTI training set (train ids 0..19)
 SPEC_FREQUENCIES = np.array([
     5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5, 2.83696e5,
     2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7, 1.5719652e7,
@@ -50,11 +50,11 @@ def test_class_histogram_is_close_to_the_spec_prior(scenes):
     q = counts[1:] / counts[1:].sum()
     m = 0.5 * (p + q)
     js = 0.5 * np.sum(p * np.log2(p / m)) + 0.5 * np.sum(q * np.log2(q / m))
-    assert js < 0.1, f"Jensen-Shannon divergence to the SPEC §3 prior is {js:.3f}"
-    # the common classes (>= 3 % of the occupied voxels in SPEC) each within a factor of 3
+    assert js < 0.1, f"Jensen-Shannon divergence to the training-set prior is {js:.3f}"
+    # the common classes (>= 3 % of the occupied voxels in the prior) each within a factor of 3
     for c in np.nonzero(p >= 0.03)[0]:
         assert 1 / 3 <= q[c] / p[c] <= 3, f"{CLASS_NAMES[c + 1]}: {100 * q[c]:.2f} % vs SPEC {100 * p[c]:.2f} %"
-    # about 95 % of the voxels are empty (SPEC §1): occupied fraction between 2 and 12 %
+    # about 95 % of the voxels are empty (docs/method.md, "Grid and files"): occupied fraction between 2 and 12 %
     occupied = np.array([(s > 0).mean() for s in scenes])
     assert np.all((occupied > 0.02) & (occupied < 0.12)), occupied
 

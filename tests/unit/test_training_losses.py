@@ -1,4 +1,5 @@
-"""Loss terms of models.training.losses against hand computations from SPEC §6 / §9 on tiny grids."""
+"""Loss terms of models.training.losses against hand computations from docs/method.md, "Training
+objective" and "Bases", on tiny grids."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ from models.training.losses import (
     one_hot_grid,
 )
 
-# SPEC §6 frequency table and SPEC §3 voxel counts, typed in again here (not imported from the code).
+# The frequency table of docs/method.md, "Training objective" and the voxel counts of "Label map", typed
+# in again here (not imported from the code).
 SPEC_FREQ = [.9501, .0053, .0001, .0001, .0001, .0005, .0005, .0001, .0001, .0109, .0010, .0108, .0001,
              .0037, .0002, .0076, .0010, .0081, .0004, .0003]
 SPEC_COUNTS = [5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5,
@@ -114,7 +116,8 @@ def test_lovasz_two_voxel_soft_case_by_hand():
 
 
 def _posterior(x_t, x0, src, alpha, abar_prev):
-    """SPEC §6: q ∝ [α x_t + (1-α) x_src] ⊙ [ᾱ_prev x_0 + (1-ᾱ_prev) x_src], +1e-10 inside the logs."""
+    """q ∝ [α x_t + (1-α) x_src] ⊙ [ᾱ_prev x_0 + (1-ᾱ_prev) x_src], +1e-10 inside the logs
+    (docs/method.md, "Discrete diffusion")."""
     a = np.log(alpha * x_t + (1 - alpha) * src + 1e-10)
     b = np.log(abar_prev * x0 + (1 - abar_prev) * src + 1e-10)
     s = a + b

@@ -1,5 +1,5 @@
-"""D4 test-time augmentation (SPEC §6): exact inverses, BEV re-derived per view, and with a D4-equivariant
-stand-in network the fused result equals no-TTA."""
+"""D4 test-time augmentation (docs/method.md, "D4 test-time augmentation"): exact inverses, BEV
+re-derived per view, and with a D4-equivariant stand-in network the fused result equals no-TTA."""
 
 from __future__ import annotations
 
