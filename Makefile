@@ -25,4 +25,5 @@ serve: install
 
 test: install-test browser
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest
