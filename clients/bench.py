@@ -37,7 +37,11 @@ from models.metrics import dw_vru_iou
 
 log = logging.getLogger(__name__)
 
-ROUTES = {"rest": "/v1/complete", "oip": "/v2/models/{name}/infer", "grpc": "/inference.GRPCInferenceService/ModelInfer"}
+ROUTES = {
+    "rest": "/v1/complete",
+    "oip": "/v2/models/{name}/infer",
+    "grpc": "/inference.GRPCInferenceService/ModelInfer",
+}
 """The ``gssc_requests_total`` route of each protocol's inference requests."""
 ROUTE = ROUTES["rest"]
 MODEL_STAGES = ("base", "bev", "refiner_step", "tta")
@@ -82,8 +86,10 @@ def scrape_delta(before: dict, after: dict, route_counted: str = ROUTE) -> dict:
     for stage, total in after["stage_sum"].items():
         count = after["stage_count"].get(stage, 0.0) - before["stage_count"].get(stage, 0.0)
         if count > 0:
-            stages[stage] = {"mean_s": (total - before["stage_sum"].get(stage, 0.0)) / count,
-                             "observations": int(round(count))}
+            stages[stage] = {
+                "mean_s": (total - before["stage_sum"].get(stage, 0.0)) / count,
+                "observations": int(round(count)),
+            }
     return {"requests_by_status": by_status, "requests": sum(by_status.values()), "stages": stages}
 
 
@@ -151,11 +157,14 @@ def _load_client(cfg: BenchConfig, in_flight_cap: int):
         from clients.grpc_client import AsyncGrpcClient
 
         return AsyncGrpcClient(cfg.grpc_url, token=cfg.token, timeout_s=cfg.timeout_s)
-    return AsyncGSSCClient(cfg.server, token=cfg.token, timeout_s=cfg.timeout_s, max_retries=0,
-                           max_connections=in_flight_cap)
+    return AsyncGSSCClient(
+        cfg.server, token=cfg.token, timeout_s=cfg.timeout_s, max_retries=0, max_connections=in_flight_cap
+    )
 
 
-async def _run_load(cfg: BenchConfig, payloads: list[dict], model: str | None = None) -> tuple[list[Sample], int, float]:
+async def _run_load(
+    cfg: BenchConfig, payloads: list[dict], model: str | None = None
+) -> tuple[list[Sample], int, float]:
     """Returns (samples, dropped, wall seconds)."""
     samples: list[Sample] = []
     dropped = 0
@@ -163,7 +172,7 @@ async def _run_load(cfg: BenchConfig, payloads: list[dict], model: str | None = 
     async with _load_client(cfg, in_flight_cap) as client:
         t0 = time.perf_counter()
         deadline = t0 + cfg.duration_s if cfg.duration_s else None
-        counter = iter(range(10 ** 12))
+        counter = iter(range(10**12))
 
         def next_index() -> int | None:
             if deadline is not None and time.perf_counter() >= deadline:
@@ -172,6 +181,7 @@ async def _run_load(cfg: BenchConfig, payloads: list[dict], model: str | None = 
             return i if cfg.requests is None or i < cfg.requests else None
 
         if cfg.rate is None:  # closed loop
+
             async def worker():
                 while (i := next_index()) is not None:
                     samples.append(await _one(client, cfg, payloads[i % len(payloads)], t0, model))
@@ -211,8 +221,13 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"p50": None, "p95": None, "p99": None, "mean": None, "max": None}
     arr = np.asarray(values)
-    return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95)),
-            "p99": float(np.percentile(arr, 99)), "mean": float(arr.mean()), "max": float(arr.max())}
+    return {
+        "p50": float(np.percentile(arr, 50)),
+        "p95": float(np.percentile(arr, 95)),
+        "p99": float(np.percentile(arr, 99)),
+        "mean": float(arr.mean()),
+        "max": float(arr.max()),
+    }
 
 
 def _validated_vru(models: dict, refiner: str | None) -> tuple[str | None, list[float] | None]:
@@ -242,8 +257,16 @@ def run_bench(cfg: BenchConfig, payloads: list[dict]) -> dict:
     for s in samples:
         statuses[str(s.status)] = statuses.get(str(s.status), 0) + 1
     throughput = len(ok) / wall if wall > 0 else 0.0
-    model_s = sum(server["stages"][s]["mean_s"] * server["stages"][s]["observations"]
-                  for s in MODEL_STAGES if s in server["stages"]) / len(ok) if ok else None
+    model_s = (
+        sum(
+            server["stages"][s]["mean_s"] * server["stages"][s]["observations"]
+            for s in MODEL_STAGES
+            if s in server["stages"]
+        )
+        / len(ok)
+        if ok
+        else None
+    )
     dw = None
     if vru is not None and throughput > 0:
         dw = {f"{w:g}": dw_vru_iou(vru, throughput, w) for w in DW_WINDOWS_S}
@@ -283,8 +306,12 @@ def write_plot(report: dict, path: str | os.PathLike) -> Path:
         ax1.step(lat * 1000, np.arange(1, lat.size + 1) / lat.size, where="post")
         for q in ("p50", "p95", "p99"):
             ax1.axvline(report["latency_s"][q] * 1000, ls=":", c="grey")
-    ax1.set(xlabel="latency (ms)", ylabel="fraction of requests", ylim=(0, 1.02),
-            title=f"latency CDF ({report['config']['mode']}, {report['throughput_fps']:.2f} frames/s)")
+    ax1.set(
+        xlabel="latency (ms)",
+        ylabel="fraction of requests",
+        ylim=(0, 1.02),
+        title=f"latency CDF ({report['config']['mode']}, {report['throughput_fps']:.2f} frames/s)",
+    )
     stages = report["server"]["stages"]
     names = [s for s in ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total") if s in stages]
     ax2.bar(names, [stages[s]["mean_s"] * 1000 for s in names])
@@ -305,18 +332,22 @@ def summary_lines(report: dict) -> list[str]:
 
     lines = [
         f"{report['config']['mode']}: sent {report['sent']} requests in {report['wall_s']:.2f} s "
-        f"(concurrency {report['config']['concurrency'] or '-'}" + (f", rate {report['config']['rate']}/s" if report['config']['rate'] else "")
+        f"(concurrency {report['config']['concurrency'] or '-'}"
+        + (f", rate {report['config']['rate']}/s" if report['config']['rate'] else "")
         + f"), dropped client-side {report['dropped_client_side']}",
         f"status: {report['status_counts']}; server counted {report['server']['requests']} "
         f"({'matches' if report['server_count_matches'] else 'DOES NOT MATCH'})",
         f"latency p50 {ms(lat['p50'])}  p95 {ms(lat['p95'])}  p99 {ms(lat['p99'])}  throughput {report['throughput_fps']:.3f} frames/s",
-        "stages (server mean): " + ", ".join(f"{k} {v['mean_s'] * 1000:.1f} ms" for k, v in report["server"]["stages"].items()),
+        "stages (server mean): "
+        + ", ".join(f"{k} {v['mean_s'] * 1000:.1f} ms" for k, v in report["server"]["stages"].items()),
         f"protocol {report['protocol']}: model {ms(report['model_s'])} a request, overhead "
         + (f"{report['overhead_ratio']:.3f} x the model time" if report["overhead_ratio"] is not None else "n/a"),
     ]
     if report["dw_vru_iou"]:
-        lines.append(f"DW-VRU-IoU of {report['refiner']} at {report['throughput_fps']:.3f} frames/s: "
-                     + ", ".join(f"T_w={w} s: {100 * v:.1f}" for w, v in report["dw_vru_iou"].items()))
+        lines.append(
+            f"DW-VRU-IoU of {report['refiner']} at {report['throughput_fps']:.3f} frames/s: "
+            + ", ".join(f"T_w={w} s: {100 * v:.1f}" for w, v in report["dw_vru_iou"].items())
+        )
     else:
         lines.append(f"DW-VRU-IoU: n/a (the card of {report['refiner']} holds no validated VRU IoUs)")
     if report["errors"]:
@@ -332,9 +363,18 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
     return json_path, write_plot(report, out_dir / "bench.png")
 
 
-def run_paired(candidate: str, reference: str, payloads: list[dict], pairs: int, *, steps: int | None = None,
-               model: str | None = None, token: str | None = None, timeout_s: float = 600.0,
-               progress: bool = True) -> dict:
+def run_paired(
+    candidate: str,
+    reference: str,
+    payloads: list[dict],
+    pairs: int,
+    *,
+    steps: int | None = None,
+    model: str | None = None,
+    token: str | None = None,
+    timeout_s: float = 600.0,
+    progress: bool = True,
+) -> dict:
     """The same request on two servers, one at a time and interleaved (pair i sends to the candidate
     first when i is even, to the reference first when odd, so neither always runs on a machine the other
     just warmed or left busy). Per pair the ratio of the client-side latencies (candidate / reference);
@@ -345,8 +385,10 @@ def run_paired(candidate: str, reference: str, payloads: list[dict], pairs: int,
         raise ValueError("pairs must be >= 1")
     if not payloads:
         raise ValueError("no request payloads")
-    clients = {"candidate": GSSCClient(candidate, token=token, timeout_s=timeout_s),
-               "reference": GSSCClient(reference, token=token, timeout_s=timeout_s)}
+    clients = {
+        "candidate": GSSCClient(candidate, token=token, timeout_s=timeout_s),
+        "reference": GSSCClient(reference, token=token, timeout_s=timeout_s),
+    }
     described = {}
     rows = []
     try:
@@ -375,26 +417,41 @@ def run_paired(candidate: str, reference: str, payloads: list[dict], pairs: int,
         return {m["name"]: m.get("execution_path") for m in described[name]["models"]}
 
     return {
-        "candidate": {"server": candidate, "execution_paths": paths("candidate"), "stages_mean_s": stage_means("candidate"),
-                      "latency_median_s": float(np.median([r["candidate"]["latency_s"] for r in rows]))},
-        "reference": {"server": reference, "execution_paths": paths("reference"), "stages_mean_s": stage_means("reference"),
-                      "latency_median_s": float(np.median([r["reference"]["latency_s"] for r in rows]))},
-        "pairs": len(rows), "steps": steps,
-        "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()), "ratio_max": float(ratios.max()),
+        "candidate": {
+            "server": candidate,
+            "execution_paths": paths("candidate"),
+            "stages_mean_s": stage_means("candidate"),
+            "latency_median_s": float(np.median([r["candidate"]["latency_s"] for r in rows])),
+        },
+        "reference": {
+            "server": reference,
+            "execution_paths": paths("reference"),
+            "stages_mean_s": stage_means("reference"),
+            "latency_median_s": float(np.median([r["reference"]["latency_s"] for r in rows])),
+        },
+        "pairs": len(rows),
+        "steps": steps,
+        "ratio_median": float(np.median(ratios)),
+        "ratio_min": float(ratios.min()),
+        "ratio_max": float(ratios.max()),
         "ratio_iqr": [float(np.percentile(ratios, 25)), float(np.percentile(ratios, 75))],
         "rows": rows,
     }
 
 
 def paired_summary_lines(report: dict) -> list[str]:
-    lines = [f"{report['pairs']} interleaved pairs: candidate / reference latency, median {report['ratio_median']:.3f} "
-             f"(min {report['ratio_min']:.3f}, max {report['ratio_max']:.3f}, IQR {report['ratio_iqr'][0]:.3f}-"
-             f"{report['ratio_iqr'][1]:.3f})"]
+    lines = [
+        f"{report['pairs']} interleaved pairs: candidate / reference latency, median {report['ratio_median']:.3f} "
+        f"(min {report['ratio_min']:.3f}, max {report['ratio_max']:.3f}, IQR {report['ratio_iqr'][0]:.3f}-"
+        f"{report['ratio_iqr'][1]:.3f})"
+    ]
     stages = sorted(set(report["candidate"]["stages_mean_s"]) | set(report["reference"]["stages_mean_s"]))
     lines.append(f"{'stage':10s} {'candidate ms':>13s} {'share':>6s} {'reference ms':>13s} {'share':>6s}")
     sides = ("candidate", "reference")
-    total = {side: report[side]["stages_mean_s"].get("total") or sum(report[side]["stages_mean_s"].values())
-             for side in sides}
+    total = {
+        side: report[side]["stages_mean_s"].get("total") or sum(report[side]["stages_mean_s"].values())
+        for side in sides
+    }
     for stage in stages:
         if stage == "total":
             continue
@@ -405,5 +462,7 @@ def paired_summary_lines(report: dict) -> list[str]:
         lines.append(f"{stage:10s} " + " ".join(cells))
     lines.append(f"{'total':10s} {1000 * total['candidate']:13.1f} {'':6s} {1000 * total['reference']:13.1f}")
     for side in ("candidate", "reference"):
-        lines.append(f"{side} execution paths: " + ", ".join(f"{k} {v}" for k, v in report[side]["execution_paths"].items()))
+        lines.append(
+            f"{side} execution paths: " + ", ".join(f"{k} {v}" for k, v in report[side]["execution_paths"].items())
+        )
     return lines

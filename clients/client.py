@@ -38,9 +38,19 @@ RETRY_STATUSES = (429, 503)
 BINARY = "application/octet-stream"
 OUTPUT_DTYPES = {"uint8": np.uint8, "uint16": np.dtype("<u2"), "float32": np.dtype("<f4")}
 # Open Inference Protocol datatypes <-> numpy
-V2_DATATYPES = {"BOOL": np.bool_, "UINT8": np.uint8, "UINT16": np.dtype("<u2"), "UINT32": np.dtype("<u4"),
-                "INT8": np.int8, "INT16": np.dtype("<i2"), "INT32": np.dtype("<i4"), "INT64": np.dtype("<i8"),
-                "FP16": np.dtype("<f2"), "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
+V2_DATATYPES = {
+    "BOOL": np.bool_,
+    "UINT8": np.uint8,
+    "UINT16": np.dtype("<u2"),
+    "UINT32": np.dtype("<u4"),
+    "INT8": np.int8,
+    "INT16": np.dtype("<i2"),
+    "INT32": np.dtype("<i4"),
+    "INT64": np.dtype("<i8"),
+    "FP16": np.dtype("<f2"),
+    "FP32": np.dtype("<f4"),
+    "FP64": np.dtype("<f8"),
+}
 
 
 class GSSCError(RuntimeError):
@@ -110,8 +120,17 @@ def _check_grid(name: str, array: np.ndarray, dtype, ndim: int = 3) -> np.ndarra
     return array.astype(dtype, copy=False)
 
 
-def build_complete_request(occupancy=None, base_labels=None, scan=None, *, model=None, base=None, steps=None,
-                           tta=None, outputs: Iterable[str] = ("labels", "bev")) -> tuple[dict, bytes]:
+def build_complete_request(
+    occupancy=None,
+    base_labels=None,
+    scan=None,
+    *,
+    model=None,
+    base=None,
+    steps=None,
+    tta=None,
+    outputs: Iterable[str] = ("labels", "bev"),
+) -> tuple[dict, bytes]:
     """(query parameters, body) of a binary ``POST /v1/complete``."""
     outputs = tuple(outputs)
     if "labels" not in outputs:
@@ -179,24 +198,37 @@ def parse_complete_response(response: httpx.Response) -> CompletionResult:
         arrays[name] = np.frombuffer(body, dtype=dt, count=int(np.prod(shape)), offset=offset).reshape(shape).copy()
         offset += size
     if offset != len(body):
-        raise GSSCError(response.status_code, f"response body holds {len(body) - offset} bytes beyond its outputs",
-                        str(response.url))
+        raise GSSCError(
+            response.status_code,
+            f"response body holds {len(body) - offset} bytes beyond its outputs",
+            str(response.url),
+        )
     h = response.headers
     dw = None
     if h.get("x-gssc-dw-vru-iou"):
         dw = {k: float(v) for k, v in (p.split("=") for p in h["x-gssc-dw-vru-iou"].split(";") if "=" in p)}
     return CompletionResult(
-        labels=arrays["labels"], bev=arrays.get("bev"), confidence=arrays.get("confidence"),
-        base_labels=arrays.get("base_labels"), model=h.get("x-gssc-model"), base=h.get("x-gssc-base"),
-        steps=int(h["x-gssc-steps"]) if h.get("x-gssc-steps") else None, tta=h.get("x-gssc-tta"),
+        labels=arrays["labels"],
+        bev=arrays.get("bev"),
+        confidence=arrays.get("confidence"),
+        base_labels=arrays.get("base_labels"),
+        model=h.get("x-gssc-model"),
+        base=h.get("x-gssc-base"),
+        steps=int(h["x-gssc-steps"]) if h.get("x-gssc-steps") else None,
+        tta=h.get("x-gssc-tta"),
         timings_s=parse_server_timing(h.get("server-timing")),
         end_to_end_fps=float(h["x-gssc-end-to-end-fps"]) if h.get("x-gssc-end-to-end-fps") else None,
-        dw_vru_iou=dw, outputs=arrays,
+        dw_vru_iou=dw,
+        outputs=arrays,
     )
 
 
-def build_v2_request(inputs: Iterable[V2Tensor], outputs: Iterable[str] | None, binary: bool = True,
-                     parameters: Mapping[str, Any] | None = None) -> tuple[dict[str, str], bytes]:
+def build_v2_request(
+    inputs: Iterable[V2Tensor],
+    outputs: Iterable[str] | None,
+    binary: bool = True,
+    parameters: Mapping[str, Any] | None = None,
+) -> tuple[dict[str, str], bytes]:
     """(headers, body) of an inference-protocol request; binary tensors follow the JSON header."""
     header: dict[str, Any] = {"inputs": []}
     blobs: list[bytes] = []
@@ -232,15 +264,16 @@ def parse_v2_response(response: httpx.Response) -> dict[str, np.ndarray]:
         shape = tuple(t["shape"])
         size = (t.get("parameters") or {}).get("binary_data_size")
         if size is not None:
-            out[t["name"]] = np.frombuffer(body[offset:offset + size], dtype=dt).reshape(shape).copy()
+            out[t["name"]] = np.frombuffer(body[offset : offset + size], dtype=dt).reshape(shape).copy()
             offset += size
         else:
             out[t["name"]] = np.asarray(t["data"], dtype=dt).reshape(shape)
     return out
 
 
-def v2_completion_request(occupancy=None, base_labels=None, *, steps=None, tta=None,
-                          outputs: Iterable[str] = ("labels", "bev")) -> tuple[list[V2Tensor], list[str], dict]:
+def v2_completion_request(
+    occupancy=None, base_labels=None, *, steps=None, tta=None, outputs: Iterable[str] = ("labels", "bev")
+) -> tuple[list[V2Tensor], list[str], dict]:
     """The service's inference-protocol tensors for one sweep: ``occupancy`` as UINT8 packed bits
     ``[1, X*Y*Z/8]``, ``base_labels`` as UINT8 train ids ``[1, X, Y, Z]``; (inputs, outputs, parameters)."""
     inputs = []
@@ -258,8 +291,13 @@ def v2_completion_request(occupancy=None, base_labels=None, *, steps=None, tta=N
 def v2_completion_result(arrays: dict[str, np.ndarray]) -> CompletionResult:
     """Batch-of-one inference-protocol outputs -> :class:`CompletionResult` (telemetry aside)."""
     first = {name: a[0] for name, a in arrays.items()}
-    return CompletionResult(labels=first["labels"], bev=first.get("bev"), confidence=first.get("confidence"),
-                            base_labels=first.get("base_labels"), outputs=first)
+    return CompletionResult(
+        labels=first["labels"],
+        bev=first.get("bev"),
+        confidence=first.get("confidence"),
+        base_labels=first.get("base_labels"),
+        outputs=first,
+    )
 
 
 def _error_message(response: httpx.Response) -> str:
@@ -274,7 +312,7 @@ def _error_message(response: httpx.Response) -> str:
 
 def retry_delay(attempt: int, response: httpx.Response | None, backoff_s: float, max_backoff_s: float) -> float:
     """Exponential backoff with jitter, never shorter than the server's ``Retry-After``."""
-    delay = min(max_backoff_s, backoff_s * 2 ** attempt) * (0.5 + random.random() / 2)
+    delay = min(max_backoff_s, backoff_s * 2**attempt) * (0.5 + random.random() / 2)
     if response is not None and response.headers.get("retry-after"):
         value = response.headers["retry-after"].strip()
         try:
@@ -287,8 +325,9 @@ def retry_delay(attempt: int, response: httpx.Response | None, backoff_s: float,
 
 
 class _Base:
-    def __init__(self, url: str, token: str | None, timeout_s: float, max_retries: int, backoff_s: float,
-                 max_backoff_s: float):
+    def __init__(
+        self, url: str, token: str | None, timeout_s: float, max_retries: int, backoff_s: float, max_backoff_s: float
+    ):
         self.url = url.rstrip("/")
         self.headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.timeout_s, self.max_retries = timeout_s, max_retries
@@ -315,9 +354,17 @@ class _Base:
 class GSSCClient(_Base):
     """Synchronous client. ``GSSCClient("http://127.0.0.1:8000").complete(occupancy=grid)``."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", *, token: str | None = None, timeout_s: float = 300.0,
-                 max_retries: int = 5, backoff_s: float = 0.25, max_backoff_s: float = 10.0,
-                 transport: httpx.BaseTransport | None = None):
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        *,
+        token: str | None = None,
+        timeout_s: float = 300.0,
+        max_retries: int = 5,
+        backoff_s: float = 0.25,
+        max_backoff_s: float = 10.0,
+        transport: httpx.BaseTransport | None = None,
+    ):
         super().__init__(url, token, timeout_s, max_retries, backoff_s, max_backoff_s)
         self._http = httpx.Client(base_url=self.url, headers=self.headers, timeout=timeout_s, transport=transport)
 
@@ -342,29 +389,55 @@ class GSSCClient(_Base):
             time.sleep(retry_delay(attempt, response, self.backoff_s, self.max_backoff_s))
         raise AssertionError("unreachable")
 
-    def complete(self, occupancy=None, base_labels=None, scan=None, *, model=None, base=None, steps=None, tta=None,
-                 outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+    def complete(
+        self,
+        occupancy=None,
+        base_labels=None,
+        scan=None,
+        *,
+        model=None,
+        base=None,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
         """Complete one sweep through ``POST /v1/complete`` (see the module docstring for arrays)."""
-        params, body = build_complete_request(occupancy, base_labels, scan, model=model, base=base, steps=steps,
-                                              tta=tta, outputs=outputs)
+        params, body = build_complete_request(
+            occupancy, base_labels, scan, model=model, base=base, steps=steps, tta=tta, outputs=outputs
+        )
         t0 = time.perf_counter()
-        response, attempts = self.request("POST", "/v1/complete", params=params, content=body,
-                                          headers={"Content-Type": BINARY})
+        response, attempts = self.request(
+            "POST", "/v1/complete", params=params, content=body, headers={"Content-Type": BINARY}
+        )
         self._raise_for(response)
         result = parse_complete_response(response)
         result.latency_s, result.attempts = time.perf_counter() - t0, attempts
         return result
 
-    def infer_v2(self, model: str, inputs: Iterable[V2Tensor], outputs: Iterable[str] | None = None,
-                 binary: bool = True, parameters: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+    def infer_v2(
+        self,
+        model: str,
+        inputs: Iterable[V2Tensor],
+        outputs: Iterable[str] | None = None,
+        binary: bool = True,
+        parameters: Mapping[str, Any] | None = None,
+    ) -> dict[str, np.ndarray]:
         """``POST /v2/models/{model}/infer``: named tensors in, named tensors out."""
         headers, body = build_v2_request(inputs, outputs, binary, parameters)
         response, _ = self.request("POST", f"/v2/models/{model}/infer", content=body, headers=headers)
         self._raise_for(response)
         return parse_v2_response(response)
 
-    def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
-                    outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+    def complete_v2(
+        self,
+        model: str,
+        occupancy=None,
+        base_labels=None,
+        *,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
         """One sweep through the inference protocol (the route the Triton client uses)."""
         inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
         t0 = time.perf_counter()
@@ -400,12 +473,26 @@ class GSSCClient(_Base):
 class AsyncGSSCClient(_Base):
     """Asynchronous client with the same methods as :class:`GSSCClient` (awaitable)."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", *, token: str | None = None, timeout_s: float = 300.0,
-                 max_retries: int = 5, backoff_s: float = 0.25, max_backoff_s: float = 10.0,
-                 max_connections: int = 64, transport: httpx.AsyncBaseTransport | None = None):
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        *,
+        token: str | None = None,
+        timeout_s: float = 300.0,
+        max_retries: int = 5,
+        backoff_s: float = 0.25,
+        max_backoff_s: float = 10.0,
+        max_connections: int = 64,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ):
         super().__init__(url, token, timeout_s, max_retries, backoff_s, max_backoff_s)
-        self._http = httpx.AsyncClient(base_url=self.url, headers=self.headers, timeout=timeout_s,
-                                       limits=httpx.Limits(max_connections=max_connections), transport=transport)
+        self._http = httpx.AsyncClient(
+            base_url=self.url,
+            headers=self.headers,
+            timeout=timeout_s,
+            limits=httpx.Limits(max_connections=max_connections),
+            transport=transport,
+        )
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -427,27 +514,53 @@ class AsyncGSSCClient(_Base):
             await asyncio.sleep(retry_delay(attempt, response, self.backoff_s, self.max_backoff_s))
         raise AssertionError("unreachable")
 
-    async def complete(self, occupancy=None, base_labels=None, scan=None, *, model=None, base=None, steps=None,
-                       tta=None, outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
-        params, body = build_complete_request(occupancy, base_labels, scan, model=model, base=base, steps=steps,
-                                              tta=tta, outputs=outputs)
+    async def complete(
+        self,
+        occupancy=None,
+        base_labels=None,
+        scan=None,
+        *,
+        model=None,
+        base=None,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
+        params, body = build_complete_request(
+            occupancy, base_labels, scan, model=model, base=base, steps=steps, tta=tta, outputs=outputs
+        )
         t0 = time.perf_counter()
-        response, attempts = await self.request("POST", "/v1/complete", params=params, content=body,
-                                                headers={"Content-Type": BINARY})
+        response, attempts = await self.request(
+            "POST", "/v1/complete", params=params, content=body, headers={"Content-Type": BINARY}
+        )
         self._raise_for(response)
         result = parse_complete_response(response)
         result.latency_s, result.attempts = time.perf_counter() - t0, attempts
         return result
 
-    async def infer_v2(self, model: str, inputs: Iterable[V2Tensor], outputs: Iterable[str] | None = None,
-                       binary: bool = True, parameters: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+    async def infer_v2(
+        self,
+        model: str,
+        inputs: Iterable[V2Tensor],
+        outputs: Iterable[str] | None = None,
+        binary: bool = True,
+        parameters: Mapping[str, Any] | None = None,
+    ) -> dict[str, np.ndarray]:
         headers, body = build_v2_request(inputs, outputs, binary, parameters)
         response, _ = await self.request("POST", f"/v2/models/{model}/infer", content=body, headers=headers)
         self._raise_for(response)
         return parse_v2_response(response)
 
-    async def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
-                          outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+    async def complete_v2(
+        self,
+        model: str,
+        occupancy=None,
+        base_labels=None,
+        *,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
         inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
         t0 = time.perf_counter()
         result = v2_completion_result(await self.infer_v2(model, inputs, names, parameters=parameters))

@@ -19,8 +19,15 @@ from clients.client import V2_DATATYPES, CompletionResult, GSSCError, v2_complet
 
 GRPC_SCHEME = "grpc://"
 MAX_MESSAGE_BYTES = 2**31 - 1  # what tritonclient.grpc allows: a full batch of full-grid outputs fits
-HTTP_STATUS = {"INVALID_ARGUMENT": 400, "UNAUTHENTICATED": 401, "NOT_FOUND": 404, "RESOURCE_EXHAUSTED": 429,
-               "CANCELLED": 499, "UNAVAILABLE": 503, "DEADLINE_EXCEEDED": 504}
+HTTP_STATUS = {
+    "INVALID_ARGUMENT": 400,
+    "UNAUTHENTICATED": 401,
+    "NOT_FOUND": 404,
+    "RESOURCE_EXHAUSTED": 429,
+    "CANCELLED": 499,
+    "UNAVAILABLE": 503,
+    "DEADLINE_EXCEEDED": 504,
+}
 """gRPC status code -> the HTTP status of the same service error (anything else: 500)."""
 
 
@@ -32,7 +39,7 @@ def grpc_target(url: str) -> str:
     """``grpc://HOST:PORT`` -> ``HOST:PORT`` (the channel target); ValueError otherwise."""
     if not is_grpc_url(url):
         raise ValueError(f"{url!r} is not a gRPC server URL grpc://HOST:PORT")
-    target = url[len(GRPC_SCHEME):].rstrip("/")
+    target = url[len(GRPC_SCHEME) :].rstrip("/")
     host, sep, port = target.rpartition(":")
     if not sep or not host or not port.isdigit():
         raise ValueError(f"{url!r}: give grpc://HOST:PORT")
@@ -60,8 +67,10 @@ def infer_request(model: str, inputs, outputs: Iterable[str], parameters: dict):
 
 
 def completion_result(response, model: str, latency_s: float) -> CompletionResult:
-    arrays = {out.name: np.frombuffer(raw, dtype=np.dtype(V2_DATATYPES[out.datatype])).reshape(list(out.shape))
-              for out, raw in zip(response.outputs, response.raw_output_contents)}
+    arrays = {
+        out.name: np.frombuffer(raw, dtype=np.dtype(V2_DATATYPES[out.datatype])).reshape(list(out.shape))
+        for out, raw in zip(response.outputs, response.raw_output_contents)
+    }
     result = v2_completion_result(arrays)
     result.latency_s, result.model = latency_s, model
     return result
@@ -106,13 +115,22 @@ class GrpcClient(_GrpcBase):
     def __exit__(self, *exc):
         self.close()
 
-    def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
-                    outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+    def complete_v2(
+        self,
+        model: str,
+        occupancy=None,
+        base_labels=None,
+        *,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
         inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
         t0 = time.perf_counter()
         try:
-            response = self.stub.ModelInfer(infer_request(model, inputs, names, parameters), metadata=self.metadata,
-                                            timeout=self.timeout_s)
+            response = self.stub.ModelInfer(
+                infer_request(model, inputs, names, parameters), metadata=self.metadata, timeout=self.timeout_s
+            )
         except self._grpc.RpcError as exc:
             raise _error(exc, self.target) from None
         return completion_result(response, model, time.perf_counter() - t0)
@@ -132,13 +150,22 @@ class AsyncGrpcClient(_GrpcBase):
     async def __aexit__(self, *exc):
         await self.aclose()
 
-    async def complete_v2(self, model: str, occupancy=None, base_labels=None, *, steps=None, tta=None,
-                          outputs: Iterable[str] = ("labels", "bev")) -> CompletionResult:
+    async def complete_v2(
+        self,
+        model: str,
+        occupancy=None,
+        base_labels=None,
+        *,
+        steps=None,
+        tta=None,
+        outputs: Iterable[str] = ("labels", "bev"),
+    ) -> CompletionResult:
         inputs, names, parameters = v2_completion_request(occupancy, base_labels, steps=steps, tta=tta, outputs=outputs)
         t0 = time.perf_counter()
         try:
-            response = await self.stub.ModelInfer(infer_request(model, inputs, names, parameters),
-                                                  metadata=self.metadata, timeout=self.timeout_s)
+            response = await self.stub.ModelInfer(
+                infer_request(model, inputs, names, parameters), metadata=self.metadata, timeout=self.timeout_s
+            )
         except self._grpc.aio.AioRpcError as exc:
             raise _error(exc, self.target) from None
         return completion_result(response, model, time.perf_counter() - t0)

@@ -45,9 +45,21 @@ class RefineActor:
     ``__call__`` takes a batch ``{"sequence": [..], "frame_id": [..]}`` (numpy columns) and returns
     ``{"frame": [..], "sha256": [..], "error": [..]}`` (an empty string where there is none)."""
 
-    def __init__(self, model_dir: str, dataset: str, base_predictions: str, output: str, steps: int, tta: str,
-                 retries: int, backoff_s: float, device: str = "cpu", threads: int = 1,
-                 base_layout: str | None = None, execution_path: str = "eager"):
+    def __init__(
+        self,
+        model_dir: str,
+        dataset: str,
+        base_predictions: str,
+        output: str,
+        steps: int,
+        tta: str,
+        retries: int,
+        backoff_s: float,
+        device: str = "cpu",
+        threads: int = 1,
+        base_layout: str | None = None,
+        execution_path: str = "eager",
+    ):
         self.refiner = LocalRefiner(model_dir, device=device, threads=threads, execution_path=execution_path)
         self.dataset, self.output = Path(dataset), Path(output)
         self.base = PredictionFolder(base_predictions, layout=base_layout)
@@ -59,8 +71,12 @@ class RefineActor:
             frame = Frame(self.dataset, str(seq), str(fid))
             keys.append(frame.key)
             try:
-                sha = with_retries(lambda frame=frame: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
-                               self.retries, self.backoff_s, frame.key)
+                sha = with_retries(
+                    lambda frame=frame: refine_frame(frame, self.base, self.output, self.refiner, self.steps, self.tta),
+                    self.retries,
+                    self.backoff_s,
+                    frame.key,
+                )
                 hashes.append(sha)
                 errors.append("")
             except Exception as exc:  # noqa: BLE001 - reported by the driver, never dropped
@@ -82,9 +98,16 @@ def _init_ray(address: str | None, num_cpus: int | None):
     return ray, True
 
 
-def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str | None = "local",
-                   num_cpus: int | None = None, device: str = "cpu", threads: int | None = None,
-                   execution_path: str | None = None) -> RefineReport:
+def run_refine_ray(
+    job: RefineJob,
+    model_dir: str | os.PathLike,
+    *,
+    address: str | None = "local",
+    num_cpus: int | None = None,
+    device: str = "cpu",
+    threads: int | None = None,
+    execution_path: str | None = None,
+) -> RefineReport:
     """Run ``job`` on Ray: ``job.workers`` actors, each holding the refiner from ``model_dir`` on
     ``execution_path`` (``auto`` / None resolved here, on the driver, so every actor runs the same path)
     and reserving ``threads`` CPUs (default 1) for as many torch threads.
@@ -108,15 +131,24 @@ def run_refine_ray(job: RefineJob, model_dir: str | os.PathLike, *, address: str
     if todo:
         ray, started = _init_ray(address, num_cpus)
         try:
-            ds = ray.data.from_items([{"sequence": f.sequence, "frame_id": f.frame_id} for f in todo],
-                                     override_num_blocks=len(todo))
+            ds = ray.data.from_items(
+                [{"sequence": f.sequence, "frame_id": f.frame_id} for f in todo], override_num_blocks=len(todo)
+            )
             results = ds.map_batches(
                 RefineActor,
                 fn_constructor_kwargs=dict(
-                    model_dir=str(model_dir), dataset=str(job.dataset.resolve()),
-                    base_predictions=str(job.base_predictions.resolve()), output=str(job.output.resolve()),
-                    steps=job.steps, tta=job.tta, retries=job.retries, backoff_s=job.backoff_s, device=device,
-                    threads=threads, base_layout=job.base_layout, execution_path=execution_path,
+                    model_dir=str(model_dir),
+                    dataset=str(job.dataset.resolve()),
+                    base_predictions=str(job.base_predictions.resolve()),
+                    output=str(job.output.resolve()),
+                    steps=job.steps,
+                    tta=job.tta,
+                    retries=job.retries,
+                    backoff_s=job.backoff_s,
+                    device=device,
+                    threads=threads,
+                    base_layout=job.base_layout,
+                    execution_path=execution_path,
                 ),
                 batch_size=1,
                 concurrency=max(1, min(job.workers, len(todo))),

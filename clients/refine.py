@@ -76,8 +76,9 @@ def check_refiner_card(card, model_dir) -> None:
     if card.kind != "refiner":
         raise RefineError(f"{model_dir}: model {card.name!r} is a {card.kind!r}, not a refiner")
     if tuple(card.grid) != GRID_SHAPE:
-        raise RefineError(f"{model_dir}: model {card.name!r} works on grid {tuple(card.grid)}; "
-                          f"SemanticKITTI files need {GRID_SHAPE}")
+        raise RefineError(
+            f"{model_dir}: model {card.name!r} works on grid {tuple(card.grid)}; SemanticKITTI files need {GRID_SHAPE}"
+        )
 
 
 def default_execution_path() -> str:
@@ -103,8 +104,13 @@ def refiner_identity(card, device: str, torch_threads: int | None, execution_pat
     """What makes two runs' outputs comparable byte for byte: the weights, the device, the execution
     path and, on CPU, the torch thread count (oneDNN's summation order, hence a few argmax ties a frame,
     depends on it)."""
-    return {"model": card.name, "weights": dict(sorted(card.files.items())), "device": device,
-            "execution_path": execution_path, "torch_threads": torch_threads if device == "cpu" else None}
+    return {
+        "model": card.name,
+        "weights": dict(sorted(card.files.items())),
+        "device": device,
+        "execution_path": execution_path,
+        "torch_threads": torch_threads if device == "cpu" else None,
+    }
 
 
 class LocalRefiner:
@@ -117,8 +123,14 @@ class LocalRefiner:
     same thread count and path. A compiling path runs one frame at a time (``--workers`` then only
     overlaps reading and writing)."""
 
-    def __init__(self, model_dir: str | os.PathLike, device: str = "cpu", threads: int | None = None,
-                 execution_path: str | None = None, bev: str = "base"):
+    def __init__(
+        self,
+        model_dir: str | os.PathLike,
+        device: str = "cpu",
+        threads: int | None = None,
+        execution_path: str | None = None,
+        bev: str = "base",
+    ):
         import torch
 
         from models.backends.paths import EXECUTION_PATHS
@@ -135,8 +147,9 @@ class LocalRefiner:
         self.execution_path = resolve_execution_path(execution_path, card, device, model_dir)
         log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
         try:
-            self.pipeline = RefinementPipeline.from_pretrained(model_dir, card=card, module=module,
-                                                               execution_path=self.execution_path, device=device)
+            self.pipeline = RefinementPipeline.from_pretrained(
+                model_dir, card=card, module=module, execution_path=self.execution_path, device=device
+            )
         except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
             raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
         self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
@@ -169,18 +182,25 @@ class RemoteRefiner:
 
         self.grpc = is_grpc_url(server)
         if self.grpc and not model:
-            raise RefineError(f"--server {server}: the gRPC protocol names the model; give --model (the served refiner)")
-        self.client = GrpcClient(server, token=token, timeout_s=timeout_s) if self.grpc \
+            raise RefineError(
+                f"--server {server}: the gRPC protocol names the model; give --model (the served refiner)"
+            )
+        self.client = (
+            GrpcClient(server, token=token, timeout_s=timeout_s)
+            if self.grpc
             else GSSCClient(server, token=token, timeout_s=timeout_s)
+        )
         self.model = model
         self.identity = {"model": model or "(server default)", "server": server.rstrip("/")}
 
     def __call__(self, occupancy: np.ndarray, base_labels: np.ndarray, *, steps: int, tta: str) -> np.ndarray:
         if self.grpc:
-            return self.client.complete_v2(self.model, occupancy, base_labels, steps=steps, tta=tta,
-                                           outputs=("labels",)).labels
-        result = self.client.complete(occupancy=occupancy, base_labels=base_labels, model=self.model,
-                                      steps=steps, tta=tta)
+            return self.client.complete_v2(
+                self.model, occupancy, base_labels, steps=steps, tta=tta, outputs=("labels",)
+            ).labels
+        result = self.client.complete(
+            occupancy=occupancy, base_labels=base_labels, model=self.model, steps=steps, tta=tta
+        )
         return result.labels
 
 
@@ -210,8 +230,9 @@ def write_atomic(path: Path, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def refine_frame(frame: Frame, base: PredictionFolder, output_root: Path, refiner: FrameRefiner,
-                 steps: int, tta: str) -> str:
+def refine_frame(
+    frame: Frame, base: PredictionFolder, output_root: Path, refiner: FrameRefiner, steps: int, tta: str
+) -> str:
     """Refine one frame and write its prediction atomically; returns the file's sha256."""
     occupancy = read_bits(frame.occupancy_path)
     base_labels = base.read(frame.key)
@@ -301,8 +322,10 @@ class RefineJob:
         input file (sweeps or base predictions) before any work starts."""
         frames = list_frames(self.dataset, self.split, self.sequences, require=("occupancy",))
         if not frames:
-            raise RefineError(f"no frames (voxels/*.bin) under {self.dataset} for split {self.split!r}"
-                              + (f", sequences {list(self.sequences)}" if self.sequences else ""))
+            raise RefineError(
+                f"no frames (voxels/*.bin) under {self.dataset} for split {self.split!r}"
+                + (f", sequences {list(self.sequences)}" if self.sequences else "")
+            )
         self.base_folder().check_frames([f.key for f in frames])
         return frames
 
@@ -327,8 +350,10 @@ def plan_frames(job: RefineJob, frames: list[Frame], identity: dict) -> tuple[li
     if job.resume and job_file.is_file():
         previous = json.loads(job_file.read_text())
         if previous != spec:
-            raise RefineError(f"{job.output} was written by a different job ({previous}); this run is {spec}. "
-                              "Use the same options to resume, or a fresh --output")
+            raise RefineError(
+                f"{job.output} was written by a different job ({previous}); this run is {spec}. "
+                "Use the same options to resume, or a fresh --output"
+            )
         recorded = done_log.load()
         todo, verified = [], 0
         for f in frames:
@@ -353,9 +378,16 @@ def with_retries(fn: Callable[[], str], retries: int, backoff_s: float, key: str
         except Exception as exc:  # noqa: BLE001 - every failure is retried, then reported
             if attempt == retries:
                 raise
-            delay = backoff_s * 2 ** attempt
-            log.warning("frame %s failed (%s: %s); retry %d/%d in %.1f s", key, type(exc).__name__, exc,
-                        attempt + 1, retries, delay)
+            delay = backoff_s * 2**attempt
+            log.warning(
+                "frame %s failed (%s: %s); retry %d/%d in %.1f s",
+                key,
+                type(exc).__name__,
+                exc,
+                attempt + 1,
+                retries,
+                delay,
+            )
             time.sleep(delay)
     raise AssertionError("unreachable")
 
@@ -390,11 +422,17 @@ def run_refine(job: RefineJob, refiner: FrameRefiner) -> RefineReport:
     base = job.base_folder()
 
     def work(frame: Frame) -> str:
-        return with_retries(lambda: refine_frame(frame, base, job.output, refiner, job.steps, job.tta),
-                        job.retries, job.backoff_s, frame.key)
+        return with_retries(
+            lambda: refine_frame(frame, base, job.output, refiner, job.steps, job.tta),
+            job.retries,
+            job.backoff_s,
+            frame.key,
+        )
 
-    with tqdm(total=len(frames), initial=verified, unit="frame", desc="refine") as bar, \
-            cf.ThreadPoolExecutor(max_workers=job.workers) as pool:
+    with (
+        tqdm(total=len(frames), initial=verified, unit="frame", desc="refine") as bar,
+        cf.ThreadPoolExecutor(max_workers=job.workers) as pool,
+    ):
         futures = {pool.submit(work, f): f for f in todo}
         for fut in cf.as_completed(futures):
             frame = futures[fut]

@@ -81,8 +81,14 @@ def write_submission_zip(
     dirs, files = expected_entries(frames, SPLITS[split])
     missing = [n for n in files if not (predictions_root / n).is_file()]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} prediction file(s) missing under {predictions_root}, e.g. {missing[:5]}")
-    wrong = [(n, (predictions_root / n).stat().st_size) for n in files if (predictions_root / n).stat().st_size != LABEL_BYTES]
+        raise FileNotFoundError(
+            f"{len(missing)} prediction file(s) missing under {predictions_root}, e.g. {missing[:5]}"
+        )
+    wrong = [
+        (n, (predictions_root / n).stat().st_size)
+        for n in files
+        if (predictions_root / n).stat().st_size != LABEL_BYTES
+    ]
     if wrong:
         raise ValueError(f"prediction files must be {LABEL_BYTES} bytes (uint16 x 2,097,152); wrong sizes: {wrong[:5]}")
     zip_path.parent.mkdir(parents=True, exist_ok=True)
@@ -123,11 +129,15 @@ def check_submission_zip(
         problems += [f"duplicate entry {n}" for n in dupes]
         by_name = {i.filename: i for i in infos}
         split_seqs = sorted(f"{int(s):02d}" for s in SPLITS[split])
-        required_dirs = ["sequences/"] + [d for s in split_seqs for d in (f"sequences/{s}/", f"sequences/{s}/predictions/")]
+        required_dirs = ["sequences/"] + [
+            d for s in split_seqs for d in (f"sequences/{s}/", f"sequences/{s}/predictions/")
+        ]
         for d in required_dirs:
             if d not in by_name:
                 problems.append(f"missing directory entry {d}")
-        expected = {f"sequences/{int(s):02d}/predictions/{fid}.label" for s, ids in expected_frames.items() for fid in ids}
+        expected = {
+            f"sequences/{int(s):02d}/predictions/{fid}.label" for s, ids in expected_frames.items() for fid in ids
+        }
         for name in sorted(expected - set(by_name)):
             problems.append(f"missing prediction {name}")
         for name, info in sorted(by_name.items()):

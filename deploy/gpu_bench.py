@@ -62,7 +62,9 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="s2d2-full")
     parser.add_argument("--weights", default=None, help="refiner checkpoint directory (default: random init)")
     parser.add_argument("--base-weights", default=None, help="LMSCNet checkpoint directory (default: random init)")
-    parser.add_argument("--paths", default=None, help=f"default: {','.join(GPU_PATHS)} ({','.join(DRY_RUN_PATHS)} with --dry-run)")
+    parser.add_argument(
+        "--paths", default=None, help=f"default: {','.join(GPU_PATHS)} ({','.join(DRY_RUN_PATHS)} with --dry-run)"
+    )
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--budget-s", type=float, default=480.0, help="stop starting new measurements after this")
     parser.add_argument("--json", default=None)
@@ -81,8 +83,10 @@ def main(argv=None) -> int:
             print("error: no CUDA device visible to torch (--dry-run runs on the CPU)", file=sys.stderr)
             return 2
         card = torch.cuda.get_device_name(0)
-        print(f"card: {card}; torch {torch.__version__}, CUDA {torch.version.cuda}, cuDNN {torch.backends.cudnn.version()}",
-              flush=True)
+        print(
+            f"card: {card}; torch {torch.__version__}, CUDA {torch.version.cuda}, cuDNN {torch.backends.cudnn.version()}",
+            flush=True,
+        )
     torch.backends.cudnn.benchmark = True
     torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference stays IEEE fp32
     torch.backends.cudnn.allow_tf32 = False
@@ -118,8 +122,9 @@ def main(argv=None) -> int:
             out = backend.first_step(x_src, t, bev, lidar)  # second warm-up (graph capture, autotuning)
             _sync()
             warm = time.perf_counter() - t0
-            times = time_calls(lambda b=backend, a=(x_src, t, bev, lidar): b.first_step(*[v.clone() for v in a]),
-                               args.repeats, 60.0)
+            times = time_calls(
+                lambda b=backend, a=(x_src, t, bev, lidar): b.first_step(*[v.clone() for v in a]), args.repeats, 60.0
+            )
         except Exception as exc:  # report and go on with the other paths
             rows.append({"name": name, "error": f"{type(exc).__name__}: {exc}"})
             print(f"{name:<18} failed: {type(exc).__name__}: {exc}", flush=True)
@@ -128,15 +133,24 @@ def main(argv=None) -> int:
         if reference_out is None and name == reference:
             reference_out = out
         ms = 1e3 * statistics.median(times)
-        row = {"name": name, "ms": ms, "warmup_s": warm, "gflops": flop / (ms / 1e3), "times_ms": [1e3 * t for t in times]}
+        row = {
+            "name": name,
+            "ms": ms,
+            "warmup_s": warm,
+            "gflops": flop / (ms / 1e3),
+            "times_ms": [1e3 * t for t in times],
+        }
         if reference_out is not None:
             row["agreement"] = float((out.argmax(1) == reference_out.argmax(1)).float().mean())
             row["max_abs_logit_diff"] = float((out - reference_out).abs().max())
         rows.append(row)
         if fastest is None or ms < fastest[1]:
             fastest = (name, ms, backend)
-        print(f"{name:<18} {ms:8.2f} ms  {row['gflops']:8.0f} GFLOP/s  agreement "
-              f"{100 * row.get('agreement', float('nan')):.3f} %  (warm-up {warm:.1f} s)", flush=True)
+        print(
+            f"{name:<18} {ms:8.2f} ms  {row['gflops']:8.0f} GFLOP/s  agreement "
+            f"{100 * row.get('agreement', float('nan')):.3f} %  (warm-up {warm:.1f} s)",
+            flush=True,
+        )
     ref_ms = next((r["ms"] for r in rows if r["name"] == reference and "ms" in r), None)
     for r in rows:
         if ref_ms and "ms" in r:
@@ -157,20 +171,38 @@ def main(argv=None) -> int:
         from models.checkpoints import ModelCard
 
         model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})  # default schedule
-        pipe = RefinementPipeline.from_pretrained(card=model_card, module=model, backend=fastest[2],
-                                                  base=base.to(DEVICE).eval(), device=DEVICE)
+        pipe = RefinementPipeline.from_pretrained(
+            card=model_card, module=model, backend=fastest[2], base=base.to(DEVICE).eval(), device=DEVICE
+        )
         pipe(occupancy=occupancy, steps=1)  # warm-up
         _sync()
         times = time_calls(lambda: pipe(occupancy=occupancy, steps=1), max(5, args.repeats // 2), 60.0)
-        e2e = {"refiner_path": fastest[0], "seconds_per_frame": statistics.median(times),
-               "fps": 1.0 / statistics.median(times), "base": "lmscnet"}
-        print(f"end to end (LMSCNet base + refiner N=1 via {fastest[0]}): "
-              f"{1e3 * e2e['seconds_per_frame']:.1f} ms per frame = {e2e['fps']:.2f} FPS", flush=True)
+        e2e = {
+            "refiner_path": fastest[0],
+            "seconds_per_frame": statistics.median(times),
+            "fps": 1.0 / statistics.median(times),
+            "base": "lmscnet",
+        }
+        print(
+            f"end to end (LMSCNet base + refiner N=1 via {fastest[0]}): "
+            f"{1e3 * e2e['seconds_per_frame']:.1f} ms per frame = {e2e['fps']:.2f} FPS",
+            flush=True,
+        )
 
-    result = {"card": card, "dry_run": args.dry_run, "device": DEVICE, "reference": reference,
-              "torch": torch.__version__, "cuda": torch.version.cuda, "grid": list(grid),
-              "model": desc, "nominal_gflop": flop, "paths": rows, "end_to_end": e2e,
-              "wall_s": time.perf_counter() - t_start}
+    result = {
+        "card": card,
+        "dry_run": args.dry_run,
+        "device": DEVICE,
+        "reference": reference,
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "grid": list(grid),
+        "model": desc,
+        "nominal_gflop": flop,
+        "paths": rows,
+        "end_to_end": e2e,
+        "wall_s": time.perf_counter() - t_start,
+    }
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     print(f"done in {result['wall_s']:.0f} s", flush=True)

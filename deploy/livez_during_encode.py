@@ -53,10 +53,12 @@ def _free_port() -> int:
 
 def extract(revision: str, into: Path) -> str:
     """The service's code at ``revision`` under ``into``; returns the full commit id."""
-    commit = subprocess.run(["git", "rev-parse", revision], cwd=REPO, capture_output=True, text=True,
-                            check=True).stdout.strip()
-    archive = subprocess.run(["git", "archive", commit, "service", "clients", "models"], cwd=REPO,
-                             capture_output=True, check=True).stdout
+    commit = subprocess.run(
+        ["git", "rev-parse", revision], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    archive = subprocess.run(
+        ["git", "archive", commit, "service", "clients", "models"], cwd=REPO, capture_output=True, check=True
+    ).stdout
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     return commit
 
@@ -67,14 +69,41 @@ class Server:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         env = {k: v for k, v in os.environ.items() if not k.startswith("GSSC_")}
-        env.update({"PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1", "GSSC_MODEL_REPOSITORY": str(repository),
-                    "GSSC_EXECUTION_PATH": "eager", "GSSC_TORCH_THREADS": "1", "GSSC_WARMUP_RUNS": "1",
-                    "GSSC_VIEWER_DEMO": "0", "GSSC_GRPC_PORT": "0", "GSSC_PORT": str(self.port), "GSSC_LOG_LEVEL": "warning"})
+        env.update(
+            {
+                "PYTHONPATH": str(code_root),
+                "OMP_NUM_THREADS": "1",
+                "GSSC_MODEL_REPOSITORY": str(repository),
+                "GSSC_EXECUTION_PATH": "eager",
+                "GSSC_TORCH_THREADS": "1",
+                "GSSC_WARMUP_RUNS": "1",
+                "GSSC_VIEWER_DEMO": "0",
+                "GSSC_GRPC_PORT": "0",
+                "GSSC_PORT": str(self.port),
+                "GSSC_LOG_LEVEL": "warning",
+            }
+        )
         self.log = open(log_dir / f"{name}.log", "wb")
         # plain uvicorn on the app factory, the same for both (the serve command at --before may not run alone)
-        self.process = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app",
-                                         "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
-                                        cwd=code_root, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        self.process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "--factory",
+                "service.app:create_app",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+            ],
+            cwd=code_root,
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
 
     def wait_ready(self, timeout_s: float = 600) -> None:
         from clients.client import GSSCClient
@@ -111,11 +140,19 @@ def one_round(server: Server, request: dict, model: str) -> dict:
     done.set()
     poller.join(60)
     response.raise_for_status()
-    timing = {p.split(";dur=")[0].strip(): float(p.split(";dur=")[1]) / 1000
-              for p in response.headers["server-timing"].split(",")}
-    return {"livez_max_s": max(latencies), "livez_median_s": statistics.median(latencies), "livez_polls": len(latencies),
-            "request_wall_s": wall_s, "server_encode_s": timing.get("encode"), "answer_bytes": len(response.content),
-            "_answer": response.content}
+    timing = {
+        p.split(";dur=")[0].strip(): float(p.split(";dur=")[1]) / 1000
+        for p in response.headers["server-timing"].split(",")
+    }
+    return {
+        "livez_max_s": max(latencies),
+        "livez_median_s": statistics.median(latencies),
+        "livez_polls": len(latencies),
+        "request_wall_s": wall_s,
+        "server_encode_s": timing.get("encode"),
+        "answer_bytes": len(response.content),
+        "_answer": response.content,
+    }
 
 
 def tensors(answer: bytes) -> dict:
@@ -136,14 +173,18 @@ def main(argv=None) -> int:
     (work / "before").mkdir()
     before_commit = extract(args.before, work / "before")
     after_commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    servers = {"before": Server("before", work / "before", repository, work),
-               "after": Server("after", REPO, repository, work)}
+    servers = {
+        "before": Server("before", work / "before", repository, work),
+        "after": Server("after", REPO, repository, work),
+    }
     occupancy = np.zeros(FULL_GRID, dtype=bool)
     occupancy[:64, :, :3] = True  # a ground slab
     packed = np.packbits(occupancy.reshape(-1))
-    request = {"parameters": {"steps": 1},
-               "inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, packed.size], "data": packed.tolist()}],
-               "outputs": [{"name": n, "parameters": {"binary_data": False}} for n in OUTPUTS]}
+    request = {
+        "parameters": {"steps": 1},
+        "inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, packed.size], "data": packed.tolist()}],
+        "outputs": [{"name": n, "parameters": {"binary_data": False}} for n in OUTPUTS],
+    }
     rounds = []
     try:
         for server in servers.values():
@@ -162,9 +203,12 @@ def main(argv=None) -> int:
             result["order"] = list(order)
             result["ratio_livez_max"] = result["before"]["livez_max_s"] / result["after"]["livez_max_s"]
             rounds.append(result)
-            print(f"round {r}: /livez max before {result['before']['livez_max_s'] * 1000:.0f} ms, after "
-                  f"{result['after']['livez_max_s'] * 1000:.0f} ms, ratio {result['ratio_livez_max']:.1f} "
-                  f"(answer {result['after']['answer_bytes'] / 1e6:.1f} MB)", flush=True)
+            print(
+                f"round {r}: /livez max before {result['before']['livez_max_s'] * 1000:.0f} ms, after "
+                f"{result['after']['livez_max_s'] * 1000:.0f} ms, ratio {result['ratio_livez_max']:.1f} "
+                f"(answer {result['after']['answer_bytes'] / 1e6:.1f} MB)",
+                flush=True,
+            )
     finally:
         for server in servers.values():
             server.stop()
@@ -173,11 +217,17 @@ def main(argv=None) -> int:
     summary = {
         "benchmark": "deploy/livez_during_encode.py",
         "what": "/livez latency (polled back to back) during one OIP answer with labels + confidence as JSON "
-                "tensors at 256x256x32; before = the code at --before, after = this checkout; paired per round",
-        "before_commit": before_commit, "after_commit": after_commit,
+        "tensors at 256x256x32; before = the code at --before, after = this checkout; paired per round",
+        "before_commit": before_commit,
+        "after_commit": after_commit,
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "server": {"execution_path": "eager", "torch_threads": 1, "model": "tiny random-weight S2D2 (MINIMAL_REFINER) "
-                   "+ LMSCNet-SS, tests/support_service.py", "steps": 1, "outputs": list(OUTPUTS)},
+        "server": {
+            "execution_path": "eager",
+            "torch_threads": 1,
+            "model": "tiny random-weight S2D2 (MINIMAL_REFINER) + LMSCNet-SS, tests/support_service.py",
+            "steps": 1,
+            "outputs": list(OUTPUTS),
+        },
         "rounds": rounds,
         "median_before_livez_max_s": statistics.median(r["before"]["livez_max_s"] for r in rounds),
         "median_after_livez_max_s": statistics.median(r["after"]["livez_max_s"] for r in rounds),

@@ -52,10 +52,17 @@ def temporary_repository(refiner_config: str, base: str) -> Path:
     torch.manual_seed(0)
     model = S2D2Denoiser(refiner_config)
     name = f"{refiner_config}-random-init"
-    card = ModelCard(name=name, kind="refiner", architecture="s2d2", config={"preset": refiner_config},
-                     grid=(256, 256, 32), num_classes=20, class_names=list(CLASS_NAMES),
-                     schedule=DiffusionSchedule().to_dict(),
-                     notes="RANDOM-INIT weights (torch.manual_seed(0)), never trained: only for timing the service")
+    card = ModelCard(
+        name=name,
+        kind="refiner",
+        architecture="s2d2",
+        config={"preset": refiner_config},
+        grid=(256, 256, 32),
+        num_classes=20,
+        class_names=list(CLASS_NAMES),
+        schedule=DiffusionSchedule().to_dict(),
+        notes="RANDOM-INIT weights (torch.manual_seed(0)), never trained: only for timing the service",
+    )
     save_checkpoint(root / name, model, card)
     (root / "deployment.json").write_text(json.dumps({"base": base, "refiner": name}) + "\n")
     return root
@@ -64,10 +71,16 @@ def temporary_repository(refiner_config: str, base: str) -> Path:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repository", default=None, help="model repository (default: bundled models/zoo)")
-    parser.add_argument("--refiner-config", default=None, help="build a temporary repository instead: the bundled "
-                        "base named by --base plus a RANDOM-INIT refiner of this config (for timing only)")
+    parser.add_argument(
+        "--refiner-config",
+        default=None,
+        help="build a temporary repository instead: the bundled "
+        "base named by --base plus a RANDOM-INIT refiner of this config (for timing only)",
+    )
     parser.add_argument("--base", default="lmscnet-ps3-v2", help="bundled base (models/zoo) for --refiner-config")
-    parser.add_argument("--execution-path", default=None, help="GSSC_EXECUTION_PATH for the server (default: its setting)")
+    parser.add_argument(
+        "--execution-path", default=None, help="GSSC_EXECUTION_PATH for the server (default: its setting)"
+    )
     parser.add_argument("--requests", type=int, default=5)
     parser.add_argument("--ready-timeout-s", type=float, default=900.0)
     parser.add_argument("--json", default=None)
@@ -90,8 +103,9 @@ def main(argv=None) -> int:
         env["GSSC_EXECUTION_PATH"] = args.execution_path
     log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"gssc-overhead-{port}.log"
     with open(log_path, "w") as log_file:
-        server = subprocess.Popen([sys.executable, "-m", "clients.cli", "serve"], cwd=REPO, env=env,
-                                  stdout=log_file, stderr=subprocess.STDOUT)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "clients.cli", "serve"], cwd=REPO, env=env, stdout=log_file, stderr=subprocess.STDOUT
+        )
     url = f"http://127.0.0.1:{port}"
     started = time.monotonic()
     try:
@@ -121,26 +135,52 @@ def main(argv=None) -> int:
                 stages = {k: float(v) for k, v in (result.timings_s or {}).items()}
                 model_s = sum(stages.get(k, 0.0) for k in MODEL_STAGES)
                 overhead = result.latency_s - model_s
-                rows.append({"wall_s": result.latency_s, "model_s": model_s, "overhead_s": overhead,
-                             "overhead_fraction": overhead / result.latency_s, "stages_s": stages,
-                             "model": result.model, "base": result.base})
-                print(f"request {i}: wall {result.latency_s:.3f} s, model {model_s:.3f} s, overhead "
-                      f"{overhead:.3f} s ({100 * overhead / result.latency_s:.2f} %), stages {stages}", flush=True)
+                rows.append(
+                    {
+                        "wall_s": result.latency_s,
+                        "model_s": model_s,
+                        "overhead_s": overhead,
+                        "overhead_fraction": overhead / result.latency_s,
+                        "stages_s": stages,
+                        "model": result.model,
+                        "base": result.base,
+                    }
+                )
+                print(
+                    f"request {i}: wall {result.latency_s:.3f} s, model {model_s:.3f} s, overhead "
+                    f"{overhead:.3f} s ({100 * overhead / result.latency_s:.2f} %), stages {stages}",
+                    flush=True,
+                )
         load_after = os.getloadavg()
-        summary = {k: statistics.median(r[k] for r in rows) for k in ("wall_s", "model_s", "overhead_s", "overhead_fraction")}
+        summary = {
+            k: statistics.median(r[k] for r in rows) for k in ("wall_s", "model_s", "overhead_s", "overhead_fraction")
+        }
         summary["max_overhead_fraction"] = max(r["overhead_fraction"] for r in rows)
         summary["requests_above_5_percent"] = sum(r["overhead_fraction"] > 0.05 for r in rows)
-        print(f"median over {len(rows)}: wall {summary['wall_s']:.3f} s, model {summary['model_s']:.3f} s, overhead "
-              f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request (max "
-              f"{100 * summary['max_overhead_fraction']:.2f} %, {summary['requests_above_5_percent']} above 5 %); "
-              f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+        print(
+            f"median over {len(rows)}: wall {summary['wall_s']:.3f} s, model {summary['model_s']:.3f} s, overhead "
+            f"{summary['overhead_s']:.3f} s = {100 * summary['overhead_fraction']:.2f} % of the request (max "
+            f"{100 * summary['max_overhead_fraction']:.2f} %, {summary['requests_above_5_percent']} above 5 %); "
+            f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
+        )
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(json.dumps({"summary": summary, "requests": rows, "grid": [256, 256, 32],
-                                                   "execution_path_setting": args.execution_path or "(default)",
-                                                   "served_execution_paths": served_paths, "ready_s": ready_s,
-                                                   "load_average_1min": {"before": load_before[0], "after": load_after[0]},
-                                                   "cpu_count": os.cpu_count()}, indent=2) + "\n")
+            Path(args.json).write_text(
+                json.dumps(
+                    {
+                        "summary": summary,
+                        "requests": rows,
+                        "grid": [256, 256, 32],
+                        "execution_path_setting": args.execution_path or "(default)",
+                        "served_execution_paths": served_paths,
+                        "ready_s": ready_s,
+                        "load_average_1min": {"before": load_before[0], "after": load_after[0]},
+                        "cpu_count": os.cpu_count(),
+                    },
+                    indent=2,
+                )
+                + "\n"
+            )
         return 0
     finally:
         server.terminate()

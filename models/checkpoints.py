@@ -129,8 +129,10 @@ class ModelCard:
                 raise CheckpointError(f"{card_path}: bad model card: {one_line(exc)}") from None
         if path.is_dir() and _official_weights_in(path):
             return official_card(path)
-        raise CheckpointError(f"no model card: {card_path} does not exist and {path} holds no official "
-                              f"checkpoint ({EMA_FILE}, {MODEL_FILE} or one of *{', *'.join(TORCH_SUFFIXES)})")
+        raise CheckpointError(
+            f"no model card: {card_path} does not exist and {path} holds no official "
+            f"checkpoint ({EMA_FILE}, {MODEL_FILE} or one of *{', *'.join(TORCH_SUFFIXES)})"
+        )
 
 
 def read_json(path: Path):
@@ -156,8 +158,10 @@ def save_checkpoint(directory, model: nn.Module, card: ModelCard, ema_state_dict
     if ema_state_dict is not None:
         own = states[MODEL_FILE]
         if set(ema_state_dict) != set(own):
-            raise CheckpointError(f"EMA state keys differ from the model's: missing "
-                                  f"{sorted(set(own) - set(ema_state_dict))[:5]}, extra {sorted(set(ema_state_dict) - set(own))[:5]}")
+            raise CheckpointError(
+                f"EMA state keys differ from the model's: missing "
+                f"{sorted(set(own) - set(ema_state_dict))[:5]}, extra {sorted(set(ema_state_dict) - set(own))[:5]}"
+            )
         states[EMA_FILE] = ema_state_dict
     files = {}
     for filename, state in states.items():
@@ -240,9 +244,11 @@ def _official_config(directory: Path) -> dict:
             if not isinstance(config[key], int) or isinstance(config[key], bool) or config[key] < 1:
                 raise CheckpointError(f"{path}: {key} must be a positive integer, got {config[key]!r}")
     if config["no_bev"] or config["ssc_multiscale"]:
-        raise CheckpointError(f"{path}: official configuration no_bev={config['no_bev']}, "
-                              f"ssc_multiscale={config['ssc_multiscale']} is not supported (only the headline "
-                              "no_bev=False, ssc_multiscale=False)")
+        raise CheckpointError(
+            f"{path}: official configuration no_bev={config['no_bev']}, "
+            f"ssc_multiscale={config['ssc_multiscale']} is not supported (only the headline "
+            "no_bev=False, ssc_multiscale=False)"
+        )
     return config
 
 
@@ -264,8 +270,9 @@ def _official_weights_in(directory: Path, use_ema: bool = True) -> list[Path]:
 def _official_weights(path: Path, use_ema: bool = True) -> Path:
     if path.is_file():
         if path.suffix not in (".safetensors",) + TORCH_SUFFIXES:
-            raise CheckpointError(f"{path}: expected .safetensors or a torch file ({', '.join(TORCH_SUFFIXES)}), "
-                                  f"got {path.suffix!r}")
+            raise CheckpointError(
+                f"{path}: expected .safetensors or a torch file ({', '.join(TORCH_SUFFIXES)}), got {path.suffix!r}"
+            )
         return path
     if not path.is_dir():
         raise CheckpointError(f"{path} does not exist")
@@ -273,8 +280,9 @@ def _official_weights(path: Path, use_ema: bool = True) -> Path:
     if not found:
         raise CheckpointError(f"{path} holds none of {EMA_FILE}, {MODEL_FILE}, *{', *'.join(TORCH_SUFFIXES)}")
     if found[0].suffix != ".safetensors" and len(found) > 1:
-        raise CheckpointError(f"{path} holds several torch checkpoints ({', '.join(p.name for p in found)}); "
-                              "name the file")
+        raise CheckpointError(
+            f"{path} holds several torch checkpoints ({', '.join(p.name for p in found)}); name the file"
+        )
     return found[0]
 
 
@@ -294,8 +302,10 @@ def _official_torch_kind(path: Path, blob) -> tuple[str, str, str]:
         if any(k.startswith(("complet_head.", "voxelpool.")) for k in keys):
             return "base", "js3c", "JS3C-Net state dict (SCN kernels)"
     what = sorted(blob)[:5] if isinstance(blob, dict) else type(blob).__name__
-    raise CheckpointError(f"{path}: not an official layout this project reads (GSSC-S2D2 v1.0.0 .pt, LMSCNet, "
-                          f"SCPNet, JS3C-Net); found {what}")
+    raise CheckpointError(
+        f"{path}: not an official layout this project reads (GSSC-S2D2 v1.0.0 .pt, LMSCNet, "
+        f"SCPNet, JS3C-Net); found {what}"
+    )
 
 
 def official_card(path, use_ema: bool = True) -> ModelCard:
@@ -309,7 +319,9 @@ def official_card(path, use_ema: bool = True) -> ModelCard:
     directory = weights.parent
     if weights.suffix == ".safetensors":
         kind, architecture = "refiner", "s2d2"
-        fmt = f"GSSC-S2D2 run directory ({weights.name}" + (" + config.json)" if (directory / CARD_FILE).is_file() else ")")
+        fmt = f"GSSC-S2D2 run directory ({weights.name}" + (
+            " + config.json)" if (directory / CARD_FILE).is_file() else ")"
+        )
     else:
         kind, architecture, fmt = _official_torch_kind(weights, torch_load_weights_only(weights, who=str(weights)))
     config: dict = {}
@@ -318,17 +330,28 @@ def official_card(path, use_ema: bool = True) -> ModelCard:
         from models.refiner import RefinerConfig
 
         official = _official_config(directory)
-        config = RefinerConfig(num_classes=int(official["num_classes"]),
-                               base_channels=int(official["base_channels"])).to_dict()
+        config = RefinerConfig(
+            num_classes=int(official["num_classes"]), base_channels=int(official["base_channels"])
+        ).to_dict()
         if (directory / CARD_FILE).is_file():
             files[CARD_FILE] = sha256_file(directory / CARD_FILE)
     name = directory.name if path.is_dir() or weights.stem in ("model_ema", "model") else weights.stem
     return ModelCard(
-        name=name or weights.stem, kind=kind, architecture=architecture, config=config,
-        schedule=DiffusionSchedule().to_dict() if kind == "refiner" else None, files=files,
+        name=name or weights.stem,
+        kind=kind,
+        architecture=architecture,
+        config=config,
+        schedule=DiffusionSchedule().to_dict() if kind == "refiner" else None,
+        files=files,
         notes=f"official checkpoint as it ships ({fmt}); never validated in this project",
-        provenance={"layout": OFFICIAL_LAYOUT, "format": fmt, "weights": str(weights.resolve()),
-                    "source_files": dict(files), "use_ema": bool(use_ema)})
+        provenance={
+            "layout": OFFICIAL_LAYOUT,
+            "format": fmt,
+            "weights": str(weights.resolve()),
+            "source_files": dict(files),
+            "use_ema": bool(use_ema),
+        },
+    )
 
 
 def load_official(card: ModelCard, use_ema: bool = True) -> nn.Module:
@@ -356,8 +379,11 @@ def import_official_refiner(path, use_ema: bool = True, sparse_backend: str = "d
 
     path = _official_weights(Path(path), use_ema)
     official = _official_config(path.parent)
-    config = RefinerConfig(num_classes=int(official["num_classes"]), base_channels=int(official["base_channels"]),
-                           sparse_backend=sparse_backend)
+    config = RefinerConfig(
+        num_classes=int(official["num_classes"]),
+        base_channels=int(official["base_channels"]),
+        sparse_backend=sparse_backend,
+    )
     who = str(path)
     if path.suffix == ".safetensors":
         state = read_safetensors(path, who=who)
@@ -392,11 +418,16 @@ def import_official_to_repository(source, out, name: str | None = None, use_ema:
     provenance = {**card.provenance, "layout": IMPORTED_LAYOUT, "source": str(source.resolve())}
     provenance.pop("weights", None)
     provenance["source_weights"] = Path(card.provenance["weights"]).name
-    imported = ModelCard(name=name or out.name, kind=card.kind, architecture=card.architecture,
-                         config=card.config or dict(getattr(model, "config", {}) or {}), schedule=card.schedule,
-                         notes=f"imported from the official checkpoint {source} ({card.provenance['format']}); "
-                               "never validated in this project",
-                         provenance=provenance)
+    imported = ModelCard(
+        name=name or out.name,
+        kind=card.kind,
+        architecture=card.architecture,
+        config=card.config or dict(getattr(model, "config", {}) or {}),
+        schedule=card.schedule,
+        notes=f"imported from the official checkpoint {source} ({card.provenance['format']}); "
+        "never validated in this project",
+        provenance=provenance,
+    )
     return save_checkpoint(out, model, imported)
 
 
@@ -483,8 +514,16 @@ def export_onnx(model: nn.Module, path, grid, batch: int = 1, opset: int = 17) -
 
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # tracer warnings about python ints of the fixed grid
-        torch.onnx.export(model, inputs, str(path), dynamo=False, input_names=list(ONNX_INPUTS),
-                          output_names=[ONNX_OUTPUT], opset_version=opset, dynamic_axes=dynamic,
-                          do_constant_folding=True)
+        torch.onnx.export(
+            model,
+            inputs,
+            str(path),
+            dynamo=False,
+            input_names=list(ONNX_INPUTS),
+            output_names=[ONNX_OUTPUT],
+            opset_version=opset,
+            dynamic_axes=dynamic,
+            do_constant_folding=True,
+        )
     log.info("exported one denoiser step at grid %s to %s", tuple(grid), path)
     return path

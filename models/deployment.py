@@ -51,7 +51,9 @@ def deployment_model_dir(kind: str, repository: str | Path | None = None) -> Pat
         raise ValueError(f"{repo / DEPLOYMENT_FILE} names no default {kind!r}")
     model_dir = repo / name
     if not (model_dir / "config.json").is_file():
-        raise FileNotFoundError(f"{repo / DEPLOYMENT_FILE} names {kind} {name!r}, but {model_dir}/config.json does not exist")
+        raise FileNotFoundError(
+            f"{repo / DEPLOYMENT_FILE} names {kind} {name!r}, but {model_dir}/config.json does not exist"
+        )
     return model_dir
 
 

@@ -77,7 +77,9 @@ def denoiser_inputs(base_labels: np.ndarray, occupancy: np.ndarray, num_classes:
     the one-hot ``[1, K, X, Y]`` topmost-class map of the base labels, ``lidar`` ``[1, 1, X, Y, Z]``."""
     labels = torch.from_numpy(np.ascontiguousarray(base_labels, dtype=np.uint8)).long()
     if labels.ndim != 3 or tuple(occupancy.shape) != tuple(labels.shape):
-        raise ValueError(f"base labels {tuple(labels.shape)} and occupancy {tuple(occupancy.shape)} must be the same 3-D grid")
+        raise ValueError(
+            f"base labels {tuple(labels.shape)} and occupancy {tuple(occupancy.shape)} must be the same 3-D grid"
+        )
     if int(labels.max()) >= num_classes:
         raise ValueError(f"base labels hold class {int(labels.max())} >= {num_classes}")
     x_src = F.one_hot(labels, num_classes).permute(3, 0, 1, 2).unsqueeze(0).float()
@@ -113,7 +115,11 @@ def heldout_scenes(root=None, sequence: str = "08", grid: tuple[int, int, int] =
     the voxels the sweep observed. Other grids than 256x256x32 are nearest-subsampled."""
     from models.semkitti import GRID_SHAPE
 
-    root = Path(root) if root else Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    root = (
+        Path(root)
+        if root
+        else Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    )
     scenes = []
     for label_file in sorted((root / "sequences" / sequence / "labels").glob("*.label")):
         frame = label_file.stem
@@ -125,9 +131,16 @@ def heldout_scenes(root=None, sequence: str = "08", grid: tuple[int, int, int] =
             idx = np.ix_(*[np.linspace(0, full - 1, n).round().astype(int) for n, full in zip(grid, GRID_SHAPE)])
             labels, occupancy = labels[idx], occupancy[idx]
         target = np.where(labels > 0, labels, 255).astype(np.uint8)
-        scenes.append(GateScene(f"{sequence}/{frame}", labels, occupancy, target,
-                                source=f"real sweep {sequence}/{frame} (occupancy), its voxelised point labels "
-                                       f"as base labels and as target on the labelled voxels"))
+        scenes.append(
+            GateScene(
+                f"{sequence}/{frame}",
+                labels,
+                occupancy,
+                target,
+                source=f"real sweep {sequence}/{frame} (occupancy), its voxelised point labels "
+                f"as base labels and as target on the labelled voxels",
+            )
+        )
     if not scenes:
         raise FileNotFoundError(f"no held-out frames with point labels under {root}/sequences/{sequence}")
     return scenes
@@ -145,8 +158,14 @@ def _first_step(backend, scene: "GateScene", num_classes: int) -> torch.Tensor:
     return backend.first_step(x_src, t, bev, lidar).float()
 
 
-def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: int = 20,
-             min_agreement: float = MIN_AGREEMENT, max_miou_delta_pp: float = MAX_MIOU_DELTA_PP) -> dict[str, PathResult]:
+def run_gate(
+    backends: dict,
+    reference,
+    scenes: list[GateScene],
+    num_classes: int = 20,
+    min_agreement: float = MIN_AGREEMENT,
+    max_miou_delta_pp: float = MAX_MIOU_DELTA_PP,
+) -> dict[str, PathResult]:
     """Gate every backend (``{path name: backend}``) against ``reference`` (the float32 eager backend)
     on ``scenes``. Agreement is pooled over all voxels of all scenes; mIoU over the scenes with a target
     (one confusion matrix each for the path and the reference). A path passes iff agreement >=
@@ -160,7 +179,11 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
         ref_logits.append(logits)
         ref_labels.append(logits.argmax(1)[0].numpy().astype(np.uint8))
     scored = [i for i, s in enumerate(scenes) if s.target is not None]
-    ref_miou = _miou_pp(np.stack([ref_labels[i] for i in scored]), np.stack([scenes[i].target for i in scored])) if scored else None
+    ref_miou = (
+        _miou_pp(np.stack([ref_labels[i] for i in scored]), np.stack([scenes[i].target for i in scored]))
+        if scored
+        else None
+    )
 
     results = {}
     for name, backend in backends.items():
@@ -178,11 +201,25 @@ def run_gate(backends: dict, reference, scenes: list[GateScene], num_classes: in
                 max_diff = max(max_diff, float((logits - r_log).abs().max()))
                 labels.append(lab)
             agreement = agree / total
-            miou = _miou_pp(np.stack([labels[i] for i in scored]), np.stack([scenes[i].target for i in scored])) if scored else None
+            miou = (
+                _miou_pp(np.stack([labels[i] for i in scored]), np.stack([scenes[i].target for i in scored]))
+                if scored
+                else None
+            )
             delta = None if miou is None else miou - ref_miou
             passed = agreement >= min_agreement and (delta is None or abs(delta) <= max_miou_delta_pp)
-            results[name] = PathResult(passed, agreement, total - agree, total, miou, ref_miou, delta, max_diff,
-                                       seconds, per_scene_agreement=per_scene)
+            results[name] = PathResult(
+                passed,
+                agreement,
+                total - agree,
+                total,
+                miou,
+                ref_miou,
+                delta,
+                max_diff,
+                seconds,
+                per_scene_agreement=per_scene,
+            )
         except Exception as exc:  # a path that cannot run fails the gate, with the reason
             log.exception("path %s failed to run in the gate", name)
             results[name] = PathResult(False, error=f"{type(exc).__name__}: {exc}")
@@ -198,31 +235,51 @@ def gate_file(model: str, directory: Path | None = None, model_dir: Path | None 
     return Path(directory or RESULTS_DIR) / f"{model}.json"
 
 
-def save_gate_results(model: str, results: dict[str, PathResult], weights: str, scenes: list[GateScene],
-                      grid: tuple[int, int, int], directory: Path | None = None,
-                      weights_sha256: str | None = None, model_dir: Path | None = None) -> Path:
+def save_gate_results(
+    model: str,
+    results: dict[str, PathResult],
+    weights: str,
+    scenes: list[GateScene],
+    grid: tuple[int, int, int],
+    directory: Path | None = None,
+    weights_sha256: str | None = None,
+    model_dir: Path | None = None,
+) -> Path:
     """Write (merge into) :func:`gate_file`; ``weights`` describes the weights gated (e.g.
     ``"random-init seed 0"``), ``weights_sha256`` is the sha256 of the checkpoint file they were loaded
     from (the model card's ``files`` entry), when they came from one. Returns the file path."""
     path = gate_file(model, directory, model_dir)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(path.read_text()) if path.is_file() else {}
-    if (data.get("weights") != weights or data.get("weights_sha256") != weights_sha256
-            or tuple(data.get("grid", ())) != tuple(grid)):
+    if (
+        data.get("weights") != weights
+        or data.get("weights_sha256") != weights_sha256
+        or tuple(data.get("grid", ())) != tuple(grid)
+    ):
         data = {}  # different weights or grid: old results do not apply
-    data.update({
-        "model": model, "weights": weights, "weights_sha256": weights_sha256, "grid": list(grid),
-        "thresholds": {"min_agreement": MIN_AGREEMENT, "max_miou_delta_pp": MAX_MIOU_DELTA_PP},
-        "scenes": [{"name": s.name, "source": s.source, "scored": s.target is not None} for s in scenes],
-        "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    })
+    data.update(
+        {
+            "model": model,
+            "weights": weights,
+            "weights_sha256": weights_sha256,
+            "grid": list(grid),
+            "thresholds": {"min_agreement": MIN_AGREEMENT, "max_miou_delta_pp": MAX_MIOU_DELTA_PP},
+            "scenes": [{"name": s.name, "source": s.source, "scored": s.target is not None} for s in scenes],
+            "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+    )
     data.setdefault("paths", {}).update({name: asdict(r) for name, r in results.items()})
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     return path
 
 
-def load_gate_results(model: str | None, directory: Path | None = None, weights: str | None = None,
-                      weights_sha256: str | None = None, model_dir: Path | None = None) -> dict:
+def load_gate_results(
+    model: str | None,
+    directory: Path | None = None,
+    weights: str | None = None,
+    weights_sha256: str | None = None,
+    model_dir: Path | None = None,
+) -> dict:
     """``{path name: result dict}`` stored for ``model`` ({} if none): the record beside the weights
     (``model_dir``) when there is one, else the one under ``directory``. With ``weights`` (the
     description) or ``weights_sha256`` (the checkpoint file's sha256) given, results recorded for other
@@ -239,8 +296,12 @@ def load_gate_results(model: str | None, directory: Path | None = None, weights:
         return {}
     if weights_sha256 is not None and data.get("weights_sha256") != weights_sha256:
         if data.get("paths"):
-            log.warning("gate results for %s were measured on other weights (sha256 %s, these %s): ignored",
-                        model, str(data.get("weights_sha256"))[:16], weights_sha256[:16])
+            log.warning(
+                "gate results for %s were measured on other weights (sha256 %s, these %s): ignored",
+                model,
+                str(data.get("weights_sha256"))[:16],
+                weights_sha256[:16],
+            )
         return {}
     return dict(data.get("paths", {}))
 
@@ -253,8 +314,9 @@ def card_weights_sha256(card) -> str | None:
     return files.get(EMA_FILE) or files.get(MODEL_FILE)
 
 
-def train_copy_stand_in(config: str, scenes: list[GateScene], steps: int = 150, crop: int = 32, lr: float = 1e-3,
-                        seed: int = 0):
+def train_copy_stand_in(
+    config: str, scenes: list[GateScene], steps: int = 150, crop: int = 32, lr: float = 1e-3, seed: int = 0
+):
     """A stand-in for trained weights when none exist (s2d2-full here): the network trained for ``steps``
     Adam steps, batch 1, on random ``crop x crop x Z`` windows of ``scenes`` (training-split frames, never
     the held-out ones), to reproduce its input: cross-entropy of ``f(one-hot x_src, t = 99, ...)`` against

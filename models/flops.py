@@ -15,8 +15,12 @@ from torch import nn
 CONV_TYPES = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
 
 
-def count_macs(module: nn.Module, run: Callable[[], object], layer_types: tuple = CONV_TYPES + (nn.Linear,),
-               include: Callable[[str], bool] | None = None) -> dict[str, int]:
+def count_macs(
+    module: nn.Module,
+    run: Callable[[], object],
+    layer_types: tuple = CONV_TYPES + (nn.Linear,),
+    include: Callable[[str], bool] | None = None,
+) -> dict[str, int]:
     """Multiply-accumulates per top-level module of every layer of ``layer_types`` (Conv / ConvTranspose
     / Linear) during ``run()``; ``include(qualified name)`` selects layers (default: all). A conv counts
     ``output voxels x C_in/groups x kernel``, a transposed conv ``input voxels x C_out/groups x kernel``
@@ -34,6 +38,7 @@ def count_macs(module: nn.Module, run: Callable[[], object], layer_types: tuple 
             else:
                 n = output.numel() * (layer.in_channels // layer.groups) * int(np.prod(layer.kernel_size))
             macs[top] = macs.get(top, 0) + int(n)
+
         return hook
 
     for name, layer in module.named_modules():

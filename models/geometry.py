@@ -31,8 +31,9 @@ def parse_grid(text: str) -> tuple[int, int, int]:
     return tuple(int(p) for p in parts)  # type: ignore[return-value]
 
 
-def voxel_indices(points: np.ndarray, *, version: str = "v1.1",
-                  grid_shape: tuple[int, int, int] = GRID_SHAPE) -> tuple[np.ndarray, np.ndarray]:
+def voxel_indices(
+    points: np.ndarray, *, version: str = "v1.1", grid_shape: tuple[int, int, int] = GRID_SHAPE
+) -> tuple[np.ndarray, np.ndarray]:
     """-> (voxel index ``[M, 3]`` int64, point index ``[M]`` int64) of the points of ``[N, >=3]`` that fall
     inside the grid: index = floor((xyz - min corner) / 0.2) in float32; ``version="v1.0"`` adds 1 to z
     after the range check and drops z = Z (the SSC v1.0 voxelizer), ``"v1.1"`` does not."""
@@ -112,7 +113,14 @@ def bev_topmost(labels):
 # flip x if e & 1, then flip y if e & 2, then rot90 in the x-y plane if e & 4. z never changes.
 
 D4_NAMES: tuple[str, ...] = (
-    "identity", "flip_x", "flip_y", "flip_xy", "rot90", "flip_x_rot90", "flip_y_rot90", "flip_xy_rot90",
+    "identity",
+    "flip_x",
+    "flip_y",
+    "flip_xy",
+    "rot90",
+    "flip_x_rot90",
+    "flip_y_rot90",
+    "flip_xy_rot90",
 )
 D4_SIZE = 8
 

@@ -43,8 +43,13 @@ def paired_bootstrap(base: np.ndarray, refined: np.ndarray, resamples: int, seed
         deltas[r] = miou(refined[idx].sum(axis=0)) - miou(base[idx].sum(axis=0))
     point = miou(refined.sum(axis=0)) - miou(base.sum(axis=0))
     lo, hi = np.percentile(deltas, [2.5, 97.5])
-    return {"delta_miou": point * 100.0, "ci95": [lo * 100.0, hi * 100.0], "resamples": resamples,
-            "scenes": n, "excludes_zero": bool(lo > 0 or hi < 0)}
+    return {
+        "delta_miou": point * 100.0,
+        "ci95": [lo * 100.0, hi * 100.0],
+        "resamples": resamples,
+        "scenes": n,
+        "excludes_zero": bool(lo > 0 or hi < 0),
+    }
 
 
 def _metrics_of(scores: dict) -> dict:
@@ -58,8 +63,12 @@ def card_metrics(out: dict) -> tuple[dict, dict]:
     data = out["data"]
     base = {**_metrics_of(out["base"]), "units": "percent", "data": data}
     refiner = {
-        **_metrics_of(out["refined_n1"]), "units": "percent", "steps": 1, "tta": "none",
-        "base": out["base_model"], "base_miou": out["base"]["miou"],
+        **_metrics_of(out["refined_n1"]),
+        "units": "percent",
+        "steps": 1,
+        "tta": "none",
+        "base": out["base_model"],
+        "base_miou": out["base"]["miou"],
         "refined_n1_minus_base": out["bootstrap_refined_n1_minus_base"],
         "variants": {k: _metrics_of(out[k]) for k in ("refined_n4", "refined_n1_d4") if k in out},
         "data": data,

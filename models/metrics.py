@@ -102,8 +102,9 @@ class SSCConfusion:
         self.matrix += np.bincount(flat, minlength=n * n).reshape(n, n)
         self.frames += 1
 
-    def add_raw(self, pred_raw, target_raw, invalid=None, *, source: str = "prediction",
-                target_source: str | None = None) -> None:
+    def add_raw(
+        self, pred_raw, target_raw, invalid=None, *, source: str = "prediction", target_source: str | None = None
+    ) -> None:
         """Add one frame with the official semantics.
 
         ``pred_raw``, ``target_raw``: uint16 raw SemanticKITTI ids, same shape (any, e.g. ``[256,256,32]``
@@ -127,13 +128,16 @@ class SSCConfusion:
             shown = ", ".join(str(int(i)) for i in ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")
             raise FormatError(
                 f"{target_source or source}: ground-truth raw ids must lie in 0..{EVAL_LUT_SIZE - 1} (the official "
-                f"lookup table; evaluate_completion.py crashes on larger ids); found {shown}")
+                f"lookup table; evaluate_completion.py crashes on larger ids); found {shown}"
+            )
         target_train = RAW_TO_TRAIN[target]
         mask = target_train != IGNORE_INDEX
         if invalid is not None:
             invalid = _as_numpy(invalid, f"{source} (invalid)", kinds="uib")
             if invalid.shape != target.shape:
-                raise FormatError(f"{source}: invalid mask shape {invalid.shape} differs from target shape {target.shape}")
+                raise FormatError(
+                    f"{source}: invalid mask shape {invalid.shape} differs from target shape {target.shape}"
+                )
             mask &= invalid != 1
         pred_scored = pred[mask]
         pred_train = RAW_TO_TRAIN[pred_scored]
@@ -158,7 +162,9 @@ class SSCConfusion:
         p, t = pred[valid], target[valid]
         n = self.num_classes
         if t.size and (int(t.min()) < 0 or int(t.max()) >= n):
-            raise FormatError(f"{source}: target train ids must lie in 0..{n - 1} or be {IGNORE_INDEX}; found {int(t.max())}")
+            raise FormatError(
+                f"{source}: target train ids must lie in 0..{n - 1} or be {IGNORE_INDEX}; found {int(t.max())}"
+            )
         if p.size and (int(p.min()) < 0 or int(p.max()) >= n):
             bad = np.unique(p[(p < 0) | (p >= n)])[:10].tolist()
             raise FormatError(f"{source}: prediction train ids must lie in 0..{n - 1} on scored voxels; found {bad}")
@@ -204,8 +210,9 @@ class SSCScores:
     class_names: tuple[str, ...] = CLASS_NAMES
 
     @classmethod
-    def from_confusion(cls, confusion: np.ndarray, *, frames: int = 0,
-                       sc_tiers: "Sequence[SCTier] | None" = None) -> "SSCScores":
+    def from_confusion(
+        cls, confusion: np.ndarray, *, frames: int = 0, sc_tiers: "Sequence[SCTier] | None" = None
+    ) -> "SSCScores":
         conf = np.asarray(confusion, dtype=np.int64)
         if conf.ndim != 2 or conf.shape[0] != conf.shape[1]:
             raise ValueError(f"confusion must be square, got shape {conf.shape}")
@@ -254,8 +261,10 @@ class SSCScores:
         """The result lines ``evaluate_completion.py`` prints, character for character (its
         ``str(np.round(x * 100, 2))`` formatting included, and its tab separators)."""
         lines = ["Validation set:", f"IoU avg {self.miou:.3f}"]
-        lines += [f"IoU class {i} [{self.class_names[i]}] = {self.per_class_iou[i]:.3f}"
-                  for i in range(1, len(self.class_names))]
+        lines += [
+            f"IoU class {i} [{self.class_names[i]}] = {self.per_class_iou[i]:.3f}"
+            for i in range(1, len(self.class_names))
+        ]
         r = lambda v: str(np.round(np.float64(v) * 100, 2))  # noqa: E731
         lines += [
             f"Precision =\t{r(self.precision)}",
@@ -269,7 +278,9 @@ class SSCScores:
         """The content of the official ``scores.txt`` (fractions): ``iou_completion``, ``iou_mean``,
         ``iou_<classname>`` for classes 1..19."""
         out = {"iou_completion": float(self.completion_iou), "iou_mean": float(self.miou)}
-        out.update({f"iou_{self.class_names[i]}": float(self.per_class_iou[i]) for i in range(1, len(self.class_names))})
+        out.update(
+            {f"iou_{self.class_names[i]}": float(self.per_class_iou[i]) for i in range(1, len(self.class_names))}
+        )
         return out
 
     def write_scores_txt(self, directory: str | Path) -> Path:
@@ -317,8 +328,10 @@ def parse_sc_tiers(spec: Mapping[str, Any], *, source: str = "SC tiers") -> tupl
         for c in entry["classes"]:
             cid = by_name.get(c) if isinstance(c, str) else (int(c) if isinstance(c, int) else None)
             if cid is None or not 1 <= cid < NUM_CLASSES:
-                raise ValueError(f"{source}: tier {name!r}: unknown class {c!r} (use names of classes 1..19: "
-                                 f"{', '.join(CLASS_NAMES[1:])})")
+                raise ValueError(
+                    f"{source}: tier {name!r}: unknown class {c!r} (use names of classes 1..19: "
+                    f"{', '.join(CLASS_NAMES[1:])})"
+                )
             if cid in seen:
                 raise ValueError(f"{source}: class {CLASS_NAMES[cid]!r} is in tiers {seen[cid]!r} and {name!r}")
             seen[cid] = name
@@ -412,8 +425,10 @@ def check_predictions(frames: Sequence[Frame], predictions_root: str | Path) -> 
         err = MissingFilesError(missing, f"prediction files under {predictions_root}")
         typo = {p.parent.parent / "predicitons" for p in missing}
         if any(d.is_dir() for d in typo):
-            err.args = (err.args[0] + "\n(found a misspelled 'predicitons/' folder, as LMSCNet's test script "
-                        "writes: rename it to 'predictions/')",)
+            err.args = (
+                err.args[0] + "\n(found a misspelled 'predicitons/' folder, as LMSCNet's test script "
+                "writes: rename it to 'predictions/')",
+            )
         raise err
     wrong = [(p, p.stat().st_size) for p in paths if p.stat().st_size != LABEL_BYTES]
     if wrong:
@@ -460,6 +475,17 @@ def evaluate_predictions(
 
 
 __all__ = [
-    "DEFAULT_SC_TIERS", "IOU_UNION_EPSILON", "OFFICIAL_EPSILON", "SCTier", "SSCConfusion", "SSCScores",
-    "check_predictions", "evaluate_predictions", "dw_iou", "dw_vru_iou", "load_sc_tiers", "parse_sc_tiers", "sc_miou",
+    "DEFAULT_SC_TIERS",
+    "IOU_UNION_EPSILON",
+    "OFFICIAL_EPSILON",
+    "SCTier",
+    "SSCConfusion",
+    "SSCScores",
+    "check_predictions",
+    "evaluate_predictions",
+    "dw_iou",
+    "dw_vru_iou",
+    "load_sc_tiers",
+    "parse_sc_tiers",
+    "sc_miou",
 ]

@@ -100,8 +100,9 @@ for _spec in (
     OutputSpec("labels", "the refined labels (the base's where steps = 0)"),
     OutputSpec("bev", "the top-down map: the top-most non-empty label of each column", rank="bev"),
     OutputSpec("base_labels", "the base prediction the refiner started from"),
-    OutputSpec("confidence", "the fused probability of each voxel's label", labels=False, dtype="float32",
-               needs_steps=True),
+    OutputSpec(
+        "confidence", "the fused probability of each voxel's label", labels=False, dtype="float32", needs_steps=True
+    ),
 ):
     OUTPUTS.register(_spec.name, _spec)
 

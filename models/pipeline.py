@@ -113,9 +113,14 @@ def _as_tensor(value, name: str) -> torch.Tensor:
     raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(value).__name__}")
 
 
-def build_refiner_backend(card, module, execution_path: str = "auto", device: str = "cpu",
-                          compile_cache_dir: str | os.PathLike | None = None,
-                          model_dir: str | os.PathLike | None = None) -> tuple[str, object]:
+def build_refiner_backend(
+    card,
+    module,
+    execution_path: str = "auto",
+    device: str = "cpu",
+    compile_cache_dir: str | os.PathLike | None = None,
+    model_dir: str | os.PathLike | None = None,
+) -> tuple[str, object]:
     """(the concrete path name, the backend) of ``execution_path`` for the refiner ``module`` of model
     card ``card`` (``auto``: the fastest path its fidelity gate, ``<model_dir>/gate.json`` for these
     weights, allows). A
@@ -142,8 +147,14 @@ class RefinementPipeline:
     ``base``: an ``SSCBase`` (``forward(occupancy [B,1,X,Y,Z], scans) -> logits``) or None when base labels
     always come from the client."""
 
-    def __init__(self, refiner, base=None, schedule: DiffusionSchedule | None = None, device="cpu",
-                 num_classes: int | None = None):
+    def __init__(
+        self,
+        refiner,
+        base=None,
+        schedule: DiffusionSchedule | None = None,
+        device="cpu",
+        num_classes: int | None = None,
+    ):
         if isinstance(refiner, torch.nn.Module):
             from models.backends import TorchBackend
 
@@ -157,9 +168,19 @@ class RefinementPipeline:
         self.grid_divisor = int(getattr(config, "grid_divisor", 16))
 
     @classmethod
-    def from_pretrained(cls, refiner: str | os.PathLike | None = None, *, repository: str | os.PathLike | None = None,
-                        base=None, execution_path: str = "auto", device: str = "cpu", card=None, module=None,
-                        backend=None, compile_cache_dir: str | os.PathLike | None = None) -> "RefinementPipeline":
+    def from_pretrained(
+        cls,
+        refiner: str | os.PathLike | None = None,
+        *,
+        repository: str | os.PathLike | None = None,
+        base=None,
+        execution_path: str = "auto",
+        device: str = "cpu",
+        card=None,
+        module=None,
+        backend=None,
+        compile_cache_dir: str | os.PathLike | None = None,
+    ) -> "RefinementPipeline":
         """The one way a pipeline is assembled (the service, ``gssc refine``, ``gssc heldout``,
         ``gssc profile``'s end-to-end run and ``deploy/gpu_bench.py`` all come here).
 
@@ -198,8 +219,17 @@ class RefinementPipeline:
         return pipe
 
     # -- public API ---------------------------------------------------------------------------
-    def __call__(self, occupancy=None, base_labels=None, scan=None, steps: int = 1, tta: str = "none",
-                 return_probs: bool = False, temperature: float = 1.0, bev: str = "base") -> PipelineOutput:
+    def __call__(
+        self,
+        occupancy=None,
+        base_labels=None,
+        scan=None,
+        steps: int = 1,
+        tta: str = "none",
+        return_probs: bool = False,
+        temperature: float = 1.0,
+        bev: str = "base",
+    ) -> PipelineOutput:
         request = PipelineRequest(occupancy, base_labels, scan, steps, tta, return_probs, temperature, bev)
         return self.run_batch([request])[0]
 
@@ -261,7 +291,9 @@ class RefinementPipeline:
             if occupancy is None:
                 raise ValueError(f"{who}: the base needs the sweep's occupancy")
             if getattr(self.base, "needs_scan", False) and req.scan is None:
-                raise ValueError(f"{who}: base {type(getattr(self.base, 'module', self.base)).__name__} needs the raw scan")
+                raise ValueError(
+                    f"{who}: base {type(getattr(self.base, 'module', self.base)).__name__} needs the raw scan"
+                )
         if req.steps >= 1 and occupancy is None:
             raise ValueError(f"{who}: the refiner conditions on the sweep: occupancy is required when steps >= 1")
         if grid is None:
@@ -272,8 +304,9 @@ class RefinementPipeline:
         if req.steps >= 1:
             tta_elements(req.tta, grid)
         scan = None if req.scan is None else _as_tensor(req.scan, f"{who}: scan").float()
-        checked = PipelineRequest(occupancy, base_labels, scan, int(req.steps), req.tta, req.return_probs,
-                                  float(req.temperature), req.bev)
+        checked = PipelineRequest(
+            occupancy, base_labels, scan, int(req.steps), req.tta, req.return_probs, float(req.temperature), req.bev
+        )
         return checked, grid
 
     def _run_base(self, reqs: list[PipelineRequest]) -> torch.Tensor:
@@ -292,7 +325,9 @@ class RefinementPipeline:
                 labels[i] = predicted[j]
         return torch.stack(labels)
 
-    def _sample(self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base") -> torch.Tensor:
+    def _sample(
+        self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base"
+    ) -> torch.Tensor:
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
         ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot."""
         k = self.num_classes
@@ -310,14 +345,16 @@ class RefinementPipeline:
         for i, t in enumerate(scheduler.timesteps):
             if i:
                 start = time.perf_counter()  # the first step's time includes preparing the conditioning
-            logits = self.refiner.step(x, torch.full((batch,), t, dtype=torch.int64, device=self.device), cond,
-                                       first=i == 0)
+            logits = self.refiner.step(
+                x, torch.full((batch,), t, dtype=torch.int64, device=self.device), cond, first=i == 0
+            )
             step_times.append(time.perf_counter() - start)
             x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
         return x
 
-    def _run_group(self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float,
-                   bev_mode: str = "base") -> list[PipelineOutput]:
+    def _run_group(
+        self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float, bev_mode: str = "base"
+    ) -> list[PipelineOutput]:
         total_start = time.perf_counter()
         timings = {"base": 0.0, "bev": 0.0, "refiner": 0.0, "tta": 0.0}
         start = time.perf_counter()
@@ -343,12 +380,14 @@ class RefinementPipeline:
         outputs = []
         for b, req in enumerate(reqs):
             out_timings = dict(timings, total=elapsed, refiner_steps=list(step_times), batch_size=len(reqs))
-            outputs.append(PipelineOutput(
-                labels=labels[b].to(torch.uint8).numpy(),
-                base_labels=base_labels[b].to(torch.uint8).numpy(),
-                bev=refined_bev[b].astype(np.uint8, copy=False),
-                probs=probs[b].numpy().astype(np.float32) if (req.return_probs and probs is not None) else None,
-                confidence=None if probs is None else confidence[b].numpy().astype(np.float32, copy=False),
-                timings=out_timings,
-            ))
+            outputs.append(
+                PipelineOutput(
+                    labels=labels[b].to(torch.uint8).numpy(),
+                    base_labels=base_labels[b].to(torch.uint8).numpy(),
+                    bev=refined_bev[b].astype(np.uint8, copy=False),
+                    probs=probs[b].numpy().astype(np.float32) if (req.return_probs and probs is not None) else None,
+                    confidence=None if probs is None else confidence[b].numpy().astype(np.float32, copy=False),
+                    timings=out_timings,
+                )
+            )
         return outputs

@@ -41,8 +41,7 @@ class PointConfusion:
         self.points_ignored = 0
         self.points_outside = 0
 
-    def add(self, prediction: np.ndarray, points: np.ndarray, semantic_raw: np.ndarray,
-            version: str = "v1.1") -> None:
+    def add(self, prediction: np.ndarray, points: np.ndarray, semantic_raw: np.ndarray, version: str = "v1.1") -> None:
         """``prediction`` uint8 train ids ``[X, Y, Z]``; ``points`` float ``[N, >=3]``;
         ``semantic_raw`` the points' raw semantic ids ``[N]`` (the low 16 bits of a ``.label``)."""
         prediction = np.asarray(prediction)
@@ -57,7 +56,7 @@ class PointConfusion:
         scored = (target != IGNORE_INDEX) & (target != 0)
         pred = prediction.reshape(-1)[flat[scored]].astype(np.int64)
         t = target[scored].astype(np.int64)
-        self.matrix += np.bincount(pred * NUM_CLASSES + t, minlength=NUM_CLASSES ** 2).reshape(NUM_CLASSES, NUM_CLASSES)
+        self.matrix += np.bincount(pred * NUM_CLASSES + t, minlength=NUM_CLASSES**2).reshape(NUM_CLASSES, NUM_CLASSES)
         self.scans += 1
         self.points_scored += int(scored.sum())
         self.points_ignored += int((~scored).sum())
@@ -80,9 +79,13 @@ class PointConfusion:
                 per_class[CLASS_NAMES[c]] = None
         vals = [v for v in per_class.values() if v is not None]
         return {
-            "miou": float(np.mean(vals)) if vals else 0.0, "per_class": per_class, "present": present,
+            "miou": float(np.mean(vals)) if vals else 0.0,
+            "per_class": per_class,
+            "present": present,
             "accuracy": 100.0 * float(tp[1:].sum() / max(gt[1:].sum(), 1)),
-            "scans": self.scans, "points_scored": self.points_scored, "points_ignored": self.points_ignored,
+            "scans": self.scans,
+            "points_scored": self.points_scored,
+            "points_ignored": self.points_ignored,
             "points_outside": self.points_outside,
         }
 

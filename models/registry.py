@@ -30,9 +30,11 @@ class Registry(Generic[T]):
     def register(self, name: str, item: T | None = None):
         """``registry.register(name, item)`` or, as a decorator, ``@registry.register(name)``."""
         if item is None:
+
             def decorator(obj: T) -> T:
                 self.register(name, obj)
                 return obj
+
             return decorator
         if name in self._items:
             raise ValueError(f"duplicate {self.kind} {name!r}; already registered: {', '.join(sorted(self._items))}")

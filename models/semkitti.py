@@ -25,9 +25,26 @@ GRID_MIN_M: tuple[float, float, float] = (0.0, -25.6, -2.0)
 SENSOR_VOXEL: tuple[float, float, float] = (0.0, 128.0, 10.0)
 
 CLASS_NAMES: tuple[str, ...] = (
-    "empty", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
-    "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence",
-    "vegetation", "trunk", "terrain", "pole", "traffic-sign",
+    "empty",
+    "car",
+    "bicycle",
+    "motorcycle",
+    "truck",
+    "other-vehicle",
+    "person",
+    "bicyclist",
+    "motorcyclist",
+    "road",
+    "parking",
+    "sidewalk",
+    "other-ground",
+    "building",
+    "fence",
+    "vegetation",
+    "trunk",
+    "terrain",
+    "pole",
+    "traffic-sign",
 )
 VRU_CLASSES: tuple[int, ...] = (6, 7, 8)
 
@@ -241,13 +258,17 @@ def read_scan(path: str | os.PathLike) -> np.ndarray:
         raise FileNotFoundError(f"{path}: missing velodyne scan")
     size = path.stat().st_size
     if size % 16:
-        raise FormatError(f"{path}: velodyne scans hold float32 N x 4 (16 bytes a point); {size} bytes is not a multiple of 16")
+        raise FormatError(
+            f"{path}: velodyne scans hold float32 N x 4 (16 bytes a point); {size} bytes is not a multiple of 16"
+        )
     return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
 
 
 def decode_scan(data: bytes, *, source: str = "buffer") -> np.ndarray:
     if len(data) % 16:
-        raise FormatError(f"{source}: a scan is float32 N x 4 (16 bytes a point); {len(data)} bytes is not a multiple of 16")
+        raise FormatError(
+            f"{source}: a scan is float32 N x 4 (16 bytes a point); {len(data)} bytes is not a multiple of 16"
+        )
     return np.frombuffer(data, dtype=np.float32).reshape(-1, 4)
 
 

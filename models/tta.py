@@ -55,8 +55,13 @@ def invert_probs(probs: torch.Tensor, element: int) -> torch.Tensor:
     return d4_invert(probs, element, "3d")
 
 
-def fuse_views(run_view: Callable[[View], torch.Tensor], base_labels: torch.Tensor, lidar: torch.Tensor,
-               mode: str | Sequence[int] = "none", timings: dict | None = None) -> torch.Tensor:
+def fuse_views(
+    run_view: Callable[[View], torch.Tensor],
+    base_labels: torch.Tensor,
+    lidar: torch.Tensor,
+    mode: str | Sequence[int] = "none",
+    timings: dict | None = None,
+) -> torch.Tensor:
     """Average over the views of ``mode`` of ``invert(run_view(view))``.
 
     ``run_view(view) -> [B, K, X', Y', Z]`` float32 probabilities in the view's frame. Returns the fused

@@ -26,8 +26,12 @@ from service.routes.deps import remember_token, require_page_token
 logger = logging.getLogger(__name__)
 
 ASSETS_PACKAGE = "fastapi_offline"
-ASSETS = {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css",
-          "redoc.standalone.js": "text/javascript", "favicon.png": "image/png"}
+ASSETS = {
+    "swagger-ui-bundle.js": "text/javascript",
+    "swagger-ui.css": "text/css",
+    "redoc.standalone.js": "text/javascript",
+    "favicon.png": "image/png",
+}
 OPENAPI_URL, ASSETS_URL = "/openapi.json", "/docs/assets"
 
 
@@ -50,23 +54,36 @@ def install_api_docs(app: FastAPI, enabled: bool) -> None:
 
     folder = assets_dir() if enabled else None
     if enabled and folder is None:
-        logger.warning("api_docs is on but the Swagger UI assets (package %s) are not installed: /docs and "
-                       "/redoc are off, %s is served", ASSETS_PACKAGE.replace("_", "-"), OPENAPI_URL)
+        logger.warning(
+            "api_docs is on but the Swagger UI assets (package %s) are not installed: /docs and "
+            "/redoc are off, %s is served",
+            ASSETS_PACKAGE.replace("_", "-"),
+            OPENAPI_URL,
+        )
     if folder is not None:
         title = f"{app.title} API"
 
         @router.get("/docs")
         async def swagger_ui(request: Request) -> Response:
             page = get_swagger_ui_html(
-                openapi_url=OPENAPI_URL, title=title, swagger_js_url=f"{ASSETS_URL}/swagger-ui-bundle.js",
-                swagger_css_url=f"{ASSETS_URL}/swagger-ui.css", swagger_favicon_url=f"{ASSETS_URL}/favicon.png",
-                swagger_ui_parameters={"validatorUrl": None})
+                openapi_url=OPENAPI_URL,
+                title=title,
+                swagger_js_url=f"{ASSETS_URL}/swagger-ui-bundle.js",
+                swagger_css_url=f"{ASSETS_URL}/swagger-ui.css",
+                swagger_favicon_url=f"{ASSETS_URL}/favicon.png",
+                swagger_ui_parameters={"validatorUrl": None},
+            )
             return remember_token(request, page)
 
         @router.get("/redoc")
         async def redoc(request: Request) -> Response:
-            page = get_redoc_html(openapi_url=OPENAPI_URL, title=title, redoc_js_url=f"{ASSETS_URL}/redoc.standalone.js",
-                                  redoc_favicon_url=f"{ASSETS_URL}/favicon.png", with_google_fonts=False)
+            page = get_redoc_html(
+                openapi_url=OPENAPI_URL,
+                title=title,
+                redoc_js_url=f"{ASSETS_URL}/redoc.standalone.js",
+                redoc_favicon_url=f"{ASSETS_URL}/favicon.png",
+                with_google_fonts=False,
+            )
             return remember_token(request, page)
 
         @router.get(ASSETS_URL + "/{name}")

@@ -75,19 +75,25 @@ async def _load_models(state: ServiceState) -> None:
     settings = state.settings
     try:
         started = time.monotonic()
-        repository = ModelRepository(settings.model_repository, grid_shape=settings.grid_shape,
-                                     device=settings.device, dtype=settings.dtype,
-                                     execution_path=settings.execution_path, torch_threads=settings.torch_threads,
-                                     compile_cache_dir=settings.compile_cache_dir,
-                                     base_execution_path=settings.base_execution_path)
+        repository = ModelRepository(
+            settings.model_repository,
+            grid_shape=settings.grid_shape,
+            device=settings.device,
+            dtype=settings.dtype,
+            execution_path=settings.execution_path,
+            torch_threads=settings.torch_threads,
+            compile_cache_dir=settings.compile_cache_dir,
+            base_execution_path=settings.base_execution_path,
+        )
         # a thread of its own, not the loop's default executor: asyncio.run joins that one at exit, so a
         # SIGTERM during a long warm-up (a compile) would wait for it; service.server exits without it
         loading = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gssc-load")
         loop = asyncio.get_running_loop()
         try:
             await loop.run_in_executor(loading, repository.load)
-            warm_up_s = await loop.run_in_executor(loading, repository.warm_up, settings.warmup_runs,
-                                                   settings.max_batch_size)
+            warm_up_s = await loop.run_in_executor(
+                loading, repository.warm_up, settings.warmup_runs, settings.max_batch_size
+            )
         finally:
             loading.shutdown(wait=False)
         if settings.warmup_delay_s:
@@ -101,16 +107,25 @@ async def _load_models(state: ServiceState) -> None:
                 logger.warning("model %s: its card holds no validated VRU IoUs; no DW-VRU-IoU gauge", name)
             else:
                 state.telemetry.set_validated_vru_iou(name, vru)
-        batcher = Batcher(lambda key, payloads: run_pipeline_batch(repository, key, payloads),
-                          max_batch_size=settings.max_batch_size, max_wait_s=settings.max_wait_ms / 1000.0,
-                          queue_size=settings.queue_size, on_batch=state.telemetry.observe_batch)
+        batcher = Batcher(
+            lambda key, payloads: run_pipeline_batch(repository, key, payloads),
+            max_batch_size=settings.max_batch_size,
+            max_wait_s=settings.max_wait_ms / 1000.0,
+            queue_size=settings.queue_size,
+            on_batch=state.telemetry.observe_batch,
+        )
         for (refiner, base, steps), seconds in warm_up_s.items():  # first estimates: Retry-After on a cold server
             batcher.observe(BatchKey(refiner, base, steps, "none"), seconds)
         batcher.start()
         state.repository, state.batcher = repository, batcher
         state.ready = True
-        logger.info("ready: refiners %s, bases %s from %s (%.1f s)", repository.refiner_names(),
-                    repository.base_names(), repository.root, time.monotonic() - started)
+        logger.info(
+            "ready: refiners %s, bases %s from %s (%.1f s)",
+            repository.refiner_names(),
+            repository.base_names(),
+            repository.root,
+            time.monotonic() - started,
+        )
     except asyncio.CancelledError:
         raise
     except Exception as exc:  # readiness reports it; liveness stays up so the error can be read
@@ -139,16 +154,27 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             logger.info("shut down")
 
     # FastAPI's own /docs, /redoc load their assets from a CDN and ignore the token: service.api_docs
-    app = FastAPI(title="gssc-serve", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
-                  openapi_url=None,
-                  description="LiDAR semantic scene completion with the S2D2 one-step refiner: REST, "
-                              "the Open Inference Protocol v2 and Prometheus metrics.")
+    app = FastAPI(
+        title="gssc-serve",
+        version="1",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+        description="LiDAR semantic scene completion with the S2D2 one-step refiner: REST, "
+        "the Open Inference Protocol v2 and Prometheus metrics.",
+    )
     app.state.service = state
     install_error_handlers(app)
     # outermost last: the counter sees every answer, the guard runs before CORS and the routes
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=list(CORS_METHODS),
-                           allow_headers=list(CORS_REQUEST_HEADERS), expose_headers=list(CORS_EXPOSED_HEADERS))
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=list(CORS_METHODS),
+            allow_headers=list(CORS_REQUEST_HEADERS),
+            expose_headers=list(CORS_EXPOSED_HEADERS),
+        )
     app.add_middleware(RequestGuard, hosts=HostPolicy.from_settings(settings), cors_origins=settings.cors_origins)
     app.add_middleware(RequestCounter, telemetry=telemetry)
     redact_tokens_in_access_log()

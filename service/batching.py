@@ -68,8 +68,15 @@ class WorkItem:
 class Batcher:
     """Groups work items and runs ``run_batch(key, payloads) -> results`` in one worker thread."""
 
-    def __init__(self, run_batch: RunBatch, *, max_batch_size: int, max_wait_s: float, queue_size: int,
-                 on_batch: Callable[[int], None] | None = None):
+    def __init__(
+        self,
+        run_batch: RunBatch,
+        *,
+        max_batch_size: int,
+        max_wait_s: float,
+        queue_size: int,
+        on_batch: Callable[[int], None] | None = None,
+    ):
         if max_batch_size < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("max_batch_size and queue_size must be >= 1 and max_wait_s >= 0")
         self._run_batch = run_batch
@@ -104,28 +111,37 @@ class Batcher:
             self._drain_deadline = time.monotonic() + drain_timeout_s
             shed = self._shed_unfinishable()
             if shed:
-                logger.info("drain: %d queued requests cannot finish within %.1f s; they get 503", shed, drain_timeout_s)
+                logger.info(
+                    "drain: %d queued requests cannot finish within %.1f s; they get 503", shed, drain_timeout_s
+                )
         if self._wakeup is not None:
             self._wakeup.set()
         if self._worker is not None and not self._worker.done():
             try:
-                await asyncio.wait_for(asyncio.shield(self._worker),
-                                       max(0.0, self._drain_deadline - time.monotonic()))
+                await asyncio.wait_for(asyncio.shield(self._worker), max(0.0, self._drain_deadline - time.monotonic()))
             except asyncio.TimeoutError:
-                logger.warning("drain timed out after %.1f s; %d queued requests get 503", drain_timeout_s,
-                               len(self._pending))
+                logger.warning(
+                    "drain timed out after %.1f s; %d queued requests get 503", drain_timeout_s, len(self._pending)
+                )
         while self._pending:
             self._resolve_error(self._pending.popleft(), self._draining_error())
         if self._worker is not None and not self._worker.done():
             if self._running is not None:  # past the drain deadline: answer its requests, leave the thread
                 key, started = self._running
-                logger.warning("drain: the running batch of %d (%.1f s so far) outlasts the drain timeout; its "
-                               "requests get 503 and the pipeline thread is abandoned", len(self._running_items),
-                               time.monotonic() - started)
+                logger.warning(
+                    "drain: the running batch of %d (%.1f s so far) outlasts the drain timeout; its "
+                    "requests get 503 and the pipeline thread is abandoned",
+                    len(self._running_items),
+                    time.monotonic() - started,
+                )
                 for item in self._running_items:
-                    self._resolve_error(item, NotReady(
-                        "the service is shutting down: this request was still running when its drain timeout "
-                        "passed; retry (another replica)"))
+                    self._resolve_error(
+                        item,
+                        NotReady(
+                            "the service is shutting down: this request was still running when its drain timeout "
+                            "passed; retry (another replica)"
+                        ),
+                    )
                 self.abandoned = True
                 self._worker.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
@@ -158,8 +174,11 @@ class Batcher:
             return known
         steps = getattr(key, "steps", None)
         if isinstance(steps, int):
-            alike = [(k.steps, v) for k, v in self._service_s.items()
-                     if type(k) is type(key) and k._replace(steps=0) == key._replace(steps=0)]
+            alike = [
+                (k.steps, v)
+                for k, v in self._service_s.items()
+                if type(k) is type(key) and k._replace(steps=0) == key._replace(steps=0)
+            ]
             if alike:
                 near, seconds = min(alike, key=lambda sv: abs(sv[0] - steps))
                 return seconds * (steps + 1) / (near + 1)
@@ -207,8 +226,11 @@ class Batcher:
             raise ValueError(f"{len(payloads)} payloads can never fit a queue of {self.queue_size}")
         if len(self._pending) + len(payloads) > self.queue_size:
             wait = self.expected_wait_s()
-            raise QueueFull(f"queue full ({len(self._pending)} of {self.queue_size} waiting, {len(payloads)} more "
-                            f"asked); the work ahead should be done in about {wait:.1f} s", retry_after_s=math.ceil(wait))
+            raise QueueFull(
+                f"queue full ({len(self._pending)} of {self.queue_size} waiting, {len(payloads)} more "
+                f"asked); the work ahead should be done in about {wait:.1f} s",
+                retry_after_s=math.ceil(wait),
+            )
         now = time.monotonic()
         loop = asyncio.get_running_loop()
         items = [WorkItem(key, payload, loop.create_future(), now, now + deadline_s) for payload in payloads]
@@ -217,13 +239,18 @@ class Batcher:
         self._wakeup.set()
         return items
 
-    async def wait(self, item: WorkItem, is_disconnected: Callable[[], Awaitable[bool]] | None = None,
-                   poll_s: float = 0.05) -> Any:
+    async def wait(
+        self, item: WorkItem, is_disconnected: Callable[[], Awaitable[bool]] | None = None, poll_s: float = 0.05
+    ) -> Any:
         """Wait for ``item``'s result (see :meth:`wait_all`)."""
         return (await self.wait_all([item], is_disconnected, poll_s))[0]
 
-    async def wait_all(self, items: Sequence[WorkItem], is_disconnected: Callable[[], Awaitable[bool]] | None = None,
-                       poll_s: float = 0.05) -> list[Any]:
+    async def wait_all(
+        self,
+        items: Sequence[WorkItem],
+        is_disconnected: Callable[[], Awaitable[bool]] | None = None,
+        poll_s: float = 0.05,
+    ) -> list[Any]:
         """The results of ``items`` (one request's frames), in order. 504 if one has not started by its
         deadline (work already started is awaited past it); :class:`ClientGone` if the client left;
         any error cancels the request's other items."""
@@ -240,12 +267,16 @@ class Batcher:
                 if late:
                     raise DeadlineExceeded(
                         f"no answer within the deadline of {late[0].deadline - late[0].enqueued_at:.1f} s "
-                        "(the work had not started)")
+                        "(the work had not started)"
+                    )
                 unstarted = [item.deadline for item in items if item.started_at is None]
                 timeout = min([poll_s] + [d - now for d in unstarted])
                 await asyncio.wait(waiting, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
-                if is_disconnected is not None and not all(item.future.done() for item in items) \
-                        and await is_disconnected():
+                if (
+                    is_disconnected is not None
+                    and not all(item.future.done() for item in items)
+                    and await is_disconnected()
+                ):
                     raise ClientGone("the client disconnected; its work was cancelled")
         except BaseException:
             for item in items:
@@ -279,8 +310,11 @@ class Batcher:
                 await self._wakeup.wait()
             first = self._pending[0]
             fill_until = first.enqueued_at + self.max_wait_s
-            while (not self._closing and self._count_same_key(first.key) < self.max_batch_size
-                   and time.monotonic() < fill_until):
+            while (
+                not self._closing
+                and self._count_same_key(first.key) < self.max_batch_size
+                and time.monotonic() < fill_until
+            ):
                 self._wakeup.clear()
                 try:
                     await asyncio.wait_for(self._wakeup.wait(), max(0.0, fill_until - time.monotonic()))
@@ -310,7 +344,8 @@ class Batcher:
             self._running, self._running_items = (first.key, started), live
             try:
                 results = await loop.run_in_executor(
-                    self._executor, self._run_batch, first.key, [item.payload for item in live])
+                    self._executor, self._run_batch, first.key, [item.payload for item in live]
+                )
                 if len(results) != len(live):
                     raise RuntimeError(f"the pipeline returned {len(results)} outputs for {len(live)} inputs")
             except ServiceError as exc:
@@ -329,8 +364,10 @@ class Batcher:
                 self.observe(first.key, time.monotonic() - started)
 
     def _draining_error(self) -> NotReady:
-        return NotReady("the service is shutting down: this request could not be served within its drain "
-                        "timeout; retry (another replica)")
+        return NotReady(
+            "the service is shutting down: this request could not be served within its drain "
+            "timeout; retry (another replica)"
+        )
 
     def _shed_unfinishable(self) -> int:
         """503 for every queued item whose batch is predicted to finish after the drain deadline."""

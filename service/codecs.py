@@ -75,10 +75,11 @@ def decode_content(body: bytes, content_encoding: str | None, max_decompressed_b
     elif coding in ("gzip", "deflate"):
         out = _bounded_zlib(body, coding, max_decompressed_bytes)
     else:
-        raise UnsupportedMediaType(f"unsupported Content-Encoding {content_encoding!r}; use zstd, gzip, deflate or none")
+        raise UnsupportedMediaType(
+            f"unsupported Content-Encoding {content_encoding!r}; use zstd, gzip, deflate or none"
+        )
     if len(out) > max_decompressed_bytes:
-        raise PayloadTooLarge(
-            f"{coding} body decompresses to more than the limit of {max_decompressed_bytes:,} bytes")
+        raise PayloadTooLarge(f"{coding} body decompresses to more than the limit of {max_decompressed_bytes:,} bytes")
     if body and not out:
         raise BadInput(f"{coding} body is corrupt or truncated: it decodes to nothing")
     return out
@@ -161,8 +162,10 @@ def decode_occupancy(data: bytes, grid: Grid, dtype: str = "packed") -> np.ndarr
         _check_size(data, grid.num_voxels, f"occupancy (uint8 per voxel, {grid.shape})")
         values = np.frombuffer(data, dtype=np.uint8)
         if values.max(initial=0) > 1:
-            raise BadInput(f"occupancy (uint8 per voxel) must hold 0 or 1, found {int(values.max())}; "
-                           "send packed bits with dtype=packed")
+            raise BadInput(
+                f"occupancy (uint8 per voxel) must hold 0 or 1, found {int(values.max())}; "
+                "send packed bits with dtype=packed"
+            )
         return values.reshape(grid.shape).astype(bool)
     raise BadInput(f"occupancy dtype {dtype!r} is not supported; use one of {OCCUPANCY_DTYPES}")
 
@@ -174,7 +177,9 @@ def decode_scan_points(data: bytes, max_points: int, dtype: str = "float32") -> 
     if len(data) == 0:
         raise BadInput("scan: empty body; expected float32 N x 4 points")
     if len(data) % 16:
-        raise BadInput(f"scan: body truncated: {len(data):,} bytes is not a multiple of 16 (float32 x, y, z, remission)")
+        raise BadInput(
+            f"scan: body truncated: {len(data):,} bytes is not a multiple of 16 (float32 x, y, z, remission)"
+        )
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     if points.shape[0] > max_points:
         raise BadInput(f"scan: {points.shape[0]:,} points exceed the limit of {max_points:,}")
@@ -225,14 +230,20 @@ def decode_binary_input(data: bytes, grid: Grid, kind: str, dtype: str | None, m
     if kind == "base":
         dtype = dtype or "uint8"
         if dtype not in BASE_DTYPES:
-            raise BadInput(f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)")
+            raise BadInput(
+                f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)"
+            )
         label_bytes = grid.num_voxels * (2 if dtype == "uint16" else 1)
         if len(data) == label_bytes + grid.packed_bytes:  # prediction followed by its sweep
-            return DecodedInput(base_labels=decode_base_labels(data[:label_bytes], grid, dtype),
-                                occupancy=decode_occupancy(data[label_bytes:], grid, "packed"))
+            return DecodedInput(
+                base_labels=decode_base_labels(data[:label_bytes], grid, dtype),
+                occupancy=decode_occupancy(data[label_bytes:], grid, "packed"),
+            )
         if len(data) > label_bytes:
-            raise BadInput(f"base prediction ({dtype}): wrong size: got {len(data):,} bytes, expected {label_bytes:,} "
-                           f"(prediction only) or {label_bytes + grid.packed_bytes:,} (prediction + packed sweep)")
+            raise BadInput(
+                f"base prediction ({dtype}): wrong size: got {len(data):,} bytes, expected {label_bytes:,} "
+                f"(prediction only) or {label_bytes + grid.packed_bytes:,} (prediction + packed sweep)"
+            )
         return DecodedInput(base_labels=decode_base_labels(data, grid, dtype))
     raise BadInput(f"unknown input kind {kind!r}; use one of {INPUT_KINDS}")
 

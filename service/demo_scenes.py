@@ -36,9 +36,9 @@ logger = logging.getLogger("gssc.viewer")
 
 DEMO_ENV = "GSSC_VIEWER_DEMO"
 DEMO_DIR_ENV = "GSSC_VIEWER_DEMO_DIR"
-DEMO_SEED = 9999          # the held-out seed (never used for training)
-DEMO_SCENES = 3           # scenes 0, 1, 2
-DEMO_SPLIT = "08"         # models.synthesis.writer.frame_for: scene i -> 08/00000i
+DEMO_SEED = 9999  # the held-out seed (never used for training)
+DEMO_SCENES = 3  # scenes 0, 1, 2
+DEMO_SPLIT = "08"  # models.synthesis.writer.frame_for: scene i -> 08/00000i
 DEMO_MARKER = "viewer_demo.json"
 LOCK_FILE = ".viewer_demo.lock"
 _OFF = {"0", "false", "no", "off"}
@@ -91,8 +91,7 @@ class DemoScenes:
     """The demo scenes of one cache root: ``status()`` reports what is ready, ``start()`` starts the
     generation in a daemon thread unless the root is finished or a generation runs already."""
 
-    def __init__(self, root: Path, *, seed: int = DEMO_SEED, count: int = DEMO_SCENES,
-                 version: str | None = None):
+    def __init__(self, root: Path, *, seed: int = DEMO_SEED, count: int = DEMO_SCENES, version: str | None = None):
         self.root = Path(root)
         self.seed = int(seed)
         self.count = int(count)
@@ -101,7 +100,7 @@ class DemoScenes:
         self._thread: threading.Thread | None = None
         self._ready: list[int] = []
         self._state = IDLE
-        self.error: str | None = None   # for the server log and tests; never sent to clients
+        self.error: str | None = None  # for the server log and tests; never sent to clients
 
     # ---- the finished-root marker ------------------------------------------------------------
     @property
@@ -178,7 +177,7 @@ class DemoScenes:
         try:
             self.root.mkdir(parents=True, exist_ok=True)
             with self._process_lock():
-                if not self.finished():   # another process may have finished it while we waited
+                if not self.finished():  # another process may have finished it while we waited
                     self._generate()
                     self._write_marker()
             if not self.finished():

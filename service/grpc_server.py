@@ -55,15 +55,28 @@ STOP_GRACE_S = 5.0
 HEALTH_POLL_S = 0.1
 
 _STATUS_CODES: dict[int, grpc.StatusCode] = {
-    400: grpc.StatusCode.INVALID_ARGUMENT, 422: grpc.StatusCode.INVALID_ARGUMENT,
-    413: grpc.StatusCode.RESOURCE_EXHAUSTED, 401: grpc.StatusCode.UNAUTHENTICATED,
-    404: grpc.StatusCode.NOT_FOUND, 429: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    503: grpc.StatusCode.UNAVAILABLE, 504: grpc.StatusCode.DEADLINE_EXCEEDED, 499: grpc.StatusCode.CANCELLED,
+    400: grpc.StatusCode.INVALID_ARGUMENT,
+    422: grpc.StatusCode.INVALID_ARGUMENT,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    401: grpc.StatusCode.UNAUTHENTICATED,
+    404: grpc.StatusCode.NOT_FOUND,
+    429: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    503: grpc.StatusCode.UNAVAILABLE,
+    504: grpc.StatusCode.DEADLINE_EXCEEDED,
+    499: grpc.StatusCode.CANCELLED,
 }
 _CONTENTS: dict[str, str] = {
-    "BOOL": "bool_contents", "UINT8": "uint_contents", "UINT16": "uint_contents", "UINT32": "uint_contents",
-    "UINT64": "uint64_contents", "INT8": "int_contents", "INT16": "int_contents", "INT32": "int_contents",
-    "INT64": "int64_contents", "FP32": "fp32_contents", "FP64": "fp64_contents",
+    "BOOL": "bool_contents",
+    "UINT8": "uint_contents",
+    "UINT16": "uint_contents",
+    "UINT32": "uint_contents",
+    "UINT64": "uint64_contents",
+    "INT8": "int_contents",
+    "INT16": "int_contents",
+    "INT32": "int_contents",
+    "INT64": "int64_contents",
+    "FP32": "fp32_contents",
+    "FP64": "fp64_contents",
 }
 """The typed ``InferTensorContents`` field of each datatype (FP16 travels only as raw contents)."""
 
@@ -118,32 +131,41 @@ def request_header(request: pb.ModelInferRequest) -> tuple[dict, bytes]:
     route reads), for :func:`service.routes.oip.prepare_inference`."""
     raw = list(request.raw_input_contents)
     if raw and len(raw) != len(request.inputs):
-        raise BadInput(f"raw_input_contents holds {len(raw)} tensors for {len(request.inputs)} inputs; "
-                       "send one raw tensor per input, in order")
+        raise BadInput(
+            f"raw_input_contents holds {len(raw)} tensors for {len(request.inputs)} inputs; "
+            "send one raw tensor per input, in order"
+        )
     inputs = []
     for index, tensor in enumerate(request.inputs):
         spec: dict[str, Any] = {"name": tensor.name, "datatype": tensor.datatype, "shape": list(tensor.shape)}
         given = [field.name for field, _ in tensor.contents.ListFields()]
         if raw:
             if given:
-                raise BadInput(f"input {tensor.name!r}: both raw_input_contents and typed contents "
-                               f"({', '.join(given)}); send one of them")
+                raise BadInput(
+                    f"input {tensor.name!r}: both raw_input_contents and typed contents "
+                    f"({', '.join(given)}); send one of them"
+                )
             spec["parameters"] = {"binary_data_size": len(raw[index])}
         else:
             field = _CONTENTS.get(tensor.datatype)
             if field is None and tensor.datatype in oip.DATATYPES:
-                raise BadInput(f"input {tensor.name!r}: {tensor.datatype} has no typed contents; send it in "
-                               "raw_input_contents")
+                raise BadInput(
+                    f"input {tensor.name!r}: {tensor.datatype} has no typed contents; send it in raw_input_contents"
+                )
             wrong = [g for g in given if g != field]
             if wrong:
-                raise BadInput(f"input {tensor.name!r}: {tensor.datatype} data goes in contents.{field}, "
-                               f"got contents.{', contents.'.join(wrong)}")
+                raise BadInput(
+                    f"input {tensor.name!r}: {tensor.datatype} data goes in contents.{field}, "
+                    f"got contents.{', contents.'.join(wrong)}"
+                )
             if field is not None:
                 spec["data"] = np.asarray(getattr(tensor.contents, field))
         inputs.append(spec)
-    header: dict[str, Any] = {"inputs": inputs, "parameters": _parameters(request.parameters),
-                              "outputs": [{"name": o.name, "parameters": _parameters(o.parameters)}
-                                          for o in request.outputs]}
+    header: dict[str, Any] = {
+        "inputs": inputs,
+        "parameters": _parameters(request.parameters),
+        "outputs": [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs],
+    }
     if request.id:
         header["id"] = request.id
     return header, b"".join(raw)
@@ -154,15 +176,27 @@ def model_config(metadata: dict, settings: ServiceSettings) -> mc.ModelConfig:
     optional (a request sends a subset), the batch dimension first (up to the queue size)."""
 
     def tensors(kind, specs):
-        return [kind(name=s["name"], data_type=mc.DataType.Value(f"TYPE_{s['datatype']}"), dims=s["shape"][1:],
-                     **({"optional": True} if kind is mc.ModelInput else {})) for s in specs]
+        return [
+            kind(
+                name=s["name"],
+                data_type=mc.DataType.Value(f"TYPE_{s['datatype']}"),
+                dims=s["shape"][1:],
+                **({"optional": True} if kind is mc.ModelInput else {}),
+            )
+            for s in specs
+        ]
 
     return mc.ModelConfig(
-        name=metadata["name"], platform=metadata["platform"], max_batch_size=settings.queue_size,
-        input=tensors(mc.ModelInput, metadata["inputs"]), output=tensors(mc.ModelOutput, metadata["outputs"]),
+        name=metadata["name"],
+        platform=metadata["platform"],
+        max_batch_size=settings.queue_size,
+        input=tensors(mc.ModelInput, metadata["inputs"]),
+        output=tensors(mc.ModelOutput, metadata["outputs"]),
         dynamic_batching=mc.ModelDynamicBatching(
             preferred_batch_size=[settings.max_batch_size],
-            max_queue_delay_microseconds=int(settings.max_wait_ms * 1000)))
+            max_queue_delay_microseconds=int(settings.max_wait_ms * 1000),
+        ),
+    )
 
 
 def max_message_bytes(settings: ServiceSettings) -> tuple[int, int]:
@@ -201,13 +235,15 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         metadata = dict(context.invocation_metadata() or ())
         scheme, _, value = str(metadata.get("authorization", "")).partition(" ")
         if scheme.lower() != "bearer" or not value.strip():
-            raise GrpcError(grpc.StatusCode.UNAUTHENTICATED,
-                            "missing bearer token: send metadata 'authorization: Bearer <token>'")
+            raise GrpcError(
+                grpc.StatusCode.UNAUTHENTICATED, "missing bearer token: send metadata 'authorization: Bearer <token>'"
+            )
         if not hmac.compare_digest(value.strip().encode(), token.get_secret_value().encode()):
             raise GrpcError(grpc.StatusCode.UNAUTHENTICATED, "invalid bearer token")
 
-    async def _call(self, method: str, context, handler, *, authorize: bool = True, model: str = "",
-                    labels: dict | None = None):
+    async def _call(
+        self, method: str, context, handler, *, authorize: bool = True, model: str = "", labels: dict | None = None
+    ):
         """Run ``handler()``, answer its error as a gRPC status, count the call (its model label is
         ``model``, or ``labels["model"]`` when the call ends: the handler may resolve it)."""
         labels = {"model": model} if labels is None else labels
@@ -218,8 +254,11 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             return await handler()
         except asyncio.CancelledError:  # the client left or its deadline passed: its queued work is skipped
             remaining = context.time_remaining()
-            code = grpc.StatusCode.DEADLINE_EXCEEDED \
-                if remaining is not None and remaining <= DEADLINE_SLACK_S else grpc.StatusCode.CANCELLED
+            code = (
+                grpc.StatusCode.DEADLINE_EXCEEDED
+                if remaining is not None and remaining <= DEADLINE_SLACK_S
+                else grpc.StatusCode.CANCELLED
+            )
             raise
         except Exception as exc:
             error = grpc_error(exc)
@@ -228,8 +267,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                 context.set_trailing_metadata(error.trailing)
             await context.abort(error.code, error.message)
         finally:
-            self.state.telemetry.count_request(f"/{SERVICE_NAME}/{method}", labels["model"], code.name,
-                                               protocol="grpc")
+            self.state.telemetry.count_request(f"/{SERVICE_NAME}/{method}", labels["model"], code.name, protocol="grpc")
 
     def _known_model(self, name: str) -> str:
         """``name`` for the telemetry label if it names a served refiner, else ''."""
@@ -238,12 +276,14 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
 
     # --- health and metadata
     async def ServerLive(self, request, context):
-        return await self._call("ServerLive", context, lambda: _value(pb.ServerLiveResponse(live=True)),
-                                authorize=False)
+        return await self._call(
+            "ServerLive", context, lambda: _value(pb.ServerLiveResponse(live=True)), authorize=False
+        )
 
     async def ServerReady(self, request, context):
         async def handler():
             return pb.ServerReadyResponse(ready=health._ready(self.state).status_code == 200)
+
         return await self._call("ServerReady", context, handler, authorize=False)
 
     async def ModelReady(self, request, context):
@@ -253,12 +293,14 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             except NotReady:
                 return pb.ModelReadyResponse(ready=False)
             return pb.ModelReadyResponse(ready=health._ready(self.state).status_code == 200)
+
         return await self._call("ModelReady", context, handler, model=self._known_model(request.name))
 
     async def ServerMetadata(self, request, context):
         async def handler():
             meta = await oip.server_metadata()
             return pb.ServerMetadataResponse(name=meta["name"], version=meta["version"], extensions=meta["extensions"])
+
         return await self._call("ServerMetadata", context, handler)
 
     async def _metadata(self, request) -> dict:
@@ -268,13 +310,20 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         async def handler():
             meta = await self._metadata(request)
             tensors = lambda specs: [pb.ModelMetadataResponse.TensorMetadata(**s) for s in specs]  # noqa: E731
-            return pb.ModelMetadataResponse(name=meta["name"], versions=meta["versions"], platform=meta["platform"],
-                                            inputs=tensors(meta["inputs"]), outputs=tensors(meta["outputs"]))
+            return pb.ModelMetadataResponse(
+                name=meta["name"],
+                versions=meta["versions"],
+                platform=meta["platform"],
+                inputs=tensors(meta["inputs"]),
+                outputs=tensors(meta["outputs"]),
+            )
+
         return await self._call("ModelMetadata", context, handler, model=self._known_model(request.name))
 
     async def ModelConfig(self, request, context):
         async def handler():
             return pb.ModelConfigResponse(config=model_config(await self._metadata(request), self.state.settings))
+
         return await self._call("ModelConfig", context, handler, model=self._known_model(request.name))
 
     # --- inference
@@ -284,13 +333,13 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         state = self.state
         oip._check_model(state, request.model_name, request.model_version or None)
         header, binary = request_header(request)
-        prepared = oip.prepare_inference(state, header, binary, request.model_name,
-                                         on_model=lambda model: labels.__setitem__("model", model))
+        prepared = oip.prepare_inference(
+            state, header, binary, request.model_name, on_model=lambda model: labels.__setitem__("model", model)
+        )
         decode_s = time.monotonic() - started
         results = await oip.run_prepared(state, prepared, decode_s, None)  # cancelled with the call
         encode_started = time.monotonic()
-        response = pb.ModelInferResponse(model_name=request.model_name, model_version=oip.MODEL_VERSION,
-                                         id=request.id)
+        response = pb.ModelInferResponse(model_name=request.model_name, model_version=oip.MODEL_VERSION, id=request.id)
         for name, datatype, array, _ in oip.output_tensors(results, prepared):
             response.outputs.add(name=name, datatype=datatype, shape=list(array.shape))
             response.raw_output_contents.append(np.ascontiguousarray(array).tobytes())
@@ -306,6 +355,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             response, headers = await self._infer(request, context, labels)
             context.set_trailing_metadata(tuple((k.lower(), v) for k, v in headers.items()))
             return response
+
         labels["model"] = self._known_model(request.model_name)
         return await self._call("ModelInfer", context, handler, labels=labels)
 
@@ -315,8 +365,9 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         try:
             self._authorize(context)
         except GrpcError as error:
-            self.state.telemetry.count_request(f"/{SERVICE_NAME}/ModelStreamInfer", "", error.code.name,
-                                               protocol="grpc")
+            self.state.telemetry.count_request(
+                f"/{SERVICE_NAME}/ModelStreamInfer", "", error.code.name, protocol="grpc"
+            )
             await context.abort(error.code, error.message)
         pending: asyncio.Queue = asyncio.Queue(maxsize=self.state.settings.queue_size)
 
@@ -331,10 +382,12 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                 code = error.code
                 return pb.ModelStreamInferResponse(
                     error_message=f"{error.code.name}: {error.message}",
-                    infer_response=pb.ModelInferResponse(model_name=request.model_name, id=request.id))
+                    infer_response=pb.ModelInferResponse(model_name=request.model_name, id=request.id),
+                )
             finally:
-                self.state.telemetry.count_request(f"/{SERVICE_NAME}/ModelStreamInfer", labels["model"], code.name,
-                                                   protocol="grpc")
+                self.state.telemetry.count_request(
+                    f"/{SERVICE_NAME}/ModelStreamInfer", labels["model"], code.name, protocol="grpc"
+                )
 
         async def read() -> None:
             try:
@@ -412,8 +465,9 @@ class GrpcServer:
         self.state = state
         settings = state.settings
         receive, send = max_message_bytes(settings)
-        self.server = grpc.aio.server(options=[("grpc.max_receive_message_length", receive),
-                                               ("grpc.max_send_message_length", send)])
+        self.server = grpc.aio.server(
+            options=[("grpc.max_receive_message_length", receive), ("grpc.max_send_message_length", send)]
+        )
         pb_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceServicer(state), self.server)
         self.health = ReadinessHealth(state)
         health_pb2_grpc.add_HealthServicer_to_server(self.health.servicer, self.server)

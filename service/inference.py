@@ -22,7 +22,6 @@ from service.telemetry import Telemetry
 logger = logging.getLogger(__name__)
 
 
-
 class BatchKey(NamedTuple):
     """Requests with equal keys may share a pipeline batch."""
 
@@ -88,15 +87,23 @@ def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: lis
     repository.apply_threads()
     pipe = repository.pipeline(key.refiner, key.base)
     requests = [
-        PipelineRequest(occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan,
-                        steps=key.steps, tta=key.tta, bev=key.bev)
+        PipelineRequest(
+            occupancy=p.occupancy, base_labels=p.base_labels, scan=p.scan, steps=key.steps, tta=key.tta, bev=key.bev
+        )
         for p in payloads
     ]
     return pipe.run_batch(requests)
 
 
-def resolve_key(state: ServiceState, model: str | None, base: str | None, steps: int | None, tta: str | None,
-                client_base: bool, bev: str | None = None) -> BatchKey:
+def resolve_key(
+    state: ServiceState,
+    model: str | None,
+    base: str | None,
+    steps: int | None,
+    tta: str | None,
+    client_base: bool,
+    bev: str | None = None,
+) -> BatchKey:
     """Validated batch key; 404 for unknown names, 422 for parameters out of range."""
     repository, _ = state.require_ready()
     refiner, base_name = repository.resolve(model, base, client_base)
@@ -108,35 +115,54 @@ def resolve_key(state: ServiceState, model: str | None, base: str | None, steps:
     if tta not in TTA_MODES:
         raise UnprocessableInput(f"tta must be one of {TTA_MODES}, got {tta!r}")
     if tta == "d4" and state.grid.shape[0] != state.grid.shape[1]:
-        raise UnprocessableInput(f"tta=d4 rotates the x-y plane and needs a square grid; this grid is {state.grid.shape}")
+        raise UnprocessableInput(
+            f"tta=d4 rotates the x-y plane and needs a square grid; this grid is {state.grid.shape}"
+        )
     from models.pipeline import BEV_MODES
 
     bev = bev or "base"
     if bev not in BEV_MODES:
-        raise UnprocessableInput(f"bev must be one of {BEV_MODES} (base: derived from the base prediction, the "
-                                 f"default; zero: the official no-TTA script's all-zero BEV), got {bev!r}")
+        raise UnprocessableInput(
+            f"bev must be one of {BEV_MODES} (base: derived from the base prediction, the "
+            f"default; zero: the official no-TTA script's all-zero BEV), got {bev!r}"
+        )
     return BatchKey(refiner, base_name, steps, tta, bev)
 
 
-async def run_inference(state: ServiceState, key: BatchKey, decoded: DecodedInput, decode_s: float,
-                        is_disconnected: Callable[[], Awaitable[bool]] | None) -> InferenceResult:
+async def run_inference(
+    state: ServiceState,
+    key: BatchKey,
+    decoded: DecodedInput,
+    decode_s: float,
+    is_disconnected: Callable[[], Awaitable[bool]] | None,
+) -> InferenceResult:
     """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
     return (await run_inferences(state, key, [decoded], decode_s, is_disconnected))[0]
 
 
-async def run_inferences(state: ServiceState, key: BatchKey, frames: list[DecodedInput], decode_s: float,
-                         is_disconnected: Callable[[], Awaitable[bool]] | None) -> list[InferenceResult]:
+async def run_inferences(
+    state: ServiceState,
+    key: BatchKey,
+    frames: list[DecodedInput],
+    decode_s: float,
+    is_disconnected: Callable[[], Awaitable[bool]] | None,
+) -> list[InferenceResult]:
     """Queue the frames of one request together (all admitted or none: a refused request holds no
     queue slot) and wait for every pipeline output; an error on one frame cancels the others."""
     repository, batcher = state.require_ready()
     for decoded in frames:
-        if key.base != CLIENT_BASE and decoded.scan is None and getattr(repository.models[key.base].module, "needs_scan", False):
+        if (
+            key.base != CLIENT_BASE
+            and decoded.scan is None
+            and getattr(repository.models[key.base].module, "needs_scan", False)
+        ):
             raise UnprocessableInput(f"base {key.base} works on the raw scan: send input=scan (float32 N x 4)")
         if decoded.occupancy is None and key.base != CLIENT_BASE:
             raise UnprocessableInput("the request holds no sweep occupancy for the base to complete")
         if decoded.occupancy is None and key.steps >= 1:
-            raise UnprocessableInput("the refiner conditions on the sweep: send its packed occupancy with the base "
-                                     "prediction (or steps=0)")
+            raise UnprocessableInput(
+                "the refiner conditions on the sweep: send its packed occupancy with the base prediction (or steps=0)"
+            )
     items = batcher.submit_many(key, frames, state.settings.request_deadline_s)
     state.telemetry.in_flight.inc(len(items))
     try:
@@ -172,7 +198,9 @@ def timing_summary(result: InferenceResult, encode_s: float, total_s: float) -> 
     return summary
 
 
-def finish(state: ServiceState, result: InferenceResult, encode_s: float, started: float) -> tuple[dict, dict[str, str]]:
+def finish(
+    state: ServiceState, result: InferenceResult, encode_s: float, started: float
+) -> tuple[dict, dict[str, str]]:
     """Record the end-to-end latency; return (body metadata, response headers)."""
     total_s = time.monotonic() - started
     telemetry = state.telemetry

@@ -112,9 +112,18 @@ def card_summary(model: LoadedModel, default: bool, execution_path: str | None =
 class ModelRepository:
     """Loads and serves the models of one repository directory."""
 
-    def __init__(self, root: Path | None, *, grid_shape: tuple[int, int, int], device: str = "cpu",
-                 dtype: str = "float32", execution_path: str = "eager", torch_threads: int | None = None,
-                 compile_cache_dir: Path | None = None, base_execution_path: str = "auto"):
+    def __init__(
+        self,
+        root: Path | None,
+        *,
+        grid_shape: tuple[int, int, int],
+        device: str = "cpu",
+        dtype: str = "float32",
+        execution_path: str = "eager",
+        torch_threads: int | None = None,
+        compile_cache_dir: Path | None = None,
+        base_execution_path: str = "auto",
+    ):
         self.torch_threads = torch_threads
         self.compile_cache_dir = compile_cache_dir  # None: models.backends.compile_cache's default
         self.root = Path(root) if root is not None else BUNDLED_REPOSITORY
@@ -146,17 +155,23 @@ class ModelRepository:
         # project folders (<name>/config.json) and official run directories as they ship
         directories = sorted(p for p in self.root.iterdir() if p.is_dir() and is_model_folder(p))
         if not directories:
-            raise RepositoryError(f"model repository {self.root}: no model folders (<name>/config.json, or an "
-                                  "official run directory with model_ema.safetensors or a torch checkpoint)")
+            raise RepositoryError(
+                f"model repository {self.root}: no model folders (<name>/config.json, or an "
+                "official run directory with model_ema.safetensors or a torch checkpoint)"
+            )
         for directory in directories:
             module, card = load_checkpoint(directory)
             if tuple(card.grid) != self.grid_shape:
-                raise RepositoryError(f"{directory}: model grid {tuple(card.grid)} differs from the served grid "
-                                      f"{self.grid_shape} (setting grid_shape)")
+                raise RepositoryError(
+                    f"{directory}: model grid {tuple(card.grid)} differs from the served grid "
+                    f"{self.grid_shape} (setting grid_shape)"
+                )
             divisor = int(getattr(getattr(module, "config", None), "grid_divisor", 1) or 1)
             if card.kind == "refiner" and any(g % divisor for g in self.grid_shape):
-                raise RepositoryError(f"{directory}: refiner {card.name} needs a grid divisible by {divisor}, "
-                                      f"the served grid is {self.grid_shape}")
+                raise RepositoryError(
+                    f"{directory}: refiner {card.name} needs a grid divisible by {divisor}, "
+                    f"the served grid is {self.grid_shape}"
+                )
             if card.kind not in ("base", "refiner"):
                 logger.info("skipping %s: kind %r is not served", directory, card.kind)
                 continue
@@ -174,11 +189,15 @@ class ModelRepository:
         self.default_base = default("base")
         self.default_refiner = default("refiner")
         if self.default_refiner not in self.refiner_names():
-            raise RepositoryError(f"{deployment_path}: default refiner {self.default_refiner!r} is not among the "
-                                  f"loaded refiners {self.refiner_names()}")
+            raise RepositoryError(
+                f"{deployment_path}: default refiner {self.default_refiner!r} is not among the "
+                f"loaded refiners {self.refiner_names()}"
+            )
         if self.default_base is not None and self.default_base not in self.base_names():
-            raise RepositoryError(f"{deployment_path}: default base {self.default_base!r} is not among the "
-                                  f"loaded bases {self.base_names()}")
+            raise RepositoryError(
+                f"{deployment_path}: default base {self.default_base!r} is not among the "
+                f"loaded bases {self.base_names()}"
+            )
 
     def refiner_names(self) -> list[str]:
         return sorted(n for n, m in self.models.items() if m.kind == "refiner")
@@ -194,15 +213,18 @@ class ModelRepository:
             raise NotFound(f"unknown model {refiner!r}; known models: {', '.join(self.refiner_names())}")
         if client_base:
             if base not in (None, CLIENT_BASE):
-                raise BadInput(f"base={base!r} conflicts with the base prediction in the request; "
-                               f"omit base or pass base={CLIENT_BASE}")
+                raise BadInput(
+                    f"base={base!r} conflicts with the base prediction in the request; "
+                    f"omit base or pass base={CLIENT_BASE}"
+                )
             return refiner, CLIENT_BASE
         base = base or self.default_base
         if base == CLIENT_BASE:
             raise BadInput(f"base={CLIENT_BASE} needs a base prediction in the request")
         if base not in self.base_names():
-            raise NotFound(f"unknown base {base!r}; known bases: {', '.join(self.base_names())}, "
-                           f"or send a base prediction")
+            raise NotFound(
+                f"unknown base {base!r}; known bases: {', '.join(self.base_names())}, or send a base prediction"
+            )
         return refiner, base
 
     def pipeline(self, refiner: str, base: str):
@@ -240,9 +262,14 @@ class ModelRepository:
                 runner = build_base_runner(path, model.module, self.device)
             except ValueError as exc:
                 raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
-            logger.info("base %s runs on execution path %s (%s)", base, path,
-                        f"gate record: {', '.join(n for n, r in gate.items() if r.get('passed'))} passed"
-                        if gate else "no gate record for these weights")
+            logger.info(
+                "base %s runs on execution path %s (%s)",
+                base,
+                path,
+                f"gate record: {', '.join(n for n, r in gate.items() if r.get('passed'))} passed"
+                if gate
+                else "no gate record for these weights",
+            )
             self._base_runners[base] = runner
         return self._base_runners[base]
 
@@ -271,12 +298,14 @@ class ModelRepository:
 
             loaded = self.models[refiner]
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
-            path = path_for_card(resolve_execution_path(self.execution_path, self.dtype), loaded.card, self.device,
-                                 loaded.directory)
+            path = path_for_card(
+                resolve_execution_path(self.execution_path, self.dtype), loaded.card, self.device, loaded.directory
+            )
             if EXECUTION_PATHS.get(path).compiles:
                 self._use_compile_cache()  # a bad directory: a RepositoryError naming the setting
-            path, backend = build_refiner_backend(loaded.card, loaded.module, path, self.device, self.compile_cache_dir,
-                                                  loaded.directory)
+            path, backend = build_refiner_backend(
+                loaded.card, loaded.module, path, self.device, self.compile_cache_dir, loaded.directory
+            )
             if self.device == "cpu" and self.execution_path == "auto":
                 from models.backends.paths import native_bf16
 
@@ -298,8 +327,14 @@ class ModelRepository:
 
         loaded = self.models[refiner]
         base_module = None if base == CLIENT_BASE else self._base_runner(base)
-        return RefinementPipeline.from_pretrained(loaded.directory, card=loaded.card, module=loaded.module,
-                                                  backend=self._backend(refiner), base=base_module, device=self.device)
+        return RefinementPipeline.from_pretrained(
+            loaded.directory,
+            card=loaded.card,
+            module=loaded.module,
+            backend=self._backend(refiner),
+            base=base_module,
+            device=self.device,
+        )
 
     def apply_threads(self) -> None:
         """Apply the torch thread setting in the calling thread (OpenMP settings are per thread)."""
@@ -340,8 +375,9 @@ class ModelRepository:
                 if self.compiles(refiner) or (base != CLIENT_BASE and self.base_compiles(base)):
                     from models.pipeline import PipelineRequest
 
-                    one = PipelineRequest(occupancy=occupancy, steps=steps,
-                                          base_labels=base_labels if base == CLIENT_BASE else None)
+                    one = PipelineRequest(
+                        occupancy=occupancy, steps=steps, base_labels=base_labels if base == CLIENT_BASE else None
+                    )
                     for size in range(2, max_batch_size + 1):
                         pipe.run_batch([one] * size)
                 logger.info("warmed up %s with base %s", refiner, base)

@@ -31,10 +31,22 @@ LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD_BINDS = ("0.0.0.0", "::", "")
 HOSTS_SETTING, ORIGINS_SETTING = "GSSC_ALLOWED_HOSTS", "GSSC_CORS_ORIGINS"
 CORS_METHODS = ("GET", "POST")
-CORS_REQUEST_HEADERS = ("Authorization", "Content-Type", "Content-Encoding", "Accept-Encoding",
-                        "Inference-Header-Content-Length")
-CORS_EXPOSED_HEADERS = ("Server-Timing", "Retry-After", "X-GSSC-Outputs", "X-GSSC-End-To-End-FPS",
-                        "X-GSSC-DW-VRU-IoU", "Inference-Header-Content-Length", "Content-Encoding")
+CORS_REQUEST_HEADERS = (
+    "Authorization",
+    "Content-Type",
+    "Content-Encoding",
+    "Accept-Encoding",
+    "Inference-Header-Content-Length",
+)
+CORS_EXPOSED_HEADERS = (
+    "Server-Timing",
+    "Retry-After",
+    "X-GSSC-Outputs",
+    "X-GSSC-End-To-End-FPS",
+    "X-GSSC-DW-VRU-IoU",
+    "Inference-Header-Content-Length",
+    "Content-Encoding",
+)
 
 
 _TOKEN_IN_QUERY = re.compile(r"([?&]token=)[^&\s]*")
@@ -46,8 +58,9 @@ class RedactTokenFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple) and any(isinstance(a, str) and "token=" in a for a in record.args):
-            record.args = tuple(_TOKEN_IN_QUERY.sub(r"\1<redacted>", a) if isinstance(a, str) else a
-                                for a in record.args)
+            record.args = tuple(
+                _TOKEN_IN_QUERY.sub(r"\1<redacted>", a) if isinstance(a, str) else a for a in record.args
+            )
         return True
 
 
@@ -126,8 +139,11 @@ class HostPolicy:
         name = host_name(header or "")
         if name is None:
             return False
-        return (name in self.names or any(name.endswith(s) for s in self.suffixes)
-                or (self.any_ip_address and is_ip_address(name)))
+        return (
+            name in self.names
+            or any(name.endswith(s) for s in self.suffixes)
+            or (self.any_ip_address and is_ip_address(name))
+        )
 
 
 def _header(scope, name: bytes) -> str | None:
@@ -153,16 +169,24 @@ class RequestGuard:
         host = _header(scope, b"host")
         if not self.hosts.allows(host):
             shown = "no Host header" if host is None else f"Host {host!r}"
-            message = (f"{shown} is not an allowed host name for this service (DNS-rebinding protection); "
-                       f"an operator adds names with {HOSTS_SETTING} (comma-separated, '*' for any)")
+            message = (
+                f"{shown} is not an allowed host name for this service (DNS-rebinding protection); "
+                f"an operator adds names with {HOSTS_SETTING} (comma-separated, '*' for any)"
+            )
             await error_response(400, message)(scope, receive, send)
             return
         origin = _header(scope, b"origin")
-        preflight = (scope["method"] == "OPTIONS" and origin is not None
-                     and _header(scope, b"access-control-request-method") is not None)
+        preflight = (
+            scope["method"] == "OPTIONS"
+            and origin is not None
+            and _header(scope, b"access-control-request-method") is not None
+        )
         if preflight and "*" not in self.cors_origins and origin.rstrip("/") not in self.cors_origins:
-            why = (f"{ORIGINS_SETTING} does not list it" if self.cors_origins
-                   else f"CORS is off ({ORIGINS_SETTING} is not set)")
+            why = (
+                f"{ORIGINS_SETTING} does not list it"
+                if self.cors_origins
+                else f"CORS is off ({ORIGINS_SETTING} is not set)"
+            )
             message = f"cross-origin requests from origin {origin!r} are not allowed: {why}"
             await error_response(403, message)(scope, receive, send)
             return

@@ -57,8 +57,9 @@ class DrainingServer(uvicorn.Server):
             self.force_exit = True
             return
         if not self.should_exit:
-            logger.info("signal %s: draining for up to %.1f s", signal.Signals(sig).name,
-                        self.service.settings.drain_timeout_s)
+            logger.info(
+                "signal %s: draining for up to %.1f s", signal.Signals(sig).name, self.service.settings.drain_timeout_s
+            )
         self.service.draining = True  # readiness and new requests answer 503 from now on
         self.should_exit = True
 
@@ -69,13 +70,21 @@ class DrainingServer(uvicorn.Server):
 
 def serve(app, settings: ServiceSettings) -> None:
     """Run ``app`` (from :func:`service.app.create_app`) until SIGTERM/SIGINT, then drain and return."""
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                            timeout_graceful_shutdown=graceful_timeout_s(settings))
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=graceful_timeout_s(settings),
+    )
     DrainingServer(config, app).run()
     left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
     if left:  # an abandoned batch or a warm-up still in a forward pass: do not wait for it
-        logger.info("exiting without waiting for %d worker thread(s) still in a forward pass: %s", len(left),
-                    ", ".join(sorted(left)))
+        logger.info(
+            "exiting without waiting for %d worker thread(s) still in a forward pass: %s",
+            len(left),
+            ", ".join(sorted(left)),
+        )
         logging.shutdown()
         sys.stdout.flush()
         sys.stderr.flush()

@@ -32,27 +32,36 @@ class ServiceSettings(BaseSettings):
 
     # --- models and compute
     model_repository: Path | None = Field(
-        None, description="directory of models (<name>/config.json + safetensors) and deployment.json; "
-        "None = the bundled models/zoo")
+        None,
+        description="directory of models (<name>/config.json + safetensors) and deployment.json; "
+        "None = the bundled models/zoo",
+    )
     device: str = Field("cpu", description="torch device the models run on")
     dtype: Literal["float32", "bfloat16"] = Field("float32", description="compute dtype of the refiner")
     execution_path: str = Field(
-        "auto", description="refiner execution path (models.backends.EXECUTION_PATHS); auto = the fastest "
-        "path the refiner's stored fidelity gate allows (exact float32 paths need no gate)")
+        "auto",
+        description="refiner execution path (models.backends.EXECUTION_PATHS); auto = the fastest "
+        "path the refiner's stored fidelity gate allows (exact float32 paths need no gate)",
+    )
     base_execution_path: str = Field(
-        "auto", description="base execution path (models.bases.paths.BASE_PATHS); auto = the fastest path the "
+        "auto",
+        description="base execution path (models.bases.paths.BASE_PATHS); auto = the fastest path the "
         "base's gate record (gate.json beside its weights, for their sha256) measured and passed, else eager; "
-        "execution_path=eager makes every stage eager")
+        "execution_path=eager makes every stage eager",
+    )
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch default")
     grid_shape: tuple[int, int, int] = Field(
-        (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share")
+        (256, 256, 32), description="voxel grid (X, Y, Z) every loaded model must share"
+    )
     default_steps: int = Field(1, ge=1, le=100, description="refiner steps N when a request names none")
     max_steps: int = Field(100, ge=1, le=100, description="largest N a request may ask for")
     default_tta: Literal[TTA_MODES] = Field("none", description="test-time augmentation when a request names none")
     warmup_runs: int = Field(1, ge=0, description="dummy forwards per model before the service reports ready")
     compile_cache_dir: Path | None = Field(
-        None, description="persistent torch.compile (inductor) cache of the compiling execution paths; None = "
-        "TORCHINDUCTOR_CACHE_DIR if set, else $XDG_CACHE_HOME/gssc/inductor (~/.cache/gssc/inductor)")
+        None,
+        description="persistent torch.compile (inductor) cache of the compiling execution paths; None = "
+        "TORCHINDUCTOR_CACHE_DIR if set, else $XDG_CACHE_HOME/gssc/inductor (~/.cache/gssc/inductor)",
+    )
     warmup_delay_s: float = Field(0.0, ge=0.0, description="extra wait before ready (tests use it to observe warm-up)")
 
     # --- batching and limits
@@ -62,26 +71,36 @@ class ServiceSettings(BaseSettings):
     request_deadline_s: float = Field(300.0, gt=0.0, description="a request not answered by then gets 504")
     drain_timeout_s: float = Field(30.0, ge=0.0, description="how long shutdown waits for queued work")
     max_body_bytes: int = Field(24 * MIB, ge=1024, description="largest request body on the wire; more get 413")
-    max_decompressed_bytes: int = Field(
-        24 * MIB, ge=1024, description="largest body after zstd decoding; more get 413")
+    max_decompressed_bytes: int = Field(24 * MIB, ge=1024, description="largest body after zstd decoding; more get 413")
     max_scan_points: int = Field(400_000, ge=1, description="largest raw scan accepted (points)")
     body_read_timeout_s: float = Field(
-        20.0, gt=0.0, description="longest stall while a request body arrives (no bytes for this long): 408")
+        20.0, gt=0.0, description="longest stall while a request body arrives (no bytes for this long): 408"
+    )
 
     # --- network
     host: str = Field("127.0.0.1", description="bind address (loopback unless deliberately exposed)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
-    grpc_port: int = Field(8001, ge=0, le=65535, description="TCP port of the KServe v2 / Triton gRPC "
-                           "protocol (service.grpc_server) on the same host, under `gssc serve`; 0 = no gRPC")
+    grpc_port: int = Field(
+        8001,
+        ge=0,
+        le=65535,
+        description="TCP port of the KServe v2 / Triton gRPC "
+        "protocol (service.grpc_server) on the same host, under `gssc serve`; 0 = no gRPC",
+    )
     api_token: SecretStr | None = Field(
-        None, description="bearer token required on every route but health and /metrics (API, docs, viewer)")
+        None, description="bearer token required on every route but health and /metrics (API, docs, viewer)"
+    )
     allowed_hosts: Annotated[tuple[str, ...] | None, NoDecode] = Field(
-        None, description="Host header names accepted (comma-separated; '*.example.com' a suffix, '*' any); "
+        None,
+        description="Host header names accepted (comma-separated; '*.example.com' a suffix, '*' any); "
         "None = the loopback names on a loopback bind, plus the bind address (any IP address on 0.0.0.0/::) "
-        "elsewhere")
+        "elsewhere",
+    )
     cors_origins: Annotated[tuple[str, ...], NoDecode] = Field(
-        (), description="origins allowed cross-origin requests (comma-separated 'scheme://host[:port]', '*' any); "
-        "empty = CORS off")
+        (),
+        description="origins allowed cross-origin requests (comma-separated 'scheme://host[:port]', '*' any); "
+        "empty = CORS off",
+    )
     api_docs: bool = Field(True, description="serve /docs (Swagger UI) and /redoc from locally installed assets")
     log_level: str = Field("info", description="uvicorn and service log level")
 
@@ -174,7 +193,9 @@ def read_settings_file(path: str | os.PathLike) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ValueError(f"settings file {path} must hold a mapping of setting names to values, got {type(data).__name__}")
+        raise ValueError(
+            f"settings file {path} must hold a mapping of setting names to values, got {type(data).__name__}"
+        )
     known = set(ServiceSettings.model_fields)
     unknown = sorted(set(data) - known)
     if unknown:

@@ -44,29 +44,52 @@ class Telemetry:
     def __init__(self, max_batch_size: int = 64, rate_window: int = 64):
         self.registry = CollectorRegistry(auto_describe=True)
         self.requests = Counter(
-            "gssc_requests_total", "Answered requests by route template (gRPC: method), model, status (HTTP "
+            "gssc_requests_total",
+            "Answered requests by route template (gRPC: method), model, status (HTTP "
             "status; gRPC: code name) and protocol (http, grpc).",
-            ("route", "model", "status", "protocol"), registry=self.registry)
+            ("route", "model", "status", "protocol"),
+            registry=self.registry,
+        )
         self.stage_latency = Histogram(
-            "gssc_stage_latency_seconds", "Latency per stage of an inference request, seconds.",
-            ("stage",), buckets=_LATENCY_BUCKETS_S, registry=self.registry)
+            "gssc_stage_latency_seconds",
+            "Latency per stage of an inference request, seconds.",
+            ("stage",),
+            buckets=_LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
         self.batch_size = Histogram(
-            "gssc_batch_size", "Requests per pipeline batch.",
-            buckets=tuple(float(b) for b in sorted({1, 2, 4, 8, 16, 32, 64, max_batch_size})), registry=self.registry)
+            "gssc_batch_size",
+            "Requests per pipeline batch.",
+            buckets=tuple(float(b) for b in sorted({1, 2, 4, 8, 16, 32, 64, max_batch_size})),
+            registry=self.registry,
+        )
         self.in_flight = Gauge(
-            "gssc_requests_in_flight", "Accepted inference requests not answered yet.", registry=self.registry)
+            "gssc_requests_in_flight", "Accepted inference requests not answered yet.", registry=self.registry
+        )
         self.end_to_end_fps = Gauge(
-            "gssc_end_to_end_fps", "Rolling end-to-end rate, 1 / mean total latency, frames per second.",
-            registry=self.registry)
+            "gssc_end_to_end_fps",
+            "Rolling end-to-end rate, 1 / mean total latency, frames per second.",
+            registry=self.registry,
+        )
         self.dw_vru_iou = Gauge(
-            "gssc_dw_vru_iou", "DW-VRU-IoU (fraction) from the validated VRU IoUs at the measured rate.",
-            ("model", "window_s"), registry=self.registry)
+            "gssc_dw_vru_iou",
+            "DW-VRU-IoU (fraction) from the validated VRU IoUs at the measured rate.",
+            ("model", "window_s"),
+            registry=self.registry,
+        )
         self.validated_vru_iou = Gauge(
-            "gssc_validated_vru_iou", "Validated per-class IoU (fraction) from the model card.",
-            ("model", "class_name"), registry=self.registry)
+            "gssc_validated_vru_iou",
+            "Validated per-class IoU (fraction) from the model card.",
+            ("model", "class_name"),
+            registry=self.registry,
+        )
         self.execution_path = Gauge(
-            "gssc_refiner_execution_path", "1 for the execution path each refiner runs on (GSSC_EXECUTION_PATH "
-            "resolved: auto picks by the refiner's stored fidelity gate).", ("model", "path"), registry=self.registry)
+            "gssc_refiner_execution_path",
+            "1 for the execution path each refiner runs on (GSSC_EXECUTION_PATH "
+            "resolved: auto picks by the refiner's stored fidelity gate).",
+            ("model", "path"),
+            registry=self.registry,
+        )
         self._totals_s: collections.deque[float] = collections.deque(maxlen=rate_window)
         self._vru_ious: dict[str, tuple[float, float, float]] = {}
         self._lock = threading.Lock()

@@ -107,8 +107,13 @@ def _dataset_samples(root: Path) -> list[dict]:
             if not _FRAME.match(sweep.stem):
                 continue
             frame = Frame(root, seq_dir.name, sweep.stem)
-            out.append({"key": frame.key, "ground_truth": frame.label_path.is_file(),
-                        "base": _sample_path(frame, "base").is_file()})
+            out.append(
+                {
+                    "key": frame.key,
+                    "ground_truth": frame.label_path.is_file(),
+                    "base": _sample_path(frame, "base").is_file(),
+                }
+            )
             if len(out) >= MAX_SAMPLES:
                 return out
     return out
@@ -125,9 +130,15 @@ def samples(request: Request) -> dict:
     if demo is None:
         return {"source": None, "demo": demo_scenes.DISABLED, "samples": []}
     state = demo.start()
-    listed = [{"key": frame.key, "ground_truth": True, "base": False,
-               "title": f"held-out synthetic scene {int(frame.frame_id)} of seed {demo.seed}"}
-              for frame in demo.ready_frames()]
+    listed = [
+        {
+            "key": frame.key,
+            "ground_truth": True,
+            "base": False,
+            "title": f"held-out synthetic scene {int(frame.frame_id)} of seed {demo.seed}",
+        }
+        for frame in demo.ready_frames()
+    ]
     return {"source": SOURCE_DEMO, "demo": state, "samples": listed}
 
 
@@ -144,7 +155,7 @@ def sample_file(request: Request, sequence: str, frame_id: str, kind: str):
         demo = _demo(request)
         if demo is None:
             raise NotFound(f"no samples: set {SAMPLES_ENV} to a SemanticKITTI root")
-        demo.start()   # a finished root (a link from before a restart) is ready at once
+        demo.start()  # a finished root (a link from before a restart) is ready at once
         frames = {frame.key: frame for frame in demo.ready_frames()}
         frame = frames.get(f"{sequence}/{frame_id}")
         if frame is None:

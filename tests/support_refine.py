@@ -63,13 +63,30 @@ def make_tiny_refiner(directory: Path, seed: int = 0) -> Path:
     from models.semkitti import CLASS_NAMES
 
     torch.manual_seed(seed)
-    config = {"base_channels": 2, "channel_mult": [1], "time_emb_dim": 4, "num_groups": 1, "num_mid_blocks": 0,
-              "lidar_channels": [2, 2], "lidar_out_channels": 2}
+    config = {
+        "base_channels": 2,
+        "channel_mult": [1],
+        "time_emb_dim": 4,
+        "num_groups": 1,
+        "num_mid_blocks": 0,
+        "lidar_channels": [2, 2],
+        "lidar_out_channels": 2,
+    }
     module = build_architecture("s2d2", config)
-    save_checkpoint(directory, module, ModelCard(
-        name=directory.name, kind="refiner", architecture="s2d2", config=config, grid=GRID_SHAPE,
-        class_names=list(CLASS_NAMES), schedule=DiffusionSchedule().to_dict(),  # as the trainer writes it
-        notes="random weights for tests; not a trained model"))
+    save_checkpoint(
+        directory,
+        module,
+        ModelCard(
+            name=directory.name,
+            kind="refiner",
+            architecture="s2d2",
+            config=config,
+            grid=GRID_SHAPE,
+            class_names=list(CLASS_NAMES),
+            schedule=DiffusionSchedule().to_dict(),  # as the trainer writes it
+            notes="random weights for tests; not a trained model",
+        ),
+    )
     return directory
 
 
@@ -80,7 +97,11 @@ def validator_problems(zip_path: Path, expected: dict[str, list[str]]) -> list[s
     problems = []
     with zipfile.ZipFile(zip_path) as zf:
         infos = {i.filename: i for i in zf.infolist()}
-    dirs = ["sequences/"] + [f"sequences/{s}/" for s in TEST_SEQUENCES] + [f"sequences/{s}/predictions/" for s in TEST_SEQUENCES]
+    dirs = (
+        ["sequences/"]
+        + [f"sequences/{s}/" for s in TEST_SEQUENCES]
+        + [f"sequences/{s}/predictions/" for s in TEST_SEQUENCES]
+    )
     for d in dirs:
         if d not in infos or not infos[d].filename.endswith("/"):
             problems.append(f"no directory entry {d}")

@@ -25,12 +25,25 @@ FIXTURE_VRU_IOU_PERCENT = {"person": 23.2, "bicyclist": 23.3, "motorcyclist": 12
 RANDOM_WEIGHTS_NOTE = "random weights for tests; not a trained model"
 # The narrowest S2D2 the config allows (about 10k parameters): same topology, so the full grid stays
 # affordable on a shared 2-core CPU in the e2e tests.
-MINIMAL_REFINER = {"base_channels": 2, "channel_mult": [1, 1, 1, 1], "time_emb_dim": 4, "num_groups": 1,
-                   "num_mid_blocks": 0, "lidar_channels": [1, 1, 1, 1, 1], "lidar_out_channels": 1}
+MINIMAL_REFINER = {
+    "base_channels": 2,
+    "channel_mult": [1, 1, 1, 1],
+    "time_emb_dim": 4,
+    "num_groups": 1,
+    "num_mid_blocks": 0,
+    "lidar_channels": [1, 1, 1, 1, 1],
+    "lidar_out_channels": 1,
+}
 
 
-def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *, seed: int = 0,
-                          refiner_preset: str = "s2d2-tiny", refiner_overrides: dict | None = None) -> Path:
+def build_tiny_repository(
+    root: Path,
+    grid: tuple[int, int, int] = SMALL_GRID,
+    *,
+    seed: int = 0,
+    refiner_preset: str = "s2d2-tiny",
+    refiner_overrides: dict | None = None,
+) -> Path:
     """Write a model repository (LMSCNet-SS base + S2D2 refiner of ``refiner_preset`` with
     ``refiner_overrides``, random weights) under ``root``; ``deployment.json`` names both."""
     import torch
@@ -44,18 +57,41 @@ def build_tiny_repository(root: Path, grid: tuple[int, int, int] = SMALL_GRID, *
     root = Path(root)
     base_config = {"num_classes": 20, "grid": list(grid), "single_scale": True}
     base = build_architecture("lmscnet", base_config)
-    save_checkpoint(root / BASE_NAME, base, ModelCard(
-        name=BASE_NAME, kind="base", architecture="lmscnet", config=base_config, grid=grid,
-        class_names=list(CLASS_NAMES), notes=RANDOM_WEIGHTS_NOTE))
+    save_checkpoint(
+        root / BASE_NAME,
+        base,
+        ModelCard(
+            name=BASE_NAME,
+            kind="base",
+            architecture="lmscnet",
+            config=base_config,
+            grid=grid,
+            class_names=list(CLASS_NAMES),
+            notes=RANDOM_WEIGHTS_NOTE,
+        ),
+    )
     refiner_config = REFINER_CONFIGS.get(refiner_preset).replace(**(refiner_overrides or {})).to_dict()
     refiner = build_architecture("s2d2", refiner_config)
     per_class = {name: 0.0 for name in CLASS_NAMES[1:]}
     per_class.update(FIXTURE_VRU_IOU_PERCENT)
-    save_checkpoint(root / REFINER_NAME, refiner, ModelCard(
-        name=REFINER_NAME, kind="refiner", architecture="s2d2", config=refiner_config, grid=grid,
-        class_names=list(CLASS_NAMES), schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
-        metrics={"per_class": per_class, "data": "fixture values (the paper's Table VIII), not measured on these weights"},
-        notes=RANDOM_WEIGHTS_NOTE))
+    save_checkpoint(
+        root / REFINER_NAME,
+        refiner,
+        ModelCard(
+            name=REFINER_NAME,
+            kind="refiner",
+            architecture="s2d2",
+            config=refiner_config,
+            grid=grid,
+            class_names=list(CLASS_NAMES),
+            schedule={"num_timesteps": 100, "beta_start": 1e-4, "beta_end": 0.1},
+            metrics={
+                "per_class": per_class,
+                "data": "fixture values (the paper's Table VIII), not measured on these weights",
+            },
+            notes=RANDOM_WEIGHTS_NOTE,
+        ),
+    )
     (root / "deployment.json").write_text(json.dumps({"base": BASE_NAME, "refiner": REFINER_NAME}) + "\n")
     return root
 
@@ -99,8 +135,10 @@ def wait_until_ready(client, timeout_s: float = 120.0) -> None:
         if "failed to load" in response.text:
             break
         time.sleep(0.05)
-    raise AssertionError(f"the app did not become ready: {response.status_code if response else None} "
-                         f"{response.text if response else ''}")
+    raise AssertionError(
+        f"the app did not become ready: {response.status_code if response else None} "
+        f"{response.text if response else ''}"
+    )
 
 
 def error_of(response, status: int) -> str:

@@ -19,26 +19,35 @@ REAL_DEFAULT = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" 
 
 def add_parser(subparsers) -> None:
     f = subparsers.add_parser(
-        "fit-bands", help="fit the height-band trivial rule (one class per z layer) on a validation root",
+        "fit-bands",
+        help="fit the height-band trivial rule (one class per z layer) on a validation root",
         description="For each z layer, the most frequent occupied class among the observed voxels of every frame "
-                    "under --root (voxels/*.bin and *.label). Fit it on a validation seed, never on a held-out one.")
+        "under --root (voxels/*.bin and *.label). Fit it on a validation seed, never on a held-out one.",
+    )
     f.add_argument("--root", type=Path, required=True, help="SemanticKITTI root with labels (e.g. data/ps3_v2_val)")
     f.add_argument("--sequences", nargs="+", default=None, help="sequences to read (default: every one)")
     f.add_argument("--out", type=Path, required=True, help="write the rule (JSON) here")
     f.set_defaults(func=run_fit)
 
     r = subparsers.add_parser(
-        "realscans", help="score the default models and the trivial rules at the labelled points of real scans",
+        "realscans",
+        help="score the default models and the trivial rules at the labelled points of real scans",
         description="Every frame under --real with velodyne/*.bin, labels/*.label and voxels/*.bin: the sweep "
-                    "(shifted to --z-convention), the base, the refiner at N = 1, the refiner on an empty base, "
-                    "and the trivial rules, each scored at the labelled points (models.point_eval).")
+        "(shifted to --z-convention), the base, the refiner at N = 1, the refiner on an empty base, "
+        "and the trivial rules, each scored at the labelled points (models.point_eval).",
+    )
     r.add_argument("--real", type=Path, default=REAL_DEFAULT, help="real root (default ../shared/data/real/...v1.0)")
     r.add_argument("--base", default=None, help="base model directory (default: deployment.json's base)")
     r.add_argument("--refiner", default=None, help="refiner model directory (default: deployment.json's refiner)")
-    r.add_argument("--bands", type=Path, default=None,
-                   help="height-band rule (default models/configs/baselines/height_bands.json)")
-    r.add_argument("--z-convention", choices=("v1.0", "v1.1"), default="v1.1",
-                   help="grid convention the models were trained in (default v1.1, the synthetic pairs')")
+    r.add_argument(
+        "--bands", type=Path, default=None, help="height-band rule (default models/configs/baselines/height_bands.json)"
+    )
+    r.add_argument(
+        "--z-convention",
+        choices=("v1.0", "v1.1"),
+        default="v1.1",
+        help="grid convention the models were trained in (default v1.1, the synthetic pairs')",
+    )
     r.add_argument("--json", type=Path, default=None, help="write the results here")
     r.add_argument("--markdown", type=Path, default=None, help="write the result table here")
     r.set_defaults(func=run_realscans)
@@ -51,9 +60,12 @@ def run_fit(args: argparse.Namespace) -> int:
     from models.semkitti import list_frames, raw_to_train, read_bits, read_labels
 
     try:
-        frames = list_frames(args.root, "train",
-                             args.sequences or sorted(p.name for p in (args.root / "sequences").iterdir()),
-                             require=["occupancy", "label"])
+        frames = list_frames(
+            args.root,
+            "train",
+            args.sequences or sorted(p.name for p in (args.root / "sequences").iterdir()),
+            require=["occupancy", "label"],
+        )
     except (FileNotFoundError, ValueError) as exc:  # no such root or sequence, a frame without labels
         raise UsageError(str(exc)) from None
     if not frames:
@@ -63,7 +75,9 @@ def run_fit(args: argparse.Namespace) -> int:
         for fr in tqdm(frames, desc="fit-bands", unit="frame"):
             yield read_bits(fr.occupancy_path), raw_to_train(read_labels(fr.label_path))
 
-    rule = HeightBandRule.fit(pairs(), fitted_on=f"{args.root.name}: {len(frames)} frames ({frames[0].key}..{frames[-1].key})")
+    rule = HeightBandRule.fit(
+        pairs(), fitted_on=f"{args.root.name}: {len(frames)} frames ({frames[0].key}..{frames[-1].key})"
+    )
     synth = args.root / "synth.json"
     if synth.exists():
         info = json.loads(synth.read_text())
@@ -75,8 +89,14 @@ def run_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-REAL_VARIANTS = ("base", "refined_n1", "refined_n1_empty_base", "trivial_height_bands", "trivial_all_road",
-                 "trivial_height_bands_oracle")
+REAL_VARIANTS = (
+    "base",
+    "refined_n1",
+    "refined_n1_empty_base",
+    "trivial_height_bands",
+    "trivial_all_road",
+    "trivial_height_bands_oracle",
+)
 
 
 def run_realscans(args: argparse.Namespace) -> int:
@@ -111,25 +131,37 @@ def run_realscans(args: argparse.Namespace) -> int:
     refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
     base, base_card = load_checkpoint(base_dir, use_ema=True)
     refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
-    pipe = RefinementPipeline.from_pretrained(refiner_dir, card=refiner_card, module=refiner, base=base,
-                                              execution_path="eager")
+    pipe = RefinementPipeline.from_pretrained(
+        refiner_dir, card=refiner_card, module=refiner, base=base, execution_path="eager"
+    )
     confs = {v: PointConfusion() for v in REAL_VARIANTS}
     for s in scans:
         with torch.inference_mode():
             base_labels = base(torch.from_numpy(s.occupancy).float()[None, None]).argmax(1)[0].to(torch.uint8).numpy()
             refined = pipe(occupancy=s.occupancy, base_labels=base_labels, steps=1, tta="none").labels
             empty = ablation_prediction(pipe, s.occupancy)
-        preds = {"base": base_labels, "refined_n1": refined, "refined_n1_empty_base": empty,
-                 **trivial_predictions(s.occupancy, bands), "trivial_height_bands_oracle": oracle(s.occupancy)}
+        preds = {
+            "base": base_labels,
+            "refined_n1": refined,
+            "refined_n1_empty_base": empty,
+            **trivial_predictions(s.occupancy, bands),
+            "trivial_height_bands_oracle": oracle(s.occupancy),
+        }
         for v in REAL_VARIANTS:
             confs[v].add(preds[v], s.points, s.semantic, args.z_convention)
         log.info("%s: %d points", s.key, s.points.shape[0])
-    out = {"scans": [s.key for s in scans], "real_root": str(args.real), "z_convention": args.z_convention,
-           "base_model": base_card.name, "refiner_model": refiner_card.name,
-           "height_bands": bands.to_dict(), "height_bands_oracle": oracle.to_dict(),
-           "method": "models.point_eval: each labelled point takes its voxel's label; official label map, "
-                     "unlabelled/outlier ignored; mIoU over the classes present",
-           "variants": {v: confs[v].scores() for v in REAL_VARIANTS}}
+    out = {
+        "scans": [s.key for s in scans],
+        "real_root": str(args.real),
+        "z_convention": args.z_convention,
+        "base_model": base_card.name,
+        "refiner_model": refiner_card.name,
+        "height_bands": bands.to_dict(),
+        "height_bands_oracle": oracle.to_dict(),
+        "method": "models.point_eval: each labelled point takes its voxel's label; official label map, "
+        "unlabelled/outlier ignored; mIoU over the classes present",
+        "variants": {v: confs[v].scores() for v in REAL_VARIANTS},
+    }
     fair = ("trivial_height_bands", "trivial_all_road")
     best = max(fair, key=lambda v: out["variants"][v]["miou"])
     out["best_trivial"] = best
@@ -138,8 +170,10 @@ def run_realscans(args: argparse.Namespace) -> int:
     for v in REAL_VARIANTS:
         s = out["variants"][v]
         print(f"{v:>28}: point mIoU {s['miou']:6.2f}  accuracy {s['accuracy']:6.2f}  ({s['points_scored']} points)")
-    print(f"best fair trivial rule: {best}; base {out['base_minus_best_trivial']:+.2f} pp, "
-          f"refined N=1 {out['refined_n1_minus_best_trivial']:+.2f} pp")
+    print(
+        f"best fair trivial rule: {best}; base {out['base_minus_best_trivial']:+.2f} pp, "
+        f"refined N=1 {out['refined_n1_minus_best_trivial']:+.2f} pp"
+    )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2) + "\n")
@@ -154,9 +188,12 @@ def run_realscans(args: argparse.Namespace) -> int:
 def realscans_markdown(out: dict) -> str:
     f = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
     present = out["variants"]["base"]["present"]
-    lines = ["| variant | point mIoU % | accuracy % | " + " | ".join(present) + " |",
-             "|---|---:|---:|" + "---:|" * len(present)]
+    lines = [
+        "| variant | point mIoU % | accuracy % | " + " | ".join(present) + " |",
+        "|---|---:|---:|" + "---:|" * len(present),
+    ]
     for v, s in out["variants"].items():
-        lines.append(f"| {v} | {f(s['miou'])} | {f(s['accuracy'])} | "
-                     + " | ".join(f(s["per_class"][c]) for c in present) + " |")
+        lines.append(
+            f"| {v} | {f(s['miou'])} | {f(s['accuracy'])} | " + " | ".join(f(s["per_class"][c]) for c in present) + " |"
+        )
     return "\n".join(lines) + "\n"

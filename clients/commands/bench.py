@@ -20,9 +20,13 @@ log = logging.getLogger(__name__)
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("bench", help="load-test a running server (latency, throughput, stages, DW-VRU-IoU)")
     p.add_argument("--server", required=True, help="server URL, e.g. http://127.0.0.1:8000")
-    p.add_argument("--concurrency", type=int, default=None,
-                   help="closed loop: clients sending back to back (default 1); open loop: most requests in flight "
-                   "(default: no cap; capped requests are counted as dropped, never sent)")
+    p.add_argument(
+        "--concurrency",
+        type=int,
+        default=None,
+        help="closed loop: clients sending back to back (default 1); open loop: most requests in flight "
+        "(default: no cap; capped requests are counted as dropped, never sent)",
+    )
     amount = p.add_mutually_exclusive_group()
     amount.add_argument("--requests", type=int, default=None, help="requests to send in all (default 20)")
     amount.add_argument("--duration", type=float, default=None, help="seconds to run instead")
@@ -33,18 +37,37 @@ def add_parser(subparsers) -> None:
     p.add_argument("--sweep", type=Path, nargs="+", help="packed sweep file(s) voxels/NNNNNN.bin to send")
     p.add_argument("--dataset", type=Path, help="send the sweeps of this SemanticKITTI root instead (--split)")
     p.add_argument("--split", default="valid", help="split of --dataset (default valid)")
-    p.add_argument("--synthetic", type=float, default=None, metavar="DENSITY",
-                   help="send seeded random occupancy of this density at the server's grid (load only)")
+    p.add_argument(
+        "--synthetic",
+        type=float,
+        default=None,
+        metavar="DENSITY",
+        help="send seeded random occupancy of this density at the server's grid (load only)",
+    )
     p.add_argument("--token", default=None, help="bearer token")
-    p.add_argument("--protocol", default="rest", choices=("rest", "oip", "grpc"),
-                   help="rest: POST /v1/complete; oip: the Open Inference Protocol over HTTP; grpc: the KServe v2 "
-                   "gRPC protocol at --grpc (default rest)")
-    p.add_argument("--grpc", default=None, metavar="grpc://HOST:PORT",
-                   help="the gRPC server for --protocol grpc (default: --server's host, port 8001)")
-    p.add_argument("--out", type=Path, default=Path("bench"), help="folder for bench.json and bench.png (default ./bench)")
-    p.add_argument("--reference", default=None, metavar="URL",
-                   help="compare --server with this server instead: the same requests one at a time, interleaved "
-                        "(--requests pairs); writes paired.json with the median latency ratio and the per-stage table")
+    p.add_argument(
+        "--protocol",
+        default="rest",
+        choices=("rest", "oip", "grpc"),
+        help="rest: POST /v1/complete; oip: the Open Inference Protocol over HTTP; grpc: the KServe v2 "
+        "gRPC protocol at --grpc (default rest)",
+    )
+    p.add_argument(
+        "--grpc",
+        default=None,
+        metavar="grpc://HOST:PORT",
+        help="the gRPC server for --protocol grpc (default: --server's host, port 8001)",
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("bench"), help="folder for bench.json and bench.png (default ./bench)"
+    )
+    p.add_argument(
+        "--reference",
+        default=None,
+        metavar="URL",
+        help="compare --server with this server instead: the same requests one at a time, interleaved "
+        "(--requests pairs); writes paired.json with the median latency ratio and the per-stage table",
+    )
     p.set_defaults(func=run)
 
 
@@ -58,7 +81,9 @@ def _payloads(args, grid: tuple[int, int, int]) -> list[dict]:
     else:
         density = 0.02 if args.synthetic is None else args.synthetic
         if args.synthetic is None:
-            log.warning("no --sweep/--dataset: sending seeded random occupancy (density %.3f) at grid %s", density, grid)
+            log.warning(
+                "no --sweep/--dataset: sending seeded random occupancy (density %.3f) at grid %s", density, grid
+            )
         rng = np.random.default_rng(0)
         occs = [rng.random(grid) < density for _ in range(4)]
     for occ in occs:
@@ -95,9 +120,19 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one INFO line per request otherwise
     if args.requests is None and args.duration is None:
         args.requests = 20
-    cfg = BenchConfig(server=args.server, concurrency=args.concurrency, requests=args.requests,
-                      duration_s=args.duration, rate=args.rate, steps=args.steps, tta=args.tta, model=args.model,
-                      token=args.token, protocol=args.protocol, grpc_url=_grpc_url(args))
+    cfg = BenchConfig(
+        server=args.server,
+        concurrency=args.concurrency,
+        requests=args.requests,
+        duration_s=args.duration,
+        rate=args.rate,
+        steps=args.steps,
+        tta=args.tta,
+        model=args.model,
+        token=args.token,
+        protocol=args.protocol,
+        grpc_url=_grpc_url(args),
+    )
     if args.reference:
         return run_paired_command(args)
     try:
@@ -122,14 +157,22 @@ def run_paired_command(args: argparse.Namespace) -> int:
     from clients.client import GSSCClient, GSSCError
 
     if args.protocol != "rest" or args.rate or args.duration or (args.concurrency or 1) != 1:
-        raise UsageError("--reference compares REST requests one at a time: no --protocol, --rate, "
-                         "--duration or --concurrency")
+        raise UsageError(
+            "--reference compares REST requests one at a time: no --protocol, --rate, --duration or --concurrency"
+        )
     try:
         with GSSCClient(args.server, token=args.token) as c:
             c.wait_ready(timeout_s=600)
             grid = tuple(c.models()["grid"])
-        report = run_paired(args.server, args.reference, _payloads(args, grid), args.requests, steps=args.steps,
-                            model=args.model, token=args.token)
+        report = run_paired(
+            args.server,
+            args.reference,
+            _payloads(args, grid),
+            args.requests,
+            steps=args.steps,
+            model=args.model,
+            token=args.token,
+        )
     except (ValueError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
     except (GSSCError, TimeoutError) as exc:

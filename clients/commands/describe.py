@@ -39,24 +39,45 @@ def parse_grid(text: str) -> tuple[int, int, int]:
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "describe", help="architecture summary: parameters, state tensors, FLOPs, model card",
-        description="Describe a refiner configuration or a registered architecture (built with its default config).")
-    p.add_argument("name", nargs="?", default=None,
-                   help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) or architecture name; "
-                        "optional with --weights (the card names it)")
+        "describe",
+        help="architecture summary: parameters, state tensors, FLOPs, model card",
+        description="Describe a refiner configuration or a registered architecture (built with its default config).",
+    )
+    p.add_argument(
+        "name",
+        nargs="?",
+        default=None,
+        help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) or architecture name; "
+        "optional with --weights (the card names it)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--grid", type=parse_grid, default=FULL_GRID, help="grid for FLOPs (default 256x256x32)")
-    p.add_argument("--weights", type=Path, default=None, metavar="DIR",
-                   help="checkpoint directory: show its model card (sha256 verified) and describe its config")
-    p.add_argument("--occupancy", type=float, default=0.01,
-                   help="fraction of active LiDAR voxels per level for the sparse-encoder estimate (default 0.01)")
-    p.add_argument("--lidar", type=Path, default=None, metavar="BIN",
-                   help="a SemanticKITTI voxels/*.bin sweep (256x256x32): count the sparse encoder's sites exactly")
+    p.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="checkpoint directory: show its model card (sha256 verified) and describe its config",
+    )
+    p.add_argument(
+        "--occupancy",
+        type=float,
+        default=0.01,
+        help="fraction of active LiDAR voxels per level for the sparse-encoder estimate (default 0.01)",
+    )
+    p.add_argument(
+        "--lidar",
+        type=Path,
+        default=None,
+        metavar="BIN",
+        help="a SemanticKITTI voxels/*.bin sweep (256x256x32): count the sparse encoder's sites exactly",
+    )
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     p.set_defaults(func=run)
 
 
 # --- building -------------------------------------------------------------------------------------
+
 
 def _registries():
     import models.refiner  # noqa: F401  (registers "s2d2")
@@ -79,14 +100,18 @@ def build(name: str, config: dict | None = None) -> tuple[nn.Module, dict]:
     if name in architectures:
         module = architectures.get(name)(dict(config or {}))
         kind = "refiner" if name == "s2d2" else "architecture"
-        cfg = module.config.to_dict() if hasattr(getattr(module, "config", None), "to_dict") else \
-            dict(getattr(module, "config", None) or config or {})
+        cfg = (
+            module.config.to_dict()
+            if hasattr(getattr(module, "config", None), "to_dict")
+            else dict(getattr(module, "config", None) or config or {})
+        )
         return module, {"kind": kind, "architecture": name, "config": cfg}
     known = sorted(set(refiner_configs.names()) | set(architectures.names()))
     raise ValueError(f"unknown model {name!r}; known: {', '.join(known)}")
 
 
 # --- counting -------------------------------------------------------------------------------------
+
 
 def parameter_summary(module: nn.Module) -> dict:
     state = module.state_dict()
@@ -105,7 +130,6 @@ def parameter_summary(module: nn.Module) -> dict:
         "buffer_elements": int(sum(b.numel() for _, b in buffers)),
         "per_module": per_module,
     }
-
 
 
 def _small_grid(grid, divisor: int) -> tuple[int, int, int]:
@@ -129,7 +153,7 @@ def active_sites_per_level(grid, levels: int, occupancy: float, lidar: torch.Ten
         return counts
     voxels = grid[0] * grid[1] * grid[2]
     first = max(1, int(round(occupancy * voxels)))
-    return [min(first, voxels // 8 ** i) for i in range(levels)]
+    return [min(first, voxels // 8**i) for i in range(levels)]
 
 
 def refiner_flops(model, grid, occupancy: float, lidar: torch.Tensor | None = None) -> dict:
@@ -155,7 +179,8 @@ def refiner_flops(model, grid, occupancy: float, lidar: torch.Tensor | None = No
     voxels = grid[0] * grid[1] * grid[2]
     # proj_i: a dense 1x1x1 conv over level i (official); the gather encoder applies its weights directly
     dense["lidar_encoder"] = dense.get("lidar_encoder", 0) + sum(
-        (voxels // 8 ** i) * c * enc.out_channels for i, c in enumerate(ch))
+        (voxels // 8**i) * c * enc.out_channels for i, c in enumerate(ch)
+    )
     per_site = {"stem": 27 * enc.in_channels * ch[0]}
     for i, c in enumerate(ch):
         per_site[f"level{i}"] = 2 * 27 * c * c
@@ -179,7 +204,7 @@ def refiner_flops(model, grid, occupancy: float, lidar: torch.Tensor | None = No
         "sparse_sites_source": "the given sweep" if lidar is not None else f"estimate at {occupancy:.2%} occupancy",
         "flops": 2 * total_dense + 2 * sparse,
         "note": "FLOPs = 2 x MACs of conv/linear layers; the sparse encoder as the gather emulation computes it "
-                "(27 taps per active site)",
+        "(27 taps per active site)",
     }
 
 
@@ -195,13 +220,23 @@ def architecture_flops(module: nn.Module, grid) -> dict:
         points[:, 2] = points[:, 2] * 6.4 - 2.0
         scans = [points]
     macs = count_macs(module.eval(), lambda: module(occupancy, scans))
-    return {"grid": list(grid), "counted_at_grid": list(grid), "flops": 2 * sum(macs.values()),
-            "dense_flops_per_module": {k: 2 * v for k, v in macs.items()},
-            "note": "2 x MACs of dense conv/linear layers run on a synthetic sweep; sparse-conv layers are not counted"}
+    return {
+        "grid": list(grid),
+        "counted_at_grid": list(grid),
+        "flops": 2 * sum(macs.values()),
+        "dense_flops_per_module": {k: 2 * v for k, v in macs.items()},
+        "note": "2 x MACs of dense conv/linear layers run on a synthetic sweep; sparse-conv layers are not counted",
+    }
 
 
-def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occupancy: float = 0.01,
-             flops: bool = True, lidar_path: Path | None = None) -> dict:
+def describe(
+    name: str | None,
+    grid=FULL_GRID,
+    weights: Path | None = None,
+    occupancy: float = 0.01,
+    flops: bool = True,
+    lidar_path: Path | None = None,
+) -> dict:
     card = None
     config = None
     loaded = None
@@ -211,8 +246,13 @@ def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occu
         # hashes verified and the weights loaded strictly: a file that would not serve fails here
         loaded, card = load_checkpoint(weights)
         if name is not None and name not in (card.name, card.architecture) and name != card.config.get("preset"):
-            logger.warning("%s names %r (architecture %r), not %r: describing the card's model",
-                           weights, card.name, card.architecture, name)
+            logger.warning(
+                "%s names %r (architecture %r), not %r: describing the card's model",
+                weights,
+                card.name,
+                card.architecture,
+                name,
+            )
         name, config = card.architecture, card.config
     if name is None:
         raise ValueError("give a model name or --weights DIR")
@@ -243,19 +283,25 @@ def describe(name: str | None, grid=FULL_GRID, weights: Path | None = None, occu
 
 
 def format_text(report: dict) -> str:
-    lines = [f"{report['name']}  ({report['kind']}, architecture {report['architecture']})",
-             f"  parameters         {report['parameters']:,}  (trainable {report['trainable_parameters']:,})",
-             f"  state tensors      {report['state_tensors']}  ({report['parameter_tensors']} parameters + "
-             f"{report['buffer_tensors']} buffers)"]
+    lines = [
+        f"{report['name']}  ({report['kind']}, architecture {report['architecture']})",
+        f"  parameters         {report['parameters']:,}  (trainable {report['trainable_parameters']:,})",
+        f"  state tensors      {report['state_tensors']}  ({report['parameter_tensors']} parameters + "
+        f"{report['buffer_tensors']} buffers)",
+    ]
     f = report.get("flops_at_grid")
     if f:
         grid = "x".join(map(str, f["grid"]))
-        lines.append(f"  FLOPs at {grid:<10} " + (f"{f['flops'] / 1e12:.3f} TFLOP" if f.get("flops") is not None
-                                                 else f"not counted ({f.get('error')})"))
+        lines.append(
+            f"  FLOPs at {grid:<10} "
+            + (f"{f['flops'] / 1e12:.3f} TFLOP" if f.get("flops") is not None else f"not counted ({f.get('error')})")
+        )
         if f.get("sparse_encoder_flops") is not None:
-            lines.append(f"    dense {f['dense_flops'] / 1e12:.3f} TFLOP + sparse LiDAR encoder "
-                         f"{f['sparse_encoder_flops'] / 1e9:.2f} GFLOP ({f['sparse_sites_source']}; sites per "
-                         f"level {f['sparse_encoder_active_sites']})")
+            lines.append(
+                f"    dense {f['dense_flops'] / 1e12:.3f} TFLOP + sparse LiDAR encoder "
+                f"{f['sparse_encoder_flops'] / 1e9:.2f} GFLOP ({f['sparse_sites_source']}; sites per "
+                f"level {f['sparse_encoder_active_sites']})"
+            )
     lines.append("  parameters per module:")
     for k, v in report["per_module"].items():
         lines.append(f"    {k:<16} {v:>12,}")
@@ -273,8 +319,9 @@ def format_text(report: dict) -> str:
 
 def run(args) -> int:
     try:
-        report = describe(args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops,
-                          lidar_path=args.lidar)
+        report = describe(
+            args.name, args.grid, args.weights, args.occupancy, flops=not args.no_flops, lidar_path=args.lidar
+        )
     except (ValueError, KeyError) as exc:
         raise UsageError(str(exc)) from None
     print(json.dumps(report, indent=2) if args.json else format_text(report))

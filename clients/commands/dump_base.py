@@ -19,9 +19,12 @@ log = logging.getLogger("gssc.dump_base")
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("dump-base", help="write a base's predictions over a dataset (raw .label + train-id .npy)")
-    p.add_argument("--model", default=None,
-                   help="base model directory (config.json + safetensors); default: the deployment's base")
+    p = subparsers.add_parser(
+        "dump-base", help="write a base's predictions over a dataset (raw .label + train-id .npy)"
+    )
+    p.add_argument(
+        "--model", default=None, help="base model directory (config.json + safetensors); default: the deployment's base"
+    )
     p.add_argument("--root", required=True, type=Path, help="SemanticKITTI root with voxels/*.bin")
     p.add_argument("--split", default="train", help="train | valid | test (ignored with --sequences)")
     p.add_argument("--sequences", default=None, help="comma-separated sequence ids, e.g. 00,01")
@@ -57,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         frames = list_frames(args.root, args.split, sequences, require=("occupancy",))
     except (MissingFilesError, ValueError) as exc:  # a missing root or sequence, an unknown split
         raise UsageError(str(exc)) from None
-    frames = frames[args.first: None if args.limit is None else args.first + args.limit]
+    frames = frames[args.first : None if args.limit is None else args.first + args.limit]
     if not frames:
         raise UsageError(f"no frames to dump under {args.root}")
     model_dir = Path(args.model) if args.model else deployment_model_dir("base")

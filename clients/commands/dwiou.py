@@ -23,11 +23,23 @@ def add_parser(subparsers) -> None:
             "are correlated), not a detection probability."
         ),
     )
-    p.add_argument("--iou", nargs=3, type=float, required=True, metavar=("PERSON", "BICYCLIST", "MOTORCYCLIST"),
-                   help="per-class IoU in PERCENT (as the leaderboard prints them)")
+    p.add_argument(
+        "--iou",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("PERSON", "BICYCLIST", "MOTORCYCLIST"),
+        help="per-class IoU in PERCENT (as the leaderboard prints them)",
+    )
     p.add_argument("--rate", type=float, required=True, metavar="FPS", help="deployed end-to-end frames per second")
-    p.add_argument("--windows", nargs="+", type=float, default=list(DEFAULT_WINDOWS), metavar="SECONDS",
-                   help="reaction windows T_w in seconds (default: 0.5 1 2 2.5)")
+    p.add_argument(
+        "--windows",
+        nargs="+",
+        type=float,
+        default=list(DEFAULT_WINDOWS),
+        metavar="SECONDS",
+        help="reaction windows T_w in seconds (default: 0.5 1 2 2.5)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)
 
@@ -42,13 +54,19 @@ def compute(iou_percent: list[float], rate: float, windows: list[float]) -> dict
     rows = []
     for w in windows:
         per_class = dw_iou(fractions, rate, w)
-        rows.append({
-            "window_s": w,
-            "dw_iou": {n: float(x) * 100.0 for n, x in zip(names, per_class)},
-            "dw_vru_iou": dw_vru_iou(fractions, rate, w) * 100.0,
-        })
-    return {"rate_fps": rate, "iou": dict(zip(names, iou_percent)),
-            "vru_iou": sum(iou_percent) / len(iou_percent), "windows": rows}
+        rows.append(
+            {
+                "window_s": w,
+                "dw_iou": {n: float(x) * 100.0 for n, x in zip(names, per_class)},
+                "dw_vru_iou": dw_vru_iou(fractions, rate, w) * 100.0,
+            }
+        )
+    return {
+        "rate_fps": rate,
+        "iou": dict(zip(names, iou_percent)),
+        "vru_iou": sum(iou_percent) / len(iou_percent),
+        "windows": rows,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,8 +78,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
         return 0
     names = list(report["iou"])
-    print(f"R = {args.rate:g} FPS end to end; IoU (%) " + ", ".join(f"{n} {v:.1f}" for n, v in report["iou"].items())
-          + f"; VRU-IoU {report['vru_iou']:.1f}")
+    print(
+        f"R = {args.rate:g} FPS end to end; IoU (%) "
+        + ", ".join(f"{n} {v:.1f}" for n, v in report["iou"].items())
+        + f"; VRU-IoU {report['vru_iou']:.1f}"
+    )
     header = ["T_w [s]"] + [f"DW-IoU {n}" for n in names] + ["DW-VRU-IoU"]
     widths = [len(h) for h in header]
     print("  ".join(header))

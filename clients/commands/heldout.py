@@ -44,13 +44,17 @@ VARIANTS = {  # name -> (steps, tta); "base" is the base alone
     "refined_n1_d4": (1, "d4"),
 }
 # scored on every scene, with the same code as the models
-ABLATION = "refined_n1_empty_base"   # the same refiner, N = 1, on an all-empty base prediction
+ABLATION = "refined_n1_empty_base"  # the same refiner, N = 1, on an all-empty base prediction
 TRIVIAL = ("trivial_height_bands", "trivial_all_road")  # the input copied: one class per z layer / road
 ALWAYS = ("base", "refined_n1", ABLATION) + TRIVIAL
 ORDER = ("base", "refined_n1", "refined_n4", "refined_n1_d4", ABLATION) + TRIVIAL
 # paired bootstrap intervals (a - b) reported by the command
-COMPARISONS = (("refined_n1", "base"), ("refined_n1", ABLATION), ("base", "trivial_height_bands"),
-               ("base", "trivial_all_road"))
+COMPARISONS = (
+    ("refined_n1", "base"),
+    ("refined_n1", ABLATION),
+    ("base", "trivial_height_bands"),
+    ("base", "trivial_all_road"),
+)
 
 
 def add_parser(subparsers) -> None:
@@ -61,20 +65,32 @@ def add_parser(subparsers) -> None:
     p.add_argument("--plot", type=Path, default=None, help="write a per-class IoU bar chart (PNG) here")
     p.add_argument("--base", default=None, help="base model directory (default: deployment.json's base)")
     p.add_argument("--refiner", default=None, help="refiner model directory (default: deployment.json's refiner)")
-    p.add_argument("--subset", type=int, default=None,
-                   help="run N=4 and N=1+D4 on the first K scenes only (default: every scene; 0: none)")
+    p.add_argument(
+        "--subset",
+        type=int,
+        default=None,
+        help="run N=4 and N=1+D4 on the first K scenes only (default: every scene; 0: none)",
+    )
     p.add_argument("--cache", type=Path, default=None, help="directory caching scenes and base predictions")
-    p.add_argument("--prepare-only", action="store_true",
-                   help="with --cache: generate the scenes and run the base only, then stop")
+    p.add_argument(
+        "--prepare-only", action="store_true", help="with --cache: generate the scenes and run the base only, then stop"
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes (each single-threaded when > 1)")
     p.add_argument("--markdown", type=Path, default=None, help="write the result tables (Markdown) here")
-    p.add_argument("--update-cards", action="store_true",
-                   help="write the measured metrics (and the data they were measured on) into both model cards")
+    p.add_argument(
+        "--update-cards",
+        action="store_true",
+        help="write the measured metrics (and the data they were measured on) into both model cards",
+    )
     p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--bootstrap-seed", type=int, default=0)
-    p.add_argument("--bands", type=Path, default=DEFAULT_BANDS,
-                   help="the height-band rule (fitted on a validation seed by `gssc fit-bands`; default "
-                        "models/configs/baselines/height_bands.json)")
+    p.add_argument(
+        "--bands",
+        type=Path,
+        default=DEFAULT_BANDS,
+        help="the height-band rule (fitted on a validation seed by `gssc fit-bands`; default "
+        "models/configs/baselines/height_bands.json)",
+    )
     p.set_defaults(func=run)
 
 
@@ -95,8 +111,15 @@ class SceneScorer:
     refiner_hash: str | None = None
 
     @classmethod
-    def load(cls, base_dir: str, refiner_dir: str, threads: int | None, cache: str | None = None,
-             prepare_only: bool = False, bands: str | None = None) -> "SceneScorer":
+    def load(
+        cls,
+        base_dir: str,
+        refiner_dir: str,
+        threads: int | None,
+        cache: str | None = None,
+        prepare_only: bool = False,
+        bands: str | None = None,
+    ) -> "SceneScorer":
         """Load the base (EMA weights) and, unless ``prepare_only``, the refiner's pipeline; ``threads``:
         torch threads of this process (None: torch's default)."""
         import torch
@@ -118,14 +141,17 @@ class SceneScorer:
         if not prepare_only:
             refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
             # exact float32 eager: the held-out numbers are the reference's
-            scorer.pipe = RefinementPipeline.from_pretrained(refiner_dir, card=refiner_card, module=refiner, base=base,
-                                                             execution_path="eager")
-            scorer.refiner_hash = refiner_card.files.get("model_ema.safetensors",
-                                                         refiner_card.files.get("model.safetensors", ""))[:12]
+            scorer.pipe = RefinementPipeline.from_pretrained(
+                refiner_dir, card=refiner_card, module=refiner, base=base, execution_path="eager"
+            )
+            scorer.refiner_hash = refiner_card.files.get(
+                "model_ema.safetensors", refiner_card.files.get("model.safetensors", "")
+            )[:12]
         return scorer
 
-    def scene_and_base(self, seed: int, index: int,
-                       timings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def scene_and_base(
+        self, seed: int, index: int, timings: dict
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(labels uint8, occupancy bool, invalid bool, base_labels uint8), each ``[X, Y, Z]``, of scene
         ``index``, from the cache when present, else generated and run through the base (and cached);
         ``timings`` gets the seconds of ``generate`` and ``base`` when they ran."""
@@ -152,9 +178,14 @@ class SceneScorer:
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(path.name + ".tmp.npz")
-            np.savez_compressed(tmp, labels=pair.labels, occupancy=np.packbits(pair.occupancy),
-                                invalid=np.packbits(pair.invalid), base_labels=base_labels,
-                                shape=np.array(pair.labels.shape))
+            np.savez_compressed(
+                tmp,
+                labels=pair.labels,
+                occupancy=np.packbits(pair.occupancy),
+                invalid=np.packbits(pair.invalid),
+                base_labels=base_labels,
+                shape=np.array(pair.labels.shape),
+            )
             os.replace(tmp, path)
         return pair.labels, pair.occupancy, pair.invalid, base_labels
 
@@ -172,8 +203,10 @@ class SceneScorer:
         scores_path = None
         if cache is not None and not self.prepare_only:
             # per-scene scores of this (base, refiner) pair, so an interrupted run loses nothing
-            scores_path = cache / (f"scores_seed{seed}_{index:06d}_gen{self.generator_hash}"
-                                   f"_base{self.base_hash}_ref{self.refiner_hash}.json")
+            scores_path = cache / (
+                f"scores_seed{seed}_{index:06d}_gen{self.generator_hash}"
+                f"_base{self.base_hash}_ref{self.refiner_hash}.json"
+            )
             if scores_path.exists():
                 saved = json.loads(scores_path.read_text())
                 wanted = (set(VARIANTS) | set(ALWAYS)) if all_variants else set(ALWAYS)
@@ -284,8 +317,14 @@ def run(args: argparse.Namespace) -> int:
         refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
         refiner_name = ModelCard.read(refiner_dir).name
     subset = args.scenes if args.subset is None else args.subset
-    log.info("heldout: %d scenes of seed %d; base %s, refiner %s; N=4 and N=1+D4 on %d scenes",
-             args.scenes, args.seed, base_card.name, refiner_name, subset)
+    log.info(
+        "heldout: %d scenes of seed %d; base %s, refiner %s; N=4 and N=1+D4 on %d scenes",
+        args.scenes,
+        args.seed,
+        base_card.name,
+        refiner_name,
+        subset,
+    )
     jobs = [(args.seed, i, i < subset) for i in range(args.scenes)]
     started = time.time()
     results_per_scene: list[dict] = []
@@ -315,10 +354,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"prepared {len(results_per_scene)} scenes and base predictions in {args.cache}")
         return 0
 
-    out: dict = {"scenes": args.scenes, "seed": args.seed, "subset_n4_d4": subset,
-                 "base_model": base_card.name, "refiner_model": refiner_name,
-                 "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
-                         f"official scoring with each scene's .invalid mask"}
+    out: dict = {
+        "scenes": args.scenes,
+        "seed": args.seed,
+        "subset_n4_d4": subset,
+        "base_model": base_card.name,
+        "refiner_model": refiner_name,
+        "data": f"gssc heldout: models.synthesis.generate_pair(seed={args.seed}, index=0..{args.scenes - 1}), "
+        f"official scoring with each scene's .invalid mask",
+    }
     if bands:
         out["height_bands"] = HeightBandRule.read(bands).to_dict()
     for name in ORDER:
@@ -336,19 +380,29 @@ def run(args: argparse.Namespace) -> int:
     if 0 < subset < args.scenes:
         # every variant on the same first `subset` scenes, so N = 4 and N = 1 + D4 compare like with like
         first = [r for r in results_per_scene if r["index"] < subset]
-        out["same_subset"] = {"scenes": subset, **{
-            name: SSCScores.from_confusion(np.sum([r["confusion"][name] for r in first], axis=0), frames=len(first)).to_dict()
-            for name in ORDER if all(name in r["confusion"] for r in first)}}
+        out["same_subset"] = {
+            "scenes": subset,
+            **{
+                name: SSCScores.from_confusion(
+                    np.sum([r["confusion"][name] for r in first], axis=0), frames=len(first)
+                ).to_dict()
+                for name in ORDER
+                if all(name in r["confusion"] for r in first)
+            },
+        }
     out["scenes_from_cache"] = sum(1 for r in results_per_scene if r.get("cached"))
     timing_keys = sorted({k for r in results_per_scene for k in r["timings"]})
-    out["mean_seconds_per_scene"] = {k: float(np.mean([r["timings"][k] for r in results_per_scene if k in r["timings"]]))
-                                     for k in timing_keys}
+    out["mean_seconds_per_scene"] = {
+        k: float(np.mean([r["timings"][k] for r in results_per_scene if k in r["timings"]])) for k in timing_keys
+    }
     out["wall_seconds"] = time.time() - started
 
     for name in ORDER:
         if name in out:
             s = out[name]
-            print(f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)")
+            print(
+                f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}  ({s['frames']} scenes)"
+            )
     if "same_subset" in out:
         print(f"on the same first {out['same_subset']['scenes']} scenes:")
         for name in ORDER:
@@ -356,8 +410,10 @@ def run(args: argparse.Namespace) -> int:
                 s = out["same_subset"][name]
                 print(f"{name:>22}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}")
     for key, b in out["bootstrap"].items():
-        print(f"{key} mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
-              f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes")
+        print(
+            f"{key} mIoU: {b['delta_miou']:+.2f} pp, paired bootstrap 95% CI "
+            f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] over {b['scenes']} scenes"
+        )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2) + "\n")
@@ -381,19 +437,29 @@ def markdown_tables(out: dict) -> str:
     lines = ["| variant | scenes | mIoU | completion IoU | precision | recall |", "|---|---|---|---|---|---|"]
     for v in variants:
         s = out[v]
-        lines.append(f"| {v} | {s['frames']} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |")
+        lines.append(
+            f"| {v} | {s['frames']} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |"
+        )
     lines += ["", "| comparison (mIoU) | difference | paired bootstrap 95 % |", "|---|---:|---|"]
     for key, b in out["bootstrap"].items():
-        lines.append(f"| {key.replace('_minus_', ' − ')} | **{b['delta_miou']:+.2f} pp** | "
-                     f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] ({b['scenes']} scenes, {b['resamples']} resamples) |")
+        lines.append(
+            f"| {key.replace('_minus_', ' − ')} | **{b['delta_miou']:+.2f} pp** | "
+            f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] ({b['scenes']} scenes, {b['resamples']} resamples) |"
+        )
     lines.append("")
     same = out.get("same_subset")
     if same:
-        lines += [f"On the same first {same['scenes']} scenes (where N = 4 and N = 1 + D₄ ran):", "",
-                  "| variant | mIoU | completion IoU | precision | recall |", "|---|---|---|---|---|"]
+        lines += [
+            f"On the same first {same['scenes']} scenes (where N = 4 and N = 1 + D₄ ran):",
+            "",
+            "| variant | mIoU | completion IoU | precision | recall |",
+            "|---|---|---|---|---|",
+        ]
         for v in (v for v in ORDER if v in same):
             s = same[v]
-            lines.append(f"| {v} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |")
+            lines.append(
+                f"| {v} | {f(s['miou'])} | {f(s['completion_iou'])} | {f(s['precision'])} | {f(s['recall'])} |"
+            )
         lines.append("")
     lines += ["| class | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
     for name in out["base"]["per_class"]:

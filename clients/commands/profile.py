@@ -56,8 +56,13 @@ def reference_drift(first_call_s: float, rounds_s: list[float], tolerance: float
     compiled code, memory) changed the reference, and ratios against it are suspect."""
     median = statistics.median(rounds_s)
     drift = median / first_call_s - 1.0
-    return {"first_call_s": first_call_s, "rounds_median_s": median, "drift": drift, "tolerance": tolerance,
-            "flagged": abs(drift) > tolerance}
+    return {
+        "first_call_s": first_call_s,
+        "rounds_median_s": median,
+        "drift": drift,
+        "tolerance": tolerance,
+        "flagged": abs(drift) > tolerance,
+    }
 
 
 def parse_grid(text: str) -> tuple[int, int, int]:
@@ -104,7 +109,7 @@ class PeakRSS:
 
     @property
     def growth_mb(self) -> float:
-        return (self.peak - self.start) / 2 ** 20
+        return (self.peak - self.start) / 2**20
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -129,7 +134,9 @@ def profile_scene(grid: tuple[int, int, int], real_root: Path | None = None, see
     data is found."""
     from models.semkitti import GRID_SHAPE
 
-    root = real_root or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    root = (
+        real_root or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+    )
     seq, frame = DEFAULT_REAL_SWEEP
     try:
         from models.fidelity import real_scene
@@ -161,7 +168,8 @@ def load_model(name: str, weights: str | None, widen_from: str | None = None):
         digest = card.files.get("model_ema.safetensors") or next(iter(card.files.values()), "?")
         return widen_denoiser(narrow, name).eval(), (
             f"{name} widened from {card.name} ({widen_from}, sha256 {str(digest)[:16]}; Net2Net, "
-            f"function-preserving: a stand-in with trained logits, not an independently trained {name})")
+            f"function-preserving: a stand-in with trained logits, not an independently trained {name})"
+        )
     if weights:
         from models.checkpoints import load_checkpoint
 
@@ -204,8 +212,15 @@ def _model_dir(weights: str | None) -> Path | None:
 # the run
 
 
-def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: str | None = None,
-                repeats: int = 3, measure_peaks: bool = True, widen_from: str | None = None) -> dict:
+def run_profile(
+    model_name: str,
+    grid,
+    paths: list[str] | None = None,
+    weights: str | None = None,
+    repeats: int = 3,
+    measure_peaks: bool = True,
+    widen_from: str | None = None,
+) -> dict:
     """Measure and return the profile dict (the ``--json`` content)."""
     from models.backends.paths import (
         EXECUTION_PATHS,
@@ -254,7 +269,7 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
     order = list(backends)
     for r in tqdm(range(repeats), desc="rounds", leave=False):
         # every path once per round (ABAB...), the starting path rotated so none always follows the same one
-        for name in order[r % len(order):] + order[: r % len(order)]:
+        for name in order[r % len(order) :] + order[: r % len(order)]:
             backend = backends[name]
             _, t, x_src, bev, lidar = (v.clone() for v in inputs)  # a new request each call: prepared afresh
             with PeakRSS() as mem:
@@ -268,9 +283,14 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
     ref_best = min(times[reference])
     drift = reference_drift(first_call[reference], times[reference])
     if drift["flagged"]:
-        log.warning("the reference %s drifted %+.0f%% from its first call (%.3f s) to its timed rounds (median %.3f s): "
-                    "speed-ups against it are suspect", reference, 100 * drift["drift"], drift["first_call_s"],
-                    drift["rounds_median_s"])
+        log.warning(
+            "the reference %s drifted %+.0f%% from its first call (%.3f s) to its timed rounds (median %.3f s): "
+            "speed-ups against it are suspect",
+            reference,
+            100 * drift["drift"],
+            drift["first_call_s"],
+            drift["rounds_median_s"],
+        )
     ref_labels = outputs[reference].argmax(1)
     rows = []
     for name in names:
@@ -282,42 +302,73 @@ def run_profile(model_name: str, grid, paths: list[str] | None = None, weights: 
         gflops = flop / seconds
         peak = peaks.for_dtype(dtype) if peaks else None
         paired = paired_ratios(times[reference], times[name])
-        rows.append({
-            "name": name, "seconds": seconds, "speedup": ref_seconds / seconds, "peak_rss_mb": rss[name],
-            # the figure to quote: median of the per-round paired ratios, with their spread
-            "paired_speedup": paired["median"], "paired_speedup_min": paired["min"],
-            "paired_speedup_max": paired["max"], "paired_ratios": paired["ratios"],
-            "first_call_seconds": first_call[name],
-            # best of the rounds: on a shared machine, contention only ever adds time
-            "best_seconds": min(times[name]), "best_speedup": ref_best / min(times[name]),
-            "gflops": gflops, "peak_fraction": (gflops / peak) if peak else None,
-            "compute_dtype": str(dtype).replace("torch.", ""), "warmup_seconds": warmup[name],
-            "times": times[name],
-            "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
-            "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
-        })
+        rows.append(
+            {
+                "name": name,
+                "seconds": seconds,
+                "speedup": ref_seconds / seconds,
+                "peak_rss_mb": rss[name],
+                # the figure to quote: median of the per-round paired ratios, with their spread
+                "paired_speedup": paired["median"],
+                "paired_speedup_min": paired["min"],
+                "paired_speedup_max": paired["max"],
+                "paired_ratios": paired["ratios"],
+                "first_call_seconds": first_call[name],
+                # best of the rounds: on a shared machine, contention only ever adds time
+                "best_seconds": min(times[name]),
+                "best_speedup": ref_best / min(times[name]),
+                "gflops": gflops,
+                "peak_fraction": (gflops / peak) if peak else None,
+                "compute_dtype": str(dtype).replace("torch.", ""),
+                "warmup_seconds": warmup[name],
+                "times": times[name],
+                "agreement": float((outputs[name].argmax(1) == ref_labels).float().mean()),
+                "max_abs_logit_diff": float((outputs[name] - outputs[reference]).abs().max()),
+            }
+        )
     sha256 = weights_sha256_of(weights) if weights and not widen_from else None
     gates = load_gate_results(model_name, weights_sha256=sha256, model_dir=_model_dir(weights) if sha256 else None)
-    allowed = [r for r in rows if "error" not in r and (
-        gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))]
+    allowed = [
+        r
+        for r in rows
+        if "error" not in r
+        and (gates.get(r["name"], {}).get("passed", False) if r["name"] in gates else is_exact(r["name"]))
+    ]
     return {
-        "default": select_default_path(device, model=model_name, weights_sha256=sha256,
-                                       model_dir=_model_dir(weights) if sha256 else None),
+        "default": select_default_path(
+            device, model=model_name, weights_sha256=sha256, model_dir=_model_dir(weights) if sha256 else None
+        ),
         # what this run's times say the default should be (SPEED_ORDER is kept in line with it)
         "fastest_allowed": min(allowed, key=lambda r: r["seconds"])["name"] if allowed else None,
-        "model": model_desc, "grid": list(grid), "voxels": int(np.prod(grid)), "scene": source,
-        "reference": reference, "repeats": repeats, "nominal_gflop": flop, "reference_drift": drift,
+        "model": model_desc,
+        "grid": list(grid),
+        "voxels": int(np.prod(grid)),
+        "scene": source,
+        "reference": reference,
+        "repeats": repeats,
+        "nominal_gflop": flop,
+        "reference_drift": drift,
         "peaks_gflops": peaks.to_dict() if peaks else None,
-        "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "loadavg_1min": os.getloadavg()[0],
-                    "native_bf16": native_bf16()[1]},
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "loadavg_1min": os.getloadavg()[0],
+            "native_bf16": native_bf16()[1],
+        },
         "command": "gssc " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("gssc") else None,
         "paths": rows,
     }
 
 
-def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: str | None,
-                      stand_in_steps: int = 0, widen_from: str | None = None) -> dict:
+def run_fidelity_gate(
+    model_name: str,
+    grid,
+    paths: list[str] | None,
+    weights: str | None,
+    stand_in_steps: int = 0,
+    widen_from: str | None = None,
+) -> dict:
     """Gate ``paths`` (default: every available non-reference CPU path) against eager float32 on the
     held-out scenes (:func:`models.fidelity.heldout_scenes`) and store the results for the model.
     ``stand_in_steps > 0``: gate a copy-trained stand-in (:func:`models.fidelity.train_copy_stand_in`,
@@ -357,37 +408,48 @@ def run_fidelity_gate(model_name: str, grid, paths: list[str] | None, weights: s
             log.warning("path %s unavailable for the gate: %s", name, exc)
     results = run_gate(backends, build_backend(reference, model, "cpu"), scenes)
     # beside the weights when they come from a model directory; a configuration's own record otherwise
-    path = save_gate_results(key, results, weights_id, scenes, grid, weights_sha256=sha256,
-                             model_dir=_model_dir(weights) if sha256 else None)
+    path = save_gate_results(
+        key, results, weights_id, scenes, grid, weights_sha256=sha256, model_dir=_model_dir(weights) if sha256 else None
+    )
     log.info("gate results for %s written to %s", key, path)
     return json.loads(path.read_text())
 
 
 def format_table(result: dict) -> str:
-    lines = [f"{result['model']} at {'x'.join(map(str, result['grid']))} ({result['scene']}); "
-             f"{result['nominal_gflop']:.0f} GFLOP nominal; reference {result['reference']}; "
-             f"median of {result['repeats']}; default: {result['default']}; fastest allowed in this run: "
-             f"{result.get('fastest_allowed')}"]
+    lines = [
+        f"{result['model']} at {'x'.join(map(str, result['grid']))} ({result['scene']}); "
+        f"{result['nominal_gflop']:.0f} GFLOP nominal; reference {result['reference']}; "
+        f"median of {result['repeats']}; default: {result['default']}; fastest allowed in this run: "
+        f"{result.get('fastest_allowed')}"
+    ]
     if result.get("peaks_gflops"):
         p = result["peaks_gflops"]
-        lines.append(f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "
-                     f"Conv3d fp32 {p['conv3d_fp32']:.0f}, bf16 {p['conv3d_bf16']:.0f}")
+        lines.append(
+            f"machine peaks GFLOP/s: matmul fp32 {p['matmul_fp32']:.0f}, bf16 {p['matmul_bf16']:.0f}; "
+            f"Conv3d fp32 {p['conv3d_fp32']:.0f}, bf16 {p['conv3d_bf16']:.0f}"
+        )
     drift = result.get("reference_drift")
     if drift:
-        lines.append(f"reference first call {drift['first_call_s']:.3f} s, timed rounds median {drift['rounds_median_s']:.3f} s "
-                     f"({100 * drift['drift']:+.0f}%)" + ("  ** DRIFT over the tolerance: ratios are suspect **"
-                                                          if drift["flagged"] else ""))
-    lines.append(f"{'path':<20}{'seconds':>9}{'paired x':>9}{'spread':>14}{'best s':>9}{'peak MB':>9}{'GFLOP/s':>9}"
-                 f"{'of peak':>9}{'agree':>9}{'warm-up s':>11}")
+        lines.append(
+            f"reference first call {drift['first_call_s']:.3f} s, timed rounds median {drift['rounds_median_s']:.3f} s "
+            f"({100 * drift['drift']:+.0f}%)"
+            + ("  ** DRIFT over the tolerance: ratios are suspect **" if drift["flagged"] else "")
+        )
+    lines.append(
+        f"{'path':<20}{'seconds':>9}{'paired x':>9}{'spread':>14}{'best s':>9}{'peak MB':>9}{'GFLOP/s':>9}"
+        f"{'of peak':>9}{'agree':>9}{'warm-up s':>11}"
+    )
     for row in result["paths"]:
         if "error" in row:
             lines.append(f"{row['name']:<20}  unavailable: {row['error']}")
             continue
         frac = f"{100 * row['peak_fraction']:.0f}%" if row.get("peak_fraction") is not None else "-"
         spread = f"{row['paired_speedup_min']:.2f}-{row['paired_speedup_max']:.2f}x"
-        lines.append(f"{row['name']:<20}{row['seconds']:>9.3f}{row['paired_speedup']:>8.2f}x{spread:>14}"
-                     f"{row['best_seconds']:>9.3f}{row['peak_rss_mb']:>9.0f}"
-                     f"{row['gflops']:>9.0f}{frac:>9}{100 * row['agreement']:>8.3f}%{row['warmup_seconds']:>11.1f}")
+        lines.append(
+            f"{row['name']:<20}{row['seconds']:>9.3f}{row['paired_speedup']:>8.2f}x{spread:>14}"
+            f"{row['best_seconds']:>9.3f}{row['peak_rss_mb']:>9.0f}"
+            f"{row['gflops']:>9.0f}{frac:>9}{100 * row['agreement']:>8.3f}%{row['warmup_seconds']:>11.1f}"
+        )
     return "\n".join(lines)
 
 
@@ -402,8 +464,9 @@ def _main(args) -> int:
 
         unknown = [p for p in paths if p not in EXECUTION_PATHS]
         if unknown:
-            raise UsageError(f"unknown execution path(s) {', '.join(unknown)}; "
-                             f"known: {', '.join(EXECUTION_PATHS.names())}")
+            raise UsageError(
+                f"unknown execution path(s) {', '.join(unknown)}; known: {', '.join(EXECUTION_PATHS.names())}"
+            )
     if args.repeats < 1:
         raise UsageError("--repeats must be >= 1")
     if args.widen_from and (args.weights or args.stand_in_steps):
@@ -413,14 +476,19 @@ def _main(args) -> int:
     except Exception as exc:  # unknown config name, unreadable card
         raise UsageError(str(exc)) from None
     if any(g % divisor for g in grid):
-        raise UsageError(f"--grid {args.grid}: every axis must be divisible by {divisor} for this refiner "
-                         f"(one factor 2 per down-sampling level), e.g. 64x64x16 or 256x256x32")
+        raise UsageError(
+            f"--grid {args.grid}: every axis must be divisible by {divisor} for this refiner "
+            f"(one factor 2 per down-sampling level), e.g. 64x64x16 or 256x256x32"
+        )
     if args.gate:
         data = run_fidelity_gate(args.model, grid, paths, args.weights, args.stand_in_steps, args.widen_from)
         print(f"fidelity gate for {data['model']} ({data['weights']}) at {'x'.join(map(str, grid))}:")
         for name, r in sorted(data["paths"].items()):
-            figures = (f"agreement {100 * r['agreement']:.3f} %, d mIoU {r['miou_delta_pp']:+.3f} pp"
-                       if r.get("agreement") is not None else r.get("error"))
+            figures = (
+                f"agreement {100 * r['agreement']:.3f} %, d mIoU {r['miou_delta_pp']:+.3f} pp"
+                if r.get("agreement") is not None
+                else r.get("error")
+            )
             print(f"  {name:<20} {'PASS' if r['passed'] else 'FAIL'}  {figures}")
         return 0
     result = run_profile(args.model, grid, paths, args.weights, args.repeats, not args.no_peaks, args.widen_from)
@@ -434,25 +502,46 @@ def _main(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("profile", help="time one refiner step per execution path, side by side",
-                              description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", default="s2d2-small", help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) "
-                   "or, with --weights, the name recorded in the results")
+    p = subparsers.add_parser(
+        "profile", help="time one refiner step per execution path, side by side", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--model",
+        default="s2d2-small",
+        help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) or, with --weights, the name recorded in the results",
+    )
     p.add_argument("--grid", default="64x64x16", help="XxYxZ, each divisible by 16 (default 64x64x16)")
-    p.add_argument("--paths", default=None, help="comma-separated execution paths (default: every available "
-                   "one for the CPU); the eager reference always runs")
+    p.add_argument(
+        "--paths",
+        default=None,
+        help="comma-separated execution paths (default: every available "
+        "one for the CPU); the eager reference always runs",
+    )
     p.add_argument("--weights", default=None, help="checkpoint directory (config.json + safetensors)")
-    p.add_argument("--widen-from", default=None, metavar="DIR",
-                   help="a trained refiner checkpoint (e.g. models/legacy/s2d2-tiny-ps3-demo) widened to --model's "
-                   "config, function-preserving: the full-size cost with trained logits (for configs without "
-                   "trained weights)")
+    p.add_argument(
+        "--widen-from",
+        default=None,
+        metavar="DIR",
+        help="a trained refiner checkpoint (e.g. models/legacy/s2d2-tiny-ps3-demo) widened to --model's "
+        "config, function-preserving: the full-size cost with trained logits (for configs without "
+        "trained weights)",
+    )
     p.add_argument("--repeats", type=int, default=3, help="timed rounds; the median is reported (default 3)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     p.add_argument("--no-peaks", action="store_true", help="skip measuring the machine's matmul/Conv3d peaks")
-    p.add_argument("--gate", action="store_true", help="run the fidelity gate on the held-out scenes instead "
-                   "and store its results (models/configs/fidelity/<model>.json) for the default selection")
-    p.add_argument("--stand-in-steps", type=int, default=0, help="with --gate: gate a copy-trained stand-in "
-                   "trained for this many steps (for configs without trained weights)")
+    p.add_argument(
+        "--gate",
+        action="store_true",
+        help="run the fidelity gate on the held-out scenes instead "
+        "and store its results (models/configs/fidelity/<model>.json) for the default selection",
+    )
+    p.add_argument(
+        "--stand-in-steps",
+        type=int,
+        default=0,
+        help="with --gate: gate a copy-trained stand-in "
+        "trained for this many steps (for configs without trained weights)",
+    )
 
     def run(args):
         args.argv_echo = [a for a in sys.argv[2:]] if len(sys.argv) > 2 else []

@@ -11,9 +11,11 @@ from clients.errors import UsageError
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "render", help="write BEV PNGs of a sweep, its base and refined predictions and the ground truth",
+        "render",
+        help="write BEV PNGs of a sweep, its base and refined predictions and the ground truth",
         description="Files may be named directly or picked by --frame from a dataset and prediction roots. "
-        "With --server and no refined prediction, the sweep (and base) are sent to the server to refine.")
+        "With --server and no refined prediction, the sweep (and base) are sent to the server to refine.",
+    )
     p.add_argument("--out", required=True, type=Path, help="folder for <panel>.png and panels.png")
     p.add_argument("--sweep", type=Path, help="packed occupancy voxels/NNNNNN.bin")
     p.add_argument("--base", type=Path, help="base prediction .label (uint16 raw ids)")
@@ -67,8 +69,12 @@ def run(args: argparse.Namespace) -> int:
             from clients.client import GSSCClient
 
             with GSSCClient(args.server) as client:
-                result = client.complete(occupancy=arrays["sweep"], base_labels=arrays.get("base"),
-                                         steps=args.steps, outputs=("labels", "base_labels"))
+                result = client.complete(
+                    occupancy=arrays["sweep"],
+                    base_labels=arrays.get("base"),
+                    steps=args.steps,
+                    outputs=("labels", "base_labels"),
+                )
             arrays["refined"] = result.labels
             arrays.setdefault("base", result.base_labels)
         written = write_panels(render_panels(scale=args.scale, **arrays), args.out)

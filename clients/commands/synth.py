@@ -49,8 +49,12 @@ def add_parser(subparsers) -> None:
     )
     r.add_argument("--scenes", type=int, default=48, help="synthetic scenes (default 48)")
     r.add_argument("--seed", type=int, default=2, help="synthetic seed (default 2, not a training seed)")
-    r.add_argument("--real", type=Path, default=None,
-                   help="real SemanticKITTI root (default ../shared/data/real/semantickitti_mini_v1.0)")
+    r.add_argument(
+        "--real",
+        type=Path,
+        default=None,
+        help="real SemanticKITTI root (default ../shared/data/real/semantickitti_mini_v1.0)",
+    )
     r.add_argument("--png", type=Path, default=None, help="write the plot here (e.g. docs/img/realism.png)")
     r.add_argument("--json", type=Path, default=None, help="write the numbers here")
     r.set_defaults(func=run_realism)
@@ -59,8 +63,8 @@ def add_parser(subparsers) -> None:
         "synth-pools",
         help="regenerate the training and validation pools of models/configs/pools.yaml and check their sha256",
         description="Generates every pool of the pools file that is missing or incomplete (the same as `gssc synth` "
-                    "with the pool's seed, scenes and split), then checks each pool's sha256 against the file. "
-                    "--record writes the measured sha256 into the file instead.",
+        "with the pool's seed, scenes and split), then checks each pool's sha256 against the file. "
+        "--record writes the measured sha256 into the file instead.",
     )
     q.add_argument("--pools", type=Path, default=POOLS_FILE, help="pools file (default models/configs/pools.yaml)")
     q.add_argument("--only", nargs="+", default=None, help="only these pools (by name)")
@@ -93,9 +97,18 @@ def run_pools(args: argparse.Namespace) -> int:
         pool = spec["pools"][name]
         out = Path(pool["out"]) if Path(pool["out"]).is_absolute() else repo / pool["out"]
         if not args.verify:
-            run(argparse.Namespace(scenes=int(pool["scenes"]), seed=int(pool["seed"]), out=out,
-                                   split_name=str(pool["split_name"]), start=0, workers=args.workers,
-                                   overwrite=False, ready_file=True))
+            run(
+                argparse.Namespace(
+                    scenes=int(pool["scenes"]),
+                    seed=int(pool["seed"]),
+                    out=out,
+                    split_name=str(pool["split_name"]),
+                    start=0,
+                    workers=args.workers,
+                    overwrite=False,
+                    ready_file=True,
+                )
+            )
         try:
             digest = pool_digest(out, str(pool["split_name"]), int(pool["scenes"]))
         except FileNotFoundError as exc:  # --verify of a pool that was never generated, or only in part
@@ -133,8 +146,10 @@ def run_realism(args: argparse.Namespace) -> int:
     report = compare(real, args.scenes, args.seed)
     print(report.markdown())
     bad = report.failing_rings()
-    print(f"\nrings up to {CRITERION_RANGE_M:.0f} m outside a factor of {CRITERION_FACTOR:.0f}: "
-          + (", ".join(f"{2 * r}-{2 * r + 2} m" for r in bad) if bad else "none"))
+    print(
+        f"\nrings up to {CRITERION_RANGE_M:.0f} m outside a factor of {CRITERION_FACTOR:.0f}: "
+        + (", ".join(f"{2 * r}-{2 * r + 2} m" for r in bad) if bad else "none")
+    )
     if args.png:
         plot(report, args.png)
         log.info("wrote %s", args.png)
@@ -148,7 +163,10 @@ def run_realism(args: argparse.Namespace) -> int:
 def _git_commit() -> str | None:
     try:
         return subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
             cwd=Path(__file__).resolve().parents[2],
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
@@ -177,18 +195,32 @@ def run(args: argparse.Namespace) -> int:
         seqs = split_sequences(args.split_name)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    log.info("synth: %d scenes from index %d, seed %d -> %s (split %s: sequences %s)",
-             args.scenes, args.start, args.seed, args.out, args.split_name, ",".join(seqs))
+    log.info(
+        "synth: %d scenes from index %d, seed %d -> %s (split %s: sequences %s)",
+        args.scenes,
+        args.start,
+        args.seed,
+        args.out,
+        args.split_name,
+        ",".join(seqs),
+    )
     indices = range(args.start, args.start + args.scenes)
     todo = [i for i in indices if args.overwrite or not frame_complete(frame_for(args.out, args.split_name, i))]
     if len(todo) < args.scenes:
         log.info("%d of %d frames already exist and are kept", args.scenes - len(todo), args.scenes)
     try:
-        write_manifest(args.out, {
-            "generator": GENERATOR_NAME, "seed": args.seed, "split_name": args.split_name,
-            "sequences": list(seqs), "scenes": args.start + args.scenes, "commit": _git_commit(),
-            "z_convention": "v1.1",
-        })
+        write_manifest(
+            args.out,
+            {
+                "generator": GENERATOR_NAME,
+                "seed": args.seed,
+                "split_name": args.split_name,
+                "sequences": list(seqs),
+                "scenes": args.start + args.scenes,
+                "commit": _git_commit(),
+                "z_convention": "v1.1",
+            },
+        )
     except ValueError as exc:
         if not args.overwrite:
             raise UsageError(str(exc)) from None

@@ -26,12 +26,20 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a base, an S2D2 refiner or SGSC from a YAML config")
     p.add_argument("task", choices=("base", "refiner", "sgsc"), help="what to train")
     p.add_argument("--config", required=True, help="training config (see models/configs/train/)")
-    p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
-                   metavar="KEY=VALUE", help="override a config value (dotted key), repeatable")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        type=_parse_override,
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (dotted key), repeatable",
+    )
     p.add_argument("--fresh", action="store_true", help="ignore an existing state.pt and start at step 0")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--export-only", action="store_true",
-                   help="do not train: export the model saved in <output.dir>/state.pt")
+    p.add_argument(
+        "--export-only", action="store_true", help="do not train: export the model saved in <output.dir>/state.pt"
+    )
     p.set_defaults(func=run)
 
     c = subparsers.add_parser("plot-run", help="plot a training run's loss curves (metrics.jsonl) as a PNG")
@@ -58,8 +66,14 @@ def run(args) -> int:
         raise UsageError(str(exc)) from None
     if cfg.task != args.task:
         raise UsageError(f"{args.config} is a {cfg.task!r} config, not {args.task!r}")
-    log.info("training %s %s for %d steps (global batch %d) -> %s", cfg.task, cfg.name, cfg.optim.steps,
-             cfg.optim.batch_size, cfg.output.dir)
+    log.info(
+        "training %s %s for %d steps (global batch %d) -> %s",
+        cfg.task,
+        cfg.name,
+        cfg.optim.steps,
+        cfg.optim.batch_size,
+        cfg.output.dir,
+    )
     trainer = Trainer(cfg, resume=not args.fresh, show_progress=not args.no_progress)
     if args.export_only:
         from models.training.export import export_trained

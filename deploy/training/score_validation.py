@@ -37,8 +37,12 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=REPO / "data" / "ps3_v2_val")
     p.add_argument("--base-predictions", type=Path, required=True)
     p.add_argument("--refiner", type=Path, default=None, help="refiner model directory")
-    p.add_argument("--state", type=Path, default=None,
-                   help="instead of --refiner: a refiner run's resume state (runs/.../state.pt), to score a run in progress")
+    p.add_argument(
+        "--state",
+        type=Path,
+        default=None,
+        help="instead of --refiner: a refiner run's resume state (runs/.../state.pt), to score a run in progress",
+    )
     p.add_argument("--live", action="store_true", help="the refiner's live weights instead of its EMA")
     p.add_argument("--scenes", type=int, default=48)
     p.add_argument("--bands", type=Path, default=DEFAULT_BANDS)
@@ -68,13 +72,21 @@ def main(argv=None) -> int:
         refiner = build_model(saved["model"]["architecture"], saved["model"]["config"])
         refiner.load_state_dict(state["model"])
         if not args.live:  # the EMA holds the trained parameters; buffers come from the live model
-            refiner.load_state_dict({**refiner.state_dict(), **state["ema"]["shadow"]}
-                                    if "shadow" in state["ema"] else {**refiner.state_dict(), **state["ema"]})
+            refiner.load_state_dict(
+                {**refiner.state_dict(), **state["ema"]["shadow"]}
+                if "shadow" in state["ema"]
+                else {**refiner.state_dict(), **state["ema"]}
+            )
         refiner.eval()
         print(f"{args.state}: step {state['step']} ({'live' if args.live else 'EMA'} weights)")
-        card = ModelCard(name=Path(args.state).stem, kind="refiner", architecture=saved["model"]["architecture"],
-                         config=saved["model"]["config"], schedule=saved.get("schedule") or {},
-                         notes="a training state, not an exported model")
+        card = ModelCard(
+            name=Path(args.state).stem,
+            kind="refiner",
+            architecture=saved["model"]["architecture"],
+            config=saved["model"]["config"],
+            schedule=saved.get("schedule") or {},
+            notes="a training state, not an exported model",
+        )
         pipe = RefinementPipeline.from_pretrained(card=card, module=refiner, execution_path="eager")
     confs: dict[str, SSCConfusion] = {}
     for fr in tqdm(frames, desc="validation", unit="scene"):
@@ -89,10 +101,14 @@ def main(argv=None) -> int:
                 preds["refined_n1_empty_base"] = ablation_prediction(pipe, occ)
         for name, pred in preds.items():
             confs.setdefault(name, SSCConfusion()).add_raw(train_to_raw(pred), target, invalid, source=fr.key)
-    out = {"root": str(args.root.relative_to(REPO) if args.root.is_relative_to(REPO) else args.root),
-           "scenes": len(frames), "base_predictions": str(args.base_predictions),
-           "refiner": str(args.refiner or args.state) if (args.refiner or args.state) else None, "refiner_weights": "live" if args.live else "ema",
-           "variants": {k: SSCScores.from_confusion(c.matrix, frames=c.frames).to_dict() for k, c in confs.items()}}
+    out = {
+        "root": str(args.root.relative_to(REPO) if args.root.is_relative_to(REPO) else args.root),
+        "scenes": len(frames),
+        "base_predictions": str(args.base_predictions),
+        "refiner": str(args.refiner or args.state) if (args.refiner or args.state) else None,
+        "refiner_weights": "live" if args.live else "ema",
+        "variants": {k: SSCScores.from_confusion(c.matrix, frames=c.frames).to_dict() for k, c in confs.items()},
+    }
     for k, s in out["variants"].items():
         print(f"{k:>24}: mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}")
     if args.json:

@@ -30,8 +30,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--from", dest="source", type=Path, required=True, help="trained refiner checkpoint directory")
     p.add_argument("--preset", default="s2d2-small", help="the wider refiner preset")
-    p.add_argument("--noise", type=float, default=0.01,
-                   help="perturbation std, relative to each weight tensor's std (default 0.01)")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.01,
+        help="perturbation std, relative to each weight tensor's std (default 0.01)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -51,7 +55,11 @@ def main(argv=None) -> int:
     g = torch.Generator().manual_seed(1)
     k = narrow.config.num_classes
     grid = (1, k, 32, 32, 16)
-    x = torch.nn.functional.one_hot(torch.randint(0, k, grid[:1] + grid[2:], generator=g), k).permute(0, 4, 1, 2, 3).float()
+    x = (
+        torch.nn.functional.one_hot(torch.randint(0, k, grid[:1] + grid[2:], generator=g), k)
+        .permute(0, 4, 1, 2, 3)
+        .float()
+    )
     bev = torch.randint(0, k, (1, 32, 32), generator=g)
     lidar = (torch.rand((1, 1, 32, 32, 16), generator=g) < 0.05).float()
     t = torch.tensor([99])
@@ -62,8 +70,10 @@ def main(argv=None) -> int:
     agree = float((out.argmax(1) == ref.argmax(1)).float().mean())
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(args.out))
-    print(f"{args.source} -> {args.preset} ({sum(v.numel() for v in state.values()):,} values) -> {args.out}; "
-          f"perturbation: max |d logits| = {rel:.3g} x their std, argmax agreement {agree:.4%}")
+    print(
+        f"{args.source} -> {args.preset} ({sum(v.numel() for v in state.values()):,} values) -> {args.out}; "
+        f"perturbation: max |d logits| = {rel:.3g} x their std, argmax agreement {agree:.4%}"
+    )
     return 0
 
 

@@ -12,5 +12,12 @@ from models.backends.onnx_backend import OnnxBackend
 from models.backends.paths import EXECUTION_PATHS, build_backend
 from models.backends.torch_backend import TORCH_PATHS, TorchBackend
 
-__all__ = ["DenoiserBackend", "StepBackend", "EXECUTION_PATHS", "TORCH_PATHS", "TorchBackend", "OnnxBackend",
-           "build_backend"]
+__all__ = [
+    "DenoiserBackend",
+    "StepBackend",
+    "EXECUTION_PATHS",
+    "TORCH_PATHS",
+    "TorchBackend",
+    "OnnxBackend",
+    "build_backend",
+]

@@ -36,8 +36,9 @@ class StepBackend:
     def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor:
         raise NotImplementedError
 
-    def __call__(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
-                 lidar: torch.Tensor) -> torch.Tensor:
+    def __call__(
+        self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor
+    ) -> torch.Tensor:
         """One evaluation of a one-off request (the denoiser's ``forward`` signature)."""
         return self.step(x_t, t, self.prepare(x_src, bev, lidar), first=False)
 
@@ -50,8 +51,9 @@ class ForwardBackend(StepBackend):
     """A backend over a plain ``forward(x_t, t, x_src, bev, lidar) -> logits`` (a stand-in, a network
     without prepared conditioning): ``prepare`` keeps the request's tensors, ``step`` calls ``forward``."""
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
-                lidar: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor
+    ) -> torch.Tensor:
         raise NotImplementedError
 
     def prepare(self, x_src, bev, lidar):

@@ -56,8 +56,11 @@ def use_compile_cache(directory: str | os.PathLike | None = None) -> Path | None
         path = default_compile_cache_dir()
         problem = _usable(path)
         if problem:
-            log.warning("%s; compiled kernels go to inductor's temporary directory and will not persist "
-                        "(set GSSC_COMPILE_CACHE_DIR to a writable volume)", problem)
+            log.warning(
+                "%s; compiled kernels go to inductor's temporary directory and will not persist "
+                "(set GSSC_COMPILE_CACHE_DIR to a writable volume)",
+                problem,
+            )
             return None
     problem = _usable(path)
     if problem:

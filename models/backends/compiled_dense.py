@@ -63,7 +63,11 @@ class DenseCompilePieces(nn.Module):
         with torch.no_grad():
             w = (src.voxel_embed.weight.float() + src.ssc_embed.weight.float()).to(weight.dtype)
             b = (src.voxel_embed.bias.float() + src.ssc_embed.bias.float()).to(weight.dtype)
-        fmt = torch.channels_last_3d if weight.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
+        fmt = (
+            torch.channels_last_3d
+            if weight.is_contiguous(memory_format=torch.channels_last_3d)
+            else torch.contiguous_format
+        )
         self.register_buffer("first_step_weight", w.contiguous(memory_format=fmt), persistent=False)
         self.register_buffer("first_step_bias", b, persistent=False)
 
@@ -102,7 +106,9 @@ class DenseCompilePieces(nn.Module):
             return F.conv3d(cond.x_src, self.first_step_weight, self.first_step_bias, padding=1)
         return self.net.voxel_embed(self._format(x_t)) + self.net.ssc_embed(cond.x_src)
 
-    def block(self, name: str, level: int, x: torch.Tensor, temb: torch.Tensor, cond: DenseConditioning) -> torch.Tensor:
+    def block(
+        self, name: str, level: int, x: torch.Tensor, temb: torch.Tensor, cond: DenseConditioning
+    ) -> torch.Tensor:
         block = getattr(self.net, name)
         h = block.conv1(F.silu(_norm(block.norm1, x)))
         proj = zprofile_conv3(cond.bev_levels[level], block.bev_proj.weight, block.bev_proj.bias)

@@ -68,8 +68,15 @@ def onednn_bf16_hazard(dtype: torch.dtype, stride, out_last_dim: int) -> bool:
     return dtype == torch.bfloat16 and strided and out_last_dim == 1
 
 
-def conv3d_guarded(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride=1, padding=0,
-                   weight_fp32: torch.Tensor | None = None, bias_fp32: torch.Tensor | None = None) -> torch.Tensor:
+def conv3d_guarded(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    stride=1,
+    padding=0,
+    weight_fp32: torch.Tensor | None = None,
+    bias_fp32: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``F.conv3d`` that runs in float32 (and casts back) where :func:`onednn_bf16_hazard` holds.
 
     ``x`` ``[B, C, X, Y, Z]``; returns ``[B, C_out, X', Y', Z']`` in ``x.dtype``."""
@@ -132,15 +139,16 @@ class ZProfile:
     def add_into_(self, h: torch.Tensor) -> torch.Tensor:
         """``h += self`` in place, one broadcast add per run (no full-size temporary)."""
         for start, stop, layer in self.runs():
-            h[..., start:stop] += self.values[..., layer:layer + 1]
+            h[..., start:stop] += self.values[..., layer : layer + 1]
         return h
 
     def to(self, dtype: torch.dtype) -> "ZProfile":
         return ZProfile(self.values.to(dtype), self.index)
 
 
-def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None,
-                   constant: torch.Tensor | None = None) -> ZProfile:
+def zprofile_conv3(
+    p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None, constant: torch.Tensor | None = None
+) -> ZProfile:
     """``Conv3d(k=3, stride 1, padding 1)`` of a ZProfile, exactly, in ``weight.dtype``. Every run of
     equal layers longer than 3 is shortened to 3 (first, one interior, last); a plain conv of that short
     stack meets the same ``(z-1, z, z+1)`` triples as the full tensor, so each real z maps to one output
@@ -155,8 +163,9 @@ def zprofile_conv3(p: ZProfile, weight: torch.Tensor, bias: torch.Tensor | None,
             out_index.append(first if j == 0 else first + min(length, 3) - 1 if j == length - 1 else first + 1)
     b, c, nx, ny, _ = p.values.shape
     extra = 0 if constant is None else constant.numel()
-    short = torch.empty((b, c + extra, nx, ny, len(keep)), dtype=weight.dtype, device=p.values.device,
-                        memory_format=CHANNELS_LAST)
+    short = torch.empty(
+        (b, c + extra, nx, ny, len(keep)), dtype=weight.dtype, device=p.values.device, memory_format=CHANNELS_LAST
+    )
     short[:, :c] = z_gather(p.values, torch.tensor(keep, dtype=torch.long, device=p.values.device))
     if constant is not None:
         short[:, c:] = constant.view(1, -1, 1, 1, 1)
@@ -275,8 +284,9 @@ def _sparse_features(encoder: SparseLiDAREncoder, lidar: torch.Tensor):
 # the element-wise parts of a block (eager or, with compile_tails, fused by torch.compile)
 
 
-def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None, bias: torch.Tensor | None,
-                      eps: float) -> torch.Tensor:
+def stable_group_norm(
+    x: torch.Tensor, groups: int, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float
+) -> torch.Tensor:
     """``F.group_norm`` that stays accurate on channels-last input (same layout out).
 
     torch's channels-last GroupNorm kernel accumulates its statistics in a way that loses accuracy
@@ -290,8 +300,9 @@ def stable_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
     return out.contiguous(memory_format=CHANNELS_LAST)
 
 
-def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor | None,
-                             bias: torch.Tensor | None, eps: float) -> torch.Tensor:
+def channel_stats_group_norm(
+    x: torch.Tensor, groups: int, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float
+) -> torch.Tensor:
     """``F.group_norm`` computed from per-channel statistics, written for inductor (compiled paths).
 
     One pass over ``x`` ``[B, C, *spatial]`` in float32 takes two independent per-channel sums of shifted
@@ -316,7 +327,7 @@ def channel_stats_group_norm(x: torch.Tensor, groups: int, weight: torch.Tensor 
     n = 1
     for size in x.shape[2:]:
         n *= int(size)
-    steps = (8, 8, 4)[-len(dims):] if len(dims) <= 3 else (1,) * len(dims)
+    steps = (8, 8, 4)[-len(dims) :] if len(dims) <= 3 else (1,) * len(dims)
     sub = x[(slice(None), slice(None)) + tuple(slice(None, None, st) for st in steps)]
     pilot = sub.float().mean(dim=dims)  # [B, C]
     d = x.float() - pilot.view(b, c, *ones)
@@ -342,8 +353,15 @@ def norm_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups:
     return F.silu(stable_group_norm(x, groups, weight, bias, eps))
 
 
-def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None,
-                           scale: torch.Tensor, shift: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+def add_norm_modulate_silu(
+    h: torch.Tensor,
+    layers: torch.Tensor,
+    zindex: torch.Tensor | None,
+    scale: torch.Tensor,
+    shift: torch.Tensor,
+    groups: int,
+    eps: float,
+) -> torch.Tensor:
     """``SiLU(GroupNorm_noaffine(h + addend) * scale + shift)``: the conditioning addend (a ZProfile's
     ``layers`` gathered along z by ``zindex``, or a full tensor when ``zindex`` is None), norm2 with its
     affine folded into the time ``scale``/``shift``, and the activation before conv2."""
@@ -351,15 +369,22 @@ def add_norm_modulate_silu(h: torch.Tensor, layers: torch.Tensor, zindex: torch.
     return F.silu(torch.addcmul(shift, stable_group_norm(h, groups, None, None, eps), scale))
 
 
-def norm_silu_compiled(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int,
-                       eps: float) -> torch.Tensor:
+def norm_silu_compiled(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float
+) -> torch.Tensor:
     """:func:`norm_silu` for ``compile_tails``: the GroupNorm through :func:`channel_stats_group_norm`."""
     return F.silu(channel_stats_group_norm(x, groups, weight, bias, eps))
 
 
-def add_norm_modulate_silu_compiled(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None,
-                                    scale: torch.Tensor, shift: torch.Tensor, groups: int,
-                                    eps: float) -> torch.Tensor:
+def add_norm_modulate_silu_compiled(
+    h: torch.Tensor,
+    layers: torch.Tensor,
+    zindex: torch.Tensor | None,
+    scale: torch.Tensor,
+    shift: torch.Tensor,
+    groups: int,
+    eps: float,
+) -> torch.Tensor:
     """:func:`add_norm_modulate_silu` for ``compile_tails`` (GroupNorm from per-channel statistics)."""
     h = h + (layers if zindex is None else layers.index_select(-1, zindex))
     return F.silu(torch.addcmul(shift, channel_stats_group_norm(h, groups, None, None, eps), scale))
@@ -375,8 +400,7 @@ def _compiled(fn):
         import torch._dynamo
 
         torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
-        torch._dynamo.config.accumulated_cache_size_limit = max(
-            torch._dynamo.config.accumulated_cache_size_limit, 512)
+        torch._dynamo.config.accumulated_cache_size_limit = max(torch._dynamo.config.accumulated_cache_size_limit, 512)
         _COMPILED[fn.__name__] = torch.compile(fn, dynamic=False)
     return _COMPILED[fn.__name__]
 
@@ -413,8 +437,9 @@ class FastS2D2Denoiser(nn.Module):
     ``reference`` is not modified (its weights are copied). ``compute_dtype`` float32 or bfloat16 for
     the dense convs and activations; conditioning is prepared in float32 and cast."""
 
-    def __init__(self, reference: S2D2Denoiser, compute_dtype: torch.dtype = torch.float32,
-                 compile_tails: bool = False):
+    def __init__(
+        self, reference: S2D2Denoiser, compute_dtype: torch.dtype = torch.float32, compile_tails: bool = False
+    ):
         super().__init__()
         self.compile_tails = compile_tails
         self._norm_silu = _compiled(norm_silu_compiled) if compile_tails else norm_silu
@@ -437,8 +462,10 @@ class FastS2D2Denoiser(nn.Module):
         for name, _ in self._block_names():
             blk = getattr(reference, name)
             w = torch.cat([blk.bev_proj.weight, blk.lidar_proj.weight], dim=1).detach()
-            self._stacked_cond_weights[name] = (w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST),
-                                                (blk.bev_proj.bias + blk.lidar_proj.bias).detach().to(compute_dtype))
+            self._stacked_cond_weights[name] = (
+                w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST),
+                (blk.bev_proj.bias + blk.lidar_proj.bias).detach().to(compute_dtype),
+            )
 
     # -- names --------------------------------------------------------------------------------------
     def _block_names(self) -> list[tuple[str, int]]:
@@ -465,7 +492,9 @@ class FastS2D2Denoiser(nn.Module):
         nz = x_src.shape[-1]
         # (a) bev_embed of the z-broadcast one-hot, and its avg-pooled levels, as ZProfiles
         bev3 = bev.float().unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3))
-        emb = F.conv3d(bev3.contiguous(memory_format=CHANNELS_LAST), ref.bev_embed.weight, ref.bev_embed.bias, padding=1)
+        emb = F.conv3d(
+            bev3.contiguous(memory_format=CHANNELS_LAST), ref.bev_embed.weight, ref.bev_embed.bias, padding=1
+        )
         bev_levels = [ZProfile(emb, tuple(_axis_index(nz)))]
         for _ in range(cfg.num_levels):
             bev_levels.append(zprofile_avg_pool2(bev_levels[-1]))
@@ -487,8 +516,11 @@ class FastS2D2Denoiser(nn.Module):
                 bev_dense = bev_k.dense().to(dt).contiguous(memory_format=CHANNELS_LAST)
                 lidar_dense = lidar_k.dense(lidar_bias[level]).to(dt).contiguous(memory_format=CHANNELS_LAST)
                 addends[name] = block.bev_proj(bev_dense) + block.lidar_proj(lidar_dense)
-        zindex = {a.index: torch.tensor(a.index, dtype=torch.long, device=x_src.device)
-                  for a in addends.values() if isinstance(a, ZProfile)}
+        zindex = {
+            a.index: torch.tensor(a.index, dtype=torch.long, device=x_src.device)
+            for a in addends.values()
+            if isinstance(a, ZProfile)
+        }
         return Conditioning(x_src=x_src, addends=addends, sparse=sparse, zindex=zindex)
 
     # -- (c) time ------------------------------------------------------------------------------------
@@ -507,15 +539,18 @@ class FastS2D2Denoiser(nn.Module):
             mods[name] = tuple(v[:, :, None, None, None].to(self.compute_dtype) for v in (scale, shift))
         return mods
 
-
     # -- the pieces ----------------------------------------------------------------------------------
     def embed(self, x_t: torch.Tensor, cond: Conditioning, first: bool) -> torch.Tensor:
         """``voxel_embed(x_t) + ssc_embed(x_src)``; on the first step (``x_t`` is ``x_src``) one conv
         with the summed kernels."""
         dt = self.compute_dtype
         if first:
-            return F.conv3d(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST), self.first_step_weight,
-                            self.first_step_bias, padding=1)
+            return F.conv3d(
+                x_t.to(dt).contiguous(memory_format=CHANNELS_LAST),
+                self.first_step_weight,
+                self.first_step_bias,
+                padding=1,
+            )
         if cond.ssc is None:
             cond.ssc = self.net.ssc_embed(cond.x_src.to(dt).contiguous(memory_format=CHANNELS_LAST))
         return self.net.voxel_embed(x_t.to(dt).contiguous(memory_format=CHANNELS_LAST)) + cond.ssc

@@ -32,8 +32,9 @@ class OnnxBackend(StepBackend):
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads:
             options.intra_op_num_threads = int(threads)
-        self.session = ort.InferenceSession(str(self.onnx_path), options,
-                                            providers=providers or ["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(
+            str(self.onnx_path), options, providers=providers or ["CPUExecutionProvider"]
+        )
         self.input_names = [i.name for i in self.session.get_inputs()]
         expected = ["x_t", "t", "x_src", "bev", "lidar"]
         if self.input_names != expected:
@@ -48,14 +49,19 @@ class OnnxBackend(StepBackend):
             raise ValueError(f"this ONNX model was exported at grid {self.grid}, got {tuple(x_src.shape[2:])}")
         if not bev.is_floating_point():
             bev = torch.nn.functional.one_hot(bev.long(), x_src.shape[1]).permute(0, 3, 1, 2)
-        return {name: value.detach().cpu().float().numpy() for name, value in
-                (("x_src", x_src), ("bev", bev), ("lidar", lidar))}
+        return {
+            name: value.detach().cpu().float().numpy()
+            for name, value in (("x_src", x_src), ("bev", bev), ("lidar", lidar))
+        }
 
     def step(self, x_t, t, cond: dict[str, np.ndarray], first: bool = False) -> torch.Tensor:
         if tuple(x_t.shape) != cond["x_src"].shape:
-            raise ValueError(f"x_t shape {tuple(x_t.shape)} differs from the prepared x_src shape {cond['x_src'].shape}")
-        feeds = dict(cond, x_t=cond["x_src"] if first else x_t.detach().cpu().float().numpy(),
-                     t=t.detach().cpu().long().numpy())
+            raise ValueError(
+                f"x_t shape {tuple(x_t.shape)} differs from the prepared x_src shape {cond['x_src'].shape}"
+            )
+        feeds = dict(
+            cond, x_t=cond["x_src"] if first else x_t.detach().cpu().float().numpy(), t=t.detach().cpu().long().numpy()
+        )
         logits = self.session.run(None, feeds)[0]
         return torch.from_numpy(np.ascontiguousarray(logits))
 

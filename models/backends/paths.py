@@ -108,6 +108,7 @@ def _ort(provider: str) -> Callable[[], tuple[bool, str]]:
         if provider != "CPUExecutionProvider" and not torch.cuda.is_available():
             return False, "no CUDA device"
         return True, ""
+
     return check
 
 
@@ -126,8 +127,14 @@ class FastBackend(StepBackend):
     """Runs a :class:`FastS2D2Denoiser`: ``prepare`` / ``step`` of :mod:`models.backends.base`, logits
     ``[B, K, X, Y, Z]`` float32 on ``device``."""
 
-    def __init__(self, name: str, module: nn.Module, device: str = "cpu", dtype: torch.dtype = torch.float32,
-                 compile_tails: bool = False):
+    def __init__(
+        self,
+        name: str,
+        module: nn.Module,
+        device: str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        compile_tails: bool = False,
+    ):
         self.name, self.device = name, torch.device(device)
         self.fast = FastS2D2Denoiser(_eval_copy(module, str(self.device)), dtype, compile_tails=compile_tails)
         self.config = getattr(module, "config", None)
@@ -148,6 +155,7 @@ class FastBackend(StepBackend):
 def _fast(name: str, dtype: torch.dtype, compile_tails: bool = False, cuda: bool = False):
     def build(module, device="cpu", **_):
         return FastBackend(name, module, "cuda" if cuda else device, dtype, compile_tails)
+
     return build
 
 
@@ -218,16 +226,19 @@ class CudaGraphBackend(StepBackend):
 def _cuda_graph(name: str, dtype: torch.dtype):
     def build(module, device="cuda", **_):
         return CudaGraphBackend(name, module, dtype)
+
     return build
 
 
 def _torch(path: str, device: str | None = None):
     """Builder of a :class:`TorchBackend` variant; on another device than the module's, a copy moves."""
+
     def build(module, device_=None, **_):
         from models.backends.torch_backend import TorchBackend
 
         target = device or device_ or "cpu"
         return TorchBackend(module if target == "cpu" else copy.deepcopy(module), target, path)
+
     return build
 
 
@@ -252,6 +263,7 @@ def _ort_gpu(name: str, providers: list[str]):
         backend = OnnxBackend(onnx_path, providers=providers)
         backend.name = name
         return backend
+
     return build
 
 
@@ -265,42 +277,105 @@ for _path in (
     # CPU, exact float32 (same function, only the summation order differs)
     ExecutionPath("eager", _torch("eager"), "torch eager float32, the reference", reference=True, exact=True),
     ExecutionPath("channels_last", _torch("channels_last"), "torch float32, channels-last 3D", exact=True),
-    ExecutionPath("compile", _torch("compile"), "torch.compile of the float32 step", exact=True,
-                  available=_compile_ok, compiles=True),
+    ExecutionPath(
+        "compile",
+        _torch("compile"),
+        "torch.compile of the float32 step",
+        exact=True,
+        available=_compile_ok,
+        compiles=True,
+    ),
     ExecutionPath("onnxruntime", _build_onnx, "onnxruntime CPU provider, full graph optimisation", exact=True),
-    ExecutionPath("fast", _fast("fast", _F32), "exact reformulation (z-profile BEV, sparse LiDAR, folded "
-                  "time, per-request conditioning), float32 channels-last", exact=True),
-    ExecutionPath("fast_compile", _fast("fast_compile", _F32, compile_tails=True),
-                  "the exact reformulation in float32, element-wise block tails compiled", exact=True,
-                  available=_compile_ok, compiles=True),
+    ExecutionPath(
+        "fast",
+        _fast("fast", _F32),
+        "exact reformulation (z-profile BEV, sparse LiDAR, folded "
+        "time, per-request conditioning), float32 channels-last",
+        exact=True,
+    ),
+    ExecutionPath(
+        "fast_compile",
+        _fast("fast_compile", _F32, compile_tails=True),
+        "the exact reformulation in float32, element-wise block tails compiled",
+        exact=True,
+        available=_compile_ok,
+        compiles=True,
+    ),
     # CPU, bfloat16 (gated)
-    ExecutionPath("bf16_autocast", _torch("bf16_autocast"), "torch CPU autocast bfloat16 + channels-last 3D",
-                  compute_dtype=_BF16),
-    ExecutionPath("bf16", _torch("bf16"), "torch bfloat16 weights and activations + channels-last 3D",
-                  compute_dtype=_BF16),
-    ExecutionPath("compile_bf16", _torch("compile_bf16"), "torch.compile of the pure bfloat16 channels-last network",
-                  compute_dtype=_BF16, available=_compile_ok, compiles=True),
-    ExecutionPath("fast_bf16", _fast("fast_bf16", _BF16), "the reformulation in bfloat16, channels-last",
-                  compute_dtype=_BF16),
-    ExecutionPath("fast_bf16_compile", _fast("fast_bf16_compile", _BF16, compile_tails=True),
-                  "the reformulation in bfloat16, element-wise block tails compiled", compute_dtype=_BF16,
-                  available=_compile_ok, compiles=True),
+    ExecutionPath(
+        "bf16_autocast", _torch("bf16_autocast"), "torch CPU autocast bfloat16 + channels-last 3D", compute_dtype=_BF16
+    ),
+    ExecutionPath(
+        "bf16", _torch("bf16"), "torch bfloat16 weights and activations + channels-last 3D", compute_dtype=_BF16
+    ),
+    ExecutionPath(
+        "compile_bf16",
+        _torch("compile_bf16"),
+        "torch.compile of the pure bfloat16 channels-last network",
+        compute_dtype=_BF16,
+        available=_compile_ok,
+        compiles=True,
+    ),
+    ExecutionPath(
+        "fast_bf16", _fast("fast_bf16", _BF16), "the reformulation in bfloat16, channels-last", compute_dtype=_BF16
+    ),
+    ExecutionPath(
+        "fast_bf16_compile",
+        _fast("fast_bf16_compile", _BF16, compile_tails=True),
+        "the reformulation in bfloat16, element-wise block tails compiled",
+        compute_dtype=_BF16,
+        available=_compile_ok,
+        compiles=True,
+    ),
     # CUDA
-    ExecutionPath("cuda_fp32", _torch("eager", "cuda"), "CUDA float32 eager (the GPU reference)", reference=True,
-                  device="cuda", exact=True, available=_cuda),
-    ExecutionPath("cuda_fp16_graph", _cuda_graph("cuda_fp16_graph", _F16),
-                  "CUDA float16 + CUDA graph of the dense U-Net", device="cuda", compute_dtype=_F16, available=_cuda),
-    ExecutionPath("cuda_bf16_graph", _cuda_graph("cuda_bf16_graph", _BF16),
-                  "CUDA bfloat16 + CUDA graph of the dense U-Net", device="cuda", compute_dtype=_BF16,
-                  available=_cuda),
-    ExecutionPath("cuda_fast_bf16", _fast("cuda_fast_bf16", _BF16, cuda=True),
-                  "the reformulation in bfloat16 on CUDA", device="cuda", compute_dtype=_BF16, available=_cuda),
-    ExecutionPath("ort_cuda", _ort_gpu("ort_cuda", ["CUDAExecutionProvider", "CPUExecutionProvider"]),
-                  "onnxruntime CUDA provider (float32)", device="cuda", exact=True,
-                  available=_ort("CUDAExecutionProvider")),
-    ExecutionPath("ort_tensorrt", _ort_gpu("ort_tensorrt", ["TensorrtExecutionProvider", "CUDAExecutionProvider",
-                                                            "CPUExecutionProvider"]),
-                  "onnxruntime TensorRT provider", device="cuda", available=_ort("TensorrtExecutionProvider")),
+    ExecutionPath(
+        "cuda_fp32",
+        _torch("eager", "cuda"),
+        "CUDA float32 eager (the GPU reference)",
+        reference=True,
+        device="cuda",
+        exact=True,
+        available=_cuda,
+    ),
+    ExecutionPath(
+        "cuda_fp16_graph",
+        _cuda_graph("cuda_fp16_graph", _F16),
+        "CUDA float16 + CUDA graph of the dense U-Net",
+        device="cuda",
+        compute_dtype=_F16,
+        available=_cuda,
+    ),
+    ExecutionPath(
+        "cuda_bf16_graph",
+        _cuda_graph("cuda_bf16_graph", _BF16),
+        "CUDA bfloat16 + CUDA graph of the dense U-Net",
+        device="cuda",
+        compute_dtype=_BF16,
+        available=_cuda,
+    ),
+    ExecutionPath(
+        "cuda_fast_bf16",
+        _fast("cuda_fast_bf16", _BF16, cuda=True),
+        "the reformulation in bfloat16 on CUDA",
+        device="cuda",
+        compute_dtype=_BF16,
+        available=_cuda,
+    ),
+    ExecutionPath(
+        "ort_cuda",
+        _ort_gpu("ort_cuda", ["CUDAExecutionProvider", "CPUExecutionProvider"]),
+        "onnxruntime CUDA provider (float32)",
+        device="cuda",
+        exact=True,
+        available=_ort("CUDAExecutionProvider"),
+    ),
+    ExecutionPath(
+        "ort_tensorrt",
+        _ort_gpu("ort_tensorrt", ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]),
+        "onnxruntime TensorRT provider",
+        device="cuda",
+        available=_ort("TensorrtExecutionProvider"),
+    ),
 ):
     EXECUTION_PATHS.register(_path.name, _path)
 
@@ -313,8 +388,19 @@ REFERENCE_PATH = {"cpu": "eager", "cuda": "cuda_fp32"}
 # full-grid forward against eager float32's 6.5 s on an EPYC with AVX2): the automatic selection then
 # skips them (see :func:`native_bf16`), and they stay available by name.
 SPEED_ORDER = {
-    "cpu": ["compile_bf16", "fast_bf16_compile", "fast_bf16", "bf16", "bf16_autocast", "fast_compile", "fast", "compile",
-            "channels_last", "onnxruntime", "eager"],
+    "cpu": [
+        "compile_bf16",
+        "fast_bf16_compile",
+        "fast_bf16",
+        "bf16",
+        "bf16_autocast",
+        "fast_compile",
+        "fast",
+        "compile",
+        "channels_last",
+        "onnxruntime",
+        "eager",
+    ],
     "cuda": ["cuda_fast_bf16", "cuda_bf16_graph", "cuda_fp16_graph", "ort_tensorrt", "ort_cuda", "cuda_fp32"],
 }
 
@@ -331,8 +417,11 @@ def native_bf16() -> tuple[bool, str]:
         except Exception:  # pragma: no cover - depends on the build
             return False
 
-    found = [label for fn, label in (("_is_avx512_bf16_supported", "AVX-512-BF16"), ("_is_amx_tile_supported", "AMX"))
-             if check(fn)]
+    found = [
+        label
+        for fn, label in (("_is_avx512_bf16_supported", "AVX-512-BF16"), ("_is_amx_tile_supported", "AMX"))
+        if check(fn)
+    ]
     if found:
         return True, f"native bfloat16 ({' and '.join(found)})"
     return False, "no native bfloat16 on this CPU (neither AVX-512-BF16 nor AMX): bf16 paths are emulated"
@@ -344,9 +433,15 @@ def paths_for(device: str) -> list[str]:
     return [n for n in EXECUTION_PATHS.names() if EXECUTION_PATHS.get(n).device == kind]
 
 
-def select_default_path(device: str = "cpu", model: str | None = None, gate_results: dict | None = None,
-                        speed_order: list[str] | None = None, weights_sha256: str | None = None,
-                        native_bf16_cpu: bool | None = None, model_dir=None) -> str:
+def select_default_path(
+    device: str = "cpu",
+    model: str | None = None,
+    gate_results: dict | None = None,
+    speed_order: list[str] | None = None,
+    weights_sha256: str | None = None,
+    native_bf16_cpu: bool | None = None,
+    model_dir=None,
+) -> str:
     """The fastest path for ``device`` that is available and allowed for ``model``.
 
     Allowed: an exact float32 path (:func:`is_exact`) unless a stored gate result says it failed; any
@@ -390,22 +485,32 @@ def path_for_card(name: str, card: Any, device: str = "cpu", model_dir=None) -> 
     if name == AUTO:
         from models.fidelity import card_weights_sha256
 
-        return select_default_path(device, model=card.name, weights_sha256=card_weights_sha256(card),
-                                   model_dir=model_dir)
+        return select_default_path(
+            device, model=card.name, weights_sha256=card_weights_sha256(card), model_dir=model_dir
+        )
     if name not in EXECUTION_PATHS:
         raise ValueError(f"unknown execution path {name!r}; known: {', '.join(EXECUTION_PATHS.names())} or {AUTO}")
     return name
 
 
-def build_backend(name: str, module: nn.Module, device: str = "cpu", model: str | None = None,
-                  weights_sha256: str | None = None, **options):
+def build_backend(
+    name: str,
+    module: nn.Module,
+    device: str = "cpu",
+    model: str | None = None,
+    weights_sha256: str | None = None,
+    **options,
+):
     """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device``, the model
     card name ``model`` and its weights' ``weights_sha256``) for the float32 ``module``; raises with the
     reason if it is unavailable."""
     if name == AUTO:
-        name = select_default_path(str(device), model or getattr(getattr(module, "config", None), "name", None),
-                                   weights_sha256=weights_sha256)
-        log.info("execution path auto -> %s (%s)", name, native_bf16()[1] if torch.device(device).type == "cpu" else device)
+        name = select_default_path(
+            str(device), model or getattr(getattr(module, "config", None), "name", None), weights_sha256=weights_sha256
+        )
+        log.info(
+            "execution path auto -> %s (%s)", name, native_bf16()[1] if torch.device(device).type == "cpu" else device
+        )
     path = EXECUTION_PATHS.get(name)
     kind = torch.device(device).type
     if path.device != kind:

@@ -55,11 +55,12 @@ def matmul_gflops(n: int = 2048, dtype: torch.dtype = torch.float32, repeats: in
     b = torch.randn(n, n, generator=gen).to(dtype)
     with torch.inference_mode():
         seconds = _best_seconds(lambda: torch.mm(a, b), repeats)
-    return 2.0 * n ** 3 / seconds / 1e9
+    return 2.0 * n**3 / seconds / 1e9
 
 
-def conv3d_gflops(shape: tuple[int, int, int, int] = (32, 128, 128, 32), dtype: torch.dtype = torch.float32,
-                  repeats: int = 3) -> float:
+def conv3d_gflops(
+    shape: tuple[int, int, int, int] = (32, 128, 128, 32), dtype: torch.dtype = torch.float32, repeats: int = 3
+) -> float:
     """GFLOP/s of a channels-last Conv3d(C -> C, k3, pad 1) on ``[1, C, X, Y, Z]`` in ``dtype``
     (the refiner's dominant layer; 2 * X*Y*Z * C*C*27 FLOP)."""
     channels, x, y, z = shape
@@ -71,7 +72,9 @@ def conv3d_gflops(shape: tuple[int, int, int, int] = (32, 128, 128, 32), dtype: 
     return 2.0 * x * y * z * channels * channels * 27 / seconds / 1e9
 
 
-def measure_peaks(matmul_size: int = 2048, conv3d_shape: tuple[int, int, int, int] = (32, 128, 128, 32)) -> MachinePeaks:
+def measure_peaks(
+    matmul_size: int = 2048, conv3d_shape: tuple[int, int, int, int] = (32, 128, 128, 32)
+) -> MachinePeaks:
     """Measure the four peaks (about 2-4 s on the 2-core CPU)."""
     peaks = MachinePeaks(
         matmul_fp32=matmul_gflops(matmul_size, torch.float32),

@@ -73,8 +73,9 @@ class TorchBackend(StepBackend):
 
     def prepare(self, x_src, bev, lidar):
         with torch.inference_mode(), self._context():
-            return self._pieces.prepare(self._input(x_src), self._input(bev, floating=bev.is_floating_point()),
-                                        self._input(lidar))
+            return self._pieces.prepare(
+                self._input(x_src), self._input(bev, floating=bev.is_floating_point()), self._input(lidar)
+            )
 
     def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
         state = cond.x_src if first else self._input(x_t)  # on the first step x_t is x_src

@@ -36,44 +36,69 @@ def _register(spec: BaseSpec, architecture: bool = True) -> None:
         ARCHITECTURES.register(spec.name, spec.builder)
 
 
-_register(BaseSpec(
-    name="lmscnet", builder=build_lmscnet, needs_scan=False,
-    description="LMSCNet (Roldao et al. 2020): 2D U-Net over (x, y) with z as channels, 3D heads at 4 scales",
-    official_parameter_count=_LMSCNET_PARAMETERS["lmscnet"],
-    import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=False),
-))
-_register(BaseSpec(
-    name="lmscnet-ss", builder=build_lmscnet_ss, needs_scan=False,
-    description="LMSCNet-SS: LMSCNet with only the full-scale 3D head",
-    official_parameter_count=_LMSCNET_PARAMETERS["lmscnet-ss"],
-    import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=True),
-))
-_register(BaseSpec(
-    name="scpnet", builder=build_scpnet, needs_scan=True,
-    description="SCPNet (Xia et al. 2023): point MLP, dense multi-path completion block, asymmetric sparse U-Net",
-    official_parameter_count=_SCPNET_PARAMETERS,
-    import_official=load_official_scpnet,
-))
+_register(
+    BaseSpec(
+        name="lmscnet",
+        builder=build_lmscnet,
+        needs_scan=False,
+        description="LMSCNet (Roldao et al. 2020): 2D U-Net over (x, y) with z as channels, 3D heads at 4 scales",
+        official_parameter_count=_LMSCNET_PARAMETERS["lmscnet"],
+        import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=False),
+    )
+)
+_register(
+    BaseSpec(
+        name="lmscnet-ss",
+        builder=build_lmscnet_ss,
+        needs_scan=False,
+        description="LMSCNet-SS: LMSCNet with only the full-scale 3D head",
+        official_parameter_count=_LMSCNET_PARAMETERS["lmscnet-ss"],
+        import_official=lambda path, config=None: load_official_lmscnet(path, config, single_scale=True),
+    )
+)
+_register(
+    BaseSpec(
+        name="scpnet",
+        builder=build_scpnet,
+        needs_scan=True,
+        description="SCPNet (Xia et al. 2023): point MLP, dense multi-path completion block, asymmetric sparse U-Net",
+        official_parameter_count=_SCPNET_PARAMETERS,
+        import_official=load_official_scpnet,
+    )
+)
 # JS3C-Net's count for the shipped log/JS3C-Net-kitti/args.txt (residual SCN blocks); the default yaml's
 # VGG blocks give 3,199,121 (the "about 3.2 M" quoted for it). Derivation: docs/bases.md.
 JS3C_PARAMETERS = 4_843_953
-_register(BaseSpec(
-    name="js3c", builder=build_js3c, needs_scan=True,
-    description="JS3C-Net (Yan et al. 2021): SCN point U-Net, voxel pooling, SSCNet decoder with point-voxel kNN interaction",
-    official_parameter_count=JS3C_PARAMETERS,
-    import_official=load_official_js3c,
-))
-_register(BaseSpec(
-    name="sgsc", builder=build_sgsc, needs_scan=False,
-    description="SGSC: multinomial diffusion from noise with the S2D2 denoiser, conditioned on the sweep "
-                "(sparse encoder) and a learned BEV head (deviation from the paper: no segmentation backbone)",
-))
+_register(
+    BaseSpec(
+        name="js3c",
+        builder=build_js3c,
+        needs_scan=True,
+        description="JS3C-Net (Yan et al. 2021): SCN point U-Net, voxel pooling, SSCNet decoder with point-voxel kNN interaction",
+        official_parameter_count=JS3C_PARAMETERS,
+        import_official=load_official_js3c,
+    )
+)
+_register(
+    BaseSpec(
+        name="sgsc",
+        builder=build_sgsc,
+        needs_scan=False,
+        description="SGSC: multinomial diffusion from noise with the S2D2 denoiser, conditioned on the sweep "
+        "(sparse encoder) and a learned BEV head (deviation from the paper: no segmentation backbone)",
+    )
+)
 
 # Not an architecture (nothing to save in a model card): predictions computed elsewhere.
-_register(BaseSpec(
-    name="precomputed", builder=build_precomputed, needs_scan=False,
-    description="client-supplied base predictions (with the request, or a folder in either layout)",
-), architecture=False)
+_register(
+    BaseSpec(
+        name="precomputed",
+        builder=build_precomputed,
+        needs_scan=False,
+        description="client-supplied base predictions (with the request, or a folder in either layout)",
+    ),
+    architecture=False,
+)
 
 
 def get_base(name: str, config: dict | None = None) -> SSCBase:
@@ -94,8 +119,23 @@ def import_official(name: str, path, config: dict | None = None) -> SSCBase:
 
 
 __all__ = [
-    "BASES", "BaseSpec", "CheckpointError", "JS3CNet", "LMSCNet", "PREDICTION_LAYOUTS", "PrecomputedBase",
-    "PredictionFolder", "SCPNet", "SGSC", "SSCBase", "base_names", "check_occupancy",
-    "check_scans", "get_base", "import_official", "load_official_js3c", "load_official_lmscnet",
+    "BASES",
+    "BaseSpec",
+    "CheckpointError",
+    "JS3CNet",
+    "LMSCNet",
+    "PREDICTION_LAYOUTS",
+    "PrecomputedBase",
+    "PredictionFolder",
+    "SCPNet",
+    "SGSC",
+    "SSCBase",
+    "base_names",
+    "check_occupancy",
+    "check_scans",
+    "get_base",
+    "import_official",
+    "load_official_js3c",
+    "load_official_lmscnet",
     "load_official_scpnet",
 ]

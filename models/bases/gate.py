@@ -46,8 +46,12 @@ class BaseGateScene:
     source: str
 
 
-def gate_scenes(real_root: Path | None = None, synthetic: int = 4, seed: int = VALIDATION_SEED,
-                grid: tuple[int, int, int] = (256, 256, 32)) -> list[BaseGateScene]:
+def gate_scenes(
+    real_root: Path | None = None,
+    synthetic: int = 4,
+    seed: int = VALIDATION_SEED,
+    grid: tuple[int, int, int] = (256, 256, 32),
+) -> list[BaseGateScene]:
     """The real labelled sweeps of sequence 08 and ``synthetic`` scenes of ``seed``; other grids than
     256x256x32 are nearest-subsampled (as :func:`models.fidelity.heldout_scenes` does)."""
     from models.fidelity import heldout_scenes
@@ -62,14 +66,24 @@ def gate_scenes(real_root: Path | None = None, synthetic: int = 4, seed: int = V
             pair = generate_pair(seed, index)
             target = np.where(pair.invalid, 255, pair.labels).astype(np.uint8)[idx]
             occupancy = pair.occupancy.astype(bool)[idx]
-            scenes.append(BaseGateScene(f"synthetic {seed}/{index}", occupancy, target,
-                                        f"synthetic scene {index} of seed {seed} (its labels, .invalid not scored)"))
+            scenes.append(
+                BaseGateScene(
+                    f"synthetic {seed}/{index}",
+                    occupancy,
+                    target,
+                    f"synthetic scene {index} of seed {seed} (its labels, .invalid not scored)",
+                )
+            )
     return scenes
 
 
-def run_base_gate(module: nn.Module, paths: list[str], scenes: list[BaseGateScene],
-                  min_agreement: float = MIN_AGREEMENT,
-                  max_miou_delta_pp: float = MAX_MIOU_DELTA_PP) -> dict[str, PathResult]:
+def run_base_gate(
+    module: nn.Module,
+    paths: list[str],
+    scenes: list[BaseGateScene],
+    min_agreement: float = MIN_AGREEMENT,
+    max_miou_delta_pp: float = MAX_MIOU_DELTA_PP,
+) -> dict[str, PathResult]:
     """Gate ``paths`` of ``module`` (float32, eval) against ``eager`` on ``scenes`` (the reference is
     gated too, trivially, so its time is recorded beside the others)."""
     if not scenes:
@@ -116,11 +130,26 @@ def run_base_gate(module: nn.Module, paths: list[str], scenes: list[BaseGateScen
         agreement = same / predicted.size
         passed = agreement >= min_agreement and abs(delta) <= max_miou_delta_pp
         per_scene = {s.name: float((p == r).mean()) for s, p, r in zip(scenes, predicted, reference)}
-        results[name] = PathResult(passed, agreement, predicted.size - same, predicted.size, miou, reference_miou,
-                                   delta, max_diff[name], float(np.median(seconds[name])),
-                                   per_scene_agreement=per_scene)
-        log.info("base gate %s: agreement %.5f %%, dmIoU %+.4f pp, %.3f s, %s", name, 100 * agreement, delta,
-                 results[name].seconds, "passed" if passed else "FAILED")
+        results[name] = PathResult(
+            passed,
+            agreement,
+            predicted.size - same,
+            predicted.size,
+            miou,
+            reference_miou,
+            delta,
+            max_diff[name],
+            float(np.median(seconds[name])),
+            per_scene_agreement=per_scene,
+        )
+        log.info(
+            "base gate %s: agreement %.5f %%, dmIoU %+.4f pp, %.3f s, %s",
+            name,
+            100 * agreement,
+            delta,
+            results[name].seconds,
+            "passed" if passed else "FAILED",
+        )
     return {name: results[name] for name in names}
 
 
@@ -137,19 +166,32 @@ def weights_sha256_of(card) -> str | None:
     return weights[0] if len(weights) == 1 else None
 
 
-def save_base_gate(path: Path, model: str, weights_sha256: str | None, results: dict[str, PathResult],
-                   scenes: list[BaseGateScene], command: str = "") -> Path:
+def save_base_gate(
+    path: Path,
+    model: str,
+    weights_sha256: str | None,
+    results: dict[str, PathResult],
+    scenes: list[BaseGateScene],
+    command: str = "",
+) -> Path:
     """Write the record (normally ``<model directory>/gate.json``) for the weights with this sha256."""
     from models.backends.paths import native_bf16
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {
-        "model": model, "kind": "base", "weights_sha256": weights_sha256, "reference": REFERENCE,
+        "model": model,
+        "kind": "base",
+        "weights_sha256": weights_sha256,
+        "reference": REFERENCE,
         "thresholds": {"min_agreement": MIN_AGREEMENT, "max_miou_delta_pp": MAX_MIOU_DELTA_PP},
         "scenes": [{"name": s.name, "source": s.source} for s in scenes],
-        "machine": {"processor": platform.processor() or platform.machine(), "torch": torch.__version__,
-                    "threads": torch.get_num_threads(), "native_bf16": native_bf16()[1]},
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "native_bf16": native_bf16()[1],
+        },
         "command": command,
         "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "paths": {name: asdict(r) for name, r in results.items()},
@@ -171,7 +213,11 @@ def load_base_gate(directory: Path | None, weights_sha256: str | None) -> dict:
         log.warning("%s is unreadable (%s): the base runs eager", path, exc)
         return {}
     if data.get("weights_sha256") != weights_sha256:
-        log.warning("%s was measured on other weights (sha256 %s, these %s): ignored", path,
-                    str(data.get("weights_sha256"))[:16], weights_sha256[:16])
+        log.warning(
+            "%s was measured on other weights (sha256 %s, these %s): ignored",
+            path,
+            str(data.get("weights_sha256"))[:16],
+            weights_sha256[:16],
+        )
         return {}
     return dict(data.get("paths", {}))

@@ -51,8 +51,9 @@ class SSCBase(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-def check_occupancy(occupancy: torch.Tensor, *, divisible_by: Sequence[int] = (1, 1, 1), depth: int | None = None,
-                    who: str = "base") -> None:
+def check_occupancy(
+    occupancy: torch.Tensor, *, divisible_by: Sequence[int] = (1, 1, 1), depth: int | None = None, who: str = "base"
+) -> None:
     """Validate an occupancy batch ``[B, 1, X, Y, Z]`` (floating point); raise ``ValueError`` naming the problem."""
     if not isinstance(occupancy, torch.Tensor):
         raise TypeError(f"{who}: occupancy must be a torch.Tensor [B,1,X,Y,Z], got {type(occupancy).__name__}")
@@ -130,10 +131,16 @@ def strict_load(module: nn.Module, state_dict: Mapping[str, torch.Tensor], *, wh
     own = module.state_dict()
     missing = sorted(set(own) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(own))
-    bad_shapes = [f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
-                  for k in own if k in state_dict and tuple(state_dict[k].shape) != tuple(own[k].shape)]
-    bad_dtypes = [f"{k}: checkpoint {state_dict[k].dtype} vs model {own[k].dtype}"
-                  for k in own if k in state_dict and state_dict[k].dtype != own[k].dtype]
+    bad_shapes = [
+        f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(own[k].shape)
+    ]
+    bad_dtypes = [
+        f"{k}: checkpoint {state_dict[k].dtype} vs model {own[k].dtype}"
+        for k in own
+        if k in state_dict and state_dict[k].dtype != own[k].dtype
+    ]
     if missing or unexpected or bad_shapes or bad_dtypes:
         parts = []
         if missing:
@@ -171,7 +178,9 @@ def torch_load_weights_only(path: str | os.PathLike, *, who: str):
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError/RuntimeError with long texts
-        raise CheckpointError(f"{who}: cannot read {path} as a weights-only torch checkpoint: {one_line(exc)}") from None
+        raise CheckpointError(
+            f"{who}: cannot read {path} as a weights-only torch checkpoint: {one_line(exc)}"
+        ) from None
 
 
 def torch_load_state_dict(path: str | os.PathLike, *, entry: str | None, who: str) -> dict[str, torch.Tensor]:

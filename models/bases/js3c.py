@@ -70,8 +70,9 @@ class SCNBatchNormReLU(nn.Module):
         self.register_buffer("running_var", torch.ones(channels))
 
     def forward(self, x):
-        f = F.batch_norm(x.features, self.running_mean, self.running_var, self.weight, self.bias,
-                         self.training, 0.1, self.eps)
+        f = F.batch_norm(
+            x.features, self.running_mean, self.running_var, self.weight, self.bias, self.training, 0.1, self.eps
+        )
         return with_features(x, F.relu(f))
 
 
@@ -105,8 +106,15 @@ class ResidualBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, level: int):
         super().__init__()
         self.add_module("0", Slot() if c_in == c_out else NetworkInNetwork(c_in, c_out))
-        self.add_module("1", nn.Sequential(SCNBatchNormReLU(c_in), _scn_subm(c_in, c_out, level),
-                                           SCNBatchNormReLU(c_out), _scn_subm(c_out, c_out, level)))
+        self.add_module(
+            "1",
+            nn.Sequential(
+                SCNBatchNormReLU(c_in),
+                _scn_subm(c_in, c_out, level),
+                SCNBatchNormReLU(c_out),
+                _scn_subm(c_out, c_out, level),
+            ),
+        )
 
     def forward(self, x):
         shortcut = getattr(self, "0")(x)
@@ -197,7 +205,8 @@ class SparseModel(nn.Module):
     def forward(self, coords: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         sites, inverse = torch.unique(coords, return_inverse=True, dim=0)
         count = torch.zeros(len(sites), dtype=features.dtype, device=features.device).index_add_(
-            0, inverse, torch.ones_like(inverse, dtype=features.dtype))
+            0, inverse, torch.ones_like(inverse, dtype=features.dtype)
+        )
         mean = torch.zeros(len(sites), features.shape[1], dtype=features.dtype, device=features.device)
         mean = mean.index_add_(0, inverse, features) / count[:, None]
         batch = torch.zeros(len(sites), 1, dtype=sites.dtype, device=sites.device)
@@ -267,8 +276,11 @@ class SegmentationHead(nn.Module):
 
 
 def _cbr(c_in, c_out, k, stride=1, dilation=1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv3d(c_in, c_out, k, stride, padding=dilation * (k // 2), dilation=dilation),
-                         nn.BatchNorm3d(c_out), nn.ReLU())
+    return nn.Sequential(
+        nn.Conv3d(c_in, c_out, k, stride, padding=dilation * (k // 2), dilation=dilation),
+        nn.BatchNorm3d(c_out),
+        nn.ReLU(),
+    )
 
 
 class SSCNetDecoder(nn.Module):
@@ -312,7 +324,7 @@ class PixelShuffle3D(nn.Module):
     def forward(self, x):
         r = self.upscale_factor
         b, c, d, h, w = x.shape
-        c //= r ** 3
+        c //= r**3
         x = x.contiguous().view(b, c, r, r, r, d, h, w).permute(0, 1, 5, 2, 6, 3, 7, 4)
         return x.reshape(b, c, d * r, h * r, w * r)
 
@@ -394,13 +406,14 @@ class CompletionHead(nn.Module):
         super().__init__()
         self.seg_classes = seg_classes
         self.Decoder = SSCNetDecoder(seg_classes + m, 32, classes)
-        self.upsample = nn.Sequential(nn.Conv3d(classes, classes * 8, 1), nn.BatchNorm3d(classes * 8), nn.ReLU(),
-                                      PixelShuffle3D(2))
+        self.upsample = nn.Sequential(
+            nn.Conv3d(classes, classes * 8, 1), nn.BatchNorm3d(classes * 8), nn.ReLU(), PixelShuffle3D(2)
+        )
         self.interaction_module = InteractionModule(m, classes, k)
 
     def forward(self, voxels) -> torch.Tensor:
         coarse = self.Decoder(to_dense(voxels))
-        fine = with_features(voxels, voxels.features[:, self.seg_classes:])
+        fine = with_features(voxels, voxels.features[:, self.seg_classes :])
         return self.upsample(self.interaction_module(fine, coarse))
 
 
@@ -461,15 +474,31 @@ class JS3CNet(SSCBase):
 
     needs_scan = True
 
-    def __init__(self, num_classes: int = NUM_CLASSES, grid=GRID_SHAPE, m: int = 16, levels: int = 7,
-                 fuse_k: int = 5, search_k: int = 8, block_residual: bool = True, z_shift: int = 1):
+    def __init__(
+        self,
+        num_classes: int = NUM_CLASSES,
+        grid=GRID_SHAPE,
+        m: int = 16,
+        levels: int = 7,
+        fuse_k: int = 5,
+        search_k: int = 8,
+        block_residual: bool = True,
+        z_shift: int = 1,
+    ):
         super().__init__()
         grid = tuple(int(g) for g in grid)
         if len(grid) != 3 or any(g % 2 for g in grid):
             raise ValueError(f"JS3C-Net grid must have even sizes, got {grid}")
-        self.config = {"num_classes": int(num_classes), "grid": list(grid), "m": int(m), "levels": int(levels),
-                       "fuse_k": int(fuse_k), "search_k": int(search_k),
-                       "block_residual": bool(block_residual), "z_shift": int(z_shift)}
+        self.config = {
+            "num_classes": int(num_classes),
+            "grid": list(grid),
+            "m": int(m),
+            "levels": int(levels),
+            "fuse_k": int(fuse_k),
+            "search_k": int(search_k),
+            "block_residual": bool(block_residual),
+            "z_shift": int(z_shift),
+        }
         self.z_shift = int(z_shift)
         self.num_classes, self.grid = int(num_classes), grid
         self.seg_head = SegmentationHead(m, levels, SEG_CLASSES, block_residual)
@@ -486,8 +515,9 @@ class JS3CNet(SSCBase):
             seg_coords, remission, voxels, table = js3c_inputs(scan.cpu().numpy(), self.grid, self.z_shift)
             if len(voxels) == 0:
                 raise ValueError(f"JS3C-Net: scan {b} has no point inside the completion volume")
-            logits, embedding = self.seg_head(torch.from_numpy(seg_coords).to(device),
-                                              torch.from_numpy(remission).to(device))
+            logits, embedding = self.seg_head(
+                torch.from_numpy(seg_coords).to(device), torch.from_numpy(remission).to(device)
+            )
             feeding = torch.cat((logits, embedding), 1)
             feats = self.voxelpool(torch.from_numpy(table).to(device), feeding)
             nonzero = feats.abs().sum(1) != 0  # upstream re-extracts the non-zero voxels
@@ -507,7 +537,7 @@ def scn_to_spconv2(weight: torch.Tensor) -> torch.Tensor:
     """SparseConvNet kernel ``[volume, groups=1, C_in, C_out]`` -> spconv 2.x ``[C_out, k, k, k, C_in]``."""
     volume, groups, c_in, c_out = weight.shape
     k = round(volume ** (1 / 3))
-    if groups != 1 or k ** 3 != volume:
+    if groups != 1 or k**3 != volume:
         raise ValueError(f"expected an SCN 3D kernel [k^3, 1, Cin, Cout], got {tuple(weight.shape)}")
     return spconv1_to_spconv2(weight.reshape(k, k, k, c_in, c_out))
 

@@ -38,15 +38,22 @@ class SegmentationHead(nn.Module):
     ``[B, Z', X', Y']`` (2D features whose channels are the z extent) -> ``[B, classes, Z', X', Y']``.
     """
 
-    def __init__(self, in_planes: int = 1, planes: int = 8, num_classes: int = NUM_CLASSES,
-                 dilations: tuple[int, ...] = (1, 2, 3)):
+    def __init__(
+        self,
+        in_planes: int = 1,
+        planes: int = 8,
+        num_classes: int = NUM_CLASSES,
+        dilations: tuple[int, ...] = (1, 2, 3),
+    ):
         super().__init__()
         self.conv0 = nn.Conv3d(in_planes, planes, kernel_size=3, padding=1)
         self.conv1 = nn.ModuleList(
-            nn.Conv3d(planes, planes, kernel_size=3, padding=d, dilation=d, bias=False) for d in dilations)
+            nn.Conv3d(planes, planes, kernel_size=3, padding=d, dilation=d, bias=False) for d in dilations
+        )
         self.bn1 = nn.ModuleList(nn.BatchNorm3d(planes) for _ in dilations)
         self.conv2 = nn.ModuleList(
-            nn.Conv3d(planes, planes, kernel_size=3, padding=d, dilation=d, bias=False) for d in dilations)
+            nn.Conv3d(planes, planes, kernel_size=3, padding=d, dilation=d, bias=False) for d in dilations
+        )
         self.bn2 = nn.ModuleList(nn.BatchNorm3d(planes) for _ in dilations)
         self.conv_classes = nn.Conv3d(planes, num_classes, kernel_size=3, padding=1)
         # channels-last 3D activations: oneDNN's 8-channel 3D convs (and above all their backward)
@@ -68,8 +75,7 @@ class SegmentationHead(nn.Module):
 
 def _encoder_block(c_in: int, c_out: int, pool: bool) -> nn.Sequential:
     layers: list[nn.Module] = [nn.MaxPool2d(2)] if pool else []
-    layers += [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(),
-               nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU()]
+    layers += [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(), nn.Conv2d(c_out, c_out, 3, padding=1), nn.ReLU()]
     return nn.Sequential(*layers)
 
 
@@ -84,8 +90,9 @@ class LMSCNet(SSCBase):
 
     needs_scan = False
 
-    def __init__(self, num_classes: int = NUM_CLASSES, grid: tuple[int, int, int] = GRID_SHAPE,
-                 single_scale: bool = False):
+    def __init__(
+        self, num_classes: int = NUM_CLASSES, grid: tuple[int, int, int] = GRID_SHAPE, single_scale: bool = False
+    ):
         super().__init__()
         grid = tuple(int(g) for g in grid)
         if len(grid) != 3 or any(g <= 0 or g % 8 for g in grid):
@@ -155,8 +162,9 @@ class LMSCNet(SSCBase):
         out_1_4 = self.conv_out_scale_1_4(out)
         out = torch.cat((self.deconv1_4(out_1_4), skip_1_2, self.deconv_1_8__1_2(out_1_8)), 1)
         out_1_2 = self.conv_out_scale_1_2(F.relu(self.conv1_2(out)))
-        out = torch.cat((self.deconv1_2(out_1_2), skip_1_1, self.deconv_1_4__1_1(out_1_4),
-                         self.deconv_1_8__1_1(out_1_8)), 1)
+        out = torch.cat(
+            (self.deconv1_2(out_1_2), skip_1_1, self.deconv_1_4__1_1(out_1_4), self.deconv_1_8__1_1(out_1_8)), 1
+        )
         out_1_1 = F.relu(self.conv1_1(out))
 
         scores = {"1_1": self._to_ours(self.seg_head_1_1(out_1_1))}
@@ -196,7 +204,9 @@ def build_lmscnet_ss(config: dict) -> LMSCNet:
     return LMSCNet(**config)
 
 
-def load_official_lmscnet(path: str | os.PathLike, config: dict | None = None, *, single_scale: bool | None = None) -> LMSCNet:
+def load_official_lmscnet(
+    path: str | os.PathLike, config: dict | None = None, *, single_scale: bool | None = None
+) -> LMSCNet:
     """Load an official LMSCNet / LMSCNet-SS checkpoint (a torch file; weights under ``"model"``).
 
     Read with ``weights_only=True``; loaded strictly (every key consumed, every shape equal).
@@ -207,6 +217,7 @@ def load_official_lmscnet(path: str | os.PathLike, config: dict | None = None, *
         single_scale = not any(k.startswith("seg_head_1_2.") for k in state)
     model = LMSCNet(**{**(config or {}), "single_scale": single_scale})
     strict_load(model, state, who="LMSCNet-SS" if single_scale else "LMSCNet")
-    log.info("loaded official %s checkpoint %s (%d tensors)", "LMSCNet-SS" if single_scale else "LMSCNet",
-             path, len(state))
+    log.info(
+        "loaded official %s checkpoint %s (%d tensors)", "LMSCNet-SS" if single_scale else "LMSCNet", path, len(state)
+    )
     return model.eval()

@@ -69,6 +69,7 @@ def _autocast_bf16(call):
     def run(occupancy, scans=None):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return call(occupancy, scans)
+
     return run
 
 
@@ -78,16 +79,30 @@ def _channels_last(module: nn.Module):
 
 BASE_PATHS: Registry[BasePath] = Registry("base execution path")
 BASE_PATHS.register("eager", BasePath("eager", lambda m: m, "float32, the reference"))
-BASE_PATHS.register("channels_last", BasePath(
-    "channels_last", _channels_last, "float32, 3D heads on channels-last activations",
-    applies=lambda m: hasattr(m, "use_channels_last")))
-BASE_PATHS.register("compile", BasePath("compile", lambda m: torch.compile(m, dynamic=False),
-                                        "float32 torch.compile", compiles=True))
-BASE_PATHS.register("bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m),
-                                              "CPU autocast to bfloat16, float32 logits"))
-BASE_PATHS.register("compile_bf16", BasePath(
-    "compile_bf16", lambda m: _autocast_bf16(torch.compile(m, dynamic=False)),
-    "torch.compile under CPU bfloat16 autocast", compiles=True))
+BASE_PATHS.register(
+    "channels_last",
+    BasePath(
+        "channels_last",
+        _channels_last,
+        "float32, 3D heads on channels-last activations",
+        applies=lambda m: hasattr(m, "use_channels_last"),
+    ),
+)
+BASE_PATHS.register(
+    "compile", BasePath("compile", lambda m: torch.compile(m, dynamic=False), "float32 torch.compile", compiles=True)
+)
+BASE_PATHS.register(
+    "bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m), "CPU autocast to bfloat16, float32 logits")
+)
+BASE_PATHS.register(
+    "compile_bf16",
+    BasePath(
+        "compile_bf16",
+        lambda m: _autocast_bf16(torch.compile(m, dynamic=False)),
+        "torch.compile under CPU bfloat16 autocast",
+        compiles=True,
+    ),
+)
 
 
 def paths_for(module: nn.Module) -> list[str]:
@@ -112,8 +127,7 @@ def build_base_runner(name: str, module: nn.Module, device: str = "cpu") -> Base
 def select_base_path(gate: dict | None, available: list[str]) -> str:
     """``auto``: the fastest path the gate record (``{path: result}`` for these weights) measured and
     passed, among ``available``; ``eager`` without a record."""
-    passed = {name: r for name, r in (gate or {}).items()
-              if r.get("passed") and name in available and r.get("seconds")}
+    passed = {name: r for name, r in (gate or {}).items() if r.get("passed") and name in available and r.get("seconds")}
     if not passed:
         return REFERENCE
     return min(passed, key=lambda name: passed[name]["seconds"])

@@ -57,8 +57,10 @@ def prediction_raw_to_train(raw: np.ndarray, source: str) -> np.ndarray:
     train = raw_to_train(raw, source=source)
     if (train == IGNORE_INDEX).any():
         bad = sorted({int(v) for v in present if raw_to_train(np.array([v], np.uint16))[0] == IGNORE_INDEX})
-        raise FormatError(f"{source}: raw ids {bad} map to no class (ignored by the evaluator); "
-                          "a base prediction must name one of the 20 classes in every voxel")
+        raise FormatError(
+            f"{source}: raw ids {bad} map to no class (ignored by the evaluator); "
+            "a base prediction must name one of the 20 classes in every voxel"
+        )
     return train
 
 
@@ -96,10 +98,13 @@ class PredictionFolder:
             if not present:
                 raise FormatError(
                     f"{self.root}: no base predictions found; expected either "
-                    "sequences/XX/predictions/NNNNNN.label (uint16 raw ids) or XX/NNNNNN_pred.npy (uint8 train ids)")
+                    "sequences/XX/predictions/NNNNNN.label (uint16 raw ids) or XX/NNNNNN_pred.npy (uint8 train ids)"
+                )
             if len(present) > 1:
-                raise FormatError(f"{self.root}: holds predictions in both layouts ({', '.join(present)}); "
-                                  "choose one (layout=, or --base-layout on the command line)")
+                raise FormatError(
+                    f"{self.root}: holds predictions in both layouts ({', '.join(present)}); "
+                    "choose one (layout=, or --base-layout on the command line)"
+                )
             layout = present[0]
         elif not found[layout]:
             raise FormatError(f"{self.root}: no predictions in the {layout!r} layout")
@@ -154,13 +159,20 @@ class PredictionFolder:
         problem (and the missing files too). Only sizes and ``.npy`` headers are read here; the ids are
         checked when a frame is read."""
         missing = [self._expected_path(k) for k in keys if k not in self._paths]
-        malformed = [f"{self._paths[k]}: {problem}" for k in keys if k in self._paths
-                     for problem in [self._file_problem(self._paths[k])] if problem]
+        malformed = [
+            f"{self._paths[k]}: {problem}"
+            for k in keys
+            if k in self._paths
+            for problem in [self._file_problem(self._paths[k])]
+            if problem
+        ]
         if malformed:
             lines = malformed[:50] + ([f"... and {len(malformed) - 50} more"] if len(malformed) > 50 else [])
             lines += [f"{p}: missing" for p in missing[:50]]
-            raise FormatError(f"{self.root}: {len(malformed)} malformed and {len(missing)} missing base predictions "
-                              f"({self.layout} layout):\n  " + "\n  ".join(lines))
+            raise FormatError(
+                f"{self.root}: {len(malformed)} malformed and {len(missing)} missing base predictions "
+                f"({self.layout} layout):\n  " + "\n  ".join(lines)
+            )
         if missing:
             raise MissingFilesError(missing, "base predictions")
 
@@ -235,20 +247,24 @@ class PrecomputedBase(SSCBase):
             raise FormatError(f"base labels must be [B, X, Y, Z] or [X, Y, Z] train ids, got shape {arr.shape}")
         return torch.from_numpy(check_train_labels(arr, "base labels", arr.shape))
 
-    def forward(self, occupancy: torch.Tensor | None = None, scans=None, *, labels=None,
-                frames: Sequence[str] | None = None) -> torch.Tensor:
+    def forward(
+        self, occupancy: torch.Tensor | None = None, scans=None, *, labels=None, frames: Sequence[str] | None = None
+    ) -> torch.Tensor:
         train = self.load_labels(labels, frames)
         if occupancy is not None and tuple(occupancy.shape[-3:]) != tuple(train.shape[-3:]):
-            raise ValueError(f"base labels {tuple(train.shape[-3:])} and occupancy {tuple(occupancy.shape[-3:])} "
-                             "cover different grids")
+            raise ValueError(
+                f"base labels {tuple(train.shape[-3:])} and occupancy {tuple(occupancy.shape[-3:])} "
+                "cover different grids"
+            )
         if occupancy is not None and occupancy.shape[0] != train.shape[0]:
             raise ValueError(f"{train.shape[0]} base predictions for a batch of {occupancy.shape[0]}")
         scores = labels_to_scores(train, self.num_classes)
         return scores.to(occupancy.device) if occupancy is not None else scores
 
     @torch.no_grad()
-    def predict_labels(self, occupancy: torch.Tensor | None = None, scans=None, *, labels=None,
-                       frames: Sequence[str] | None = None) -> torch.Tensor:
+    def predict_labels(
+        self, occupancy: torch.Tensor | None = None, scans=None, *, labels=None, frames: Sequence[str] | None = None
+    ) -> torch.Tensor:
         """The prediction itself, uint8 ``[B, X, Y, Z]`` (no one-hot round trip)."""
         return self.load_labels(labels, frames)
 

@@ -94,8 +94,7 @@ class ResBlock(ResContextBlock):
     def __init__(self, c_in: int, c_out: int, key: str, height_pooling: bool):
         super().__init__(c_in, c_out, key)
         stride = 2 if height_pooling else (2, 2, 1)
-        self.pool = require_spconv().SparseConv3d(c_out, c_out, 3, stride=stride, padding=1, bias=False,
-                                                  indice_key=key)
+        self.pool = require_spconv().SparseConv3d(c_out, c_out, 3, stride=stride, padding=1, bias=False, indice_key=key)
 
     def forward(self, x):
         res = super().forward(x)
@@ -232,9 +231,15 @@ class PointFeatureNet(nn.Module):
         super().__init__()
         self.PPmodel = nn.Sequential(
             nn.BatchNorm1d(in_dim),
-            nn.Linear(in_dim, 64), nn.BatchNorm1d(64), nn.ReLU(),
-            nn.Linear(64, 128), nn.BatchNorm1d(128), nn.ReLU(),
-            nn.Linear(128, 256), nn.BatchNorm1d(256), nn.ReLU(),
+            nn.Linear(in_dim, 64),
+            nn.BatchNorm1d(64),
+            nn.ReLU(),
+            nn.Linear(64, 128),
+            nn.BatchNorm1d(128),
+            nn.ReLU(),
+            nn.Linear(128, 256),
+            nn.BatchNorm1d(256),
+            nn.ReLU(),
             nn.Linear(256, out_dim),
         )
         self.fea_compression = nn.Sequential(nn.Linear(out_dim, compressed_dim), nn.ReLU())

@@ -85,8 +85,13 @@ class SGSC(SSCBase):
 
     needs_scan = False
 
-    def __init__(self, denoiser: RefinerConfig | dict | str | None = None, bev_width: int = 64,
-                 grid=GRID_SHAPE, schedule: dict | None = None):
+    def __init__(
+        self,
+        denoiser: RefinerConfig | dict | str | None = None,
+        bev_width: int = 64,
+        grid=GRID_SHAPE,
+        schedule: dict | None = None,
+    ):
         super().__init__()
         cfg = resolve_config(denoiser)
         grid = tuple(int(g) for g in grid)
@@ -95,8 +100,12 @@ class SGSC(SSCBase):
         self.grid = grid
         self.num_classes = cfg.num_classes
         self.schedule = DiffusionSchedule.from_dict(schedule)
-        self.config = {"denoiser": cfg.to_dict(), "bev_width": int(bev_width), "grid": list(grid),
-                       "schedule": dict(schedule or {})}
+        self.config = {
+            "denoiser": cfg.to_dict(),
+            "bev_width": int(bev_width),
+            "grid": list(grid),
+            "schedule": dict(schedule or {}),
+        }
         self.denoiser = S2D2Denoiser(cfg)
         self.bev_head = BEVHead(grid[2], bev_width, cfg.num_classes)
 
@@ -109,8 +118,9 @@ class SGSC(SSCBase):
         return self.bev_head(occupancy).argmax(1)
 
     @torch.no_grad()
-    def sample(self, occupancy: torch.Tensor, seed: int = 0, num_steps: int | None = None,
-               progress: bool = False) -> SGSCOutput:
+    def sample(
+        self, occupancy: torch.Tensor, seed: int = 0, num_steps: int | None = None, progress: bool = False
+    ) -> SGSCOutput:
         check_occupancy(occupancy, who="SGSC")
         if tuple(occupancy.shape[2:]) != self.grid:
             raise ValueError(f"SGSC was built for grid {self.grid}, got {tuple(occupancy.shape[2:])}")
@@ -126,8 +136,9 @@ class SGSC(SSCBase):
         x = sample_categorical(torch.log(uniform), generator)  # x_T: a one-hot draw from uniform
         evaluations = 0
         for t in tqdm(timesteps, desc="SGSC sampling", disable=not progress, leave=False):
-            logits = self.denoiser(x, torch.full((b,), t, dtype=torch.long, device=device), uniform,
-                                   bev_onehot, occupancy)
+            logits = self.denoiser(
+                x, torch.full((b,), t, dtype=torch.long, device=device), uniform, bev_onehot, occupancy
+            )
             evaluations += 1
             x = scheduler.step(logits, t, x, generator=generator).prev_sample
         labels = x.argmax(1).to(torch.uint8)

@@ -57,8 +57,10 @@ def spconv_threads(device: torch.device | str):
 def require_spconv():
     """The ``spconv.pytorch`` module, or an ImportError saying how to install it."""
     if spconv is None:
-        raise ImportError("the sparse bases (SCPNet, JS3C-Net, SGSC) need spconv 2.x: "
-                          "pip install 'spconv==2.3.8' 'cumm>=0.7.11,<0.8' (CPU) or spconv-cu1xx (CUDA)") from _SPCONV_ERROR
+        raise ImportError(
+            "the sparse bases (SCPNet, JS3C-Net, SGSC) need spconv 2.x: "
+            "pip install 'spconv==2.3.8' 'cumm>=0.7.11,<0.8' (CPU) or spconv-cu1xx (CUDA)"
+        ) from _SPCONV_ERROR
     return spconv
 
 
@@ -81,12 +83,14 @@ def _triple(k) -> tuple[int, int, int]:
 def _run_conv(conv, x, weight: torch.Tensor, bias: torch.Tensor | None):
     """Run spconv module ``conv``'s convolution with an explicit kernel; the bias is added afterwards
     because spconv's CPU kernels reject a fused bias ("cpu don't support act and bias")."""
-    out = conv._conv_forward(conv.training, x, weight, None, name=conv.name,
-                             sparse_unique_name=conv._sparse_unique_name)
+    out = conv._conv_forward(
+        conv.training, x, weight, None, name=conv.name, sparse_unique_name=conv._sparse_unique_name
+    )
     return out if bias is None else out.replace_feature(out.features + bias)
 
 
 if spconv is not None:
+
     class BiasedSubMConv3d(spconv.SubMConv3d):
         """``SubMConv3d`` whose bias also works on CPU (added after the convolution)."""
 
@@ -118,12 +122,20 @@ class SharedKeySubMConv3d(nn.Module):
         self.kernel_size = _triple(kernel_size)
         self.pairs_kernel = _triple(pairs_kernel)
         if math.prod(self.kernel_size) < math.prod(self.pairs_kernel):
-            raise ValueError(f"declared kernel {self.kernel_size} has fewer taps than the shared pairs "
-                             f"{self.pairs_kernel}: spconv 1.x would read past the weight")
+            raise ValueError(
+                f"declared kernel {self.kernel_size} has fewer taps than the shared pairs "
+                f"{self.pairs_kernel}: spconv 1.x would read past the weight"
+            )
         self.weight = nn.Parameter(torch.empty(c_out, *self.kernel_size, c_in))
         nn.init.kaiming_uniform_(self.weight.view(c_out, -1), a=math.sqrt(5))
-        conv = sp.SubMConv3d(c_in, c_out, self.pairs_kernel, padding=tuple(v // 2 for v in self.pairs_kernel),
-                             bias=False, indice_key=indice_key)
+        conv = sp.SubMConv3d(
+            c_in,
+            c_out,
+            self.pairs_kernel,
+            padding=tuple(v // 2 for v in self.pairs_kernel),
+            bias=False,
+            indice_key=indice_key,
+        )
         del conv.weight  # the declared weight above is the only state; the inner conv only runs
         self.__dict__["_conv"] = conv  # not a submodule: contributes no keys to the state dict
 
@@ -138,8 +150,10 @@ class SharedKeySubMConv3d(nn.Module):
         return _run_conv(self._conv, x, self.effective_weight(), None)
 
     def extra_repr(self) -> str:
-        return (f"{self.weight.shape[-1]}, {self.weight.shape[0]}, kernel_size={self.kernel_size}, "
-                f"acts_as={self.pairs_kernel}, indice_key={self._conv.indice_key!r}")
+        return (
+            f"{self.weight.shape[-1]}, {self.weight.shape[0]}, kernel_size={self.kernel_size}, "
+            f"acts_as={self.pairs_kernel}, indice_key={self._conv.indice_key!r}"
+        )
 
 
 def shared_subm(c_in: int, c_out: int, kernel, *, owner_kernel, key: str):

@@ -11,6 +11,13 @@ if "s2d2" not in ARCHITECTURES:
     ARCHITECTURES.register("s2d2", build_s2d2)
 
 __all__ = [
-    "REFINER_CONFIGS", "RefinerConfig", "resolve_config", "S2D2Denoiser", "build_s2d2", "timestep_embedding",
-    "SparseLiDAREncoder", "SpconvLiDAREncoder", "spconv_available",
+    "REFINER_CONFIGS",
+    "RefinerConfig",
+    "resolve_config",
+    "S2D2Denoiser",
+    "build_s2d2",
+    "timestep_embedding",
+    "SparseLiDAREncoder",
+    "SpconvLiDAREncoder",
+    "spconv_available",
 ]

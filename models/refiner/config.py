@@ -43,13 +43,16 @@ class RefinerConfig:
         if self.num_classes < 2:
             raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
         if self.base_channels < 2 or self.base_channels % 2:
-            raise ValueError(f"base_channels must be an even number >= 2 (sinusoidal embedding), got {self.base_channels}")
+            raise ValueError(
+                f"base_channels must be an even number >= 2 (sinusoidal embedding), got {self.base_channels}"
+            )
         if not self.channel_mult or any(m < 1 for m in self.channel_mult):
             raise ValueError(f"channel_mult must be a non-empty tuple of positive ints, got {self.channel_mult}")
         if len(self.lidar_channels) != len(self.channel_mult) + 1:
             raise ValueError(
                 f"lidar_channels needs len(channel_mult) + 1 = {len(self.channel_mult) + 1} entries "
-                f"(one per level plus the bottleneck), got {len(self.lidar_channels)}")
+                f"(one per level plus the bottleneck), got {len(self.lidar_channels)}"
+            )
         if any(c < 1 for c in self.lidar_channels) or self.lidar_out_channels < 1 or self.time_emb_dim < 1:
             raise ValueError("all channel counts must be positive")
         if self.num_groups < 1 or self.num_mid_blocks < 0:
@@ -69,7 +72,7 @@ class RefinerConfig:
     @property
     def grid_divisor(self) -> int:
         """X, Y and Z must be divisible by this (one factor 2 per down-sampling)."""
-        return 2 ** self.num_levels
+        return 2**self.num_levels
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -95,10 +98,14 @@ REFINER_CONFIGS: Registry[RefinerConfig] = Registry("refiner config")
 # The official headline configuration (34,714,724 parameters, 278 state tensors).
 REFINER_CONFIGS.register("s2d2-full", RefinerConfig())
 # Small configurations for tests, demos and CPU serving: same topology, narrower.
-REFINER_CONFIGS.register("s2d2-small", RefinerConfig(
-    base_channels=8, time_emb_dim=32, lidar_channels=(4, 8, 16, 32, 32), lidar_out_channels=8))
-REFINER_CONFIGS.register("s2d2-tiny", RefinerConfig(
-    base_channels=4, time_emb_dim=16, num_groups=4, lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=4))
+REFINER_CONFIGS.register(
+    "s2d2-small",
+    RefinerConfig(base_channels=8, time_emb_dim=32, lidar_channels=(4, 8, 16, 32, 32), lidar_out_channels=8),
+)
+REFINER_CONFIGS.register(
+    "s2d2-tiny",
+    RefinerConfig(base_channels=4, time_emb_dim=16, num_groups=4, lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=4),
+)
 
 
 def resolve_config(config: "RefinerConfig | dict | str | None") -> RefinerConfig:

@@ -128,7 +128,9 @@ class _SparseResBlockLayout(nn.Module):
 
 def _check_lidar(lidar: torch.Tensor, in_channels: int, levels: int) -> None:
     if not isinstance(lidar, torch.Tensor) or lidar.ndim != 5:
-        raise ValueError(f"lidar must be a [B, {in_channels}, X, Y, Z] tensor, got shape {tuple(getattr(lidar, 'shape', ()))}")
+        raise ValueError(
+            f"lidar must be a [B, {in_channels}, X, Y, Z] tensor, got shape {tuple(getattr(lidar, 'shape', ()))}"
+        )
     if lidar.shape[1] != in_channels:
         raise ValueError(f"lidar has {lidar.shape[1]} channels, the encoder expects {in_channels}")
     if not lidar.is_floating_point():
@@ -168,7 +170,10 @@ class SparseLiDAREncoder(_EncoderLayout):
         super().__init__(
             lambda cin, cout, key: SparseConvWeight(cin, cout, 1),
             lambda cin, cout, key: SparseConvWeight(cin, cout, 2),
-            in_channels, channels, out_channels)
+            in_channels,
+            channels,
+            out_channels,
+        )
 
     def _scatter_project(self, features: torch.Tensor, sites: SparseSites, proj: nn.Conv3d) -> torch.Tensor:
         # proj(scatter(x)) computed at the active sites only; inactive voxels are exactly the bias.
@@ -177,7 +182,9 @@ class SparseLiDAREncoder(_EncoderLayout):
         cout = proj.out_channels
         voxels = nx * ny * nz
         values = F.linear(features, proj.weight.reshape(cout, -1), proj.bias)  # [N, Cout]
-        dense = proj.bias.to(features.dtype).view(1, cout, 1).repeat(b, 1, voxels).reshape(-1)  # a fresh copy (expand could alias at b=cout=1)
+        dense = (
+            proj.bias.to(features.dtype).view(1, cout, 1).repeat(b, 1, voxels).reshape(-1)
+        )  # a fresh copy (expand could alias at b=cout=1)
         cb, cx, cy, cz = sites.coords.unbind(1)
         site = (cx * ny + cy) * nz + cz
         channel = torch.arange(cout, device=features.device, dtype=torch.int64)
@@ -231,12 +238,16 @@ class SpconvLiDAREncoder(_EncoderLayout):
         except Exception as exc:
             raise ImportError(
                 "the spconv LiDAR encoder needs spconv 2.x: pip install 'gssc-serve[sparse]' "
-                "(or use sparse_backend='dense', the exact emulation)") from exc
+                "(or use sparse_backend='dense', the exact emulation)"
+            ) from exc
         algo = spconv.ConvAlgo.Native
         super().__init__(
             lambda cin, cout, key: spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=key, algo=algo),
             lambda cin, cout, key: spconv.SparseConv3d(cin, cout, 3, stride=2, padding=1, bias=False, algo=algo),
-            in_channels, channels, out_channels)
+            in_channels,
+            channels,
+            out_channels,
+        )
         self._spconv = spconv
 
     def forward(self, lidar: torch.Tensor) -> list[torch.Tensor]:

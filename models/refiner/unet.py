@@ -47,8 +47,12 @@ def strided_conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     known to return garbage on CPU (bfloat16 input or CPU autocast, a stride > 1 and an output whose
     last spatial size is 1: docs/method.md, "bfloat16 on CPU"); the result keeps ``x``'s dtype."""
     z_out = (x.shape[-1] + 2 * conv.padding[-1] - conv.kernel_size[-1]) // conv.stride[-1] + 1
-    if z_out == 1 and conv.stride[-1] > 1 and x.device.type == "cpu" and \
-            (x.dtype == torch.bfloat16 or torch.is_autocast_enabled("cpu")):
+    if (
+        z_out == 1
+        and conv.stride[-1] > 1
+        and x.device.type == "cpu"
+        and (x.dtype == torch.bfloat16 or torch.is_autocast_enabled("cpu"))
+    ):
         with torch.autocast("cpu", enabled=False):
             bias = None if conv.bias is None else conv.bias.float()
             out = F.conv3d(x.float(), conv.weight.float(), bias, conv.stride, conv.padding, conv.dilation, conv.groups)
@@ -110,7 +114,9 @@ def unet_step(pieces: UNetPieces, x_t: torch.Tensor, t: torch.Tensor, cond: Any,
 def check_step_inputs(x_t: torch.Tensor, t: torch.Tensor, shape: tuple[int, ...]) -> None:
     """``x_t`` must have the prepared request's shape ``shape`` and ``t`` be ``[B]`` integers."""
     if not isinstance(x_t, torch.Tensor) or tuple(x_t.shape) != tuple(shape):
-        raise ValueError(f"x_t shape {tuple(getattr(x_t, 'shape', ()))} differs from the prepared x_src shape {tuple(shape)}")
+        raise ValueError(
+            f"x_t shape {tuple(getattr(x_t, 'shape', ()))} differs from the prepared x_src shape {tuple(shape)}"
+        )
     if not isinstance(t, torch.Tensor) or t.ndim != 1 or t.shape[0] != shape[0]:
         raise ValueError(f"t must be a [B={shape[0]}] integer tensor, got {tuple(getattr(t, 'shape', ()))}")
     if t.is_floating_point():
@@ -122,8 +128,15 @@ class ResidualBlock3D(nn.Module):
     -> SiLU -> conv2 -> + skip(x). ``x`` ``[B, C_in, ...]`` -> ``[B, C_out, ...]``; ``bev_emb`` and
     ``lidar_emb`` are at the block's resolution, ``t_emb`` ``[B, time_emb_dim]``."""
 
-    def __init__(self, in_channels: int, out_channels: int, time_emb_dim: int, bev_channels: int,
-                 lidar_channels: int, num_groups: int):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        time_emb_dim: int,
+        bev_channels: int,
+        lidar_channels: int,
+        num_groups: int,
+    ):
         super().__init__()
         self.norm1 = _group_norm(in_channels, num_groups)
         self.conv1 = nn.Conv3d(in_channels, out_channels, 3, padding=1)
@@ -167,8 +180,9 @@ class S2D2Denoiser(nn.Module):
         block = lambda cin, cout: ResidualBlock3D(cin, cout, temb, c0, cfg.lidar_out_channels, cfg.num_groups)  # noqa: E731
 
         # registration order = official state_dict order
-        self.lidar_encoder = build_lidar_encoder(cfg.sparse_backend, cfg.lidar_in_channels, cfg.lidar_channels,
-                                                 cfg.lidar_out_channels)
+        self.lidar_encoder = build_lidar_encoder(
+            cfg.sparse_backend, cfg.lidar_in_channels, cfg.lidar_channels, cfg.lidar_out_channels
+        )
         self.voxel_embed = nn.Conv3d(k, c0, 3, padding=1)
         self.bev_embed = nn.Conv3d(k, c0, 3, padding=1)
         self.ssc_embed = nn.Conv3d(k, c0, 3, padding=1)
@@ -188,7 +202,9 @@ class S2D2Denoiser(nn.Module):
         k = self.config.num_classes
         for name, value in (("x_t", x_t), ("x_src", x_src), ("lidar", lidar)):
             if not isinstance(value, torch.Tensor) or value.ndim != 5:
-                raise ValueError(f"{name} must be a [B, C, X, Y, Z] tensor, got shape {tuple(getattr(value, 'shape', ()))}")
+                raise ValueError(
+                    f"{name} must be a [B, C, X, Y, Z] tensor, got shape {tuple(getattr(value, 'shape', ()))}"
+                )
         b, _, nx, ny, nz = x_t.shape
         if x_t.shape[1] != k or x_src.shape[1] != k:
             raise ValueError(f"x_t and x_src need {k} class channels, got {x_t.shape[1]} and {x_src.shape[1]}")
@@ -242,7 +258,9 @@ class S2D2Denoiser(nn.Module):
 
     def embed(self, x_t: torch.Tensor, cond: StepConditioning, first: bool) -> torch.Tensor:
         """``voxel_embed(x_t) + ssc_embed(x_src)`` (the reference computes it the same way on every step)."""
-        return self.voxel_embed(x_t.contiguous(memory_format=self.activation_memory_format)) + self.ssc_embed(cond.x_src)
+        return self.voxel_embed(x_t.contiguous(memory_format=self.activation_memory_format)) + self.ssc_embed(
+            cond.x_src
+        )
 
     def block(self, name: str, level: int, h: torch.Tensor, temb: torch.Tensor, cond: StepConditioning) -> torch.Tensor:
         return getattr(self, name)(h, temb, cond.bev_embs[level], cond.lidar_embs[level])
@@ -265,8 +283,9 @@ class S2D2Denoiser(nn.Module):
             check_step_inputs(x_t, t, tuple(cond.x_src.shape))
         return unet_step(self, x_t, t, cond, first)
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor,
-                lidar: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor
+    ) -> torch.Tensor:
         if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
             self._check_inputs(x_t, t, x_src, bev, lidar)
         return unet_step(self, x_t, t, self.prepare(x_src, bev, lidar), False)

@@ -58,8 +58,10 @@ def groupnorm_channel_map(narrow: int, wide: int, narrow_groups: int, wide_group
         raise ValueError("channels must be divisible by their group counts")
     s_n, s_w = narrow // narrow_groups, wide // wide_groups
     if wide_groups % narrow_groups or s_w % s_n:
-        raise ValueError(f"GroupNorm {narrow_groups} x {s_n} cannot be widened to {wide_groups} x {s_w}: "
-                         "group counts and sizes must divide")
+        raise ValueError(
+            f"GroupNorm {narrow_groups} x {s_n} cannot be widened to {wide_groups} x {s_w}: "
+            "group counts and sizes must divide"
+        )
     ratio = wide_groups // narrow_groups
     if ratio > 1 and narrow_groups % 2:
         raise ValueError("widening the group count needs an even narrow group count (decoder concatenation)")
@@ -93,9 +95,13 @@ def _check_compatible(n: RefinerConfig, w: RefinerConfig) -> None:
 
 
 def _spaces(n: RefinerConfig, w: RefinerConfig) -> dict[str, _Space]:
-    spaces = {"K": _Space(torch.arange(n.num_classes), 1), "in": _Space(torch.arange(n.lidar_in_channels), 1),
-              "T": _uniform_map(n.time_emb_dim, w.time_emb_dim), "S": _sinusoid_map(n.base_channels, w.base_channels),
-              "LO": _uniform_map(n.lidar_out_channels, w.lidar_out_channels)}
+    spaces = {
+        "K": _Space(torch.arange(n.num_classes), 1),
+        "in": _Space(torch.arange(n.lidar_in_channels), 1),
+        "T": _uniform_map(n.time_emb_dim, w.time_emb_dim),
+        "S": _sinusoid_map(n.base_channels, w.base_channels),
+        "LO": _uniform_map(n.lidar_out_channels, w.lidar_out_channels),
+    }
     for i, (cn, cw) in enumerate(zip(n.lidar_channels, w.lidar_channels)):
         spaces[f"E{i}"] = _uniform_map(cn, cw)
     for i, (cn, cw) in enumerate(zip(n.level_channels, w.level_channels)):
@@ -115,19 +121,37 @@ def _layer_plan(cfg: RefinerConfig) -> list[tuple[str, str, str, str]]:
     plan = [("lidar_encoder.stem", "sparse", "in", "E0"), ("lidar_encoder.stem_bn", "norm", "E0", "E0")]
     for i in range(len(cfg.lidar_channels)):
         e = f"E{i}"
-        plan += [(f"lidar_encoder.level{i}.conv1", "sparse", e, e), (f"lidar_encoder.level{i}.bn1", "norm", e, e),
-                 (f"lidar_encoder.level{i}.conv2", "sparse", e, e), (f"lidar_encoder.level{i}.bn2", "norm", e, e)]
+        plan += [
+            (f"lidar_encoder.level{i}.conv1", "sparse", e, e),
+            (f"lidar_encoder.level{i}.bn1", "norm", e, e),
+            (f"lidar_encoder.level{i}.conv2", "sparse", e, e),
+            (f"lidar_encoder.level{i}.bn2", "norm", e, e),
+        ]
         if i < len(cfg.lidar_channels) - 1:
-            plan += [(f"lidar_encoder.down{i}", "sparse", e, f"E{i + 1}"),
-                     (f"lidar_encoder.down{i}_bn", "norm", f"E{i + 1}", f"E{i + 1}")]
+            plan += [
+                (f"lidar_encoder.down{i}", "sparse", e, f"E{i + 1}"),
+                (f"lidar_encoder.down{i}_bn", "norm", f"E{i + 1}", f"E{i + 1}"),
+            ]
         plan.append((f"lidar_encoder.proj{i}", "conv", e, "LO"))
-    plan += [("voxel_embed", "conv", "K", "L0"), ("bev_embed", "conv", "K", "L0"), ("ssc_embed", "conv", "K", "L0"),
-             ("time_mlp.0", "linear", "S", "T"), ("time_mlp.2", "linear", "T", "T")]
+    plan += [
+        ("voxel_embed", "conv", "K", "L0"),
+        ("bev_embed", "conv", "K", "L0"),
+        ("ssc_embed", "conv", "K", "L0"),
+        ("time_mlp.0", "linear", "S", "T"),
+        ("time_mlp.2", "linear", "T", "T"),
+    ]
 
     def block(name, a, b):
-        return [(f"{name}.norm1", "norm", a, a), (f"{name}.conv1", "conv", a, b), (f"{name}.bev_proj", "conv", "L0", b),
-                (f"{name}.lidar_proj", "conv", "LO", b), (f"{name}.norm2", "norm", b, b),
-                (f"{name}.time_fc", "film", "T", b), (f"{name}.conv2", "conv", b, b), (f"{name}.skip", "conv", a, b)]
+        return [
+            (f"{name}.norm1", "norm", a, a),
+            (f"{name}.conv1", "conv", a, b),
+            (f"{name}.bev_proj", "conv", "L0", b),
+            (f"{name}.lidar_proj", "conv", "LO", b),
+            (f"{name}.norm2", "norm", b, b),
+            (f"{name}.time_fc", "film", "T", b),
+            (f"{name}.conv2", "conv", b, b),
+            (f"{name}.skip", "conv", a, b),
+        ]
 
     last = f"L{levels - 1}"
     for i in range(levels):
@@ -188,8 +212,9 @@ def widen_denoiser(narrow: nn.Module, wide_config: RefinerConfig | dict | str = 
         if key not in new:
             raise RuntimeError(f"widening left {key} unset (the layer plan does not cover it)")
         if tuple(new[key].shape) != tuple(dst[key].shape):
-            raise RuntimeError(f"widening produced {key} of shape {tuple(new[key].shape)}, "
-                               f"expected {tuple(dst[key].shape)}")
+            raise RuntimeError(
+                f"widening produced {key} of shape {tuple(new[key].shape)}, expected {tuple(dst[key].shape)}"
+            )
     for key in src:
         if key not in new and not key.endswith(".skip.weight") and not key.endswith(".skip.bias"):
             raise RuntimeError(f"the narrow network's {key} has no place in the wide one")

@@ -6,6 +6,13 @@ from models.schedulers.multinomial import MultinomialScheduler, MultinomialStepO
 from models.schedulers.schedule import DiffusionSchedule, posterior_log, s2d2_posterior_log
 
 __all__ = [
-    "DiffusionSchedule", "s2d2_posterior_log", "posterior_log", "CorrectionScheduler", "CorrectionStepOutput",
-    "correction_timesteps", "MultinomialScheduler", "MultinomialStepOutput", "sample_categorical",
+    "DiffusionSchedule",
+    "s2d2_posterior_log",
+    "posterior_log",
+    "CorrectionScheduler",
+    "CorrectionStepOutput",
+    "correction_timesteps",
+    "MultinomialScheduler",
+    "MultinomialStepOutput",
+    "sample_categorical",
 ]

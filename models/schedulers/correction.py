@@ -50,8 +50,9 @@ class CorrectionScheduler:
         i = self.timesteps.index(t)
         return self.timesteps[i + 1] if i + 1 < len(self.timesteps) else None
 
-    def step(self, model_logits: torch.Tensor, t, sample: torch.Tensor, x_src: torch.Tensor,
-             temperature: float = 1.0) -> CorrectionStepOutput:
+    def step(
+        self, model_logits: torch.Tensor, t, sample: torch.Tensor, x_src: torch.Tensor, temperature: float = 1.0
+    ) -> CorrectionStepOutput:
         """``model_logits``, ``sample``, ``x_src``: ``[B, K, ...]`` float; ``t``: int (shared by the batch)."""
         if isinstance(t, torch.Tensor):
             values = t.flatten().unique().tolist()
@@ -63,8 +64,10 @@ class CorrectionScheduler:
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
         if model_logits.shape != sample.shape or sample.shape != x_src.shape:
-            raise ValueError(f"logits {tuple(model_logits.shape)}, sample {tuple(sample.shape)} and x_src "
-                             f"{tuple(x_src.shape)} must have the same shape")
+            raise ValueError(
+                f"logits {tuple(model_logits.shape)}, sample {tuple(sample.shape)} and x_src "
+                f"{tuple(x_src.shape)} must have the same shape"
+            )
         logits = model_logits if temperature == 1.0 else model_logits / temperature
         x0_hat = torch.softmax(logits, dim=1)
         if t_next is None:

@@ -49,8 +49,14 @@ class MultinomialScheduler:
         """Uniform ``[B, K, ...]`` float32 (the SGSC source)."""
         return torch.full(tuple(shape), 1.0 / shape[1], dtype=torch.float32, device=device)
 
-    def step(self, model_logits: torch.Tensor, t, sample: torch.Tensor, generator: torch.Generator | None = None,
-             temperature: float = 1.0) -> MultinomialStepOutput:
+    def step(
+        self,
+        model_logits: torch.Tensor,
+        t,
+        sample: torch.Tensor,
+        generator: torch.Generator | None = None,
+        temperature: float = 1.0,
+    ) -> MultinomialStepOutput:
         if not self.timesteps:
             raise RuntimeError("call set_timesteps() before step()")
         t = int(t)

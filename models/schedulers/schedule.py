@@ -28,8 +28,12 @@ class DiffusionSchedule:
         self.alpha_bars_prev = torch.cat([torch.ones(1, dtype=torch.float64), self.alpha_bars[:-1]])
 
     def to_dict(self) -> dict:
-        return {"type": "linear", "num_timesteps": self.num_timesteps,
-                "beta_start": self.beta_start, "beta_end": self.beta_end}
+        return {
+            "type": "linear",
+            "num_timesteps": self.num_timesteps,
+            "beta_start": self.beta_start,
+            "beta_end": self.beta_end,
+        }
 
     @classmethod
     def from_dict(cls, data: dict | None) -> "DiffusionSchedule":
@@ -66,8 +70,9 @@ def posterior_log(x_t: torch.Tensor, x_0: torch.Tensor, x_src: torch.Tensor, alp
     return unnormalised - torch.logsumexp(unnormalised, dim=1, keepdim=True)
 
 
-def s2d2_posterior_log(x_t: torch.Tensor, x_0: torch.Tensor, x_src: torch.Tensor, t,
-                       schedule: DiffusionSchedule) -> torch.Tensor:
+def s2d2_posterior_log(
+    x_t: torch.Tensor, x_0: torch.Tensor, x_src: torch.Tensor, t, schedule: DiffusionSchedule
+) -> torch.Tensor:
     """q(x_{t−1} | x_t, x_0, x_src) in log space (docs/method.md, "Discrete diffusion").
 
     ``x_t``, ``x_0``, ``x_src``: ``[B, K, ...]`` float probabilities along dim 1 (one-hot or soft; the

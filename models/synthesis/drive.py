@@ -92,8 +92,12 @@ def pose_directions(pose: Pose, config: HaloConfig, drive: DriveConfig) -> tuple
     return world, local
 
 
-def reach(occupancy: np.ndarray, pose: Pose, config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M),
-          drive: DriveConfig = DriveConfig()) -> tuple[np.ndarray, np.ndarray]:
+def reach(
+    occupancy: np.ndarray,
+    pose: Pose,
+    config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M),
+    drive: DriveConfig = DriveConfig(),
+) -> tuple[np.ndarray, np.ndarray]:
     """Cast the beams of one pose -> (reached, free) bool grids of ``occupancy``'s shape: every voxel a
     sample landed in, and those of them the beam passed through as empty space."""
     occupancy = np.asarray(occupancy)
@@ -112,13 +116,30 @@ def reach(occupancy: np.ndarray, pose: Pose, config: HaloConfig = HaloConfig(ego
     max_steps = int(round(config.max_range_m / config.step_m))
     reached = np.zeros(occupancy.size, dtype=bool)
     free = np.zeros(occupancy.size, dtype=bool)
-    _march(np.ascontiguousarray(occupancy).reshape(-1), nx, ny, nz, float(origin[0]), float(origin[1]),
-           float(origin[2]), dirs, max_steps, np.ascontiguousarray(blocked, dtype=np.int64), reached, free)
+    _march(
+        np.ascontiguousarray(occupancy).reshape(-1),
+        nx,
+        ny,
+        nz,
+        float(origin[0]),
+        float(origin[1]),
+        float(origin[2]),
+        dirs,
+        max_steps,
+        np.ascontiguousarray(blocked, dtype=np.int64),
+        reached,
+        free,
+    )
     return reached.reshape(occupancy.shape), free.reshape(occupancy.shape)
 
 
-def drive_poses(labels: np.ndarray, ego_y: np.ndarray, ground_z: np.ndarray,
-                drive: DriveConfig = DriveConfig(), frame_origin=SENSOR_VOXEL) -> list[Pose]:
+def drive_poses(
+    labels: np.ndarray,
+    ego_y: np.ndarray,
+    ground_z: np.ndarray,
+    drive: DriveConfig = DriveConfig(),
+    frame_origin=SENSOR_VOXEL,
+) -> list[Pose]:
     """The later poses of the drive along the ego lane (the frame's own pose not included).
 
     At distance d the sensor sits at x = d / 0.2 voxels, on the lane's centre line ``ego_y[x]``,
@@ -141,7 +162,7 @@ def drive_poses(labels: np.ndarray, ego_y: np.ndarray, ground_z: np.ndarray,
         yaw = float(np.arctan2(float(ego_y[hi] - ego_y[lo]), float(hi - lo)))
         x0, x1 = int(np.floor(x + bx0 / VOXEL_SIZE_M)), int(np.ceil(x + bx1 / VOXEL_SIZE_M))
         y0, y1 = int(np.floor(y + by0 / VOXEL_SIZE_M)), int(np.ceil(y + by1 / VOXEL_SIZE_M))
-        box = labels[max(x0, 0):max(x1, 0), max(y0, 0):max(y1, 0), : int(np.ceil(z)) + 1]
+        box = labels[max(x0, 0) : max(x1, 0), max(y0, 0) : max(y1, 0), : int(np.ceil(z)) + 1]
         if np.isin(box, (0,) + tuple(GROUND_CLASSES), invert=True).any():
             continue  # an object stands where the car would be: not driven here
         if not (0 <= y < ny and 0 <= z < nz):
@@ -161,9 +182,13 @@ class DriveMasks:
     poses: list[Pose]
 
 
-def drive_masks(occupancy: np.ndarray, observed: np.ndarray, poses: list[Pose],
-                config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M),
-                drive: DriveConfig = DriveConfig()) -> DriveMasks:
+def drive_masks(
+    occupancy: np.ndarray,
+    observed: np.ndarray,
+    poses: list[Pose],
+    config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M),
+    drive: DriveConfig = DriveConfig(),
+) -> DriveMasks:
     """The masks of a pair. ``occupancy``: the complete scene (bool); ``observed``: the frame's sweep
     (``.bin``); ``poses``: the frame's pose first (``revolution=False``), then the later poses."""
     if not poses or poses[0].revolution:

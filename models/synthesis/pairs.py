@@ -55,8 +55,13 @@ def scene_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(int(seed), spawn_key=(int(index),))
 
 
-def generate_sweep(seed: int, index: int = 0, *, scene_config: SceneConfig | None = None,
-                   halo_config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M)) -> tuple[np.ndarray, np.ndarray]:
+def generate_sweep(
+    seed: int,
+    index: int = 0,
+    *,
+    scene_config: SceneConfig | None = None,
+    halo_config: HaloConfig = HaloConfig(ego_box_m=KITTI_EGO_BOX_M),
+) -> tuple[np.ndarray, np.ndarray]:
     """(labels, sweep) of scene ``index`` of ``seed`` without the drive's masks: the same arrays as
     ``generate_pair(seed, index)``'s ``labels`` and ``occupancy`` (the drive draws no random numbers),
     at a third of the cost (for statistics over sweeps)."""

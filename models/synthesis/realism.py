@@ -36,7 +36,9 @@ def ring_index(grid_shape: tuple[int, int, int] = GRID_SHAPE, ring_width_m: floa
     return np.floor(dist / ring_width_m).astype(np.int64)
 
 
-def ring_profile(occupancy: np.ndarray, ring_width_m: float = RING_WIDTH_M, max_range_m: float = MAX_RANGE_M) -> np.ndarray:
+def ring_profile(
+    occupancy: np.ndarray, ring_width_m: float = RING_WIDTH_M, max_range_m: float = MAX_RANGE_M
+) -> np.ndarray:
     """bool [X, Y, Z] -> float64 [R]: occupied voxels per ring, R = max_range_m / ring_width_m."""
     occupancy = np.asarray(occupancy, dtype=bool)
     n_rings = int(round(max_range_m / ring_width_m))
@@ -104,13 +106,18 @@ class RealismReport:
         rings = []
         for r in range(self.real_mean.size):
             ratio = self.ratio[r]
-            rings.append({
-                "ring_m": [float(self.ring_edges_m[r]), float(self.ring_edges_m[r + 1])],
-                "real_mean": float(self.real_mean[r]), "real_min": float(self.real_min[r]),
-                "real_max": float(self.real_max[r]), "synthetic_mean": float(self.synthetic_mean[r]),
-                "synthetic_min": float(self.synthetic_min[r]), "synthetic_max": float(self.synthetic_max[r]),
-                "ratio": None if np.isnan(ratio) else float(ratio),
-            })
+            rings.append(
+                {
+                    "ring_m": [float(self.ring_edges_m[r]), float(self.ring_edges_m[r + 1])],
+                    "real_mean": float(self.real_mean[r]),
+                    "real_min": float(self.real_min[r]),
+                    "real_max": float(self.real_max[r]),
+                    "synthetic_mean": float(self.synthetic_mean[r]),
+                    "synthetic_min": float(self.synthetic_min[r]),
+                    "synthetic_max": float(self.synthetic_max[r]),
+                    "ratio": None if np.isnan(ratio) else float(ratio),
+                }
+            )
         return {
             "real_frames": self.real_keys,
             "synthetic_seed": self.synthetic_seed,
@@ -193,10 +200,17 @@ def compare(real_root: str | Path, scenes: int, seed: int, progress: bool = True
     n_rings = real_prof.shape[1]
     return RealismReport(
         ring_edges_m=np.arange(n_rings + 1) * RING_WIDTH_M,
-        real_mean=real_prof.mean(0), real_min=real_prof.min(0), real_max=real_prof.max(0),
-        synthetic_mean=syn_prof.mean(0), synthetic_min=syn_prof.min(0), synthetic_max=syn_prof.max(0),
-        real_fraction=real_frac, synthetic_fraction=np.asarray(syn_frac),
-        synthetic_scene_fraction=np.asarray(scene_frac), real_keys=[k for k, _ in real], synthetic_seed=seed,
+        real_mean=real_prof.mean(0),
+        real_min=real_prof.min(0),
+        real_max=real_prof.max(0),
+        synthetic_mean=syn_prof.mean(0),
+        synthetic_min=syn_prof.min(0),
+        synthetic_max=syn_prof.max(0),
+        real_fraction=real_frac,
+        synthetic_fraction=np.asarray(syn_frac),
+        synthetic_scene_fraction=np.asarray(scene_frac),
+        real_keys=[k for k, _ in real],
+        synthetic_seed=seed,
         synthetic_class_counts=class_counts,
     )
 
@@ -212,10 +226,20 @@ def plot(report: RealismReport, path: str | Path) -> None:
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
     ax.fill_between(centres, report.real_min, report.real_max, color="tab:blue", alpha=0.15, step="mid")
     ax.fill_between(centres, report.synthetic_min, report.synthetic_max, color="tab:orange", alpha=0.15, step="mid")
-    ax.step(centres, report.real_mean, where="mid", color="tab:blue",
-            label=f"real sweeps, mean of {len(report.real_keys)} (band: min–max)")
-    ax.step(centres, report.synthetic_mean, where="mid", color="tab:orange",
-            label=f"synthetic HALO sweeps, mean of {report.synthetic_fraction.size} (band: min–max)")
+    ax.step(
+        centres,
+        report.real_mean,
+        where="mid",
+        color="tab:blue",
+        label=f"real sweeps, mean of {len(report.real_keys)} (band: min–max)",
+    )
+    ax.step(
+        centres,
+        report.synthetic_mean,
+        where="mid",
+        color="tab:orange",
+        label=f"synthetic HALO sweeps, mean of {report.synthetic_fraction.size} (band: min–max)",
+    )
     ax.set_ylabel("occupied voxels per 2 m ring")
     ax.set_title(
         f"Sweep occupancy over range: real {100 * report.real_fraction.mean():.2f} % vs synthetic "

@@ -78,7 +78,9 @@ class _Canvas:
         xs, ys = np.nonzero(mask)
         z0 = self.base(xs)
         for dz in range(int(self.rise.max()) + 2):  # ground is at most two layers: replace what was there
-            self.labels[xs, ys, dz] = np.where(np.isin(self.labels[xs, ys, dz], GROUND_CLASSES), EMPTY, self.labels[xs, ys, dz])
+            self.labels[xs, ys, dz] = np.where(
+                np.isin(self.labels[xs, ys, dz], GROUND_CLASSES), EMPTY, self.labels[xs, ys, dz]
+            )
         for dz in range(height + 1):
             self.labels[xs, ys, z0 + dz] = cls
         self.top[xs, ys] = z0 + height
@@ -115,7 +117,10 @@ class _Canvas:
         if x0c >= x1c or y0c >= y1c or z0c >= z1c:
             return
         gx, gy, gz = np.meshgrid(
-            np.arange(x0c, x1c) + 0.5 - cx, np.arange(y0c, y1c) + 0.5 - cy, np.arange(z0c, z1c) + 0.5 - cz, indexing="ij"
+            np.arange(x0c, x1c) + 0.5 - cx,
+            np.arange(y0c, y1c) + 0.5 - cy,
+            np.arange(z0c, z1c) + 0.5 - cz,
+            indexing="ij",
         )
         inside = (gx / rx) ** 2 + (gy / ry) ** 2 + (gz / rz) ** 2 <= 1.0
         view = self.labels[x0c:x1c, y0c:y1c, z0c:z1c]
@@ -212,9 +217,9 @@ def _two_wheeler(length: int, height: int, width: int, cls: int, full: bool) -> 
                     t[x, mid, z] = cls
     t[r : length - r, mid, r : r + 2] = cls  # frame
     t[length - r - 1, :, height - 1] = cls  # handlebar
-    t[length - r - 1, mid, r : height] = cls  # stem
+    t[length - r - 1, mid, r:height] = cls  # stem
     t[r + 1 : r + 3, mid, height - 1] = cls  # saddle
-    t[r + 1, mid, r : height] = cls  # seat post
+    t[r + 1, mid, r:height] = cls  # seat post
     return t
 
 
@@ -318,15 +323,19 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
         off = 0
         parking_w = int(rng.integers(10, 14)) if rng.random() < cfg.parking_strip_prob else 0
         walk_w = int(rng.integers(*cfg.sidewalk_width))
+
         def band(a, b, edge=edge, side=side):  # bind this side (no late binding)
             lo = np.minimum(edge + side * a, edge + side * (b - 1))
             hi = np.maximum(edge + side * a, edge + side * (b - 1))
             return (yy >= lo[:, None]) & (yy <= hi[:, None])
+
         if parking_w:
             cv.ground(band(0, parking_w), PARKING)
             off = parking_w
         cv.ground(band(off, off + walk_w), SIDEWALK, height=1)
-        side_info[side] = dict(edge=edge, parking=(0, parking_w), walk=(off, off + walk_w), back=off + walk_w, band=band)
+        side_info[side] = dict(
+            edge=edge, parking=(0, parking_w), walk=(off, off + walk_w), back=off + walk_w, band=band
+        )
 
     cv.ground(road, ROAD)
 
@@ -363,7 +372,9 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
         for x0, x1 in _segments(rng, nx, 30, 90):
             if in_cross(x0, x1):
                 continue
-            kind = rng.choice(["building", "yard", "park", "lot", "plaza", "open"], p=[0.27, 0.25, 0.22, 0.05, 0.03, 0.18])
+            kind = rng.choice(
+                ["building", "yard", "park", "lot", "plaza", "open"], p=[0.27, 0.25, 0.22, 0.05, 0.03, 0.18]
+            )
             setback = int(rng.integers(0, 25))
             sl = slice(x0, x1)
             mask = np.zeros((nx, ny), bool)
@@ -380,7 +391,16 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
                     by = int(info["edge"][bx] + side * (back + rng.integers(3, 60)))
                     if 0 <= by < ny:
                         r = rng.uniform(3, 7)
-                        cv.ellipsoid(bx, by, cv.base(bx) + 1, r, r * rng.uniform(0.7, 1.3), rng.uniform(2, 4), VEGETATION, keep=0.85)
+                        cv.ellipsoid(
+                            bx,
+                            by,
+                            cv.base(bx) + 1,
+                            r,
+                            r * rng.uniform(0.7, 1.3),
+                            rng.uniform(2, 4),
+                            VEGETATION,
+                            keep=0.85,
+                        )
                 continue
             if kind == "lot":
                 cv.ground(mask, PARKING)
@@ -440,7 +460,16 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
                 by = int(info["edge"][bx] + side * (back + setback + rng.integers(6, 60)))
                 if 0 <= by < ny:
                     r = rng.uniform(4, 10)
-                    cv.ellipsoid(bx, by, cv.base(bx) + rng.uniform(1, 3), r, r * rng.uniform(0.7, 1.3), rng.uniform(3, 6), VEGETATION, keep=0.85)
+                    cv.ellipsoid(
+                        bx,
+                        by,
+                        cv.base(bx) + rng.uniform(1, 3),
+                        r,
+                        r * rng.uniform(0.7, 1.3),
+                        rng.uniform(3, 6),
+                        VEGETATION,
+                        keep=0.85,
+                    )
             if kind == "yard" and rng.random() < 0.35:  # a house behind the yard
                 hy = int(info["edge"][x0] + side * (back + setback + rng.integers(20, 40)))
                 hx0, hx1 = x0 + 3, x1 - 3
@@ -501,7 +530,9 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
     if rng.random() < 0.5:  # the car ahead in the ego lane
         tmpl = car_template(rng)
         x = int(rng.integers(35, 110))
-        cv.place(tmpl, x, int(centre[x] + sensor_offset + drift[x] * 0 - tmpl.shape[1] // 2), allowed_ground=DRIVABLE_CLASSES)
+        cv.place(
+            tmpl, x, int(centre[x] + sensor_offset + drift[x] * 0 - tmpl.shape[1] // 2), allowed_ground=DRIVABLE_CLASSES
+        )
     n_moving = int(rng.integers(0, 5))
     for _ in range(n_moving):
         r = rng.random()
@@ -566,7 +597,11 @@ def generate_street(rng: np.random.Generator, config: SceneConfig | None = None)
 def _tree(cv: _Canvas, x: int, y: int) -> None:
     rng = cv.rng
     nx, ny, nz = GRID_SHAPE
-    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0 or cv.ego_zone[max(x - 12, 0) : x + 14, max(y - 12, 0) : y + 14].any():
+    if (
+        not (0 <= x < nx and 0 <= y < ny)
+        or cv.top[x, y] < 0
+        or cv.ego_zone[max(x - 12, 0) : x + 14, max(y - 12, 0) : y + 14].any()
+    ):
         return
     z0 = int(cv.top[x, y]) + 1
     trunk_h = int(rng.integers(*cv.config.trunk_height))
@@ -576,13 +611,19 @@ def _tree(cv: _Canvas, x: int, y: int) -> None:
     cv.box(x, x + thick, y, y + thick, z0, z0 + trunk_h + 3, TRUNK)
     r = rng.uniform(6, 12)
     rz = rng.uniform(*cv.config.crown_half_height)
-    cv.ellipsoid(x + thick / 2, y + thick / 2, z0 + trunk_h + rz * 0.6, r, r * rng.uniform(0.8, 1.2), rz, VEGETATION, keep=0.88)
+    cv.ellipsoid(
+        x + thick / 2, y + thick / 2, z0 + trunk_h + rz * 0.6, r, r * rng.uniform(0.8, 1.2), rz, VEGETATION, keep=0.88
+    )
 
 
 def _pole(cv: _Canvas, x: int, y: int, sign: bool) -> None:
     rng = cv.rng
     nx, ny, nz = GRID_SHAPE
-    if not (0 <= x < nx and 0 <= y < ny) or cv.top[x, y] < 0 or cv.ego_zone[max(x - 3, 0) : x + 4, max(y - 3, 0) : y + 4].any():
+    if (
+        not (0 <= x < nx and 0 <= y < ny)
+        or cv.top[x, y] < 0
+        or cv.ego_zone[max(x - 3, 0) : x + 4, max(y - 3, 0) : y + 4].any()
+    ):
         return
     z0 = int(cv.top[x, y]) + 1
     h = int(rng.integers(14, 28))

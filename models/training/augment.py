@@ -39,7 +39,10 @@ def apply_to_sample(sample: dict[str, np.ndarray], element: int) -> dict[str, np
 
 
 def random_crop_xy(
-    sample: dict[str, np.ndarray], crop_xy: tuple[int, int], rng: np.random.Generator, *,
+    sample: dict[str, np.ndarray],
+    crop_xy: tuple[int, int],
+    rng: np.random.Generator,
+    *,
     around_occupied: bool = False,
 ) -> dict[str, np.ndarray]:
     """Crop every grid to the same random ``crop_xy`` window in x and y (z is kept whole).
@@ -47,11 +50,14 @@ def random_crop_xy(
     ``around_occupied``: centre the window on a random occupied voxel of ``sample["occupancy"]`` (the
     sweep), clamped to the grid, instead of a uniformly random window: most of a 256x256 scene is far
     from the sensor and holds no observation, so uniform crops waste most steps on empty space."""
-    shapes = {v.shape[-3:-1] if not (k == "bev" or k.endswith("_bev")) else v.shape[-2:]
-              for k, v in sample.items() if isinstance(v, np.ndarray)}
+    shapes = {
+        v.shape[-3:-1] if not (k == "bev" or k.endswith("_bev")) else v.shape[-2:]
+        for k, v in sample.items()
+        if isinstance(v, np.ndarray)
+    }
     if len(shapes) != 1:
         raise ValueError(f"grids of one sample disagree in x/y size: {sorted(shapes)}")
-    (size_x, size_y), = shapes
+    ((size_x, size_y),) = shapes
     cx, cy = crop_xy
     if cx > size_x or cy > size_y:
         raise ValueError(f"crop {crop_xy} is larger than the grid's x/y size {(size_x, size_y)}")
@@ -68,7 +74,7 @@ def random_crop_xy(
         if not isinstance(value, np.ndarray):
             out[key] = value
         elif key == "bev" or key.endswith("_bev"):
-            out[key] = np.ascontiguousarray(value[..., x0:x0 + cx, y0:y0 + cy])
+            out[key] = np.ascontiguousarray(value[..., x0 : x0 + cx, y0 : y0 + cy])
         else:
-            out[key] = np.ascontiguousarray(value[..., x0:x0 + cx, y0:y0 + cy, :])
+            out[key] = np.ascontiguousarray(value[..., x0 : x0 + cx, y0 : y0 + cy, :])
     return out

@@ -47,17 +47,17 @@ class DataSection:
 
 @dataclasses.dataclass
 class OptimSection:
-    optimizer: str = "adamw"          # adamw | adam
+    optimizer: str = "adamw"  # adamw | adam
     lr: float = 1e-4
     weight_decay: float = 0.01
     betas: list = dataclasses.field(default_factory=lambda: [0.9, 0.999])
-    lr_schedule: str = "cosine"       # cosine | exponential_epoch | constant
-    min_lr: float = 1e-6              # cosine floor
-    gamma: float = 0.98               # exponential_epoch: lr × gamma per epoch of the pool
+    lr_schedule: str = "cosine"  # cosine | exponential_epoch | constant
+    min_lr: float = 1e-6  # cosine floor
+    gamma: float = 0.98  # exponential_epoch: lr × gamma per epoch of the pool
     grad_clip: float | None = 1.0
     steps: int = 1000
-    batch_size: int = 4               # global batch (over all processes)
-    micro_batch: int = 1              # samples per forward (gradient accumulation inside a step)
+    batch_size: int = 4  # global batch (over all processes)
+    micro_batch: int = 1  # samples per forward (gradient accumulation inside a step)
     ema_decay: float = 0.9999
     time_limit_s: float | None = None  # stop (checkpointed, resumable) once this much wall time is spent
 
@@ -115,7 +115,9 @@ class TrainConfig:
             if key not in d:
                 raise ValueError(f"training config: missing required key {key!r}")
         return cls(
-            task=d["task"], name=d["name"], seed=int(d.get("seed", 42)),
+            task=d["task"],
+            name=d["name"],
+            seed=int(d.get("seed", 42)),
             model=_strict(ModelSection, d["model"], "model"),
             data=_strict(DataSection, d["data"], "data"),
             optim=_strict(OptimSection, d.get("optim"), "optim"),

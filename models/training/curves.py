@@ -34,10 +34,10 @@ def plot_curves(metrics_path: str | Path, png: str | Path, *, title: str | None 
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for k in keys:
         vals = np.array([r.get(k, np.nan) for r in recs], dtype=np.float64)
-        line, = ax.plot(steps, vals, alpha=0.25, lw=0.8)
+        (line,) = ax.plot(steps, vals, alpha=0.25, lw=0.8)
         if len(vals) >= smooth:
             kern = np.ones(smooth) / smooth
-            ax.plot(steps[smooth - 1:], np.convolve(vals, kern, mode="valid"), color=line.get_color(), lw=1.6, label=k)
+            ax.plot(steps[smooth - 1 :], np.convolve(vals, kern, mode="valid"), color=line.get_color(), lw=1.6, label=k)
         else:
             line.set_label(k)
     ax.set_xlabel("step")
@@ -49,8 +49,11 @@ def plot_curves(metrics_path: str | Path, png: str | Path, *, title: str | None 
         ax2.plot(steps, [r["lr"] for r in recs], color="grey", ls="--", lw=1, label="lr")
         ax2.set_ylabel("learning rate")
     elapsed = recs[-1].get("elapsed_s")
-    ax.set_title(title or f"{Path(metrics_path).parent.name}: {len(recs)} logged steps"
-                 + (f", {elapsed / 60:.0f} min" if elapsed else ""))
+    ax.set_title(
+        title
+        or f"{Path(metrics_path).parent.name}: {len(recs)} logged steps"
+        + (f", {elapsed / 60:.0f} min" if elapsed else "")
+    )
     ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     png = Path(png)

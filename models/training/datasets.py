@@ -61,8 +61,10 @@ def read_base_prediction(predictions_root: str | os.PathLike, frame: Frame) -> n
         if pred.max(initial=0) >= NUM_CLASSES:
             raise FormatError(f"{label_path}: a base prediction holds an ignored raw id")
         return pred
-    raise FileNotFoundError(f"no base prediction for {frame.key} under {predictions_root} "
-                            f"(looked for {npy_path} and {label_path}); run `gssc dump-base` first")
+    raise FileNotFoundError(
+        f"no base prediction for {frame.key} under {predictions_root} "
+        f"(looked for {npy_path} and {label_path}); run `gssc dump-base` first"
+    )
 
 
 @dataclasses.dataclass
@@ -99,17 +101,21 @@ class SSCFrames:
         require = ["occupancy"] + (["label", "invalid"] if need_labels else [])
         self.frames = list_frames(spec.root, spec.split, spec.sequences, require=require)
         # a slice of the sorted frames: e.g. the base on frames [0, 60), its refiner on [60, ...)
-        self.frames = self.frames[spec.first: None if spec.limit is None else spec.first + spec.limit]
+        self.frames = self.frames[spec.first : None if spec.limit is None else spec.first + spec.limit]
         if not self.frames:
             raise ValueError(f"no frames under {spec.root} (split {spec.split!r}, sequences {spec.sequences})")
         self.need_labels = need_labels
         if spec.base_predictions is not None:
-            missing = [f.key for f in self.frames
-                       if not any(p.exists() for p in base_prediction_paths(spec.base_predictions, f))]
+            missing = [
+                f.key
+                for f in self.frames
+                if not any(p.exists() for p in base_prediction_paths(spec.base_predictions, f))
+            ]
             if missing:
                 raise FileNotFoundError(
                     f"{len(missing)} frames of {spec.root} have no base prediction under "
-                    f"{spec.base_predictions} (first: {missing[:5]}); run `gssc dump-base` first")
+                    f"{spec.base_predictions} (first: {missing[:5]}); run `gssc dump-base` first"
+                )
 
     def __len__(self) -> int:
         return len(self.frames)

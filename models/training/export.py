@@ -31,19 +31,30 @@ def export_trained(trainer, directory: str | Path, *, completed: bool = True, me
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     schedule = trainer.task.schedule.to_dict() if trainer.task.schedule is not None else None
-    data_desc = [{k: v for k, v in s.items() if k in ("root", "split", "sequences", "first", "limit")}
-                 for s in cfg.data.sources]
-    notes = (f"trained by `gssc train {cfg.task}` ({cfg.name}): {trainer.step} of {cfg.optim.steps} steps, "
-             f"global batch {cfg.optim.batch_size}, {cfg.optim.optimizer} lr {cfg.optim.lr} "
-             f"({cfg.optim.lr_schedule}), EMA decay {cfg.optim.ema_decay}, seed {cfg.seed}, "
-             f"crop {cfg.data.crop_xy}, data {data_desc}."
-             + ("" if completed else " STOPPED EARLY at the time limit.")
-             + (f" {cfg.notes}" if cfg.notes else ""))
+    data_desc = [
+        {k: v for k, v in s.items() if k in ("root", "split", "sequences", "first", "limit")} for s in cfg.data.sources
+    ]
+    notes = (
+        f"trained by `gssc train {cfg.task}` ({cfg.name}): {trainer.step} of {cfg.optim.steps} steps, "
+        f"global batch {cfg.optim.batch_size}, {cfg.optim.optimizer} lr {cfg.optim.lr} "
+        f"({cfg.optim.lr_schedule}), EMA decay {cfg.optim.ema_decay}, seed {cfg.seed}, "
+        f"crop {cfg.data.crop_xy}, data {data_desc}."
+        + ("" if completed else " STOPPED EARLY at the time limit.")
+        + (f" {cfg.notes}" if cfg.notes else "")
+    )
     card = ModelCard(
-        name=cfg.name, kind=cfg.task, architecture=cfg.model.architecture, config=model_config_dict(model),
-        grid=list(GRID_SHAPE), num_classes=NUM_CLASSES, class_names=list(CLASS_NAMES), schedule=schedule,
-        metrics=dict(metrics or {}), parameter_count=sum(p.numel() for p in model.parameters()),
-        files={}, notes=notes,
+        name=cfg.name,
+        kind=cfg.task,
+        architecture=cfg.model.architecture,
+        config=model_config_dict(model),
+        grid=list(GRID_SHAPE),
+        num_classes=NUM_CLASSES,
+        class_names=list(CLASS_NAMES),
+        schedule=schedule,
+        metrics=dict(metrics or {}),
+        parameter_count=sum(p.numel() for p in model.parameters()),
+        files={},
+        notes=notes,
     )
     ema_state = trainer.ema.state_dict_for(model)
     if getattr(cfg.output, "deploy_weights", "ema") == "live":

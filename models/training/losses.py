@@ -22,17 +22,58 @@ import torch.nn.functional as F
 from models.semkitti import IGNORE_INDEX, NUM_CLASSES
 
 # Voxel counts per train id over the SemanticKITTI training set (docs/method.md, "Label map"), as LMSCNet uses them.
-LMSCNET_CLASS_COUNTS = np.array([
-    5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5, 2.83696e5,
-    2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7, 1.5719652e7,
-    1.58442623e8, 2.061623e6, 3.6970522e7, 1.151988e6, 3.34146e5,
-], dtype=np.float64)
+LMSCNET_CLASS_COUNTS = np.array(
+    [
+        5.41773033e9,
+        1.57835390e7,
+        1.25136e5,
+        1.18809e5,
+        6.46799e5,
+        8.21951e5,
+        2.62978e5,
+        2.83696e5,
+        2.0475e5,
+        6.16887030e7,
+        4.502961e6,
+        4.4883650e7,
+        2.269923e6,
+        5.6840218e7,
+        1.5719652e7,
+        1.58442623e8,
+        2.061623e6,
+        3.6970522e7,
+        1.151988e6,
+        3.34146e5,
+    ],
+    dtype=np.float64,
+)
 
 # Class frequency table of the S²D² class-balanced weights (docs/method.md, "Training objective"), train ids 0..19.
-S2D2_CLASS_FREQUENCIES = np.array([
-    .9501, .0053, .0001, .0001, .0001, .0005, .0005, .0001, .0001, .0109, .0010, .0108, .0001, .0037,
-    .0002, .0076, .0010, .0081, .0004, .0003,
-], dtype=np.float64)
+S2D2_CLASS_FREQUENCIES = np.array(
+    [
+        0.9501,
+        0.0053,
+        0.0001,
+        0.0001,
+        0.0001,
+        0.0005,
+        0.0005,
+        0.0001,
+        0.0001,
+        0.0109,
+        0.0010,
+        0.0108,
+        0.0001,
+        0.0037,
+        0.0002,
+        0.0076,
+        0.0010,
+        0.0081,
+        0.0004,
+        0.0003,
+    ],
+    dtype=np.float64,
+)
 
 SCALES = ("1_1", "1_2", "1_4", "1_8")
 
@@ -93,13 +134,14 @@ def downsample_labels(labels: torch.Tensor, factor: int, empty_ratio: float = 0.
     n_ignored = ignored.sum(dim=-1)
     n_empty = counts[..., 0]
     mode = counts[..., 1:].argmax(dim=-1) + 1
-    mostly_empty = (n_empty + n_ignored) > empty_ratio * factor ** 3
+    mostly_empty = (n_empty + n_ignored) > empty_ratio * factor**3
     empty_label = torch.where(n_empty > n_ignored, torch.zeros_like(mode), torch.full_like(mode, IGNORE_INDEX))
     return torch.where(mostly_empty, empty_label, mode)
 
 
-def lmscnet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor,
-                 class_weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def lmscnet_loss(
+    outputs: dict[str, torch.Tensor], labels: torch.Tensor, class_weights: torch.Tensor | None = None
+) -> dict[str, torch.Tensor]:
     """Mean of the weighted cross-entropies over the scales present in ``outputs``.
 
     ``outputs``: scale name ("1_1", "1_2", "1_4", "1_8") -> logits ``[B, 20, X/s, Y/s, Z/s]`` float32;
@@ -115,7 +157,7 @@ def lmscnet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor,
         target = downsample_labels(labels, int(scale.split("_")[1]))
         if logits.shape[2:] != target.shape[1:]:
             raise ValueError(f"scale {scale}: logits {tuple(logits.shape)} do not match target {tuple(target.shape)}")
-        per_sample = [_weighted_ce(logits[i:i + 1], target[i:i + 1], class_weights) for i in range(len(logits))]
+        per_sample = [_weighted_ce(logits[i : i + 1], target[i : i + 1], class_weights) for i in range(len(logits))]
         terms[f"ce_{scale}"] = torch.stack(per_sample).mean()
     if not terms:
         raise ValueError("lmscnet_loss got no outputs")
@@ -145,8 +187,9 @@ def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
     return jaccard
 
 
-def lovasz_softmax_flat(probs: torch.Tensor, labels: torch.Tensor,
-                        classes: tuple[int, ...] = tuple(range(1, NUM_CLASSES))) -> torch.Tensor:
+def lovasz_softmax_flat(
+    probs: torch.Tensor, labels: torch.Tensor, classes: tuple[int, ...] = tuple(range(1, NUM_CLASSES))
+) -> torch.Tensor:
     """Lovász-softmax over voxels. ``probs`` ``[P, C]`` float (softmax), ``labels`` ``[P]`` int64 (no
     ignore values). Averaged over the ``classes`` present in ``labels``; 0 when none is present.
     For one-hot ``probs`` it equals the mean over those classes of 1 − IoU_c."""
@@ -203,8 +246,9 @@ def one_hot_grid(labels: torch.Tensor, num_classes: int = NUM_CLASSES) -> torch.
     return F.one_hot(labels, num_classes).permute(0, 4, 1, 2, 3).to(torch.float32)
 
 
-def draw_training_state(x0: torch.Tensor, src: torch.Tensor, alpha_bar: torch.Tensor,
-                        generator: torch.Generator) -> torch.Tensor:
+def draw_training_state(
+    x0: torch.Tensor, src: torch.Tensor, alpha_bar: torch.Tensor, generator: torch.Generator
+) -> torch.Tensor:
     """The hard categorical draw (docs/method.md, "Discrete diffusion") from x_t = ᾱ_t·x_0 + (1 − ᾱ_t)·x_src.
 
     ``x0``, ``src`` ``[B, C, X, Y, Z]`` float32 probabilities (one-hot or uniform), ``alpha_bar``
@@ -247,21 +291,25 @@ def diffusion_objective(
 
     cfg = config or DiffusionLossConfig()
     if class_weights is None:
-        class_weights = class_balanced_weights(beta=cfg.cb_beta, total=cfg.cb_total, cap=cfg.cb_cap,
-                                               empty_weight=cfg.cb_empty_weight)
+        class_weights = class_balanced_weights(
+            beta=cfg.cb_beta, total=cfg.cb_total, cap=cfg.cb_cap, empty_weight=cfg.cb_empty_weight
+        )
     class_weights = class_weights.to(logits.device)
     if logits.shape != x_t.shape or logits.shape != x_src.shape:
-        raise ValueError(f"logits {tuple(logits.shape)}, x_t {tuple(x_t.shape)} and x_src "
-                         f"{tuple(x_src.shape)} must have the same shape")
+        raise ValueError(
+            f"logits {tuple(logits.shape)}, x_t {tuple(x_t.shape)} and x_src "
+            f"{tuple(x_src.shape)} must have the same shape"
+        )
     if labels.shape != logits.shape[:1] + logits.shape[2:] or observed.shape != labels.shape:
-        raise ValueError(f"labels {tuple(labels.shape)} / observed {tuple(observed.shape)} do not match "
-                         f"logits {tuple(logits.shape)}")
+        raise ValueError(
+            f"labels {tuple(labels.shape)} / observed {tuple(observed.shape)} do not match logits {tuple(logits.shape)}"
+        )
     num_steps = int(schedule.num_timesteps)
     terms = {"kl": [], "lovasz_all": [], "lovasz_occupied": [], "ce": []}
     totals = []
     for i in range(logits.shape[0]):
-        lg, xt, src, ti = logits[i:i + 1], x_t[i:i + 1], x_src[i:i + 1], t[i:i + 1]
-        lab = labels[i:i + 1]
+        lg, xt, src, ti = logits[i : i + 1], x_t[i : i + 1], x_src[i : i + 1], t[i : i + 1]
+        lab = labels[i : i + 1]
         valid = lab != IGNORE_INDEX
         safe = torch.where(valid, lab, torch.zeros_like(lab))
         # the posterior needs some x_0 at ignored voxels; the source stands in (their weight is 0)
@@ -274,7 +322,7 @@ def diffusion_objective(
         weight = (1.0 - p_gt).pow(cfg.focal_gamma) * class_weights[safe]
         occupied = valid & (lab > 0)
         weight = weight * torch.where(occupied, cfg.occupied_weight, 1.0)
-        weight = weight * torch.where(observed[i:i + 1], cfg.observed_weight, 1.0)
+        weight = weight * torch.where(observed[i : i + 1], cfg.observed_weight, 1.0)
         n_valid = valid.sum()
         if int(n_valid) == 0:
             zero = lg.sum() * 0.0
@@ -291,8 +339,12 @@ def diffusion_objective(
         lov_occ = lovasz_softmax_flat(flat_p[flat_occ], flat_l[flat_occ])
         ce = F.cross_entropy(lg, lab, ignore_index=IGNORE_INDEX)
         ce_scale = (1.0 - ti.to(torch.float32) / num_steps) + 1.0
-        total = (kl_term + cfg.lovasz_all_weight * lov_all + cfg.lovasz_occupied_weight * lov_occ
-                 + cfg.ce_weight * ce * ce_scale[0])
+        total = (
+            kl_term
+            + cfg.lovasz_all_weight * lov_all
+            + cfg.lovasz_occupied_weight * lov_occ
+            + cfg.ce_weight * ce * ce_scale[0]
+        )
         for k, v in zip(terms, (kl_term, lov_all, lov_occ, ce)):
             terms[k].append(v)
         totals.append(total)

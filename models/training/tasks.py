@@ -40,6 +40,7 @@ def build_model(architecture: str, config: dict) -> nn.Module:
     """Build ``architecture`` from the registry (importing the packages that register it)."""
     import models.bases  # noqa: F401  (registers the bases)
     import models.refiner  # noqa: F401  (registers "s2d2")
+
     if architecture == "sgsc" and "sgsc" not in ARCHITECTURES:
         # SGSC shares the denoiser architecture (same network, separate weights: docs/method.md, "SGSC")
         architecture = "s2d2"
@@ -104,8 +105,11 @@ class DiffusionTask:
         self.config = DiffusionLossConfig.from_dict(loss_config)
         self.schedule = DiffusionSchedule.from_dict(schedule_config)
         self.class_weights = class_balanced_weights(
-            beta=self.config.cb_beta, total=self.config.cb_total, cap=self.config.cb_cap,
-            empty_weight=self.config.cb_empty_weight)
+            beta=self.config.cb_beta,
+            total=self.config.cb_total,
+            cap=self.config.cb_cap,
+            empty_weight=self.config.cb_empty_weight,
+        )
         self._warned_gt_bev = False
 
     def inputs(self, batch: dict, positions: list[int], seed: int):
@@ -139,16 +143,16 @@ class DiffusionTask:
             if self.config.t_final_fraction > 0.0 and float(torch.rand((), generator=g)) < self.config.t_final_fraction:
                 t = int(self.schedule.num_timesteps) - 1
             ts.append(t)
-            a = alpha_bars[t:t + 1].to(torch.float32)
-            states.append(draw_training_state(x0[i:i + 1], x_src[i:i + 1], a, g))
-        return (torch.cat(states), torch.tensor(ts, dtype=torch.int64), x_src, bev, lidar, labels,
-                occupancy.bool())
+            a = alpha_bars[t : t + 1].to(torch.float32)
+            states.append(draw_training_state(x0[i : i + 1], x_src[i : i + 1], a, g))
+        return (torch.cat(states), torch.tensor(ts, dtype=torch.int64), x_src, bev, lidar, labels, occupancy.bool())
 
     def loss(self, model: nn.Module, batch: dict, positions: list[int], seed: int) -> dict[str, torch.Tensor]:
         x_t, t, x_src, bev, lidar, labels, observed = self.inputs(batch, positions, seed)
         logits = model(x_t, t, x_src, bev, lidar)
-        return diffusion_objective(logits, x_t, labels, x_src, t, observed, self.schedule, self.config,
-                                   self.class_weights)
+        return diffusion_objective(
+            logits, x_t, labels, x_src, t, observed, self.schedule, self.config, self.class_weights
+        )
 
 
 def make_task(kind: str, loss_config: dict, schedule_config: dict):

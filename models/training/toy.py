@@ -29,8 +29,8 @@ def write_toy_root(root: str | Path, frames: int = 2, seed: int = 0, sequence: s
         for _ in range(40):
             x, y = rng.integers(0, 250, size=2)
             c = int(rng.integers(1, 20))
-            labels[x:x + 4, y:y + 4, 3:6] = c
-            base[x:x + 4, y:y + 4, 3:6] = c if rng.random() < 0.7 else 0
+            labels[x : x + 4, y : y + 4, 3:6] = c
+            base[x : x + 4, y : y + 4, 3:6] = c if rng.random() < 0.7 else 0
         fid = f"{i:06d}"
         write_labels(vdir / f"{fid}.label", train_to_raw(labels))
         write_bits(vdir / f"{fid}.bin", (labels > 0) & (rng.random(GRID_SHAPE) < 0.5))

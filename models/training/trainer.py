@@ -74,8 +74,10 @@ def _init_weights(model: nn.Module, path: Path) -> None:
     missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
     bad = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
     if missing or unexpected or bad:
-        raise ValueError(f"model.init_from: {file} does not fit this model (missing {missing[:5]}, "
-                         f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]})")
+        raise ValueError(
+            f"model.init_from: {file} does not fit this model (missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]})"
+        )
     model.load_state_dict(state)
     log.info("initialised from %s", file)
 
@@ -96,16 +98,23 @@ class Trainer:
             raise ValueError(f"global batch {config.optim.batch_size} is not divisible by {self.world} processes")
         self.local_batch = config.optim.batch_size // self.world
         if self.local_batch % config.optim.micro_batch:
-            raise ValueError(f"local batch {self.local_batch} is not divisible by micro_batch {config.optim.micro_batch}")
+            raise ValueError(
+                f"local batch {self.local_batch} is not divisible by micro_batch {config.optim.micro_batch}"
+            )
         torch.manual_seed(config.seed)
         self.task = make_task(config.task, config.loss, vars(config.schedule))
         sources = [SourceSpec.from_dict(s) for s in config.data.sources]
         if self.task.needs_base_predictions and any(s.base_predictions is None for s in sources):
             raise ValueError("refiner training needs base_predictions on every data source (run `gssc dump-base`)")
         self.pool = TrainingPool(
-            sources, seed=config.seed, crop_xy=tuple(config.data.crop_xy) if config.data.crop_xy else None,
-            flips=config.data.flips, rot90=config.data.rot90, weighted=config.data.weighted,
-            crop_around_occupied=config.data.crop_around_occupied)
+            sources,
+            seed=config.seed,
+            crop_xy=tuple(config.data.crop_xy) if config.data.crop_xy else None,
+            flips=config.data.flips,
+            rot90=config.data.rot90,
+            weighted=config.data.weighted,
+            crop_around_occupied=config.data.crop_around_occupied,
+        )
         self.model = build_model(config.model.architecture, config.model.config)
         if config.model.channels_last:
             if not hasattr(self.model, "use_channels_last"):
@@ -130,8 +139,11 @@ class Trainer:
 
     def state_dict(self) -> dict:
         return {
-            "step": self.step, "model": self.model.state_dict(), "ema": self.ema.state_dict(),
-            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
             "config": json.dumps(self.cfg.to_dict()),
         }
 
@@ -148,8 +160,10 @@ class Trainer:
         saved = json.loads(state["config"])
         for key in ("task", "model"):
             if saved[key] != self.cfg.to_dict()[key]:
-                raise ValueError(f"{path}: cannot resume, the saved run's {key} differs from this config "
-                                 f"({saved[key]} vs {self.cfg.to_dict()[key]})")
+                raise ValueError(
+                    f"{path}: cannot resume, the saved run's {key} differs from this config "
+                    f"({saved[key]} vs {self.cfg.to_dict()[key]})"
+                )
         self.model.load_state_dict(state["model"])
         self.ema.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -169,7 +183,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         positions = self.positions(self.step)
         micro = self.cfg.optim.micro_batch
-        chunks = [positions[i:i + micro] for i in range(0, len(positions), micro)]
+        chunks = [positions[i : i + micro] for i in range(0, len(positions), micro)]
         sums: dict[str, float] = {}
         for k, chunk in enumerate(chunks):
             batch = self.pool.batch(chunk)
@@ -207,8 +221,13 @@ class Trainer:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             (self.out_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
         start_time = time.time()
-        bar = tqdm(total=cfg.optim.steps, initial=self.step, desc=f"train {cfg.task} {cfg.name}",
-                   disable=not self.show_progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=cfg.optim.steps,
+            initial=self.step,
+            desc=f"train {cfg.task} {cfg.name}",
+            disable=not self.show_progress,
+            dynamic_ncols=True,
+        )
         stopped_early = False
         with (self.out_dir / METRICS_FILE).open("a") if self.rank == 0 else _nullcontext() as metrics:
             while self.step < cfg.optim.steps:
@@ -218,8 +237,13 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}")
                 if self.rank == 0 and (self.step % cfg.output.log_every == 0 or self.step == cfg.optim.steps):
-                    record = {"step": self.step, **values, "step_s": step_s,
-                              "elapsed_s": time.time() - start_time, "world_size": self.world}
+                    record = {
+                        "step": self.step,
+                        **values,
+                        "step_s": step_s,
+                        "elapsed_s": time.time() - start_time,
+                        "world_size": self.world,
+                    }
                     metrics.write(json.dumps(record) + "\n")
                     metrics.flush()
                 if self.step % cfg.output.checkpoint_every == 0 and self.rank == 0:
@@ -236,8 +260,13 @@ class Trainer:
         if self.distributed:
             dist.barrier()
         if stopped_early:
-            log.warning("time limit %.0f s reached at step %d of %d: state saved, run `gssc train` again to "
-                        "resume; exporting the partial model", cfg.optim.time_limit_s, self.step, cfg.optim.steps)
+            log.warning(
+                "time limit %.0f s reached at step %d of %d: state saved, run `gssc train` again to "
+                "resume; exporting the partial model",
+                cfg.optim.time_limit_s,
+                self.step,
+                cfg.optim.steps,
+            )
         if self.rank != 0 or not export:
             return None
         from models.training.export import export_trained

@@ -78,8 +78,12 @@ def require_page_token(request: Request, state: State) -> None:
     the bearer header, or the ``token`` query parameter (a link a browser can open), or the
     ``gssc_token`` cookie that :func:`remember_token` sets after a query-parameter visit."""
     presented = _bearer(request) or request.query_params.get(TOKEN_QUERY) or request.cookies.get(TOKEN_COOKIE)
-    _check_token(presented, state, "missing bearer token: send 'Authorization: Bearer <token>', or open "
-                 f"{request.url.path}?{TOKEN_QUERY}=<token> in a browser")
+    _check_token(
+        presented,
+        state,
+        "missing bearer token: send 'Authorization: Bearer <token>', or open "
+        f"{request.url.path}?{TOKEN_QUERY}=<token> in a browser",
+    )
 
 
 def remember_token(request: Request, response: Response) -> Response:
@@ -87,8 +91,9 @@ def remember_token(request: Request, response: Response) -> Response:
     SameSite=Strict cookie so the page's own requests (scripts, the OpenAPI document) carry it."""
     token = request.query_params.get(TOKEN_QUERY)
     if token and request.app.state.service.settings.api_token is not None:
-        response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict", path="/",
-                            secure=request.url.scheme == "https")
+        response.set_cookie(
+            TOKEN_COOKIE, token, httponly=True, samesite="strict", path="/", secure=request.url.scheme == "https"
+        )
     return response
 
 
@@ -106,7 +111,8 @@ def refuse_simple_content_types(accepted: str):
         if media in SIMPLE_CONTENT_TYPES:
             raise UnsupportedMediaType(
                 f"Content-Type {media} is not accepted on {request.url.path} (a browser may send it from any "
-                f"web page without asking); send {accepted}")
+                f"web page without asking); send {accepted}"
+            )
 
     return Depends(check)
 
@@ -173,8 +179,9 @@ async def read_body(request: Request, state: ServiceState) -> tuple[bytes, float
             chunks.append(chunk)
     except ClientDisconnect:  # closed mid-body: a client event (499), not a server error
         raise ClientGone(f"the client disconnected after {size:,} bytes of the body") from None
-    body = decode_content(b"".join(chunks), request.headers.get("content-encoding"),
-                          state.settings.max_decompressed_bytes)
+    body = decode_content(
+        b"".join(chunks), request.headers.get("content-encoding"), state.settings.max_decompressed_bytes
+    )
     return body, time.monotonic() - started
 
 
@@ -191,12 +198,16 @@ async def _next_chunk(stream, state: ServiceState, stall_s: float, size: int) ->
     try:
         while True:
             if state.draining:
-                raise NotReady(f"the service is shutting down: the request body was still uploading "
-                               f"({size:,} bytes so far); retry (another replica)")
+                raise NotReady(
+                    f"the service is shutting down: the request body was still uploading "
+                    f"({size:,} bytes so far); retry (another replica)"
+                )
             left = stalled_at - time.monotonic()
             if left <= 0:
-                raise RequestTimeout(f"the request body stalled: no bytes for {stall_s:g} s after {size:,} bytes "
-                                     "(setting body_read_timeout_s)")
+                raise RequestTimeout(
+                    f"the request body stalled: no bytes for {stall_s:g} s after {size:,} bytes "
+                    "(setting body_read_timeout_s)"
+                )
             done, _ = await asyncio.wait({pending}, timeout=min(DRAIN_POLL_S, left))
             if done:
                 try:
@@ -234,8 +245,10 @@ def json_array(array: np.ndarray) -> RawJSON:
     """A flat JSON list of ``array``'s numbers, the same text ``json.dumps(array.tolist())`` gives
     (compact), encoded :data:`JSON_ARRAY_CHUNK` elements at a time."""
     flat = array.reshape(-1)
-    parts = [json.dumps(flat[i:i + JSON_ARRAY_CHUNK].tolist(), allow_nan=False, separators=(",", ":"))[1:-1].encode()
-             for i in range(0, flat.size, JSON_ARRAY_CHUNK)]
+    parts = [
+        json.dumps(flat[i : i + JSON_ARRAY_CHUNK].tolist(), allow_nan=False, separators=(",", ":"))[1:-1].encode()
+        for i in range(0, flat.size, JSON_ARRAY_CHUNK)
+    ]
     return RawJSON(b"[" + b",".join(parts) + b"]")
 
 
@@ -251,8 +264,9 @@ def json_bytes(content: Any) -> bytes:
         raws.append(value.text)
         return f"{token}{len(raws) - 1}"
 
-    text = json.dumps(content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":"),
-                      default=placeholder).encode("utf-8")
+    text = json.dumps(
+        content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":"), default=placeholder
+    ).encode("utf-8")
     if not raws:
         return text
     pieces = text.split(f'"{token}'.encode())

@@ -19,11 +19,15 @@ def _ready(state) -> JSONResponse:
     if state.shutting_down:
         return JSONResponse({"ready": False, "error": "the service is shutting down"}, status_code=503)
     if state.load_error is not None:
-        return JSONResponse({"ready": False, "error": f"the model repository failed to load: {state.load_error}"},
-                            status_code=503)
+        return JSONResponse(
+            {"ready": False, "error": f"the model repository failed to load: {state.load_error}"}, status_code=503
+        )
     if not state.ready:
-        return JSONResponse({"ready": False, "error": "the models are still loading and warming up"},
-                            status_code=503, headers={"Retry-After": "1"})
+        return JSONResponse(
+            {"ready": False, "error": "the models are still loading and warming up"},
+            status_code=503,
+            headers={"Retry-After": "1"},
+        )
     return JSONResponse({"ready": True})
 
 

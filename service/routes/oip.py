@@ -48,15 +48,28 @@ _INFER_BODY = refuse_simple_content_types(f"application/json, or application/oct
 SERVER_NAME = "gssc-serve"
 MODEL_VERSION = "1"
 DATATYPES: dict[str, np.dtype] = {
-    "BOOL": np.dtype(bool), "UINT8": np.dtype("u1"), "UINT16": np.dtype("<u2"), "UINT32": np.dtype("<u4"),
-    "UINT64": np.dtype("<u8"), "INT8": np.dtype("i1"), "INT16": np.dtype("<i2"), "INT32": np.dtype("<i4"),
-    "INT64": np.dtype("<i8"), "FP16": np.dtype("<f2"), "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"),
+    "BOOL": np.dtype(bool),
+    "UINT8": np.dtype("u1"),
+    "UINT16": np.dtype("<u2"),
+    "UINT32": np.dtype("<u4"),
+    "UINT64": np.dtype("<u8"),
+    "INT8": np.dtype("i1"),
+    "INT16": np.dtype("<i2"),
+    "INT32": np.dtype("<i4"),
+    "INT64": np.dtype("<i8"),
+    "FP16": np.dtype("<f2"),
+    "FP32": np.dtype("<f4"),
+    "FP64": np.dtype("<f8"),
 }
 INPUT_NAMES = ("occupancy", "scan", "base_labels")
 _REQUEST_PARAMETERS = {"base", "steps", "tta", "bev", "encoding", "binary_data_output", "timeout"}
 _PARAMETER_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
-    "base": ((str,), "a string"), "steps": ((int,), "an integer"), "tta": ((str,), "a string"),
-    "bev": ((str,), "a string"), "encoding": ((str,), "a string"), "binary_data_output": ((bool,), "true or false"),
+    "base": ((str,), "a string"),
+    "steps": ((int,), "an integer"),
+    "tta": ((str,), "a string"),
+    "bev": ((str,), "a string"),
+    "encoding": ((str,), "a string"),
+    "binary_data_output": ((bool,), "true or false"),
     "timeout": ((int, float), "a number"),
 }
 MAX_DIMS = 8  # the inputs are at most [B, X, Y, Z]
@@ -66,6 +79,7 @@ MAX_DIM = 2**31 - 1
 def _server_version() -> str:
     try:
         from importlib.metadata import version
+
         return version("gssc-serve")
     except Exception:  # not installed as a distribution (source checkout)
         return "0.0.0"
@@ -115,8 +129,9 @@ def _triton_json(value, key: str = ""):
 
 
 @router.get("/models/{name}/config", summary="Model configuration (the Triton model configuration, JSON)")
-@router.get("/models/{name}/versions/{version}/config", summary="Model configuration (versioned)",
-            include_in_schema=False)
+@router.get(
+    "/models/{name}/versions/{version}/config", summary="Model configuration (versioned)", include_in_schema=False
+)
 async def model_config(name: str, state: State, version: str | None = None) -> dict:
     """What ``tritonclient.http``'s ``get_model_config`` reads: the same ``ModelConfig`` the gRPC
     ``ModelConfig`` RPC answers (``service.grpc_server.model_config``), as Triton writes it in JSON."""
@@ -158,12 +173,18 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
     name, shape, datatype = spec.get("name"), spec.get("shape"), spec.get("datatype")
     if not isinstance(name, str):
         raise BadInput("an input has no name (a string)")
-    if (not isinstance(shape, list) or len(shape) > MAX_DIMS
-            or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DIM for d in shape)):
-        raise BadInput(f"input {name!r}: shape must be a list of at most {MAX_DIMS} integers in 0..{MAX_DIM}, "
-                       f"got {_short(shape)}")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_DIMS
+        or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DIM for d in shape)
+    ):
+        raise BadInput(
+            f"input {name!r}: shape must be a list of at most {MAX_DIMS} integers in 0..{MAX_DIM}, got {_short(shape)}"
+        )
     if not isinstance(datatype, str) or datatype not in DATATYPES:
-        raise BadInput(f"input {name!r}: unsupported datatype {_short(datatype)} (a string); known: {', '.join(DATATYPES)}")
+        raise BadInput(
+            f"input {name!r}: unsupported datatype {_short(datatype)} (a string); known: {', '.join(DATATYPES)}"
+        )
     dtype = DATATYPES[datatype]
     count = math.prod(shape)
     parameters = spec.get("parameters") or {}
@@ -174,12 +195,16 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
         if not isinstance(size, int) or isinstance(size, bool) or size < 0:
             raise BadInput(f"input {name!r}: binary_data_size must be a non-negative integer")
         if offset + size > len(binary):
-            raise BadInput(f"input {name!r}: binary data truncated: needs {size} bytes at offset {offset}, "
-                           f"the body holds {len(binary) - offset}")
+            raise BadInput(
+                f"input {name!r}: binary data truncated: needs {size} bytes at offset {offset}, "
+                f"the body holds {len(binary) - offset}"
+            )
         if size != count * dtype.itemsize:
-            raise BadInput(f"input {name!r}: binary_data_size {size} does not match shape {shape} of {datatype} "
-                           f"({count * dtype.itemsize} bytes)")
-        array = _reshape(name, np.frombuffer(binary[offset:offset + size], dtype=dtype), shape)
+            raise BadInput(
+                f"input {name!r}: binary_data_size {size} does not match shape {shape} of {datatype} "
+                f"({count * dtype.itemsize} bytes)"
+            )
+        array = _reshape(name, np.frombuffer(binary[offset : offset + size], dtype=dtype), shape)
         return name, array, offset + size
     if "data" not in spec:
         raise BadInput(f"input {name!r}: no data (JSON 'data' or binary_data_size)")
@@ -189,8 +214,10 @@ def _tensor(spec: Any, binary: bytes, offset: int) -> tuple[str, np.ndarray, int
     except ValueError:
         raise BadInput(f"input {name!r}: data is a ragged list") from None
     if array.dtype.kind not in "biuf" or array.size != count:
-        raise BadInput(f"input {name!r}: data must hold {count} numbers for shape {shape}, got {array.size} "
-                       f"values of kind {array.dtype.kind!r}")
+        raise BadInput(
+            f"input {name!r}: data must hold {count} numbers for shape {shape}, got {array.size} "
+            f"values of kind {array.dtype.kind!r}"
+        )
     if dtype.kind in "ui" and array.dtype.kind == "f" and array.size:  # [] parses as float64: no numbers at all
         raise BadInput(f"input {name!r}: {datatype} data holds non-integer numbers")
     if dtype.kind in "ui" and array.size and (array.min() < np.iinfo(dtype).min or array.max() > np.iinfo(dtype).max):
@@ -217,7 +244,9 @@ def _frames(name: str, array: np.ndarray, per_frame: tuple[int, ...], what: str)
     if array.ndim >= 1 and array.shape[0] == 0:
         raise BadInput(f"input {name!r}: shape {list(array.shape)} is a batch of 0 frames; B must be at least 1")
     if array.ndim < 1 or array.size != array.shape[0] * size:
-        raise BadInput(f"input {name!r}: shape {list(array.shape)} is not [B, {', '.join(map(str, per_frame))}] ({what})")
+        raise BadInput(
+            f"input {name!r}: shape {list(array.shape)} is not [B, {', '.join(map(str, per_frame))}] ({what})"
+        )
     return [array[b].reshape(-1) for b in range(array.shape[0])]
 
 
@@ -228,8 +257,11 @@ def _decode_inputs(state, inputs: dict[str, tuple[str, np.ndarray]]) -> list[Dec
         datatype, array = inputs["scan"]
         if datatype != "FP32":
             raise BadInput(f"input 'scan' must be FP32 (x, y, z, remission), got {datatype}")
-        points = array.reshape(-1, 4) if array.ndim in (2, 3) and array.shape[-1] == 4 and (
-            array.ndim == 2 or array.shape[0] == 1) else None
+        points = (
+            array.reshape(-1, 4)
+            if array.ndim in (2, 3) and array.shape[-1] == 4 and (array.ndim == 2 or array.shape[0] == 1)
+            else None
+        )
         if points is None:
             raise BadInput(f"input 'scan': shape {list(array.shape)} is not [N, 4] or [1, N, 4]")
         points = codecs.decode_scan_points(np.ascontiguousarray(points).tobytes(), state.settings.max_scan_points)
@@ -252,8 +284,12 @@ def _decode_inputs(state, inputs: dict[str, tuple[str, np.ndarray]]) -> list[Dec
         if datatype not in dtypes:
             raise BadInput(f"input 'base_labels' must be UINT8 (train ids) or UINT16 (raw ids), got {datatype}")
         chunks = _frames("base_labels", array, grid.shape, "voxel labels")
-        labels = [codecs.decode_base_labels(np.ascontiguousarray(c).astype(DATATYPES[datatype]).tobytes(), grid,
-                                            dtypes[datatype]) for c in chunks]
+        labels = [
+            codecs.decode_base_labels(
+                np.ascontiguousarray(c).astype(DATATYPES[datatype]).tobytes(), grid, dtypes[datatype]
+            )
+            for c in chunks
+        ]
         if frames is None:
             frames = [DecodedInput() for _ in labels]
         if len(frames) != len(labels):
@@ -270,7 +306,9 @@ def _requested_outputs(header: dict) -> list[tuple[str, bool]]:
     outputs = header.get("outputs")
     if outputs is None or outputs == []:  # none named: labels (parse_outputs' default)
         return [("labels", default_binary)]
-    if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
+    if not isinstance(outputs, list) or not all(
+        isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs
+    ):
         raise BadInput("outputs must be a list of objects with a name (a string)")
     names = codecs.parse_outputs([o["name"] for o in outputs])
     binary = {}
@@ -342,8 +380,9 @@ class PreparedInference:
     encoding: str  # "train" | "raw"
 
 
-def prepare_inference(state, header: dict, binary: bytes, model: str,
-                      on_model: Callable[[str], None] | None = None) -> PreparedInference:
+def prepare_inference(
+    state, header: dict, binary: bytes, model: str, on_model: Callable[[str], None] | None = None
+) -> PreparedInference:
     """Check an inference request (the protocol's JSON header, its binary tensor data) and decode its
     inputs for ``model``: 400 naming the field otherwise, 404/422 from the model and parameter checks;
     ``on_model`` learns the refiner as soon as it is resolved (before the inputs are decoded)."""
@@ -364,24 +403,35 @@ def prepare_inference(state, header: dict, binary: bytes, model: str,
         raise BadInput(f"{len(binary) - offset} bytes of binary data belong to no input")
     requested = _requested_outputs(header)
     encoding = parameters.get("encoding", "train")
-    key = resolve_key(state, model, parameters.get("base"), parameters.get("steps"), parameters.get("tta"),
-                      "base_labels" in inputs, parameters.get("bev"))
+    key = resolve_key(
+        state,
+        model,
+        parameters.get("base"),
+        parameters.get("steps"),
+        parameters.get("tta"),
+        "base_labels" in inputs,
+        parameters.get("bev"),
+    )
     if on_model is not None:
         on_model(key.refiner)
     frames = _decode_inputs(state, inputs)
     if len(frames) > state.settings.queue_size:
-        raise BadInput(f"{len(frames)} frames in one request exceed the queue size of {state.settings.queue_size}; "
-                       "split the batch")
+        raise BadInput(
+            f"{len(frames)} frames in one request exceed the queue size of {state.settings.queue_size}; split the batch"
+        )
     return PreparedInference(key, frames, requested, encoding)
 
 
-async def run_prepared(state, prepared: PreparedInference, decode_s: float,
-                       is_disconnected: Callable[[], Awaitable[bool]] | None) -> list[InferenceResult]:
+async def run_prepared(
+    state, prepared: PreparedInference, decode_s: float, is_disconnected: Callable[[], Awaitable[bool]] | None
+) -> list[InferenceResult]:
     """Queue every frame of ``prepared`` and wait for the results, in order."""
     return await run_inferences(state, prepared.key, prepared.frames, decode_s, is_disconnected)  # all frames or none
 
 
-def output_tensors(results: list[InferenceResult], prepared: PreparedInference) -> list[tuple[str, str, np.ndarray, bool]]:
+def output_tensors(
+    results: list[InferenceResult], prepared: PreparedInference
+) -> list[tuple[str, str, np.ndarray, bool]]:
     """(name, datatype, array ``[B, ...]``, as binary) of every requested output
     (:mod:`models.outputs`); 422 for one the request cannot give (confidence without a refiner step)."""
     tensors = []
@@ -407,13 +457,26 @@ def _encode_outputs(results: list[InferenceResult], prepared) -> tuple[list[dict
     return out_specs, chunks
 
 
-@router.post("/models/{name}/infer", summary="Inference (JSON tensors or the binary tensor extension)",
-             openapi_extra={"requestBody": {"content": {"application/json": {"schema": {"type": "object"}},
-                                                        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
-                                            "required": True}},
-             dependencies=[_INFER_BODY])
-@router.post("/models/{name}/versions/{version}/infer", summary="Inference (versioned)", include_in_schema=False,
-             dependencies=[_INFER_BODY])
+@router.post(
+    "/models/{name}/infer",
+    summary="Inference (JSON tensors or the binary tensor extension)",
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "application/json": {"schema": {"type": "object"}},
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            },
+            "required": True,
+        }
+    },
+    dependencies=[_INFER_BODY],
+)
+@router.post(
+    "/models/{name}/versions/{version}/infer",
+    summary="Inference (versioned)",
+    include_in_schema=False,
+    dependencies=[_INFER_BODY],
+)
 async def infer(name: str, request: Request, state: State, version: str | None = None) -> Response:
     started = time.monotonic()
     _check_model(state, name, version)
@@ -427,8 +490,12 @@ async def infer(name: str, request: Request, state: State, version: str | None =
     out_specs, chunks = await off_loop(_encode_outputs, results, prepared)  # a JSON tensor can be 44 MB
     encode_s = time.monotonic() - encode_started
     meta, headers = finish(state, results[0], encode_s, started)
-    response_header = {"model_name": name, "model_version": MODEL_VERSION, "outputs": out_specs,
-                       "parameters": _flat_parameters(meta)}
+    response_header = {
+        "model_name": name,
+        "model_version": MODEL_VERSION,
+        "outputs": out_specs,
+        "parameters": _flat_parameters(meta),
+    }
     if header.get("id") is not None:  # a string of valid UTF-8 (_check_header)
         response_header["id"] = header["id"]
     if not chunks:

@@ -74,14 +74,25 @@ class EvaluateRequest(CompleteJSONRequest):
     invalid: str | None = Field(None, description="base64 of the packed .invalid mask (X*Y*Z/8 bytes)")
 
 
-_BINARY_BODY = {"content": {BINARY: {"schema": {"type": "string", "format": "binary"}},
-                            "application/json": {"schema": CompleteJSONRequest.model_json_schema()}},
-                "required": True}
+_BINARY_BODY = {
+    "content": {
+        BINARY: {"schema": {"type": "string", "format": "binary"}},
+        "application/json": {"schema": CompleteJSONRequest.model_json_schema()},
+    },
+    "required": True,
+}
 
 
 def _params(model, base, steps, tta, outputs, encoding, bev=None):
-    return {"model": model, "base": base, "steps": steps, "tta": tta, "outputs": outputs, "encoding": encoding,
-            "bev": bev}
+    return {
+        "model": model,
+        "base": base,
+        "steps": steps,
+        "tta": tta,
+        "outputs": outputs,
+        "encoding": encoding,
+        "bev": bev,
+    }
 
 
 def _decode_json_inputs(req: CompleteJSONRequest, grid: codecs.Grid, max_points: int) -> DecodedInput:
@@ -93,10 +104,13 @@ def _decode_json_inputs(req: CompleteJSONRequest, grid: codecs.Grid, max_points:
     if req.occupancy is not None:
         if req.scan is not None:
             raise BadInput("send either occupancy or scan, not both")
-        decoded.occupancy = codecs.decode_occupancy(codecs.b64decode(req.occupancy, "occupancy"), grid, req.occupancy_dtype)
+        decoded.occupancy = codecs.decode_occupancy(
+            codecs.b64decode(req.occupancy, "occupancy"), grid, req.occupancy_dtype
+        )
     if req.base_labels is not None:
         decoded.base_labels = codecs.decode_base_labels(
-            codecs.b64decode(req.base_labels, "base_labels"), grid, req.base_dtype)
+            codecs.b64decode(req.base_labels, "base_labels"), grid, req.base_dtype
+        )
     if decoded.occupancy is None and decoded.base_labels is None:
         raise BadInput("the request holds no input: send occupancy, scan or base_labels")
     return decoded
@@ -116,12 +130,15 @@ def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[
 
 
 def _json_outputs(arrays: list[tuple[str, np.ndarray]]) -> dict[str, dict]:
-    return {name: {"dtype": str(arr.dtype), "shape": list(arr.shape), "data": codecs.b64encode(arr.tobytes())}
-            for name, arr in arrays}
+    return {
+        name: {"dtype": str(arr.dtype), "shape": list(arr.shape), "data": codecs.b64encode(arr.tobytes())}
+        for name, arr in arrays
+    }
 
 
-async def _complete(request: Request, state, body: bytes, started: float, query: dict,
-                    binary_kind: str | None, binary_dtype: str | None) -> tuple:
+async def _complete(
+    request: Request, state, body: bytes, started: float, query: dict, binary_kind: str | None, binary_dtype: str | None
+) -> tuple:
     """Decode, run and return (result, output names, encoding, is_json). The decode stage runs from
     ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher."""
     is_json = media_type(request) == "application/json"
@@ -135,44 +152,69 @@ async def _complete(request: Request, state, body: bytes, started: float, query:
     grid = state.grid
     if req is not None:
         # names first: an unknown model is a 404 before any decoding work
-        key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          req.base_labels is not None, params["bev"])
+        key = resolve_key(
+            state,
+            params["model"],
+            params["base"],
+            params["steps"],
+            params["tta"],
+            req.base_labels is not None,
+            params["bev"],
+        )
         label_model(request, key.refiner)
         decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
     else:
-        key = resolve_key(state, params["model"], params["base"], params["steps"], params["tta"],
-                          binary_kind == "base", params["bev"])
+        key = resolve_key(
+            state, params["model"], params["base"], params["steps"], params["tta"], binary_kind == "base", params["bev"]
+        )
         label_model(request, key.refiner)
-        decoded = codecs.decode_binary_input(body, grid, binary_kind or "occupancy", binary_dtype,
-                                             state.settings.max_scan_points)
+        decoded = codecs.decode_binary_input(
+            body, grid, binary_kind or "occupancy", binary_dtype, state.settings.max_scan_points
+        )
     decode_s = time.monotonic() - started
     result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
     return result, outputs, encoding, is_json
 
 
-@router.post("/complete", openapi_extra={"requestBody": _BINARY_BODY},
-             dependencies=[refuse_simple_content_types(f"{BINARY} (or no Content-Type) or application/json")],
-             summary="Complete one sweep: dense labels (+ BEV, confidence), binary or JSON",
-             responses={200: {"content": {BINARY: {}, "application/json": {}}}})
+@router.post(
+    "/complete",
+    openapi_extra={"requestBody": _BINARY_BODY},
+    dependencies=[refuse_simple_content_types(f"{BINARY} (or no Content-Type) or application/json")],
+    summary="Complete one sweep: dense labels (+ BEV, confidence), binary or JSON",
+    responses={200: {"content": {BINARY: {}, "application/json": {}}}},
+)
 async def complete(
     request: Request,
     state: State,
-    model: Annotated[str | None, Query(description="refiner name (GET /v1/models); default from deployment.json")] = None,
+    model: Annotated[
+        str | None, Query(description="refiner name (GET /v1/models); default from deployment.json")
+    ] = None,
     base: Annotated[str | None, Query(description="base name, or 'client' with a base prediction in the body")] = None,
     steps: Annotated[int | None, Query(ge=0, le=100, description="refiner steps N (0 = base only)")] = None,
     tta: Annotated[Literal[TTA_MODES] | None, Query(description="test-time augmentation")] = None,
-    bev: Annotated[Literal["base", "zero"] | None, Query(
-        description="the refiner's BEV condition: base (derived from the base, the default) or zero (all zeros, as "
-                    "the official no-TTA script conditions)")] = None,
+    bev: Annotated[
+        Literal["base", "zero"] | None,
+        Query(
+            description="the refiner's BEV condition: base (derived from the base, the default) or zero (all zeros, as "
+            "the official no-TTA script conditions)"
+        ),
+    ] = None,
     outputs: Annotated[str | None, Query(description="comma-separated: labels, bev, confidence, base_labels")] = None,
-    encoding: Annotated[Literal["train", "raw"] | None, Query(description="labels as uint8 train ids or uint16 raw ids")] = None,
-    input: Annotated[Literal["occupancy", "scan", "base"], Query(description="what the binary body holds")] = "occupancy",
-    dtype: Annotated[str | None, Query(description="occupancy: packed|uint8; scan: float32; base: uint16|uint8")] = None,
+    encoding: Annotated[
+        Literal["train", "raw"] | None, Query(description="labels as uint8 train ids or uint16 raw ids")
+    ] = None,
+    input: Annotated[
+        Literal["occupancy", "scan", "base"], Query(description="what the binary body holds")
+    ] = "occupancy",
+    dtype: Annotated[
+        str | None, Query(description="occupancy: packed|uint8; scan: float32; base: uint16|uint8")
+    ] = None,
 ) -> Response:
     started = time.monotonic()
     body, _ = await read_body(request, state)
     result, names, encoding, is_json = await _complete(
-        request, state, body, started, _params(model, base, steps, tta, outputs, encoding, bev), input, dtype)
+        request, state, body, started, _params(model, base, steps, tta, outputs, encoding, bev), input, dtype
+    )
     encode_started = time.monotonic()
     arrays = _output_arrays(result.output, names, encoding)
     if is_json:
@@ -192,25 +234,48 @@ async def complete(
 
 def _model_link(path: str, method: str, field: str, description: str) -> dict:
     """An OpenAPI link from this listing to the OIP operation ``method path`` for the model it names in ``field``."""
-    return {"operationRef": "#/paths/" + path.replace("~", "~0").replace("/", "~1") + "/" + method,
-            "parameters": {"name": f"$response.body#/{field}"}, "description": description}
+    return {
+        "operationRef": "#/paths/" + path.replace("~", "~0").replace("/", "~1") + "/" + method,
+        "parameters": {"name": f"$response.body#/{field}"},
+        "description": description,
+    }
 
 
 # The listing names the models the OIP routes take: links say so (API docs, schemathesis' stateful runs).
-MODELS_RESPONSE = {200: {
-    "description": "The default base and refiner, the grid, and each served model's card summary",
-    "content": {"application/json": {"schema": {
-        "type": "object", "required": ["default_refiner", "default_base", "grid", "models"],
-        "properties": {"default_refiner": {"type": "string"}, "default_base": {"type": "string"},
-                       "grid": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
-                       "models": {"type": "array", "items": {"type": "object"}}}}}},
-    "links": {
-        "DefaultRefinerMetadata": _model_link("/v2/models/{name}", "get", "default_refiner", "OIP metadata of the default refiner"),
-        "DefaultBaseMetadata": _model_link("/v2/models/{name}", "get", "default_base", "OIP metadata of the default base"),
-        "DefaultRefinerConfig": _model_link("/v2/models/{name}/config", "get", "default_refiner", "its model configuration"),
-        "DefaultRefinerReady": _model_link("/v2/models/{name}/ready", "get", "default_refiner", "its readiness"),
-        "InferWithDefaultRefiner": _model_link("/v2/models/{name}/infer", "post", "default_refiner", "inference with it"),
-    }}}
+MODELS_RESPONSE = {
+    200: {
+        "description": "The default base and refiner, the grid, and each served model's card summary",
+        "content": {
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "required": ["default_refiner", "default_base", "grid", "models"],
+                    "properties": {
+                        "default_refiner": {"type": "string"},
+                        "default_base": {"type": "string"},
+                        "grid": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
+                        "models": {"type": "array", "items": {"type": "object"}},
+                    },
+                }
+            }
+        },
+        "links": {
+            "DefaultRefinerMetadata": _model_link(
+                "/v2/models/{name}", "get", "default_refiner", "OIP metadata of the default refiner"
+            ),
+            "DefaultBaseMetadata": _model_link(
+                "/v2/models/{name}", "get", "default_base", "OIP metadata of the default base"
+            ),
+            "DefaultRefinerConfig": _model_link(
+                "/v2/models/{name}/config", "get", "default_refiner", "its model configuration"
+            ),
+            "DefaultRefinerReady": _model_link("/v2/models/{name}/ready", "get", "default_refiner", "its readiness"),
+            "InferWithDefaultRefiner": _model_link(
+                "/v2/models/{name}/infer", "post", "default_refiner", "inference with it"
+            ),
+        },
+    }
+}
 
 
 @router.get("/models", summary="The served models and their cards", responses=MODELS_RESPONSE)
@@ -221,15 +286,24 @@ async def list_models(state: State) -> dict:
         "default_refiner": repository.default_refiner,
         "default_base": repository.default_base,
         "grid": list(state.grid.shape),
-        "models": [card_summary(m, m.name in defaults, repository.execution_path_of(m.name))
-                   for _, m in sorted(repository.models.items())],
+        "models": [
+            card_summary(m, m.name in defaults, repository.execution_path_of(m.name))
+            for _, m in sorted(repository.models.items())
+        ],
     }
 
 
-@router.post("/evaluate", summary="Complete one sweep and score it against its ground truth",
-             dependencies=[refuse_simple_content_types("application/json")],
-             openapi_extra={"requestBody": {"content": {"application/json": {
-                 "schema": EvaluateRequest.model_json_schema()}}, "required": True}})
+@router.post(
+    "/evaluate",
+    summary="Complete one sweep and score it against its ground truth",
+    dependencies=[refuse_simple_content_types("application/json")],
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"schema": EvaluateRequest.model_json_schema()}},
+            "required": True,
+        }
+    },
+)
 async def evaluate(request: Request, state: State) -> JSONResponse:
     """Per-frame IoU, mIoU, completion IoU and DW-IoU (docs/method.md, "Official scoring", "Metrics
     (DW-IoU)") of the refined labels. Scores are percent; DW values use the measured end-to-end rate."""
@@ -265,8 +339,10 @@ async def evaluate(request: Request, state: State) -> JSONResponse:
         vru = [float(scores.per_class_iou[c]) for c in VRU_CLASSES]
         dw = {
             "rate_fps": rate,
-            "per_class": {window_label(w): {CLASS_NAMES[c]: 100.0 * float(dw_iou(v, rate, w))
-                                            for c, v in zip(VRU_CLASSES, vru)} for w in DW_WINDOWS_S},
+            "per_class": {
+                window_label(w): {CLASS_NAMES[c]: 100.0 * float(dw_iou(v, rate, w)) for c, v in zip(VRU_CLASSES, vru)}
+                for w in DW_WINDOWS_S
+            },
             "dw_vru_iou": {window_label(w): 100.0 * dw_vru_iou(vru, rate, w) for w in DW_WINDOWS_S},
         }
     return JSONResponse({**meta, "scores": scores.to_dict(), "dw_iou": dw}, headers=headers)

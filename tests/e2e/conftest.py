@@ -41,7 +41,9 @@ import yaml
 from support_service import FULL_GRID, MINIMAL_REFINER, SMALL_GRID, build_tiny_repository
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-READY_TIMEOUT_S = float(os.environ.get("GSSC_TEST_READY_TIMEOUT_S", "600"))  # a cold compile of the default path took > 240 s on a loaded machine
+READY_TIMEOUT_S = float(
+    os.environ.get("GSSC_TEST_READY_TIMEOUT_S", "600")
+)  # a cold compile of the default path took > 240 s on a loaded machine
 
 
 def free_port() -> int:
@@ -95,16 +97,22 @@ class LiveService:
 def start_service(tmp_path_factory):
     started: list[LiveService] = []
 
-    def start(repository: Path | None, *, wait_ready: bool = True, env: dict | None = None, grpc: bool = False,
-              **settings) -> LiveService:
+    def start(
+        repository: Path | None, *, wait_ready: bool = True, env: dict | None = None, grpc: bool = False, **settings
+    ) -> LiveService:
         port = free_port()
         workdir = tmp_path_factory.mktemp("service")
         # eager unless a test asks otherwise: the service's default (auto) compiles at warm-up, which
         # these random-weight repositories would pay for nothing; a setting passed as None is left out
         # (the service's own default applies), and so is repository=None (the bundled models/zoo)
         # no gRPC listener (its default port 8001 would collide) unless a test asks: grpc=True, a free port
-        values = {"model_repository": None if repository is None else str(repository), "log_level": "info",
-                  "execution_path": "eager", "grpc_port": free_port() if grpc else 0, **settings}
+        values = {
+            "model_repository": None if repository is None else str(repository),
+            "log_level": "info",
+            "execution_path": "eager",
+            "grpc_port": free_port() if grpc else 0,
+            **settings,
+        }
         values = {k: v for k, v in values.items() if v is not None}
         if "grid_shape" in values:
             values["grid_shape"] = list(values["grid_shape"])
@@ -119,11 +127,31 @@ def start_service(tmp_path_factory):
         env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         with open(log_path, "wb") as log:
             process = subprocess.Popen(
-                [sys.executable, "-m", "clients.cli", "serve", "--config", str(config),
-                 "--host", "127.0.0.1", "--port", str(port)],
-                cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        service = LiveService(f"http://127.0.0.1:{port}", port, None if repository is None else Path(repository),
-                              values, log_path, process)
+                [
+                    sys.executable,
+                    "-m",
+                    "clients.cli",
+                    "serve",
+                    "--config",
+                    str(config),
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(port),
+                ],
+                cwd=REPO_ROOT,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        service = LiveService(
+            f"http://127.0.0.1:{port}",
+            port,
+            None if repository is None else Path(repository),
+            values,
+            log_path,
+            process,
+        )
         started.append(service)
         service.wait_ready(require_ready=wait_ready)
         return service

@@ -34,7 +34,19 @@ def small_service(start_service, tiny_repository_small_grid):
 
 
 def _bench(url, out, *args):
-    cmd = [sys.executable, "-m", "clients.cli", "bench", "--server", url, "--synthetic", "0.05", "--out", str(out), *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "bench",
+        "--server",
+        url,
+        "--synthetic",
+        "0.05",
+        "--out",
+        str(out),
+        *args,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc.stdout, json.loads((out / "bench.json").read_text())
@@ -82,8 +94,24 @@ def test_paired_comparison_of_two_servers(small_service, start_service, tiny_rep
     pair, each server's own counter rises by exactly the pairs, the ratio is the rows' latencies'."""
     other = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0)
     before = (completed_requests(small_service.url), completed_requests(other.url))
-    cmd = [sys.executable, "-m", "clients.cli", "bench", "--server", small_service.url, "--reference", other.url,
-           "--synthetic", "0.05", "--requests", "4", "--steps", "1", "--out", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "bench",
+        "--server",
+        small_service.url,
+        "--reference",
+        other.url,
+        "--synthetic",
+        "0.05",
+        "--requests",
+        "4",
+        "--steps",
+        "1",
+        "--out",
+        str(tmp_path),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((tmp_path / "paired.json").read_text())
@@ -93,6 +121,7 @@ def test_paired_comparison_of_two_servers(small_service, start_service, tiny_rep
     assert (completed_requests(small_service.url), completed_requests(other.url)) == (before[0] + 4, before[1] + 4)
     assert {"base", "refiner", "decode", "encode"} <= set(report["candidate"]["stages_mean_s"])
     assert "interleaved pairs" in proc.stdout and "refiner" in proc.stdout
-    bad = subprocess.run(cmd[:-2] + ["--concurrency", "2", "--out", str(tmp_path)], capture_output=True, text=True,
-                         timeout=120)
+    bad = subprocess.run(
+        cmd[:-2] + ["--concurrency", "2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
     assert bad.returncode == 2 and "one at a time" in bad.stderr

@@ -22,8 +22,24 @@ def service(start_service, tiny_repository_small_grid):
 
 @pytest.mark.parametrize("protocol", ["rest", "oip", "grpc"])
 def test_bench_each_protocol(service, tmp_path, protocol):
-    cmd = [sys.executable, "-m", "clients.cli", "bench", "--server", service.url, "--synthetic", "0.05",
-           "--requests", "6", "--steps", "2", "--protocol", protocol, "--out", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "bench",
+        "--server",
+        service.url,
+        "--synthetic",
+        "0.05",
+        "--requests",
+        "6",
+        "--steps",
+        "2",
+        "--protocol",
+        protocol,
+        "--out",
+        str(tmp_path),
+    ]
     if protocol == "grpc":
         cmd += ["--grpc", f"grpc://127.0.0.1:{service.settings['grpc_port']}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -35,12 +51,34 @@ def test_bench_each_protocol(service, tmp_path, protocol):
     assert report["server"]["requests_by_status"] == {expected_status: 6}
     assert report["server"]["stages"]["refiner_step"]["observations"] == 12  # 2 steps x 6 requests
     assert 0 < report["model_s"] < report["latency_s"]["mean"]
-    assert report["overhead_ratio"] == pytest.approx((report["latency_s"]["mean"] - report["model_s"]) / report["model_s"])
+    assert report["overhead_ratio"] == pytest.approx(
+        (report["latency_s"]["mean"] - report["model_s"]) / report["model_s"]
+    )
     assert f"protocol {protocol}: model" in proc.stdout
 
 
 def test_grpc_bench_needs_a_reachable_grpc_server(service, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "clients.cli", "bench", "--server", service.url, "--synthetic", "0.05",
-                           "--requests", "1", "--protocol", "grpc", "--grpc", "127.0.0.1:1", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "bench",
+            "--server",
+            service.url,
+            "--synthetic",
+            "0.05",
+            "--requests",
+            "1",
+            "--protocol",
+            "grpc",
+            "--grpc",
+            "127.0.0.1:1",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "grpc://HOST:PORT" in proc.stderr

@@ -63,12 +63,18 @@ def rest_labels(grpc_service, sweeps) -> dict[str, tuple[np.ndarray, np.ndarray]
     x, y, z = GRID_SHAPE
     out = {}
     for name, sweep in sweeps.items():
-        response = httpx.post(f"{grpc_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
-                              params={"outputs": "labels,bev", "steps": 1}, timeout=TIMEOUT_S)
+        response = httpx.post(
+            f"{grpc_service.url}/v1/complete",
+            content=np.packbits(sweep.reshape(-1)).tobytes(),
+            params={"outputs": "labels,bev", "steps": 1},
+            timeout=TIMEOUT_S,
+        )
         assert response.status_code == 200, response.text
         body = response.content
-        out[name] = (np.frombuffer(body[:x * y * z], np.uint8).reshape(GRID_SHAPE),
-                     np.frombuffer(body[x * y * z:], np.uint8).reshape(GRID_SHAPE[:2]))
+        out[name] = (
+            np.frombuffer(body[: x * y * z], np.uint8).reshape(GRID_SHAPE),
+            np.frombuffer(body[x * y * z :], np.uint8).reshape(GRID_SHAPE[:2]),
+        )
     return out
 
 
@@ -95,8 +101,9 @@ def test_live_ready_metadata_config_and_health(grpc_service, client):
     http_meta = httpx.get(f"{grpc_service.url}/v2/models/{REFINER_NAME}", timeout=30).json()
     assert meta["name"] == REFINER_NAME and meta["versions"] == ["1"] and meta["platform"] == "pytorch"
     for kind in ("inputs", "outputs"):  # the same tensors as the HTTP protocol's metadata
-        assert [(t["name"], t["datatype"], [int(d) for d in t["shape"]]) for t in meta[kind]] == \
-            [(t["name"], t["datatype"], t["shape"]) for t in http_meta[kind]]
+        assert [(t["name"], t["datatype"], [int(d) for d in t["shape"]]) for t in meta[kind]] == [
+            (t["name"], t["datatype"], t["shape"]) for t in http_meta[kind]
+        ]
     config = client.get_model_config(REFINER_NAME, as_json=True)["config"]
     assert config["name"] == REFINER_NAME and int(config["max_batch_size"]) >= 1
     assert {i["name"] for i in config["input"]} == {"occupancy", "scan", "base_labels"}
@@ -104,8 +111,11 @@ def test_live_ready_metadata_config_and_health(grpc_service, client):
     assert {o["name"] for o in config["output"]} == {"labels", "bev", "base_labels", "confidence"}
     labels = next(o for o in config["output"] if o["name"] == "labels")
     assert labels["data_type"] == "TYPE_UINT8" and [int(d) for d in labels["dims"]] == list(GRID_SHAPE)
-    for call in (lambda: client.get_model_metadata("no-such-model"), lambda: client.get_model_config("no-such-model"),
-                 lambda: client.is_model_ready("no-such-model")):
+    for call in (
+        lambda: client.get_model_metadata("no-such-model"),
+        lambda: client.get_model_config("no-such-model"),
+        lambda: client.is_model_ready("no-such-model"),
+    ):
         with pytest.raises(InferenceServerException) as err:
             call()
         assert status_of(err.value) == "NOT_FOUND" and "unknown model 'no-such-model'" in err.value.message()
@@ -119,16 +129,33 @@ def test_live_ready_metadata_config_and_health(grpc_service, client):
             assert answer.status == health_pb2.HealthCheckResponse.SERVING
     metrics = httpx.get(f"{grpc_service.url}/metrics", timeout=30).text
     assert metric_value(metrics, "gssc_requests_total", route=METHOD + "ServerLive", status="OK", protocol="grpc") >= 1
-    assert metric_value(metrics, "gssc_requests_total", route=METHOD + "ModelMetadata", model="",
-                        status="NOT_FOUND", protocol="grpc") >= 1
-    assert metric_value(metrics, "gssc_requests_total", route="/v2/models/{name}", model="", status="200",
-                        protocol="http") >= 1
+    assert (
+        metric_value(
+            metrics,
+            "gssc_requests_total",
+            route=METHOD + "ModelMetadata",
+            model="",
+            status="NOT_FOUND",
+            protocol="grpc",
+        )
+        >= 1
+    )
+    assert (
+        metric_value(metrics, "gssc_requests_total", route="/v2/models/{name}", model="", status="200", protocol="http")
+        >= 1
+    )
 
 
 def test_model_infer_labels_equal_v1_complete(client, sweeps, rest_labels):
     sweep = sweeps["000000"]
-    result = client.infer(REFINER_NAME, [packed_input(sweep)], outputs=outputs("labels", "bev"),
-                          parameters={"steps": 1}, request_id="sweep-0", client_timeout=TIMEOUT_S)
+    result = client.infer(
+        REFINER_NAME,
+        [packed_input(sweep)],
+        outputs=outputs("labels", "bev"),
+        parameters={"steps": 1},
+        request_id="sweep-0",
+        client_timeout=TIMEOUT_S,
+    )
     labels, bev = result.as_numpy("labels"), result.as_numpy("bev")
     assert labels.shape == (1, *GRID_SHAPE) and labels.dtype == np.uint8 and bev.shape == (1, *GRID_SHAPE[:2])
     assert (labels > 0).sum() > 0
@@ -140,8 +167,13 @@ def test_model_infer_labels_equal_v1_complete(client, sweeps, rest_labels):
     assert "timing_total_s" in response["parameters"]
 
     # raw ids (UINT16) and the confidence of the same request
-    result = client.infer(REFINER_NAME, [packed_input(sweep)], outputs=outputs("labels", "confidence"),
-                          parameters={"steps": 1, "encoding": "raw"}, client_timeout=TIMEOUT_S)
+    result = client.infer(
+        REFINER_NAME,
+        [packed_input(sweep)],
+        outputs=outputs("labels", "confidence"),
+        parameters={"steps": 1, "encoding": "raw"},
+        client_timeout=TIMEOUT_S,
+    )
     assert result.as_numpy("labels").dtype == np.uint16
     assert result.as_numpy("confidence").shape == (1, *GRID_SHAPE)
     assert result.as_numpy("confidence").dtype == np.float32
@@ -155,8 +187,9 @@ def test_model_infer_typed_contents(grpc_service, sweeps, rest_labels):
     tensor.contents.bool_contents.extend(sweep.reshape(-1).astype(bool).tolist())
     request.parameters["steps"].int64_param = 1
     request.outputs.add(name="labels")
-    with grpc.insecure_channel(f"127.0.0.1:{grpc_service.settings['grpc_port']}",
-                               options=[("grpc.max_receive_message_length", 1 << 30)]) as channel:
+    with grpc.insecure_channel(
+        f"127.0.0.1:{grpc_service.settings['grpc_port']}", options=[("grpc.max_receive_message_length", 1 << 30)]
+    ) as channel:
         response, call = pb_grpc.GRPCInferenceServiceStub(channel).ModelInfer.with_call(request, timeout=TIMEOUT_S)
     trailing = dict(call.trailing_metadata())
     assert trailing["x-gssc-model"] == REFINER_NAME and trailing["x-gssc-steps"] == "1"
@@ -171,13 +204,24 @@ def test_stream_of_three_sweeps_answered_in_order(client, sweeps, rest_labels):
     client.start_stream(callback=lambda result, error: answers.put((result, error)), stream_timeout=TIMEOUT_S)
     try:
         for name in SWEEPS:
-            client.async_stream_infer(REFINER_NAME, [packed_input(sweeps[name])], outputs=outputs("labels"),
-                                      parameters={"steps": 1}, request_id=name)
+            client.async_stream_infer(
+                REFINER_NAME,
+                [packed_input(sweeps[name])],
+                outputs=outputs("labels"),
+                parameters={"steps": 1},
+                request_id=name,
+            )
         # a bad request inside the stream is answered with its error; the stream goes on
-        client.async_stream_infer(REFINER_NAME, [packed_input(sweeps["000000"])], parameters={"steps": "one"},
-                                  request_id="bad")
-        client.async_stream_infer(REFINER_NAME, [packed_input(sweeps["000000"])], outputs=outputs("labels"),
-                                  parameters={"steps": 1}, request_id="after")
+        client.async_stream_infer(
+            REFINER_NAME, [packed_input(sweeps["000000"])], parameters={"steps": "one"}, request_id="bad"
+        )
+        client.async_stream_infer(
+            REFINER_NAME,
+            [packed_input(sweeps["000000"])],
+            outputs=outputs("labels"),
+            parameters={"steps": 1},
+            request_id="after",
+        )
         got = [answers.get(timeout=TIMEOUT_S) for _ in range(len(SWEEPS) + 2)]
     finally:
         client.stop_stream()
@@ -205,12 +249,24 @@ def test_malformed_requests_are_invalid_argument_and_the_server_still_serves(grp
     packed = np.packbits(sweeps["000000"].reshape(-1))[None]
     good = [packed_input(sweeps["000000"])]
     cases = {
-        "FP32 occupancy": ([_input("occupancy", packed.astype(np.float32), "FP32")], {}, None,
-                           "input 'occupancy' must be UINT8 (packed bits) or BOOL"),
-        "short occupancy": ([_input("occupancy", packed[:, :1000], "UINT8")], {}, None,
-                            "input 'occupancy': shape [1, 1000] is not [B, 262144]"),
-        "shape and data disagree": ([_input("occupancy", packed, "UINT8", shape=[1, 1000])], {}, None,
-                                    "does not match shape [1, 1000]"),
+        "FP32 occupancy": (
+            [_input("occupancy", packed.astype(np.float32), "FP32")],
+            {},
+            None,
+            "input 'occupancy' must be UINT8 (packed bits) or BOOL",
+        ),
+        "short occupancy": (
+            [_input("occupancy", packed[:, :1000], "UINT8")],
+            {},
+            None,
+            "input 'occupancy': shape [1, 1000] is not [B, 262144]",
+        ),
+        "shape and data disagree": (
+            [_input("occupancy", packed, "UINT8", shape=[1, 1000])],
+            {},
+            None,
+            "does not match shape [1, 1000]",
+        ),
         "unknown input": ([_input("points", packed, "UINT8")], {}, None, "unknown input 'points'"),
         "unknown parameter": (good, {"stepz": 1}, None, "unknown request parameters ['stepz']"),
         "steps not a number": (good, {"steps": "many"}, None, "parameter steps must be an integer"),
@@ -218,15 +274,24 @@ def test_malformed_requests_are_invalid_argument_and_the_server_still_serves(grp
         "bad encoding": (good, {"encoding": "utf8"}, None, "parameter encoding must be 'train' or 'raw'"),
         "unknown output": (good, {}, outputs("logits"), "logits"),
         "bad tta": (good, {"tta": "d8"}, None, "tta must be one of"),
-        "scan of 3 columns": ([_input("scan", np.zeros((10, 3), np.float32), "FP32")], {}, None,
-                              "input 'scan': shape [10, 3] is not [N, 4]"),
-        "confidence at steps 0": (good, {"steps": 0}, outputs("confidence"),
-                                  "confidence needs at least one refiner step"),
+        "scan of 3 columns": (
+            [_input("scan", np.zeros((10, 3), np.float32), "FP32")],
+            {},
+            None,
+            "input 'scan': shape [10, 3] is not [N, 4]",
+        ),
+        "confidence at steps 0": (
+            good,
+            {"steps": 0},
+            outputs("confidence"),
+            "confidence needs at least one refiner step",
+        ),
     }
     for what, (inputs, parameters, requested, message) in cases.items():
         with pytest.raises(InferenceServerException) as err:
-            client.infer(REFINER_NAME, inputs, outputs=requested, parameters=parameters or None,
-                         client_timeout=TIMEOUT_S)
+            client.infer(
+                REFINER_NAME, inputs, outputs=requested, parameters=parameters or None, client_timeout=TIMEOUT_S
+            )
         assert status_of(err.value) == "INVALID_ARGUMENT", (what, err.value)
         assert message in err.value.message(), (what, err.value.message())
     with pytest.raises(InferenceServerException) as err:
@@ -242,19 +307,26 @@ def test_malformed_requests_are_invalid_argument_and_the_server_still_serves(grp
     both.raw_input_contents.append(b"\0" * 4)
     with grpc.insecure_channel(f"127.0.0.1:{grpc_service.settings['grpc_port']}") as channel:
         stub = pb_grpc.GRPCInferenceServiceStub(channel)
-        for request, message in ((wrong_field, "UINT8 data goes in contents.uint_contents, got contents.fp32_contents"),
-                                 (both, "both raw_input_contents and typed contents")):
+        for request, message in (
+            (wrong_field, "UINT8 data goes in contents.uint_contents, got contents.fp32_contents"),
+            (both, "both raw_input_contents and typed contents"),
+        ):
             with pytest.raises(grpc.RpcError) as err:
                 stub.ModelInfer(request, timeout=60)
             assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and message in err.value.details()
 
     assert grpc_service.alive() and client.is_server_ready()
-    result = client.infer(REFINER_NAME, good, outputs=outputs("labels"), parameters={"steps": 1},
-                          client_timeout=TIMEOUT_S)
+    result = client.infer(
+        REFINER_NAME, good, outputs=outputs("labels"), parameters={"steps": 1}, client_timeout=TIMEOUT_S
+    )
     assert result.as_numpy("labels").shape == (1, *GRID_SHAPE)
     metrics = httpx.get(f"{grpc_service.url}/metrics", timeout=30).text
-    assert metric_value(metrics, "gssc_requests_total", route=METHOD + "ModelInfer", status="INVALID_ARGUMENT",
-                        protocol="grpc") >= len(cases) + 2
+    assert (
+        metric_value(
+            metrics, "gssc_requests_total", route=METHOD + "ModelInfer", status="INVALID_ARGUMENT", protocol="grpc"
+        )
+        >= len(cases) + 2
+    )
     assert "Traceback" not in grpc_service.log()
 
 
@@ -264,8 +336,17 @@ def test_malformed_requests_are_invalid_argument_and_the_server_still_serves(grp
 
 @pytest.fixture(scope="module")
 def small_service(start_service, tiny_repository_small_grid):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, max_wait_ms=0,
-                         queue_size=2, warmup_runs=1, torch_threads=1, api_token=TOKEN, grpc=True)
+    return start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        max_wait_ms=0,
+        queue_size=2,
+        warmup_runs=1,
+        torch_threads=1,
+        api_token=TOKEN,
+        grpc=True,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -282,11 +363,16 @@ def test_the_token_is_enforced(small_service, small_input):
     client = small_client(small_service)
     try:
         assert client.is_server_live() and client.is_server_ready()  # health stays open, as on HTTP
-        for headers, message in ((None, "missing bearer token"), ({"authorization": "Bearer wrong"}, "invalid bearer token"),
-                                 ({"authorization": TOKEN}, "missing bearer token")):
-            for call in (lambda h=headers: client.get_model_metadata(REFINER_NAME, headers=h),
-                         lambda h=headers: client.get_server_metadata(headers=h),
-                         lambda h=headers: client.infer(REFINER_NAME, [small_input()], headers=h, client_timeout=60)):
+        for headers, message in (
+            (None, "missing bearer token"),
+            ({"authorization": "Bearer wrong"}, "invalid bearer token"),
+            ({"authorization": TOKEN}, "missing bearer token"),
+        ):
+            for call in (
+                lambda h=headers: client.get_model_metadata(REFINER_NAME, headers=h),
+                lambda h=headers: client.get_server_metadata(headers=h),
+                lambda h=headers: client.infer(REFINER_NAME, [small_input()], headers=h, client_timeout=60),
+            ):
                 with pytest.raises(InferenceServerException) as err:
                     call()
                 assert status_of(err.value) == "UNAUTHENTICATED" and message in err.value.message()
@@ -363,10 +449,21 @@ def test_burst_over_the_queue_limit_ends_every_request(small_service, small_inpu
     after = httpx.get(f"{small_service.url}/metrics", timeout=10).text
     raw = collections.Counter(raw_codes)
     for status in ("OK", "RESOURCE_EXHAUSTED"):
-        counted = metric_value(after, "gssc_requests_total", route=METHOD + "ModelInfer", model=REFINER_NAME,
-                               status=status, protocol="grpc") \
-            - metric_value(before, "gssc_requests_total", route=METHOD + "ModelInfer", model=REFINER_NAME,
-                           status=status, protocol="grpc")
+        counted = metric_value(
+            after,
+            "gssc_requests_total",
+            route=METHOD + "ModelInfer",
+            model=REFINER_NAME,
+            status=status,
+            protocol="grpc",
+        ) - metric_value(
+            before,
+            "gssc_requests_total",
+            route=METHOD + "ModelInfer",
+            model=REFINER_NAME,
+            status=status,
+            protocol="grpc",
+        )
         assert counted == counts[status] + raw[status], (status, counted, counts, raw_codes)
     assert metric_value(after, "gssc_requests_in_flight") == 0
 
@@ -387,8 +484,10 @@ def test_a_deadline_shorter_than_the_queue_wait_is_deadline_exceeded_and_skipped
     blocker = threading.Thread(target=slow)
     blocker.start()
     deadline = time.monotonic() + 60
-    while metric_value(httpx.get(f"{small_service.url}/metrics", timeout=10).text,
-                       "gssc_batch_size_count") < batches_before + 1:
+    while (
+        metric_value(httpx.get(f"{small_service.url}/metrics", timeout=10).text, "gssc_batch_size_count")
+        < batches_before + 1
+    ):
         assert time.monotonic() < deadline, "the first request never started"
         time.sleep(0.01)
     client = small_client(small_service)
@@ -405,17 +504,33 @@ def test_a_deadline_shorter_than_the_queue_wait_is_deadline_exceeded_and_skipped
     time.sleep(0.5)  # give the worker the chance to (wrongly) run the expired request
     after = httpx.get(f"{small_service.url}/metrics", timeout=10).text
     assert metric_value(after, "gssc_batch_size_count") == batches_before + 1  # only the blocker's batch ran
-    assert metric_value(after, "gssc_requests_total", route=METHOD + "ModelInfer", model=REFINER_NAME,
-                        status="DEADLINE_EXCEEDED", protocol="grpc") == \
-        metric_value(before, "gssc_requests_total", route=METHOD + "ModelInfer", model=REFINER_NAME,
-                     status="DEADLINE_EXCEEDED", protocol="grpc") + 1
+    assert (
+        metric_value(
+            after,
+            "gssc_requests_total",
+            route=METHOD + "ModelInfer",
+            model=REFINER_NAME,
+            status="DEADLINE_EXCEEDED",
+            protocol="grpc",
+        )
+        == metric_value(
+            before,
+            "gssc_requests_total",
+            route=METHOD + "ModelInfer",
+            model=REFINER_NAME,
+            status="DEADLINE_EXCEEDED",
+            protocol="grpc",
+        )
+        + 1
+    )
     assert metric_value(after, "gssc_requests_in_flight") == 0
 
 
 def test_unavailable_while_starting(start_service, tiny_repository_small_grid, small_input):
     """Listening from startup: UNAVAILABLE (with a retry hint) and NOT_SERVING until the models are warm."""
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, warmup_delay_s=60,
-                            wait_ready=False, grpc=True)
+    service = start_service(
+        tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, warmup_delay_s=60, wait_ready=False, grpc=True
+    )
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
     client = small_client(service)
@@ -455,20 +570,31 @@ def test_largest_messages_fit(grpc_service, sweeps):
     request.parameters["encoding"].string_param = "raw"
     for name in ("labels", "base_labels", "bev", "confidence"):
         request.outputs.add(name=name)
-    with grpc.insecure_channel(f"127.0.0.1:{grpc_service.settings['grpc_port']}",
-                               options=[("grpc.max_receive_message_length", 1 << 30)]) as channel:
+    with grpc.insecure_channel(
+        f"127.0.0.1:{grpc_service.settings['grpc_port']}", options=[("grpc.max_receive_message_length", 1 << 30)]
+    ) as channel:
         response = pb_grpc.GRPCInferenceServiceStub(channel).ModelInfer(request, timeout=TIMEOUT_S)
     assert response.ByteSize() > 16 << 20
-    arrays = {o.name: np.frombuffer(raw, {"UINT16": "<u2", "FP32": "<f4"}[o.datatype]).reshape(list(o.shape))
-              for o, raw in zip(response.outputs, response.raw_output_contents)}
+    arrays = {
+        o.name: np.frombuffer(raw, {"UINT16": "<u2", "FP32": "<f4"}[o.datatype]).reshape(list(o.shape))
+        for o, raw in zip(response.outputs, response.raw_output_contents)
+    }
     assert arrays["labels"].shape == (1, *GRID_SHAPE) and arrays["bev"].shape == (1, *GRID_SHAPE[:2])
     assert np.array_equal(arrays["base_labels"][0], np.where(sweep, 40, 0))
     assert np.all((arrays["confidence"] >= 0) & (arrays["confidence"] <= 1))
 
 
 def test_drain_answers_accepted_calls_and_refuses_new_ones(start_service, tiny_repository_small_grid, small_input):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=8,
-                            warmup_runs=0, torch_threads=1, drain_timeout_s=60, grpc=True)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=8,
+        warmup_runs=0,
+        torch_threads=1,
+        drain_timeout_s=60,
+        grpc=True,
+    )
     results: list[str] = []
 
     def slow() -> None:

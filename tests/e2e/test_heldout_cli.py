@@ -24,11 +24,36 @@ def test_heldout_reports_baselines_and_the_ablation_scored_by_the_same_code(tmp_
     bands.write_text(json.dumps({"classes": classes, "fitted_on": "hand-made for the test"}))
     out = tmp_path / "heldout.json"
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "clients.cli", "heldout", "--scenes", "2", "--seed", "31337", "--subset", "0",
-           "--bands", str(bands), "--cache", str(cache), "--json", str(out), "--markdown", str(tmp_path / "h.md"),
-           "--bootstrap", "50"]
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=900,
-                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "heldout",
+        "--scenes",
+        "2",
+        "--seed",
+        "31337",
+        "--subset",
+        "0",
+        "--bands",
+        str(bands),
+        "--cache",
+        str(cache),
+        "--json",
+        str(out),
+        "--markdown",
+        str(tmp_path / "h.md"),
+        "--bootstrap",
+        "50",
+    ]
+    proc = subprocess.run(
+        cmd,
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(out.read_text())
     for v in ("base", "refined_n1", "refined_n1_empty_base", "trivial_height_bands", "trivial_all_road"):

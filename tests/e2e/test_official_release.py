@@ -41,8 +41,14 @@ TIMEOUT_S = 600
 def gssc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("GSSC_")}
     env.update(PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
-    result = subprocess.run([sys.executable, "-m", "clients.cli", *args], cwd=cwd, env=env, capture_output=True,
-                            text=True, timeout=TIMEOUT_S)
+    result = subprocess.run(
+        [sys.executable, "-m", "clients.cli", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
     assert result.returncode == 0, (args, result.stderr[-3000:])
     return result
 
@@ -78,8 +84,9 @@ def test_the_listing_is_the_published_headline_layout():
 
 @pytest.mark.parametrize("form", ["run", "run-file", "run-without-config", "v1"])
 def test_describe_reports_the_official_parameter_count(release, form, tmp_path):
-    target = {"run": release["run"], "run-file": release["run"] / "model_ema.safetensors",
-              "v1": release["v1"]}.get(form)
+    target = {"run": release["run"], "run-file": release["run"] / "model_ema.safetensors", "v1": release["v1"]}.get(
+        form
+    )
     if form == "run-without-config":
         target = tmp_path / "bare"
         target.mkdir()
@@ -95,8 +102,21 @@ def test_describe_reports_the_official_parameter_count(release, form, tmp_path):
 
 def test_profile_times_the_official_run_directory(release, tmp_path):
     out = tmp_path / "profile.json"
-    gssc("profile", "--weights", str(release["run"]), "--grid", "32x32x16", "--paths", "eager", "--repeats", "1",
-         "--no-peaks", "--json", str(out), cwd=tmp_path)
+    gssc(
+        "profile",
+        "--weights",
+        str(release["run"]),
+        "--grid",
+        "32x32x16",
+        "--paths",
+        "eager",
+        "--repeats",
+        "1",
+        "--no-peaks",
+        "--json",
+        str(out),
+        cwd=tmp_path,
+    )
     report = json.loads(out.read_text())
     assert sha256(release["run"] / "model_ema.safetensors")[:16] in report["model"]
     (eager,) = report["paths"]
@@ -155,9 +175,24 @@ def test_refine_with_the_official_release(release, mini_root, tmp_path, form):
     dataset, base = tmp_path / "kitti", tmp_path / "base"
     keys = make_dataset(mini_root, dataset, {"08": 1})
     make_base_predictions(dataset, base, keys)
-    gssc("refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output", str(tmp_path / "out"),
-         "--sequences", "08", "--model", str(release[form]), "--execution-path", "eager", "--threads", "2",
-         cwd=tmp_path)
+    gssc(
+        "refine",
+        "--dataset",
+        str(dataset),
+        "--base-predictions",
+        str(base),
+        "--output",
+        str(tmp_path / "out"),
+        "--sequences",
+        "08",
+        "--model",
+        str(release[form]),
+        "--execution-path",
+        "eager",
+        "--threads",
+        "2",
+        cwd=tmp_path,
+    )
     refined = read_labels(tmp_path / "out" / "sequences" / "08" / "predictions" / "000000.label")
     occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
     base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label"))
@@ -182,12 +217,19 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
     assert refiner["provenance"]["layout"] == "official"
     assert refiner["provenance"]["source_files"] == {
         "model_ema.safetensors": sha256(release["run"] / "model_ema.safetensors"),
-        "config.json": sha256(release["run"] / "config.json")}
-    assert listed["lmscnet-official"]["provenance"]["source_files"] == {release["lmscnet"].name: sha256(release["lmscnet"])}
+        "config.json": sha256(release["run"] / "config.json"),
+    }
+    assert listed["lmscnet-official"]["provenance"]["source_files"] == {
+        release["lmscnet"].name: sha256(release["lmscnet"])
+    }
     torch.set_num_threads(2)
     for refiner_name in ("s2d2-official", "s2d2-v1"):
-        response = httpx.post(f"{service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
-                              params={"outputs": "labels", "steps": 1, "model": refiner_name}, timeout=TIMEOUT_S)
+        response = httpx.post(
+            f"{service.url}/v1/complete",
+            content=np.packbits(sweep.reshape(-1)).tobytes(),
+            params={"outputs": "labels", "steps": 1, "model": refiner_name},
+            timeout=TIMEOUT_S,
+        )
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-model"] == refiner_name
         labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
@@ -226,8 +268,12 @@ def test_a_real_server_serves_the_official_scan_bases(release, scan_bases_reposi
         entry = listed[f"{name}-official"]
         assert entry["kind"] == "base" and entry["provenance"]["layout"] == "official"
         assert entry["provenance"]["source_files"] == {release[name].name: sha256(release[name])}
-        response = httpx.post(f"{service.url}/v1/complete", content=scan.tobytes(), timeout=TIMEOUT_S,
-                              params={"input": "scan", "outputs": "labels", "steps": 0, "base": f"{name}-official"})
+        response = httpx.post(
+            f"{service.url}/v1/complete",
+            content=scan.tobytes(),
+            timeout=TIMEOUT_S,
+            params={"input": "scan", "outputs": "labels", "steps": 0, "base": f"{name}-official"},
+        )
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-base"] == f"{name}-official"
         labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
@@ -256,12 +302,35 @@ def test_heldout_with_an_official_run_directory_and_base_checkpoint(release, tmp
     run.mkdir(parents=True)
     g = torch.Generator().manual_seed(3)
     module = S2D2Denoiser(RefinerConfig(base_channels=8))
-    save_file({k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v.clone())
-               for k, v in module.state_dict().items()}, str(run / "model_ema.safetensors"))
+    save_file(
+        {
+            k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v.clone())
+            for k, v in module.state_dict().items()
+        },
+        str(run / "model_ema.safetensors"),
+    )
     (run / "config.json").write_text(json.dumps({**OFFICIAL_TRAINER_CONFIG, "base_channels": 8}, indent=2))
     out, cache = tmp_path / "heldout.json", tmp_path / "cache"
-    gssc("heldout", "--scenes", "1", "--seed", "31337", "--subset", "0", "--bootstrap", "20", "--refiner", str(run),
-         "--base", str(release["lmscnet"]), "--cache", str(cache), "--json", str(out), cwd=tmp_path)
+    gssc(
+        "heldout",
+        "--scenes",
+        "1",
+        "--seed",
+        "31337",
+        "--subset",
+        "0",
+        "--bootstrap",
+        "20",
+        "--refiner",
+        str(run),
+        "--base",
+        str(release["lmscnet"]),
+        "--cache",
+        str(cache),
+        "--json",
+        str(out),
+        cwd=tmp_path,
+    )
     res = json.loads(out.read_text())
     assert res["refined_n1"]["frames"] == 1 and res["base"]["frames"] == 1
     (scene,) = sorted(cache.glob("seed31337_*.npz"))

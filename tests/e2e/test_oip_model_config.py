@@ -38,8 +38,12 @@ def test_tritonclient_http_reads_the_model_configuration(service):
     outputs = {t["name"]: t for t in config["output"]}
     # 32 x 32 x 16 voxels: 2048 packed bytes per sweep; dims exclude the batch axis
     assert inputs["occupancy"] == {"name": "occupancy", "data_type": "TYPE_UINT8", "dims": [2048], "optional": True}
-    assert inputs["base_labels"] == {"name": "base_labels", "data_type": "TYPE_UINT8", "dims": [32, 32, 16],
-                                     "optional": True}
+    assert inputs["base_labels"] == {
+        "name": "base_labels",
+        "data_type": "TYPE_UINT8",
+        "dims": [32, 32, 16],
+        "optional": True,
+    }
     assert inputs["scan"]["data_type"] == "TYPE_FP32" and inputs["scan"]["optional"]
     assert outputs["labels"] == {"name": "labels", "data_type": "TYPE_UINT8", "dims": [32, 32, 16]}
     assert outputs["bev"] == {"name": "bev", "data_type": "TYPE_UINT8", "dims": [32, 32]}

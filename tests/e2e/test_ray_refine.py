@@ -23,9 +23,28 @@ def _refine(tmp: Path, output: str, *extra: str) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["RAY_USAGE_STATS_ENABLED"] = "0"
-    cmd = [sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp / "kitti"),
-           "--base-predictions", str(tmp / "base"), "--output", str(tmp / output), "--split", "test",
-           "--sequences", "11", "12", "--model", str(tmp / "models" / "s2d2-tiny-test"), "--threads", "1", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "refine",
+        "--dataset",
+        str(tmp / "kitti"),
+        "--base-predictions",
+        str(tmp / "base"),
+        "--output",
+        str(tmp / output),
+        "--split",
+        "test",
+        "--sequences",
+        "11",
+        "12",
+        "--model",
+        str(tmp / "models" / "s2d2-tiny-test"),
+        "--threads",
+        "1",
+        *extra,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])

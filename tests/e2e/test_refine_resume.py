@@ -25,9 +25,26 @@ LAYOUT = {"11": 1, "12": 1}
 
 
 def refine_cmd(tmp: Path, output: str, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp / "kitti"),
-            "--base-predictions", str(tmp / "base"), "--output", str(tmp / output), "--split", "test",
-            "--sequences", "11", "12", "--model", str(tmp / "models" / "s2d2-tiny-test"), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "refine",
+        "--dataset",
+        str(tmp / "kitti"),
+        "--base-predictions",
+        str(tmp / "base"),
+        "--output",
+        str(tmp / output),
+        "--split",
+        "test",
+        "--sequences",
+        "11",
+        "12",
+        "--model",
+        str(tmp / "models" / "s2d2-tiny-test"),
+        *extra,
+    ]
 
 
 def run_env() -> dict:
@@ -46,8 +63,13 @@ def job(tmp_path_factory, mini_root):
     keys = make_dataset(mini_root, tmp / "kitti", LAYOUT)
     make_base_predictions(tmp / "kitti", tmp / "base", keys)
     make_tiny_refiner(tmp / "models" / "s2d2-tiny-test")
-    proc = subprocess.run(refine_cmd(tmp, "reference", "--zip", str(tmp / "reference.zip")),
-                          capture_output=True, text=True, env=run_env(), timeout=600)
+    proc = subprocess.run(
+        refine_cmd(tmp, "reference", "--zip", str(tmp / "reference.zip")),
+        capture_output=True,
+        text=True,
+        env=run_env(),
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return tmp, keys
 
@@ -55,8 +77,12 @@ def job(tmp_path_factory, mini_root):
 def test_killed_and_resumed_equals_uninterrupted(job):
     tmp, keys = job
     done_log = tmp / "killed" / ".gssc-refine" / "done.jsonl"
-    proc = subprocess.Popen(refine_cmd(tmp, "killed", "--zip", str(tmp / "killed.zip")), env=run_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        refine_cmd(tmp, "killed", "--zip", str(tmp / "killed.zip")),
+        env=run_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:
@@ -75,8 +101,13 @@ def test_killed_and_resumed_equals_uninterrupted(job):
     for path in (tmp / "killed" / "sequences").rglob("*.label"):  # never a truncated final file
         assert path.stat().st_size == 4_194_304
 
-    resumed = subprocess.run(refine_cmd(tmp, "killed", "--resume", "--zip", str(tmp / "killed.zip")),
-                             capture_output=True, text=True, env=run_env(), timeout=600)
+    resumed = subprocess.run(
+        refine_cmd(tmp, "killed", "--resume", "--zip", str(tmp / "killed.zip")),
+        capture_output=True,
+        text=True,
+        env=run_env(),
+        timeout=600,
+    )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     summary = json.loads(resumed.stdout.strip().splitlines()[-1])
     assert summary["resumed"] == len(recorded) and summary["refined"] == len(keys) - len(recorded)
@@ -95,8 +126,10 @@ def test_zip_passes_the_validator_rules_and_fails_with_a_frame_missing(job, tmp_
     with zipfile.ZipFile(tmp / "reference.zip") as zf:
         for key in keys:
             seq, fid = key.split("/")
-            assert zf.read(f"sequences/{seq}/predictions/{fid}.label") == \
-                (tmp / "reference" / "sequences" / seq / "predictions" / f"{fid}.label").read_bytes()
+            assert (
+                zf.read(f"sequences/{seq}/predictions/{fid}.label")
+                == (tmp / "reference" / "sequences" / seq / "predictions" / f"{fid}.label").read_bytes()
+            )
     dropped = f"sequences/{keys[-1].split('/')[0]}/predictions/{keys[-1].split('/')[1]}.label"
     broken = tmp_path / "missing-one.zip"
     with zipfile.ZipFile(tmp / "reference.zip") as src, zipfile.ZipFile(broken, "w") as dst:
@@ -114,7 +147,7 @@ def test_a_frame_that_keeps_failing_is_reported_with_a_non_zero_exit(job):
     (bad / "sequences" / seq / "predictions" / f"{fid}.label").write_bytes(b"\x01\x00" * 2_097_152)  # raw 1 = outlier
     cmd = refine_cmd(tmp, "failing", "--retries", "1", "--zip", str(tmp / "failing.zip"))
     cmd[cmd.index("--base-predictions") + 1] = str(bad)
-    cmd[cmd.index("--sequences") + 1:cmd.index("--sequences") + 3] = [seq]  # only the failing frame's sequence
+    cmd[cmd.index("--sequences") + 1 : cmd.index("--sequences") + 3] = [seq]  # only the failing frame's sequence
     proc = subprocess.run(cmd, capture_output=True, text=True, env=run_env(), timeout=600)
     assert proc.returncode == 1
     assert f"{keys[-1]}:" in proc.stderr and "FAILED" in proc.stderr and "map to no class" in proc.stderr

@@ -29,8 +29,23 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 def _refine(tmp: Path, output: str, *extra: str) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    cmd = [sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp / "kitti"), "--base-predictions",
-           str(tmp / "base"), "--output", str(tmp / output), "--split", "test", "--sequences", "11", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "refine",
+        "--dataset",
+        str(tmp / "kitti"),
+        "--base-predictions",
+        str(tmp / "base"),
+        "--output",
+        str(tmp / output),
+        "--split",
+        "test",
+        "--sequences",
+        "11",
+        *extra,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -86,10 +101,38 @@ def test_render_through_the_server_draws_the_served_labels(live_service, served)
     sweep = tmp_path / "kitti" / "sequences" / seq / "voxels" / f"{fid}.bin"
     base = tmp_path / "base" / "sequences" / seq / "predictions" / f"{fid}.label"
     refined = tmp_path / "remote" / "sequences" / seq / "predictions" / f"{fid}.label"
-    assert main(["render", "--sweep", str(sweep), "--base", str(base), "--server", live_service.url,
-                 "--out", str(tmp_path / "served")]) == 0
-    assert main(["render", "--sweep", str(sweep), "--base", str(base), "--refined", str(refined),
-                 "--out", str(tmp_path / "files")]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--sweep",
+                str(sweep),
+                "--base",
+                str(base),
+                "--server",
+                live_service.url,
+                "--out",
+                str(tmp_path / "served"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "render",
+                "--sweep",
+                str(sweep),
+                "--base",
+                str(base),
+                "--refined",
+                str(refined),
+                "--out",
+                str(tmp_path / "files"),
+            ]
+        )
+        == 0
+    )
     for panel in ("sweep.png", "base.png", "refined.png"):
         assert (tmp_path / "served" / panel).read_bytes() == (tmp_path / "files" / panel).read_bytes(), panel
 
@@ -102,8 +145,27 @@ def test_refine_through_grpc_writes_the_same_bytes(live_service, served):
     assert _refine(tmp_path, "grpc", "--server", server, "--model", REFINER_NAME)["ok"]
     rel = Path("sequences/11/predictions") / f"{keys[0].split('/')[1]}.label"
     assert (tmp_path / "grpc" / rel).read_bytes() == (tmp_path / "remote" / rel).read_bytes()
-    proc = subprocess.run([sys.executable, "-m", "clients.cli", "refine", "--dataset", str(tmp_path / "kitti"),
-                           "--base-predictions", str(tmp_path / "base"), "--output", str(tmp_path / "no-model"),
-                           "--split", "test", "--sequences", "11", "--server", server],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "refine",
+            "--dataset",
+            str(tmp_path / "kitti"),
+            "--base-predictions",
+            str(tmp_path / "base"),
+            "--output",
+            str(tmp_path / "no-model"),
+            "--split",
+            "test",
+            "--sequences",
+            "11",
+            "--server",
+            server,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode != 0 and "give --model" in proc.stderr

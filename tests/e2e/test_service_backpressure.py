@@ -55,8 +55,15 @@ def send_in_background(url: str, body: bytes, count: int, answers: list) -> list
 
 @pytest.fixture(scope="module")
 def service(start_service, tiny_repository_small_grid):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=QUEUE,
-                         warmup_runs=1, torch_threads=1, request_deadline_s=120)
+    return start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=QUEUE,
+        warmup_runs=1,
+        torch_threads=1,
+        request_deadline_s=120,
+    )
 
 
 def _retry_after_and_wait_when_full(service, body, label: str) -> tuple[int, float]:
@@ -90,8 +97,15 @@ def test_retry_after_is_within_a_factor_of_2_of_the_measured_wait(service, body)
 def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny_repository_small_grid, body):
     """No request served yet: the estimate comes from the warm-up's timed run (N = 1), scaled to the
     request's step count by (N + 1) / 2; it still lies within a factor of 2 of the measured wait."""
-    cold = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=QUEUE,
-                         warmup_runs=2, torch_threads=1, request_deadline_s=120)
+    cold = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=QUEUE,
+        warmup_runs=2,
+        torch_threads=1,
+        request_deadline_s=120,
+    )
     _retry_after_and_wait_when_full(cold, body, "cold")
 
 
@@ -101,9 +115,12 @@ def test_a_refused_multi_frame_request_holds_no_queue_slot(service, body):
     threads = send_in_background(url, body, 2, answers)  # one running, one queued: 2 of 3 slots free
     wait_in_flight(service, 2)
     frames = np.frombuffer(body * QUEUE, dtype=np.uint8).reshape(QUEUE, -1)
-    request = {"parameters": {"steps": 1},
-               "inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": list(frames.shape),
-                           "data": frames.reshape(-1).tolist()}]}
+    request = {
+        "parameters": {"steps": 1},
+        "inputs": [
+            {"name": "occupancy", "datatype": "UINT8", "shape": list(frames.shape), "data": frames.reshape(-1).tolist()}
+        ],
+    }
     refused = httpx.post(f"{service.url}/v2/models/{REFINER_NAME}/infer", json=request, timeout=60)
     assert "queue full" in error_of(refused, 429) and int(refused.headers["retry-after"]) >= 1
     assert in_flight(service) == 2  # none of its 3 frames stayed queued
@@ -114,8 +131,15 @@ def test_a_refused_multi_frame_request_holds_no_queue_slot(service, body):
 
 
 def test_started_work_is_answered_past_its_deadline(start_service, tiny_repository_small_grid, body):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=4,
-                            warmup_runs=1, torch_threads=1, request_deadline_s=0.5)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=4,
+        warmup_runs=1,
+        torch_threads=1,
+        request_deadline_s=0.5,
+    )
     url = f"{service.url}/v1/complete"
     answers: list[httpx.Response] = []
     threads = send_in_background(url, body, 1, answers)  # starts at once, runs > 1 s

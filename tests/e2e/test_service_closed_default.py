@@ -30,8 +30,12 @@ from support_service import REFINER_NAME, SMALL_GRID, error_of, sparse_occupancy
 
 TOKEN = "closed-by-default-token"
 INFER = f"/v2/models/{REFINER_NAME}/infer"
-SIMPLE_TYPES = ["text/plain", "text/plain; charset=utf-8", "application/x-www-form-urlencoded",
-                "multipart/form-data; boundary=xyz"]
+SIMPLE_TYPES = [
+    "text/plain",
+    "text/plain; charset=utf-8",
+    "application/x-www-form-urlencoded",
+    "multipart/form-data; boundary=xyz",
+]
 APP_ORIGIN = "http://app.example"
 
 
@@ -66,16 +70,30 @@ def samples_root(tmp_path_factory) -> str:
 
 @pytest.fixture(scope="module")
 def token_service(start_service, tiny_repository_small_grid, samples_root):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                         api_token=TOKEN, env={"GSSC_VIEWER_SAMPLES": samples_root})
+    return start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        warmup_runs=0,
+        torch_threads=1,
+        api_token=TOKEN,
+        env={"GSSC_VIEWER_SAMPLES": samples_root},
+    )
 
 
 @pytest.fixture(scope="module")
 def configured_service(start_service, tiny_repository_small_grid):
     """CORS on for one origin, extra host names, docs off (names as an operator writes them)."""
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                         env={"GSSC_CORS_ORIGINS": f"{APP_ORIGIN}, https://other.example:8443",
-                              "GSSC_ALLOWED_HOSTS": "gssc.example.com,*.svc.cluster.local", "GSSC_API_DOCS": "0"})
+    return start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        warmup_runs=0,
+        torch_threads=1,
+        env={
+            "GSSC_CORS_ORIGINS": f"{APP_ORIGIN}, https://other.example:8443",
+            "GSSC_ALLOWED_HOSTS": "gssc.example.com,*.svc.cluster.local",
+            "GSSC_API_DOCS": "0",
+        },
+    )
 
 
 def assert_serving(client: httpx.Client, packed: bytes, **kwargs) -> None:
@@ -89,7 +107,9 @@ def assert_serving(client: httpx.Client, packed: bytes, **kwargs) -> None:
 
 
 @pytest.mark.parametrize("path", ["/v1/models", "/livez", "/v2/health/ready", "/metrics", "/viewer", "/docs"])
-@pytest.mark.parametrize("host", ["attacker.example", "attacker.example:8000", "127.0.0.1.nip.io", "localhost.attacker.example"])
+@pytest.mark.parametrize(
+    "host", ["attacker.example", "attacker.example:8000", "127.0.0.1.nip.io", "localhost.attacker.example"]
+)
 def test_a_foreign_host_header_is_400_on_every_route(client, service, path, host):
     message = error_of(client.get(path, headers={"Host": host}), 400)
     assert f"Host {host!r} is not an allowed host name" in message and "DNS-rebinding" in message
@@ -110,8 +130,13 @@ def test_a_malformed_host_header_is_400(client, service):
 
 def test_allowed_hosts_adds_names_and_suffix_patterns(configured_service):
     with httpx.Client(base_url=configured_service.url, timeout=60) as c:
-        for host in ["gssc.example.com", "gssc.example.com:443", "gssc-serve.ml.svc.cluster.local:80",
-                     "127.0.0.1", "localhost:9"]:  # the loopback names are always kept
+        for host in [
+            "gssc.example.com",
+            "gssc.example.com:443",
+            "gssc-serve.ml.svc.cluster.local:80",
+            "127.0.0.1",
+            "localhost:9",
+        ]:  # the loopback names are always kept
             response = c.get("/v1/models", headers={"Host": host})
             assert response.status_code == 200, (host, response.text[:300])
         for host in ["other.example.com", "svc.cluster.local", "example.com", "gssc.example.com.evil"]:
@@ -125,11 +150,16 @@ def test_allowed_hosts_adds_names_and_suffix_patterns(configured_service):
 
 @pytest.mark.parametrize("path", ["/v1/complete", INFER, "/v1/models"])
 def test_cors_is_off_by_default_and_a_preflight_is_403(client, service, path):
-    headers = {"Origin": "http://attacker.example", "Access-Control-Request-Method": "POST",
-               "Access-Control-Request-Headers": "content-type"}
+    headers = {
+        "Origin": "http://attacker.example",
+        "Access-Control-Request-Method": "POST",
+        "Access-Control-Request-Headers": "content-type",
+    }
     message = error_of(client.options(path, headers=headers), 403)
-    assert message == ("cross-origin requests from origin 'http://attacker.example' are not allowed: "
-                       "CORS is off (GSSC_CORS_ORIGINS is not set)")
+    assert message == (
+        "cross-origin requests from origin 'http://attacker.example' are not allowed: "
+        "CORS is off (GSSC_CORS_ORIGINS is not set)"
+    )
     assert "access-control-allow-origin" not in {k.lower() for k in client.options(path, headers=headers).headers}
     # a cross-origin GET is answered (same-origin callers need no CORS) but never marked readable
     response = client.get("/v1/models", headers={"Origin": "http://attacker.example"})
@@ -138,25 +168,41 @@ def test_cors_is_off_by_default_and_a_preflight_is_403(client, service, path):
 
 def test_cors_origins_answers_the_listed_origins_only(configured_service, packed):
     with httpx.Client(base_url=configured_service.url, timeout=60) as c:
-        preflight = c.options("/v1/complete", headers={
-            "Origin": APP_ORIGIN, "Access-Control-Request-Method": "POST",
-            "Access-Control-Request-Headers": "authorization, content-type"})
+        preflight = c.options(
+            "/v1/complete",
+            headers={
+                "Origin": APP_ORIGIN,
+                "Access-Control-Request-Method": "POST",
+                "Access-Control-Request-Headers": "authorization, content-type",
+            },
+        )
         assert preflight.status_code == 200, preflight.text
         assert preflight.headers["access-control-allow-origin"] == APP_ORIGIN
         assert "POST" in preflight.headers["access-control-allow-methods"]
         assert "authorization" in preflight.headers["access-control-allow-headers"].lower()
-        response = c.post("/v1/complete", content=packed, params={"steps": 1},
-                          headers={"Origin": APP_ORIGIN, "Content-Type": "application/octet-stream"})
+        response = c.post(
+            "/v1/complete",
+            content=packed,
+            params={"steps": 1},
+            headers={"Origin": APP_ORIGIN, "Content-Type": "application/octet-stream"},
+        )
         assert response.status_code == 200, response.text[:300]
         assert response.headers["access-control-allow-origin"] == APP_ORIGIN
         assert "x-gssc-outputs" in response.headers["access-control-expose-headers"].lower()
-        other = c.options("/v1/complete", headers={"Origin": "https://other.example:8443",
-                                                    "Access-Control-Request-Method": "POST"})
+        other = c.options(
+            "/v1/complete", headers={"Origin": "https://other.example:8443", "Access-Control-Request-Method": "POST"}
+        )
         assert other.status_code == 200 and other.headers["access-control-allow-origin"] == "https://other.example:8443"
-        message = error_of(c.options("/v1/complete", headers={"Origin": "http://attacker.example",
-                                                              "Access-Control-Request-Method": "POST"}), 403)
-        assert message == ("cross-origin requests from origin 'http://attacker.example' are not allowed: "
-                           "GSSC_CORS_ORIGINS does not list it")
+        message = error_of(
+            c.options(
+                "/v1/complete", headers={"Origin": "http://attacker.example", "Access-Control-Request-Method": "POST"}
+            ),
+            403,
+        )
+        assert message == (
+            "cross-origin requests from origin 'http://attacker.example' are not allowed: "
+            "GSSC_CORS_ORIGINS does not list it"
+        )
         response = c.get("/v1/models", headers={"Origin": "http://attacker.example"})
         assert response.status_code == 200 and "access-control-allow-origin" not in response.headers
 
@@ -166,26 +212,38 @@ def test_cors_origins_answers_the_listed_origins_only(configured_service, packed
 
 
 @pytest.mark.parametrize("content_type", SIMPLE_TYPES)
-@pytest.mark.parametrize("path,accepted", [
-    ("/v1/complete", "send application/octet-stream (or no Content-Type) or application/json"),
-    ("/v1/evaluate", "send application/json"),
-    (INFER, "send application/json, or application/octet-stream with Inference-Header-Content-Length"),
-    (f"/v2/models/{REFINER_NAME}/versions/1/infer",
-     "send application/json, or application/octet-stream with Inference-Header-Content-Length"),
-])
+@pytest.mark.parametrize(
+    "path,accepted",
+    [
+        ("/v1/complete", "send application/octet-stream (or no Content-Type) or application/json"),
+        ("/v1/evaluate", "send application/json"),
+        (INFER, "send application/json, or application/octet-stream with Inference-Header-Content-Length"),
+        (
+            f"/v2/models/{REFINER_NAME}/versions/1/infer",
+            "send application/json, or application/octet-stream with Inference-Header-Content-Length",
+        ),
+    ],
+)
 def test_simple_request_content_types_are_415(client, service, packed, path, content_type, accepted):
     body = packed if path == "/v1/complete" else b'{"inputs": []}'
     message = error_of(client.post(path, content=body, headers={"Content-Type": content_type}), 415)
     media = content_type.split(";")[0]
-    assert message == (f"Content-Type {media} is not accepted on {path} (a browser may send it from any web "
-                       f"page without asking); {accepted}")
+    assert message == (
+        f"Content-Type {media} is not accepted on {path} (a browser may send it from any web "
+        f"page without asking); {accepted}"
+    )
 
 
 def test_octet_stream_and_no_content_type_still_work(client, service, packed):
     assert_serving(client, packed)  # httpx sends no Content-Type for raw content
     assert_serving(client, packed, headers={"Content-Type": "application/octet-stream"})
-    response = client.post(INFER, json={"inputs": [{"name": "occupancy", "shape": [1, len(packed)], "datatype": "UINT8",
-                                                    "data": list(packed)}], "parameters": {"steps": 0}})
+    response = client.post(
+        INFER,
+        json={
+            "inputs": [{"name": "occupancy", "shape": [1, len(packed)], "datatype": "UINT8", "data": list(packed)}],
+            "parameters": {"steps": 0},
+        },
+    )
     assert response.status_code == 200, response.text[:300]
 
 
@@ -193,16 +251,25 @@ def test_octet_stream_and_no_content_type_still_work(client, service, packed):
 # the token on the browser pages
 
 
-PAGES = ["/docs", "/redoc", "/openapi.json", "/docs/assets/swagger-ui-bundle.js", "/viewer", "/viewer/palette",
-         "/viewer/samples", "/viewer/samples/08/000000/sweep"]
+PAGES = [
+    "/docs",
+    "/redoc",
+    "/openapi.json",
+    "/docs/assets/swagger-ui-bundle.js",
+    "/viewer",
+    "/viewer/palette",
+    "/viewer/samples",
+    "/viewer/samples/08/000000/sweep",
+]
 
 
 @pytest.mark.parametrize("path", PAGES)
 def test_token_guards_docs_and_viewer(token_service, path):
     with httpx.Client(base_url=token_service.url, timeout=60) as c:
         message = error_of(c.get(path), 401)
-        assert message == (f"missing bearer token: send 'Authorization: Bearer <token>', or open "
-                           f"{path}?token=<token> in a browser")
+        assert message == (
+            f"missing bearer token: send 'Authorization: Bearer <token>', or open {path}?token=<token> in a browser"
+        )
         assert error_of(c.get(path, headers={"Authorization": "Bearer wrong"}), 401) == "invalid bearer token"
         assert error_of(c.get(path, params={"token": "wrong"}), 401) == "invalid bearer token"
         assert c.get(path, headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
@@ -239,7 +306,10 @@ def test_a_token_in_the_query_never_reaches_the_log(token_service):
         time.sleep(0.1)
     log = token_service.log()
     assert '"GET /viewer?token=<redacted>&x=1 HTTP/1.1" 200' in log, log[-2000:]
-    assert '"GET /docs?token=<redacted> HTTP/1.1" 200' in log and '"GET /viewer/palette?token=<redacted> HTTP/1.1" 401' in log
+    assert (
+        '"GET /docs?token=<redacted> HTTP/1.1" 200' in log
+        and '"GET /viewer/palette?token=<redacted> HTTP/1.1" 401' in log
+    )
     assert TOKEN not in log and "guessed-token" not in log
 
 
@@ -252,15 +322,28 @@ def test_viewer_reveals_no_filesystem_path(token_service, samples_root):
     with httpx.Client(base_url=token_service.url, timeout=60, headers=auth) as c:
         listed = c.get("/viewer/samples")
         assert listed.status_code == 200
-        assert listed.json() == {"source": "GSSC_VIEWER_SAMPLES", "demo": "disabled", "samples": [
-            {"key": "08/000000", "ground_truth": False, "base": False},
-            {"key": "08/000001", "ground_truth": True, "base": False}]}
+        assert listed.json() == {
+            "source": "GSSC_VIEWER_SAMPLES",
+            "demo": "disabled",
+            "samples": [
+                {"key": "08/000000", "ground_truth": False, "base": False},
+                {"key": "08/000001", "ground_truth": True, "base": False},
+            ],
+        }
         answers = [listed, c.get("/viewer"), c.get("/viewer/palette"), c.get("/viewer/samples/08/000001/ground_truth")]
-        missing = [(c.get("/viewer/samples/08/000000/ground_truth"), "sample 08/000000 has no ground_truth file"),
-                   (c.get("/viewer/samples/08/000000/base"), "sample 08/000000 has no base file"),
-                   (c.get("/viewer/samples/09/000007/sweep"), "sample 09/000007 has no sweep file"),
-                   (c.get("/viewer/samples/..%2F..%2Fetc/000000/sweep"), "no route GET /viewer/samples/../../etc/000000/sweep"),
-                   (c.get("/viewer/samples/08/000000/passwd"), "unknown sample file 'passwd'; known: sweep, ground_truth, base")]
+        missing = [
+            (c.get("/viewer/samples/08/000000/ground_truth"), "sample 08/000000 has no ground_truth file"),
+            (c.get("/viewer/samples/08/000000/base"), "sample 08/000000 has no base file"),
+            (c.get("/viewer/samples/09/000007/sweep"), "sample 09/000007 has no sweep file"),
+            (
+                c.get("/viewer/samples/..%2F..%2Fetc/000000/sweep"),
+                "no route GET /viewer/samples/../../etc/000000/sweep",
+            ),
+            (
+                c.get("/viewer/samples/08/000000/passwd"),
+                "unknown sample file 'passwd'; known: sweep, ground_truth, base",
+            ),
+        ]
         for response, expected in missing:
             assert error_of(response, 404) == expected
     for response in answers + [m for m, _ in missing]:
@@ -275,8 +358,10 @@ def test_viewer_reveals_no_filesystem_path(token_service, samples_root):
 
 
 def test_docs_load_their_assets_from_the_service(client, service):
-    for path, assets in [("/docs", ["/docs/assets/swagger-ui-bundle.js", "/docs/assets/swagger-ui.css"]),
-                         ("/redoc", ["/docs/assets/redoc.standalone.js"])]:
+    for path, assets in [
+        ("/docs", ["/docs/assets/swagger-ui-bundle.js", "/docs/assets/swagger-ui.css"]),
+        ("/redoc", ["/docs/assets/redoc.standalone.js"]),
+    ]:
         page = client.get(path)
         assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
         assert "'/openapi.json'" in page.text or '"/openapi.json"' in page.text

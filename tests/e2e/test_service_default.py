@@ -67,8 +67,12 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     assert base_entry["execution_path"] == select_base_path(record, paths_for(base_module)) != "eager"
     assert f"base {base_entry['name']} runs on execution path {base_entry['execution_path']}" in default_service.log()
 
-    response = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
-                          params={"outputs": "labels", "steps": 1}, timeout=TIMEOUT_S)
+    response = httpx.post(
+        f"{default_service.url}/v1/complete",
+        content=np.packbits(sweep.reshape(-1)).tobytes(),
+        params={"outputs": "labels", "steps": 1},
+        timeout=TIMEOUT_S,
+    )
     assert response.status_code == 200, response.text
     served = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
 
@@ -78,12 +82,17 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     base, _ = load_checkpoint(BUNDLED_REPOSITORY / deployment["base"])
     module, card = load_checkpoint(BUNDLED_REPOSITORY / deployment["refiner"])
     reference = RefinementPipeline(TorchBackend(module), base, DiffusionSchedule.from_dict(card.schedule))(
-        occupancy=sweep, steps=1).labels
+        occupancy=sweep, steps=1
+    ).labels
     assert (reference > 0).sum() > 10_000  # a real scene, not an empty grid
     agreement = float((served == reference).mean())
     assert agreement >= MIN_AGREEMENT, agreement
 
-    later = httpx.post(f"{default_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
-                       params={"outputs": "labels", "steps": 2}, timeout=TIMEOUT_S)
+    later = httpx.post(
+        f"{default_service.url}/v1/complete",
+        content=np.packbits(sweep.reshape(-1)).tobytes(),
+        params={"outputs": "labels", "steps": 2},
+        timeout=TIMEOUT_S,
+    )
     assert later.status_code == 200, later.text
     assert len(later.content) == int(np.prod(GRID_SHAPE))

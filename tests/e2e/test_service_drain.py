@@ -32,8 +32,16 @@ def body() -> bytes:
 
 
 def test_sigterm_drains_within_the_timeout_and_exits_0(start_service, tiny_repository_small_grid, body):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=8,
-                            warmup_runs=1, torch_threads=1, drain_timeout_s=DRAIN_S, request_deadline_s=120)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=8,
+        warmup_runs=1,
+        torch_threads=1,
+        drain_timeout_s=DRAIN_S,
+        request_deadline_s=120,
+    )
     url = f"{service.url}/v1/complete"
     calibrate = time.monotonic()  # one request measures the service time of this key (the drain plans with it)
     assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
@@ -91,8 +99,9 @@ def test_uvicorn_graceful_timeout_exceeds_the_drain_timeout():
 
 
 def test_sigterm_while_idle_exits_0_at_once(start_service, tiny_repository_small_grid):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                            drain_timeout_s=30)
+    service = start_service(
+        tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1, drain_timeout_s=30
+    )
     started = time.monotonic()
     assert service.stop(timeout_s=30) == 0
     assert time.monotonic() - started < 10  # nothing to drain: no wait for the 30 s timeout
@@ -117,20 +126,29 @@ def assert_clean_exit(service, sigterm_at: float, drain_s: float) -> str:
 
 
 def test_a_batch_longer_than_the_drain_timeout_gets_503_and_the_exit_keeps_the_timeout(
-        start_service, tiny_repository_small_grid, body):
+    start_service, tiny_repository_small_grid, body
+):
     """The running batch alone outlasts the drain: at the timeout its request gets a JSON 503 naming
     that, and the process exits 0 without waiting for the forward pass (it would be killed at the
     orchestrator's grace period anyway)."""
     drain_s = 2.0
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, warmup_runs=1,
-                            torch_threads=1, drain_timeout_s=drain_s, request_deadline_s=300)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        warmup_runs=1,
+        torch_threads=1,
+        drain_timeout_s=drain_s,
+        request_deadline_s=300,
+    )
     url = f"{service.url}/v1/complete"
     calibrate = time.monotonic()
     assert httpx.post(url, content=body, params={"steps": 4}, timeout=60).status_code == 200
     long_steps = min(100, max(40, int(4 * 4 * drain_s / max(time.monotonic() - calibrate, 0.05))))
     answers: list[httpx.Response] = []
-    thread = threading.Thread(target=lambda: answers.append(
-        httpx.post(url, content=body, params={"steps": long_steps}, timeout=300)))
+    thread = threading.Thread(
+        target=lambda: answers.append(httpx.post(url, content=body, params={"steps": long_steps}, timeout=300))
+    )
     thread.start()
     wait_in_flight(service, 1)
     time.sleep(0.3)  # the batch has started (max_wait_s is far shorter)
@@ -150,12 +168,22 @@ def test_a_body_still_uploading_at_sigterm_gets_503_at_once(start_service, tiny_
     import socket
 
     drain_s = 3.0
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                            drain_timeout_s=drain_s, body_read_timeout_s=60)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        warmup_runs=0,
+        torch_threads=1,
+        drain_timeout_s=drain_s,
+        body_read_timeout_s=60,
+    )
     with socket.create_connection(("127.0.0.1", service.port), timeout=10) as sock:
-        sock.sendall((f"POST /v1/complete HTTP/1.1\r\nHost: 127.0.0.1:{service.port}\r\n"
-                      f"Content-Type: application/octet-stream\r\nContent-Length: {len(body)}\r\n\r\n").encode()
-                     + body[: len(body) // 2])
+        sock.sendall(
+            (
+                f"POST /v1/complete HTTP/1.1\r\nHost: 127.0.0.1:{service.port}\r\n"
+                f"Content-Type: application/octet-stream\r\nContent-Length: {len(body)}\r\n\r\n"
+            ).encode()
+            + body[: len(body) // 2]
+        )
         time.sleep(0.5)  # the route is reading the body (gssc_requests_in_flight counts accepted work only)
         sigterm_at = time.monotonic()
         service.process.send_signal(signal.SIGTERM)
@@ -176,8 +204,14 @@ def test_sigterm_during_a_long_warm_up_exits_0_within_the_drain_timeout(start_se
     """The warm-up runs in a thread of its own (not asyncio's default executor, which asyncio.run
     would join): a pod stopped while it still warms up exits 0 without waiting for it."""
     drain_s = 2.0
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=400, torch_threads=1,
-                            drain_timeout_s=drain_s, wait_ready=False)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        warmup_runs=400,
+        torch_threads=1,
+        drain_timeout_s=drain_s,
+        wait_ready=False,
+    )
     deadline = time.monotonic() + 120
     while "loaded refiner" not in service.log():
         assert time.monotonic() < deadline and service.process.poll() is None, service.log()[-3000:]

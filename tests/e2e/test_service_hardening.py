@@ -46,8 +46,14 @@ SCAN = [[10.0, 1.0, -1.0, 0.5], [12.0, -2.0, 0.0, 0.2]]
 
 @pytest.fixture(scope="module")
 def service(start_service, tiny_repository_small_grid):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                         max_body_bytes=1 << 20, max_decompressed_bytes=1 << 20)
+    return start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        warmup_runs=0,
+        torch_threads=1,
+        max_body_bytes=1 << 20,
+        max_decompressed_bytes=1 << 20,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +81,12 @@ def assert_clean_log(service) -> None:
 
 
 def scan_request(**changes) -> dict:
-    body = {"id": "hardening", "parameters": {"steps": 0, "encoding": "train"},
-            "inputs": [{"name": "scan", "shape": [2, 4], "datatype": "FP32", "data": sum(SCAN, [])}],
-            "outputs": [{"name": "bev", "parameters": {"binary_data": False}}]}
+    body = {
+        "id": "hardening",
+        "parameters": {"steps": 0, "encoding": "train"},
+        "inputs": [{"name": "scan", "shape": [2, 4], "datatype": "FP32", "data": sum(SCAN, [])}],
+        "outputs": [{"name": "bev", "parameters": {"binary_data": False}}],
+    }
     body.update(changes)
     return body
 
@@ -90,8 +99,9 @@ def post_json_text(client, path: str, text: str, **kwargs) -> httpx.Response:
 # 1. deep nesting
 
 
-@pytest.mark.parametrize("path,binary_header", [("/v1/complete", False), ("/v1/evaluate", False),
-                                                (INFER, False), (INFER, True)])
+@pytest.mark.parametrize(
+    "path,binary_header", [("/v1/complete", False), ("/v1/evaluate", False), (INFER, False), (INFER, True)]
+)
 def test_json_nested_50000_deep_is_400(client, service, packed, path, binary_header):
     body = ('{"inputs": ' + DEEP + "}").encode() if path == INFER else ('{"occupancy": ' + DEEP + "}").encode()
     headers = dict(JSON_HEADERS)
@@ -142,7 +152,9 @@ def test_oip_output_parameters_not_an_object_is_400(client, packed, parameters):
     body = scan_request(outputs=[{"name": "bev", "parameters": parameters}])
     message = error_of(client.post(INFER, json=body), 400)
     assert "output 'bev': parameters must be a JSON object" in message
-    message = error_of(client.post(INFER, json=scan_request(outputs=[{"name": "bev", "parameters": {"binary_data": "yes"}}])), 400)
+    message = error_of(
+        client.post(INFER, json=scan_request(outputs=[{"name": "bev", "parameters": {"binary_data": "yes"}}])), 400
+    )
     assert "binary_data must be true or false" in message
     assert_serving(client, packed)
 
@@ -186,7 +198,9 @@ def test_lone_surrogate_in_quoted_names_gets_a_json_error(client, packed):
     assert "invalid request" in message
     response = post_json_text(client, "/v1/complete", '{"model": "\\ud800", "occupancy": "AA=="}')
     assert response.status_code in (404, 422) and "model" in response.json()["error"]
-    text = json.dumps(scan_request(parameters={"base": "PLACEHOLDER", "steps": 0})).replace('"PLACEHOLDER"', '"\\ud800"')
+    text = json.dumps(scan_request(parameters={"base": "PLACEHOLDER", "steps": 0})).replace(
+        '"PLACEHOLDER"', '"\\ud800"'
+    )
     assert "\\ud800" in error_of(post_json_text(client, INFER, text), 404)
     assert_serving(client, packed)
 
@@ -197,17 +211,23 @@ def test_lone_surrogate_in_quoted_names_gets_a_json_error(client, packed):
 
 def requests_with_status(client, route: str, status: str) -> float:
     text = client.get("/metrics").text
-    return sum(metric_value(text, "gssc_requests_total", route=route, model=model, status=status)
-               for model in ("", REFINER_NAME))
+    return sum(
+        metric_value(text, "gssc_requests_total", route=route, model=model, status=status)
+        for model in ("", REFINER_NAME)
+    )
 
 
-@pytest.mark.parametrize("route,path", [("/v1/complete", "/v1/complete"),
-                                        ("/v2/models/{name}/infer", INFER)])
+@pytest.mark.parametrize("route,path", [("/v1/complete", "/v1/complete"), ("/v2/models/{name}/infer", INFER)])
 def test_client_closing_mid_body_is_499_without_traceback(client, service, packed, route, path):
     before = requests_with_status(client, route, "499")
     with socket.create_connection(("127.0.0.1", service.port), timeout=10) as sock:
-        sock.sendall((f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/octet-stream\r\n"
-                      f"Content-Length: {PACKED}\r\n\r\n").encode() + packed[:100])
+        sock.sendall(
+            (
+                f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/octet-stream\r\n"
+                f"Content-Length: {PACKED}\r\n\r\n"
+            ).encode()
+            + packed[:100]
+        )
         time.sleep(0.3)
     deadline = time.monotonic() + 15
     while requests_with_status(client, route, "499") == before and time.monotonic() < deadline:
@@ -236,10 +256,13 @@ def test_unknown_v1_query_parameters_are_400(client, packed):
 
 def test_compressed_bodies_with_trailing_garbage_are_400(client, packed):
     good = gzip.compress(packed)
-    message = error_of(client.post("/v1/complete", content=good + b"garbage", headers={"Content-Encoding": "gzip"}), 400)
+    message = error_of(
+        client.post("/v1/complete", content=good + b"garbage", headers={"Content-Encoding": "gzip"}), 400
+    )
     assert "gzip" in message and "trailing garbage" in message
-    message = error_of(client.post("/v1/complete", content=zlib.compress(packed) + b"\0",
-                                   headers={"Content-Encoding": "deflate"}), 400)
+    message = error_of(
+        client.post("/v1/complete", content=zlib.compress(packed) + b"\0", headers={"Content-Encoding": "deflate"}), 400
+    )
     assert "deflate" in message and "trailing garbage" in message
     frame = zstandard.ZstdCompressor().compress(packed)
     for tail in (b"x", b"garbage!" * 4, b"\0\0\0"):
@@ -247,9 +270,13 @@ def test_compressed_bodies_with_trailing_garbage_are_400(client, packed):
         assert "zstd body is corrupt" in message
     # what RFC 1952 and the zstd format allow still works: several gzip members, several zstd frames
     half = len(packed) // 2
-    for coding, body in (("gzip", gzip.compress(packed[:half]) + gzip.compress(packed[half:])),
-                         ("zstd", zstandard.ZstdCompressor().compress(packed[:half])
-                          + zstandard.ZstdCompressor().compress(packed[half:]))):
+    for coding, body in (
+        ("gzip", gzip.compress(packed[:half]) + gzip.compress(packed[half:])),
+        (
+            "zstd",
+            zstandard.ZstdCompressor().compress(packed[:half]) + zstandard.ZstdCompressor().compress(packed[half:]),
+        ),
+    ):
         response = client.post("/v1/complete", content=body, headers={"Content-Encoding": coding})
         assert response.status_code == 200, (coding, response.text)
     assert_serving(client, packed)
@@ -275,8 +302,11 @@ REPLACEMENTS = {
     "lone surrogate": ["\ud800", "a\udfffb"],
     "list": [[], [1, "a", None], [[0, 0]]],
     "object": [{}, {"k": 1}, {"name": "scan"}],
-    "deep nesting": [json.loads("[" * 100 + "]" * 100), json.loads("[" * 40 + "]" * 40),
-                     json.loads('{"a":' * 80 + "1" + "}" * 80)],
+    "deep nesting": [
+        json.loads("[" * 100 + "]" * 100),
+        json.loads("[" * 40 + "]" * 40),
+        json.loads('{"a":' * 80 + "1" + "}" * 80),
+    ],
 }
 ALLOWED = {200, 400, 404, 413, 422}
 
@@ -321,14 +351,43 @@ def _templates(packed: bytes) -> list[tuple[str, str, dict, bytes]]:
     """(name, route, JSON body, binary tail): valid, tiny requests (each answers 200 as it is)."""
     scan_b64 = base64.b64encode(np.asarray(SCAN, dtype="<f4").tobytes()).decode()
     return [
-        ("oip-json", INFER, scan_request(parameters={"steps": 0, "tta": "none", "encoding": "train",
-                                                     "binary_data_output": False}), b""),
-        ("oip-binary", INFER, {"id": "b", "parameters": {"steps": 0},
-                               "inputs": [{"name": "occupancy", "shape": [1, PACKED], "datatype": "UINT8",
-                                           "parameters": {"binary_data_size": PACKED}}],
-                               "outputs": [{"name": "bev", "parameters": {"binary_data": True}}]}, packed),
-        ("v1-json", "/v1/complete", {"scan": scan_b64, "steps": 0, "tta": "none", "outputs": ["bev"],
-                                     "encoding": "train", "model": REFINER_NAME}, b""),
+        (
+            "oip-json",
+            INFER,
+            scan_request(parameters={"steps": 0, "tta": "none", "encoding": "train", "binary_data_output": False}),
+            b"",
+        ),
+        (
+            "oip-binary",
+            INFER,
+            {
+                "id": "b",
+                "parameters": {"steps": 0},
+                "inputs": [
+                    {
+                        "name": "occupancy",
+                        "shape": [1, PACKED],
+                        "datatype": "UINT8",
+                        "parameters": {"binary_data_size": PACKED},
+                    }
+                ],
+                "outputs": [{"name": "bev", "parameters": {"binary_data": True}}],
+            },
+            packed,
+        ),
+        (
+            "v1-json",
+            "/v1/complete",
+            {
+                "scan": scan_b64,
+                "steps": 0,
+                "tta": "none",
+                "outputs": ["bev"],
+                "encoding": "train",
+                "model": REFINER_NAME,
+            },
+            b"",
+        ),
     ]
 
 
@@ -359,8 +418,14 @@ def test_type_confusion_fuzz_never_answers_500(client, service, packed):
             if action < 0.15 and path:
                 mutated, label = _drop(mutated, path), "drop"
             elif action < 0.25 and isinstance(mutated, dict):
-                mutated, label = _replace(mutated, (rng.choice(["extra", "\ud800", "outputs", "id"]),),
-                                          rng.choice(rng.choice(list(REPLACEMENTS.values())))), "add"
+                mutated, label = (
+                    _replace(
+                        mutated,
+                        (rng.choice(["extra", "\ud800", "outputs", "id"]),),
+                        rng.choice(rng.choice(list(REPLACEMENTS.values()))),
+                    ),
+                    "add",
+                )
             else:
                 kind = rng.choice(list(REPLACEMENTS))
                 mutated, label = _replace(mutated, path, rng.choice(REPLACEMENTS[kind])), kind
@@ -415,6 +480,7 @@ def test_schemathesis_over_the_served_schema_gets_no_server_error(live_schema, c
     assert len(operations) >= 15, [op.label for op in operations]
     statuses: dict[int, int] = {}
     for operation in operations:
+
         @given(case=operation.as_strategy())
         @settings(max_examples=10, **HYPOTHESIS)
         def check(case):

@@ -32,8 +32,16 @@ def body() -> bytes:
 
 
 def test_bounded_concurrent_load_ends_every_request_explicitly(start_service, tiny_repository_small_grid, body):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=2, max_wait_ms=10,
-                            queue_size=3, request_deadline_s=30.0, warmup_runs=1, torch_threads=1)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=2,
+        max_wait_ms=10,
+        queue_size=3,
+        request_deadline_s=30.0,
+        warmup_runs=1,
+        torch_threads=1,
+    )
     started = time.monotonic()
     statuses: list[int] = []
     lock = threading.Lock()
@@ -63,8 +71,9 @@ def test_bounded_concurrent_load_ends_every_request_explicitly(start_service, ti
 
     metrics = httpx.get(f"{service.url}/metrics", timeout=30).text
     for status in ALLOWED:
-        counted = metric_value(metrics, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME,
-                               status=str(status))
+        counted = metric_value(
+            metrics, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status=str(status)
+        )
         assert counted == counts[status], (status, counted, counts)
     assert metric_value(metrics, "gssc_requests_in_flight") == 0
     answered = metric_value(metrics, "gssc_stage_latency_seconds_count", stage="total")
@@ -74,8 +83,15 @@ def test_bounded_concurrent_load_ends_every_request_explicitly(start_service, ti
 
 
 def test_graceful_shutdown_drains_accepted_requests(start_service, tiny_repository_small_grid, body):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=8,
-                            warmup_runs=0, torch_threads=1, drain_timeout_s=60)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=8,
+        warmup_runs=0,
+        torch_threads=1,
+        drain_timeout_s=60,
+    )
     results: list[int] = []
 
     def one() -> None:
@@ -103,8 +119,14 @@ def test_graceful_shutdown_drains_accepted_requests(start_service, tiny_reposito
 
 
 def test_disconnected_client_work_is_cancelled(start_service, tiny_repository_small_grid, body):
-    service = start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, max_batch_size=1, queue_size=8,
-                            warmup_runs=0, torch_threads=1)
+    service = start_service(
+        tiny_repository_small_grid,
+        grid_shape=SMALL_GRID,
+        max_batch_size=1,
+        queue_size=8,
+        warmup_runs=0,
+        torch_threads=1,
+    )
     results: list[int] = []
 
     def slow() -> None:

@@ -38,13 +38,17 @@ def expected(sweep, tiny_repository_full_grid):
 
 
 def test_httpx_gets_the_in_process_labels(live_service, sweep, expected):
-    response = httpx.post(f"{live_service.url}/v1/complete", content=np.packbits(sweep.reshape(-1)).tobytes(),
-                          params={"outputs": "labels,bev", "steps": 1}, timeout=TIMEOUT_S)
+    response = httpx.post(
+        f"{live_service.url}/v1/complete",
+        content=np.packbits(sweep.reshape(-1)).tobytes(),
+        params={"outputs": "labels,bev", "steps": 1},
+        timeout=TIMEOUT_S,
+    )
     assert response.status_code == 200, response.text
     assert response.headers["x-gssc-outputs"] == "labels:uint8:256x256x32,bev:uint8:256x256"
     body = response.content
     labels = np.frombuffer(body[: 256 * 256 * 32], dtype=np.uint8).reshape(GRID_SHAPE)
-    bev = np.frombuffer(body[256 * 256 * 32:], dtype=np.uint8).reshape(GRID_SHAPE[:2])
+    bev = np.frombuffer(body[256 * 256 * 32 :], dtype=np.uint8).reshape(GRID_SHAPE[:2])
     assert (labels > 0).sum() > 0
     np.testing.assert_array_equal(labels, expected.labels)
     np.testing.assert_array_equal(bev, expected.bev)
@@ -54,8 +58,9 @@ def test_httpx_gets_the_in_process_labels(live_service, sweep, expected):
 def test_triton_client_gets_the_in_process_labels(live_service, sweep, expected):
     import tritonclient.http as triton
 
-    client = triton.InferenceServerClient(url=f"127.0.0.1:{live_service.port}", network_timeout=TIMEOUT_S,
-                                          connection_timeout=TIMEOUT_S)
+    client = triton.InferenceServerClient(
+        url=f"127.0.0.1:{live_service.port}", network_timeout=TIMEOUT_S, connection_timeout=TIMEOUT_S
+    )
     try:
         assert client.is_server_live() and client.is_server_ready() and client.is_model_ready(REFINER_NAME)
         metadata = client.get_model_metadata(REFINER_NAME)
@@ -64,8 +69,10 @@ def test_triton_client_gets_the_in_process_labels(live_service, sweep, expected)
         assert packed.shape == (1, PACKED_BYTES)
         occupancy = triton.InferInput("occupancy", list(packed.shape), "UINT8")
         occupancy.set_data_from_numpy(packed, binary_data=True)
-        outputs = [triton.InferRequestedOutput("labels", binary_data=True),
-                   triton.InferRequestedOutput("bev", binary_data=True)]
+        outputs = [
+            triton.InferRequestedOutput("labels", binary_data=True),
+            triton.InferRequestedOutput("bev", binary_data=True),
+        ]
         result = client.infer(REFINER_NAME, [occupancy], outputs=outputs, parameters={"steps": 1})
         labels, bev = result.as_numpy("labels"), result.as_numpy("bev")
         assert labels.shape == (1, *GRID_SHAPE) and labels.dtype == np.uint8

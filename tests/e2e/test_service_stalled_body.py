@@ -20,8 +20,9 @@ STALL_S = 1.0
 
 @pytest.fixture(scope="module")
 def service(start_service, tiny_repository_small_grid):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1,
-                         body_read_timeout_s=STALL_S)
+    return start_service(
+        tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1, body_read_timeout_s=STALL_S
+    )
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +43,10 @@ def read_answer(sock: socket.socket, timeout_s: float) -> bytes:
 
 
 def head(path: str, length: int, port: int, content_type: str = "application/octet-stream") -> bytes:
-    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: {content_type}\r\n"
-            f"Content-Length: {length}\r\n\r\n").encode()
+    return (
+        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: {content_type}\r\n"
+        f"Content-Length: {length}\r\n\r\n"
+    ).encode()
 
 
 @pytest.mark.parametrize("path", ["/v1/complete", f"/v2/models/{REFINER_NAME}/infer"])
@@ -70,7 +73,7 @@ def test_a_stalled_body_gets_408_with_a_json_message(service, packed, path):
 def test_a_slow_client_that_keeps_sending_is_not_cut_off(service, packed):
     with socket.create_connection(("127.0.0.1", service.port), timeout=10) as sock:
         sock.sendall(head("/v1/complete?steps=0", len(packed), service.port))
-        pieces = [packed[i:i + 512] for i in range(0, len(packed), 512)]
+        pieces = [packed[i : i + 512] for i in range(0, len(packed), 512)]
         for piece in pieces:  # 4 pieces, 0.6 s apart: 1.8 s in all, each gap under the 1 s stall limit
             sock.sendall(piece)
             time.sleep(0.6)

@@ -20,16 +20,46 @@ from support_service import SMALL_GRID
 pytestmark = pytest.mark.slow
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
 SCALE = 8
 # docs/method.md, "Label map": colours (BGR in the dataset yaml) written here as RGB.
-RGB = {"car": (100, 150, 245), "road": (255, 0, 255), "vegetation": (0, 175, 0), "person": (255, 30, 30),
-       "building": (255, 200, 0), "empty": (0, 0, 0)}
-PALETTE_RGB = {(0, 0, 0), (100, 150, 245), (100, 230, 245), (30, 60, 150), (80, 30, 180), (0, 0, 255),
-               (255, 30, 30), (255, 40, 200), (150, 30, 90), (255, 0, 255), (255, 150, 255), (75, 0, 75),
-               (175, 0, 75), (255, 200, 0), (255, 120, 50), (0, 175, 0), (135, 60, 0), (150, 240, 80),
-               (255, 240, 150), (255, 0, 0)}
+RGB = {
+    "car": (100, 150, 245),
+    "road": (255, 0, 255),
+    "vegetation": (0, 175, 0),
+    "person": (255, 30, 30),
+    "building": (255, 200, 0),
+    "empty": (0, 0, 0),
+}
+PALETTE_RGB = {
+    (0, 0, 0),
+    (100, 150, 245),
+    (100, 230, 245),
+    (30, 60, 150),
+    (80, 30, 180),
+    (0, 0, 255),
+    (255, 30, 30),
+    (255, 40, 200),
+    (150, 30, 90),
+    (255, 0, 255),
+    (255, 150, 255),
+    (75, 0, 75),
+    (175, 0, 75),
+    (255, 200, 0),
+    (255, 120, 50),
+    (0, 175, 0),
+    (135, 60, 0),
+    (150, 240, 80),
+    (255, 240, 150),
+    (255, 0, 0),
+}
 
 
 def known_scene(grid):
@@ -39,11 +69,11 @@ def known_scene(grid):
     base = np.zeros(grid, np.uint16)
     gt = np.zeros(grid, np.uint16)
     occ[5, 20, 3] = True
-    base[5, 20, 0], base[5, 20, 3] = 40, 10          # road below a car: topmost is car
+    base[5, 20, 0], base[5, 20, 3] = 40, 10  # road below a car: topmost is car
     occ[20, 8, 0:8] = True
-    base[20, 8, 0:7], base[20, 8, 7] = 71, 70        # trunk below vegetation: topmost is vegetation
-    gt[10, 10, 2], gt[10, 10, 5] = 30, 1             # person under an outlier (ignored by the evaluator)
-    gt[25, 25, 0:4] = 50                             # building
+    base[20, 8, 0:7], base[20, 8, 7] = 71, 70  # trunk below vegetation: topmost is vegetation
+    gt[10, 10, 2], gt[10, 10, 5] = 30, 1  # person under an outlier (ignored by the evaluator)
+    gt[25, 25, 0:4] = 50  # building
     expected = {
         "sweep": {(5, 20): (102,) * 3, (20, 8): (153,) * 3, (0, 0): (0, 0, 0)},  # 64 + 191*z_top//15
         "base": {(5, 20): RGB["car"], (20, 8): RGB["vegetation"], (0, 0): RGB["empty"]},
@@ -60,8 +90,9 @@ def _pixels(png: bytes) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def small_service(start_service, tiny_repository_small_grid):
-    return start_service(tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0,
-                         env={"GSSC_VIEWER_DEMO": "0"})
+    return start_service(
+        tiny_repository_small_grid, grid_shape=SMALL_GRID, warmup_runs=0, env={"GSSC_VIEWER_DEMO": "0"}
+    )
 
 
 def test_viewer_renders_all_panels_in_the_palette(small_service, tmp_path):
@@ -110,7 +141,7 @@ def test_viewer_renders_all_panels_in_the_palette(small_service, tmp_path):
         for (x, y), rgb in points.items():
             r, c = (X - 1 - x) * SCALE + SCALE // 2, (Y - 1 - y) * SCALE + SCALE // 2
             assert tuple(int(v) for v in shots[panel][r, c]) == rgb, (panel, (x, y), shots[panel][r, c], rgb)
-    interior = shots["refined"][1:X * SCALE - 1, 1:Y * SCALE - 1]  # off the possible edge row/column
+    interior = shots["refined"][1 : X * SCALE - 1, 1 : Y * SCALE - 1]  # off the possible edge row/column
     refined_colours = {tuple(int(v) for v in px) for px in interior.reshape(-1, 3)}
     assert refined_colours <= PALETTE_RGB, refined_colours - PALETTE_RGB
     background = tuple(int(v) for v in view3d[0, 0])
@@ -176,23 +207,35 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
             assert "preparing demo scenes" in page.inner_text("#samples-note")
             page.wait_for_selector("#sample option[value='08/000000']", state="attached", timeout=DEMO_TIMEOUT_MS)
             page.select_option("#sample", "08/000000")
-            page.wait_for_function("document.body.dataset.state === 'error' || (document.body.dataset.state === 'done'"
-                                   " && document.body.dataset.shown === '08/000000')", timeout=DEMO_TIMEOUT_MS)
+            page.wait_for_function(
+                "document.body.dataset.state === 'error' || (document.body.dataset.state === 'done'"
+                " && document.body.dataset.shown === '08/000000')",
+                timeout=DEMO_TIMEOUT_MS,
+            )
             assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
             assert page.evaluate("document.getElementById('sample').value") == "08/000000"
             page.wait_for_function("document.body.dataset.samples === 'ready'", timeout=DEMO_TIMEOUT_MS)
             assert "held-out synthetic scenes" in page.inner_text("#samples-note")
             shots = {}
             for panel in ("sweep", "base", "refined", "ground_truth"):
-                assert page.locator(f"#panel-{panel}").get_attribute("data-drawn") == "1", f"panel {panel} was not drawn"
+                assert page.locator(f"#panel-{panel}").get_attribute("data-drawn") == "1", (
+                    f"panel {panel} was not drawn"
+                )
                 shots[panel] = _canvas_rgb(page, f"panel-{panel}")
             assert int(page.locator("#voxels3d").get_attribute("data-points")) > 0
             box = page.locator(".panels").bounding_box()
             legend = page.locator("#legend").bounding_box()
             bottom = legend["y"] + legend["height"]
-            page.screenshot(path=str(shot), full_page=True,
-                            clip={"x": 0, "y": box["y"] - 4, "width": max(box["x"] + box["width"], legend["x"] + legend["width"]) + 8,
-                                  "height": bottom - box["y"] + 8})
+            page.screenshot(
+                path=str(shot),
+                full_page=True,
+                clip={
+                    "x": 0,
+                    "y": box["y"] - 4,
+                    "width": max(box["x"] + box["width"], legend["x"] + legend["width"]) + 8,
+                    "height": bottom - box["y"] + 8,
+                },
+            )
             assert not errors, errors
         finally:
             browser.close()
@@ -207,17 +250,31 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
     occupancy = read_bits(voxels / "000000.bin")
     truth = raw_to_train(read_labels(voxels / "000000.label"))
     # what /v1/complete answers for that sweep (the page asked the same: input=occupancy, steps 1, no TTA)
-    answer = httpx.post(f"{service.url}/v1/complete", content=np.packbits(occupancy.reshape(-1)).tobytes(),
-                        params={"input": "occupancy", "dtype": "packed", "outputs": "labels,base_labels",
-                                "encoding": "train", "steps": 1, "tta": "none"}, timeout=600)
+    answer = httpx.post(
+        f"{service.url}/v1/complete",
+        content=np.packbits(occupancy.reshape(-1)).tobytes(),
+        params={
+            "input": "occupancy",
+            "dtype": "packed",
+            "outputs": "labels,base_labels",
+            "encoding": "train",
+            "steps": 1,
+            "tta": "none",
+        },
+        timeout=600,
+    )
     assert answer.status_code == 200, answer.text
     n = occupancy.size
     refined = np.frombuffer(answer.content[:n], np.uint8).reshape(GRID_SHAPE)
-    base = np.frombuffer(answer.content[n:2 * n], np.uint8).reshape(GRID_SHAPE)
+    base = np.frombuffer(answer.content[n : 2 * n], np.uint8).reshape(GRID_SHAPE)
     assert answer.headers["X-GSSC-Outputs"].split(",")[0].startswith("labels:")
 
-    expected = {"sweep": sweep_bev_rgb(occupancy, DEMO_SCALE), "ground_truth": labels_bev_rgb(truth, DEMO_SCALE),
-                "base": labels_bev_rgb(base, DEMO_SCALE), "refined": labels_bev_rgb(refined, DEMO_SCALE)}
+    expected = {
+        "sweep": sweep_bev_rgb(occupancy, DEMO_SCALE),
+        "ground_truth": labels_bev_rgb(truth, DEMO_SCALE),
+        "base": labels_bev_rgb(base, DEMO_SCALE),
+        "refined": labels_bev_rgb(refined, DEMO_SCALE),
+    }
     for panel, image in shots.items():
         assert image.shape == (X * DEMO_SCALE, Y * DEMO_SCALE, 3), (panel, image.shape)
         drawn = np.any(image != 0, axis=-1).mean()
@@ -229,7 +286,7 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
         assert agree == 1.0, f"panel {panel}: {agree:.4%} of its pixels match clients/render.py"
     assert shot.is_file() and shot.stat().st_size > 10_000
     screenshot = _pixels(shot.read_bytes())
-    assert screenshot.shape[1] >= 4 * Y * DEMO_SCALE, screenshot.shape   # the four panels side by side
+    assert screenshot.shape[1] >= 4 * Y * DEMO_SCALE, screenshot.shape  # the four panels side by side
 
 
 def test_viewer_offers_samples_from_a_dataset_root(monkeypatch, tmp_path, mini_root):
@@ -248,8 +305,10 @@ def test_viewer_offers_samples_from_a_dataset_root(monkeypatch, tmp_path, mini_r
     monkeypatch.setenv("GSSC_VIEWER_BASE_PREDICTIONS", str(tmp_path / "base"))
     http = TestClient(create_app(ServiceSettings()), base_url="http://localhost")
     listed = http.get("/viewer/samples").json()["samples"]
-    assert listed == [{"key": "08/000000", "ground_truth": False, "base": True},
-                      {"key": "08/000005", "ground_truth": True, "base": False}]
+    assert listed == [
+        {"key": "08/000000", "ground_truth": False, "base": True},
+        {"key": "08/000005", "ground_truth": True, "base": False},
+    ]
     sweep = http.get("/viewer/samples/08/000000/sweep")
     assert sweep.status_code == 200
     assert sweep.content == (mini_root / "sequences" / "08" / "voxels" / "000000.bin").read_bytes()
@@ -289,7 +348,8 @@ def test_viewer_and_docs_with_a_token_in_the_browser(token_service, tmp_path):
             answer = page.goto(f"{url}/viewer")
             assert answer.status == 401
             assert json.loads(page.inner_text("body"))["error"] == (
-                "missing bearer token: send 'Authorization: Bearer <token>', or open /viewer?token=<token> in a browser")
+                "missing bearer token: send 'Authorization: Bearer <token>', or open /viewer?token=<token> in a browser"
+            )
             page = browser.new_page()
             errors, requests = [], []
             page.on("pageerror", lambda e: errors.append(str(e)))

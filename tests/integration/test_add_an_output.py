@@ -25,8 +25,14 @@ def column_heights(labels: np.ndarray) -> np.ndarray:
 
 @pytest.fixture
 def height_output():
-    spec = OutputSpec("height", "1 + the highest non-empty z of each column (0: empty)", rank="bev",
-                      labels=False, dtype="uint8", read=lambda out: column_heights(np.asarray(out.labels)))
+    spec = OutputSpec(
+        "height",
+        "1 + the highest non-empty z of each column (0: empty)",
+        rank="bev",
+        labels=False,
+        dtype="uint8",
+        read=lambda out: column_heights(np.asarray(out.labels)),
+    )
     OUTPUTS.register(spec.name, spec)
     yield spec
     OUTPUTS.unregister(spec.name)
@@ -34,8 +40,9 @@ def height_output():
 
 @pytest.fixture
 def service(tmp_path, height_output):
-    settings = ServiceSettings(model_repository=build_tiny_repository(tmp_path / "repo", SMALL_GRID),
-                               grid_shape=SMALL_GRID)
+    settings = ServiceSettings(
+        model_repository=build_tiny_repository(tmp_path / "repo", SMALL_GRID), grid_shape=SMALL_GRID
+    )
     with TestClient(create_app(settings), base_url="http://localhost") as http:
         wait_until_ready(http)
         yield http
@@ -67,8 +74,9 @@ def test_a_registered_output_appears_in_rest_oip_metadata_and_the_client(service
 
 
 def test_an_output_not_registered_is_refused_naming_the_known_ones(tmp_path):
-    settings = ServiceSettings(model_repository=build_tiny_repository(tmp_path / "repo", SMALL_GRID),
-                               grid_shape=SMALL_GRID)
+    settings = ServiceSettings(
+        model_repository=build_tiny_repository(tmp_path / "repo", SMALL_GRID), grid_shape=SMALL_GRID
+    )
     with TestClient(create_app(settings), base_url="http://localhost") as http:
         wait_until_ready(http)
         with GSSCClient("http://localhost", transport=http._transport) as client:

@@ -21,10 +21,14 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _config_dict(root: Path, out: Path) -> dict:
     return {
-        "task": "refiner", "name": "ddp-test", "seed": 5,
+        "task": "refiner",
+        "name": "ddp-test",
+        "seed": 5,
         "model": {"architecture": "s2d2", "config": {"preset": "s2d2-tiny"}},
-        "data": {"sources": [{"root": str(root), "sequences": ["00"],
-                              "base_predictions": str(root / "base_predictions")}], "crop_xy": [16, 16]},
+        "data": {
+            "sources": [{"root": str(root), "sequences": ["00"], "base_predictions": str(root / "base_predictions")}],
+            "crop_xy": [16, 16],
+        },
         "optim": {"steps": 1, "batch_size": 2, "micro_batch": 1, "lr": 1e-3, "ema_decay": 0.5},
         "output": {"dir": str(out), "log_every": 1, "checkpoint_every": 1000},
     }
@@ -37,7 +41,8 @@ def test_two_process_ddp_matches_one_process(tmp_path):
     single.fit(export=False)
 
     script = tmp_path / "ddp_run.py"
-    script.write_text(textwrap.dedent(f"""
+    script.write_text(
+        textwrap.dedent(f"""
         import json, torch, torch.distributed as dist
         from models.training.config import TrainConfig
         from models.training.trainer import Trainer
@@ -49,11 +54,18 @@ def test_two_process_ddp_matches_one_process(tmp_path):
             torch.save({{"model": trainer.model.state_dict(), "ema": trainer.ema.shadow,
                             "adam": [trainer.optimizer.state[p]["exp_avg"] for p in trainer.params]}}, {str(tmp_path / 'ddp.pt')!r})
         dist.destroy_process_group()
-    """))
+    """)
+    )
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     torchrun = Path(sys.executable).with_name("torchrun")
-    proc = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", str(script)],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", str(script)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp = torch.load(tmp_path / "ddp.pt", weights_only=True)
     changed = False
@@ -75,9 +87,11 @@ def test_two_process_ddp_matches_one_process(tmp_path):
     for name, p in single.model.named_parameters():
         m = single.optimizer.state[p]["exp_avg"]
         informative = m.abs() > 1e-4 * scale
-        torch.testing.assert_close(ddp["model"][name][informative], p.detach()[informative],
-                                   rtol=1e-5, atol=1e-6, msg=name)
-        torch.testing.assert_close(ddp["ema"][name][informative], single.ema.shadow[name][informative],
-                                   rtol=1e-5, atol=1e-6, msg=name)
+        torch.testing.assert_close(
+            ddp["model"][name][informative], p.detach()[informative], rtol=1e-5, atol=1e-6, msg=name
+        )
+        torch.testing.assert_close(
+            ddp["ema"][name][informative], single.ema.shadow[name][informative], rtol=1e-5, atol=1e-6, msg=name
+        )
         changed |= not torch.equal(p.detach(), initial[name].detach())
     assert changed  # training moved the weights, so the comparison is not between two initial states

@@ -39,8 +39,14 @@ def repository(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client(repository):
-    settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, max_body_bytes=64 * 1024,
-                               max_decompressed_bytes=64 * 1024, max_batch_size=2, max_wait_ms=2)
+    settings = ServiceSettings(
+        model_repository=repository,
+        grid_shape=SMALL_GRID,
+        max_body_bytes=64 * 1024,
+        max_decompressed_bytes=64 * 1024,
+        max_batch_size=2,
+        max_wait_ms=2,
+    )
     with TestClient(create_app(settings), base_url="http://localhost", raise_server_exceptions=False) as c:
         wait_until_ready(c)
         yield c
@@ -77,8 +83,11 @@ def split_outputs(response) -> dict[str, np.ndarray]:
 
 
 def test_binary_complete_equals_the_pipeline_run_directly(client, reference, occupancy):
-    response = client.post("/v1/complete", content=np.packbits(occupancy).tobytes(),
-                           params={"outputs": "labels,bev,confidence,base_labels", "steps": 2})
+    response = client.post(
+        "/v1/complete",
+        content=np.packbits(occupancy).tobytes(),
+        params={"outputs": "labels,bev,confidence,base_labels", "steps": 2},
+    )
     assert response.status_code == 200, response.text
     expected = reference(occupancy=occupancy, steps=2)
     out = split_outputs(response)
@@ -113,9 +122,14 @@ def test_client_base_prediction_with_its_sweep_in_both_dtypes(client, reference,
     base_train = np.where(occupancy, rng.integers(1, 20, SMALL_GRID), 0).astype(np.uint8)
     expected = reference(occupancy=occupancy, base_labels=base_train, steps=1).labels
     packed = np.packbits(occupancy).tobytes()
-    train = client.post("/v1/complete", content=base_train.tobytes() + packed, params={"input": "base", "dtype": "uint8"})
-    raw = client.post("/v1/complete", content=TRAIN_TO_RAW[base_train].astype("<u2").tobytes() + packed,
-                      params={"input": "base", "dtype": "uint16"})
+    train = client.post(
+        "/v1/complete", content=base_train.tobytes() + packed, params={"input": "base", "dtype": "uint8"}
+    )
+    raw = client.post(
+        "/v1/complete",
+        content=TRAIN_TO_RAW[base_train].astype("<u2").tobytes() + packed,
+        params={"input": "base", "dtype": "uint16"},
+    )
     for response in (train, raw):
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-base"] == "client"
@@ -126,8 +140,14 @@ def test_scan_is_voxelised_server_side(client, reference):
     from models.geometry import voxelize
 
     rng = np.random.default_rng(1)
-    points = np.column_stack([rng.uniform(0, 6.4, 3000), rng.uniform(-25.6, -19.2, 3000),
-                              rng.uniform(-2.0, 1.2, 3000), rng.uniform(0, 1, 3000)]).astype(np.float32)
+    points = np.column_stack(
+        [
+            rng.uniform(0, 6.4, 3000),
+            rng.uniform(-25.6, -19.2, 3000),
+            rng.uniform(-2.0, 1.2, 3000),
+            rng.uniform(0, 1, 3000),
+        ]
+    ).astype(np.float32)
     response = client.post("/v1/complete", content=points.tobytes(), params={"input": "scan"})
     assert response.status_code == 200, response.text
     occupancy = voxelize(points, version="v1.1", grid_shape=SMALL_GRID)
@@ -155,15 +175,20 @@ def test_open_inference_protocol_json_tensors(client, reference, occupancy):
     assert client.get(f"/v2/models/{REFINER_NAME}/ready").status_code == 200
     meta = client.get(f"/v2/models/{REFINER_NAME}").json()
     assert {i["name"] for i in meta["inputs"]} == {"occupancy", "scan", "base_labels"}
-    request = {"inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, PACKED],
-                           "data": np.packbits(occupancy).tolist()}],
-               "outputs": [{"name": "labels"}], "parameters": {"steps": 1}}
+    request = {
+        "inputs": [
+            {"name": "occupancy", "datatype": "UINT8", "shape": [1, PACKED], "data": np.packbits(occupancy).tolist()}
+        ],
+        "outputs": [{"name": "labels"}],
+        "parameters": {"steps": 1},
+    }
     response = client.post(f"/v2/models/{REFINER_NAME}/infer", json=request)
     assert response.status_code == 200, response.text
     out = response.json()["outputs"][0]
     assert out["name"] == "labels" and out["datatype"] == "UINT8" and out["shape"] == [1, *SMALL_GRID]
-    np.testing.assert_array_equal(np.array(out["data"], dtype=np.uint8).reshape(SMALL_GRID),
-                                  reference(occupancy=occupancy, steps=1).labels)
+    np.testing.assert_array_equal(
+        np.array(out["data"], dtype=np.uint8).reshape(SMALL_GRID), reference(occupancy=occupancy, steps=1).labels
+    )
 
 
 def test_models_lists_the_cards(client):
@@ -172,7 +197,8 @@ def test_models_lists_the_cards(client):
     by_name = {m["name"]: m for m in listing["models"]}
     assert by_name[REFINER_NAME]["kind"] == "refiner" and by_name[BASE_NAME]["kind"] == "base"
     assert by_name[REFINER_NAME]["validated_vru_iou"] == pytest.approx(
-        [v / 100 for v in FIXTURE_VRU_IOU_PERCENT.values()])
+        [v / 100 for v in FIXTURE_VRU_IOU_PERCENT.values()]
+    )
     assert all(len(sha) == 64 for m in listing["models"] for sha in m["files"].values())
 
 
@@ -183,9 +209,11 @@ def test_evaluate_scores_like_a_brute_force_count(client, occupancy):
     flip = rng.random(SMALL_GRID) < 0.3
     target_train[flip] = rng.integers(0, 20, int(flip.sum()))
     invalid = rng.random(SMALL_GRID) < 0.1
-    body = {"occupancy": base64.b64encode(np.packbits(occupancy).tobytes()).decode(),
-            "target": base64.b64encode(TRAIN_TO_RAW[target_train].astype("<u2").tobytes()).decode(),
-            "invalid": base64.b64encode(np.packbits(invalid).tobytes()).decode()}
+    body = {
+        "occupancy": base64.b64encode(np.packbits(occupancy).tobytes()).decode(),
+        "target": base64.b64encode(TRAIN_TO_RAW[target_train].astype("<u2").tobytes()).decode(),
+        "invalid": base64.b64encode(np.packbits(invalid).tobytes()).decode(),
+    }
     response = client.post("/v1/evaluate", json=body)
     assert response.status_code == 200, response.text
     scores = response.json()["scores"]
@@ -217,8 +245,9 @@ def test_wrong_size_is_400_naming_the_expected_size(client):
 
 
 def test_wrong_dtype_is_400_on_rest_and_inference_protocol(client):
-    message = error_of(client.post("/v1/complete", content=bytes(VOXELS * 4),
-                                   params={"input": "base", "dtype": "int32"}), 400)
+    message = error_of(
+        client.post("/v1/complete", content=bytes(VOXELS * 4), params={"input": "base", "dtype": "int32"}), 400
+    )
     assert "int32" in message and "uint16" in message
     request = {"inputs": [{"name": "occupancy", "datatype": "FP32", "shape": [1, PACKED], "data": [0.0] * PACKED}]}
     message = error_of(client.post(f"/v2/models/{REFINER_NAME}/infer", json=request), 400)
@@ -254,15 +283,35 @@ def test_unknown_model_is_404_listing_the_known_names(client):
 
 
 def test_malformed_inference_protocol_json_is_400(client):
-    message = error_of(client.post(f"/v2/models/{REFINER_NAME}/infer", content=b'{"inputs": [',
-                                   headers={"Content-Type": "application/json"}), 400)
+    message = error_of(
+        client.post(
+            f"/v2/models/{REFINER_NAME}/infer", content=b'{"inputs": [', headers={"Content-Type": "application/json"}
+        ),
+        400,
+    )
     assert "malformed JSON" in message
     message = error_of(client.post(f"/v2/models/{REFINER_NAME}/infer", json={"inputs": [{"name": "occupancy"}]}), 400)
     assert "shape" in message
-    head = json.dumps({"inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, PACKED],
-                                   "parameters": {"binary_data_size": PACKED}}]}).encode()
-    message = error_of(client.post(f"/v2/models/{REFINER_NAME}/infer", content=head + bytes(10),
-                                   headers={"Inference-Header-Content-Length": str(len(head))}), 400)
+    head = json.dumps(
+        {
+            "inputs": [
+                {
+                    "name": "occupancy",
+                    "datatype": "UINT8",
+                    "shape": [1, PACKED],
+                    "parameters": {"binary_data_size": PACKED},
+                }
+            ]
+        }
+    ).encode()
+    message = error_of(
+        client.post(
+            f"/v2/models/{REFINER_NAME}/infer",
+            content=head + bytes(10),
+            headers={"Inference-Header-Content-Length": str(len(head))},
+        ),
+        400,
+    )
     assert "truncated" in message
 
 
@@ -314,14 +363,21 @@ def test_open_inference_protocol_binary_extension_with_two_frames(client, refere
     rng = np.random.default_rng(4)
     base_train = np.stack([np.where(f, rng.integers(1, 20, SMALL_GRID), 0) for f in frames]).astype(np.uint8)
     inputs = [("occupancy", "UINT8", packed), ("base_labels", "UINT8", base_train)]
-    header = {"id": "req-7", "parameters": {"steps": 1, "encoding": "raw"},
-              "inputs": [{"name": n, "datatype": d, "shape": list(a.shape),
-                          "parameters": {"binary_data_size": a.nbytes}} for n, d, a in inputs],
-              "outputs": [{"name": "labels", "parameters": {"binary_data": True}}, {"name": "bev"}]}
+    header = {
+        "id": "req-7",
+        "parameters": {"steps": 1, "encoding": "raw"},
+        "inputs": [
+            {"name": n, "datatype": d, "shape": list(a.shape), "parameters": {"binary_data_size": a.nbytes}}
+            for n, d, a in inputs
+        ],
+        "outputs": [{"name": "labels", "parameters": {"binary_data": True}}, {"name": "bev"}],
+    }
     head = json.dumps(header).encode()
-    response = client.post(f"/v2/models/{REFINER_NAME}/infer", content=head + b"".join(a.tobytes() for _, _, a in inputs),
-                           headers={"Inference-Header-Content-Length": str(len(head)),
-                                    "Content-Type": "application/octet-stream"})
+    response = client.post(
+        f"/v2/models/{REFINER_NAME}/infer",
+        content=head + b"".join(a.tobytes() for _, _, a in inputs),
+        headers={"Inference-Header-Content-Length": str(len(head)), "Content-Type": "application/octet-stream"},
+    )
     assert response.status_code == 200, response.text
     length = int(response.headers["inference-header-content-length"])
     meta = json.loads(response.content[:length])
@@ -336,8 +392,9 @@ def test_open_inference_protocol_binary_extension_with_two_frames(client, refere
     assert meta["parameters"]["batch_size"] == 2
     from models.pipeline import PipelineRequest
 
-    batch = reference.run_batch([PipelineRequest(occupancy=f, base_labels=base_train[b], steps=1)
-                                 for b, f in enumerate(frames)])
+    batch = reference.run_batch(
+        [PipelineRequest(occupancy=f, base_labels=base_train[b], steps=1) for b, f in enumerate(frames)]
+    )
     for b, expected in enumerate(batch):
         np.testing.assert_array_equal(labels[b], TRAIN_TO_RAW[expected.labels])
         np.testing.assert_array_equal(bev[b], TRAIN_TO_RAW[expected.bev])

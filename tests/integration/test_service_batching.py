@@ -175,12 +175,23 @@ def test_close_sheds_at_once_what_cannot_finish_and_abandons_a_batch_past_the_ti
         closed_after = time.monotonic() - started
         abandoned = batcher.abandoned
         gate.set()  # the abandoned thread ends on its own; its result goes nowhere
-        return shed_at_once, running.future.exception(), [it.future.exception() for it in queued], closed_after, abandoned
+        return (
+            shed_at_once,
+            running.future.exception(),
+            [it.future.exception() for it in queued],
+            closed_after,
+            abandoned,
+        )
 
     shed_at_once, running_error, errors, closed_after, abandoned = run(main())
-    assert shed_at_once == [True, True]  # behind the running batch, each queued 0.3 s batch ends past the 0.5 s deadline
+    assert shed_at_once == [
+        True,
+        True,
+    ]  # behind the running batch, each queued 0.3 s batch ends past the 0.5 s deadline
     assert all(isinstance(e, NotReady) and e.status == 503 and "drain timeout" in e.message for e in errors)
-    assert isinstance(running_error, NotReady) and "still running when its drain timeout passed" in running_error.message
+    assert (
+        isinstance(running_error, NotReady) and "still running when its drain timeout passed" in running_error.message
+    )
     assert abandoned and 0.45 <= closed_after < 2.0, closed_after
 
 

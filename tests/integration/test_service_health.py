@@ -22,8 +22,14 @@ def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             ready = client.get("/v2/health/ready").status_code
-            timeline.append((client.get("/v2/health/live").status_code, client.get("/livez").status_code,
-                             ready, client.get("/readyz").status_code))
+            timeline.append(
+                (
+                    client.get("/v2/health/live").status_code,
+                    client.get("/livez").status_code,
+                    ready,
+                    client.get("/readyz").status_code,
+                )
+            )
             if ready == 200:
                 break
             time.sleep(0.05)
@@ -45,8 +51,9 @@ def test_broken_repository_keeps_readiness_503_with_the_reason(tmp_path):
 
 def test_conflicting_dtype_and_execution_path_is_reported_not_served(tmp_path):
     repository = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
-    error = load_failure(ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16",
-                                         warmup_runs=0))
+    error = load_failure(
+        ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, execution_path="bf16", warmup_runs=0)
+    )
     assert "set dtype=bfloat16" in error
 
 

@@ -20,8 +20,16 @@ schema = schemathesis.openapi.from_dict(create_app(ServiceSettings(grid_shape=SM
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     repository = build_tiny_repository(tmp_path_factory.mktemp("repo"), SMALL_GRID)
-    app = create_app(ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, warmup_runs=0,
-                                     max_body_bytes=64 * 1024, max_decompressed_bytes=64 * 1024, max_steps=2))
+    app = create_app(
+        ServiceSettings(
+            model_repository=repository,
+            grid_shape=SMALL_GRID,
+            warmup_runs=0,
+            max_body_bytes=64 * 1024,
+            max_decompressed_bytes=64 * 1024,
+            max_steps=2,
+        )
+    )
     with TestClient(app, base_url="http://localhost", raise_server_exceptions=False) as c:
         wait_until_ready(c)
         yield c
@@ -31,8 +39,7 @@ SEEN: dict[str, set[int]] = {}
 
 
 @schema.parametrize()
-@settings(max_examples=12, deadline=None, derandomize=True,
-          suppress_health_check=list(HealthCheck))
+@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_no_generated_request_gets_a_server_error(case, client):
     kwargs = case.as_transport_kwargs(base_url="http://localhost")
     if not kwargs.get("cookies"):

@@ -38,7 +38,8 @@ def test_auto_execution_path_uses_the_refiners_own_gate():
     repository.load()
     refiner = repository.default_refiner
     loaded = repository.models[refiner]
-    expected = select_default_path("cpu", model=loaded.card.name, weights_sha256=card_weights_sha256(loaded.card),
-                                   model_dir=loaded.directory)
+    expected = select_default_path(
+        "cpu", model=loaded.card.name, weights_sha256=card_weights_sha256(loaded.card), model_dir=loaded.directory
+    )
     backend = repository.pipeline(refiner, repository.default_base).refiner  # compiled lazily, not run here
     assert expected != "eager" and backend.name.endswith(expected), (expected, backend.name)

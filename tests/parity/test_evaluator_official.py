@@ -19,14 +19,64 @@ from clients.cli import main
 
 # docs/method.md, "Label map" as the official yaml's learning_map (raw -> train).
 LEARNING_MAP = {
-    0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9, 44: 10,
-    48: 11, 49: 12, 50: 13, 51: 14, 52: 0, 60: 9, 70: 15, 71: 16, 72: 17, 80: 18, 81: 19, 99: 0,
-    252: 1, 253: 7, 254: 6, 255: 8, 256: 5, 257: 5, 258: 4, 259: 5,
+    0: 0,
+    1: 0,
+    10: 1,
+    11: 2,
+    13: 5,
+    15: 3,
+    16: 5,
+    18: 4,
+    20: 5,
+    30: 6,
+    31: 7,
+    32: 8,
+    40: 9,
+    44: 10,
+    48: 11,
+    49: 12,
+    50: 13,
+    51: 14,
+    52: 0,
+    60: 9,
+    70: 15,
+    71: 16,
+    72: 17,
+    80: 18,
+    81: 19,
+    99: 0,
+    252: 1,
+    253: 7,
+    254: 6,
+    255: 8,
+    256: 5,
+    257: 5,
+    258: 4,
+    259: 5,
 }
 # the names the official script prints: labels[learning_map_inv[i]]
-NAMES = ["unlabeled", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
-         "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation",
-         "trunk", "terrain", "pole", "traffic-sign"]
+NAMES = [
+    "unlabeled",
+    "car",
+    "bicycle",
+    "motorcycle",
+    "truck",
+    "other-vehicle",
+    "person",
+    "bicyclist",
+    "motorcyclist",
+    "road",
+    "parking",
+    "sidewalk",
+    "other-ground",
+    "building",
+    "fence",
+    "vegetation",
+    "trunk",
+    "terrain",
+    "pole",
+    "traffic-sign",
+]
 VOXELS = 256 * 256 * 32
 
 
@@ -58,9 +108,19 @@ def _reference(dataset: str, predictions: str, sequences: list[str]):
     completion = np.sum(conf[1:, 1:]) / (np.sum(conf) - conf[0, 0])
     lines = ["Validation set:", "IoU avg {:.3f}".format(miou)]
     lines += ["IoU class {} [{}] = {:.3f}".format(i, NAMES[i], iou[i]) for i in range(1, 20)]
-    lines += ("Precision =\t" + str(np.round(precision * 100, 2)) + "\n" + "Recall =\t" + str(np.round(recall * 100, 2))
-              + "\n" + "IoU Cmpltn =\t" + str(np.round(completion * 100, 2)) + "\n" + "mIoU SSC =\t"
-              + str(np.round(miou * 100, 2))).split("\n")
+    lines += (
+        "Precision =\t"
+        + str(np.round(precision * 100, 2))
+        + "\n"
+        + "Recall =\t"
+        + str(np.round(recall * 100, 2))
+        + "\n"
+        + "IoU Cmpltn =\t"
+        + str(np.round(completion * 100, 2))
+        + "\n"
+        + "mIoU SSC =\t"
+        + str(np.round(miou * 100, 2))
+    ).split("\n")
     scores = {"iou_completion": float(completion), "iou_mean": float(miou)}
     scores.update({"iou_" + NAMES[i]: float(iou[i]) for i in range(1, 20)})
     return lines, scores
@@ -96,7 +156,9 @@ def test_gssc_eval_matches_official_procedure(tmp_path, capsys, seed, frames):
     data, pred = _random_dataset(tmp_path, seed, frames)
     expected_lines, expected_scores = _reference(str(data), str(pred), ["08"])
     out = tmp_path / "out"
-    assert main(["eval", "--dataset", str(data), "--predictions", str(pred), "--output", str(out), "--no-progress"]) == 0
+    assert (
+        main(["eval", "--dataset", str(data), "--predictions", str(pred), "--output", str(out), "--no-progress"]) == 0
+    )
     printed = capsys.readouterr().out.splitlines()
     assert printed[2:] == expected_lines
     ours = yaml.safe_load((out / "scores.txt").read_text())

@@ -54,8 +54,9 @@ def test_official_safetensors_loads_strictly(tmp_path, official_state):
     directory.mkdir(parents=True)
     # safetensors stores keys sorted by name: the importer must match by name, not position
     save_file(dict(sorted(official_state.items())), str(directory / "model_ema.safetensors"))
-    (directory / "config.json").write_text(json.dumps({"num_classes": 20, "base_channels": 32,
-                                                        "no_bev": False, "ssc_multiscale": False}))
+    (directory / "config.json").write_text(
+        json.dumps({"num_classes": 20, "base_channels": 32, "no_bev": False, "ssc_multiscale": False})
+    )
     model = import_official_refiner(directory)
     loaded = model.state_dict()
     assert set(loaded) == set(official_state)
@@ -64,15 +65,18 @@ def test_official_safetensors_loads_strictly(tmp_path, official_state):
 
 
 def test_official_v1_pt_takes_ema_parameters_over_the_model_state(tmp_path, official_state):
-    shadow = {k: v + 1.0 for k, v in official_state.items()
-              if not re.search(r"running_(mean|var)|num_batches_tracked", k)}
+    shadow = {
+        k: v + 1.0 for k, v in official_state.items() if not re.search(r"running_(mean|var)|num_batches_tracked", k)
+    }
     assert len(shadow) == 233
     path = tmp_path / "checkpoint.pt"
     torch.save({"model_state_dict": official_state, "ema_shadow": shadow}, path)
     model = import_official_refiner(path, use_ema=True)
     loaded = model.state_dict()
     assert torch.equal(loaded["enc0.conv1.weight"], shadow["enc0.conv1.weight"])
-    assert torch.equal(loaded["lidar_encoder.stem_bn.running_mean"], official_state["lidar_encoder.stem_bn.running_mean"])
+    assert torch.equal(
+        loaded["lidar_encoder.stem_bn.running_mean"], official_state["lidar_encoder.stem_bn.running_mean"]
+    )
     plain = import_official_refiner(path, use_ema=False)
     assert torch.equal(plain.state_dict()["enc0.conv1.weight"], official_state["enc0.conv1.weight"])
 

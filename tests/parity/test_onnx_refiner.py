@@ -30,7 +30,9 @@ def exported(tmp_path_factory):
     return model, OnnxBackend(path)
 
 
-@pytest.mark.parametrize("batch, density, seed, t", [(1, 0.02, 1, 99), (1, 0.0005, 2, 0), (2, 0.1, 3, 66), (1, 0.0, 4, 33)])
+@pytest.mark.parametrize(
+    "batch, density, seed, t", [(1, 0.02, 1, 99), (1, 0.0005, 2, 0), (2, 0.1, 3, 66), (1, 0.0, 4, 33)]
+)
 def test_onnxruntime_matches_torch(exported, batch, density, seed, t):
     model, onnx_backend = exported
     x_t, _, x_src, bev, lidar = example_inputs(GRID, 20, batch, density, seed)
@@ -78,7 +80,7 @@ def test_exported_group_norm_is_accurate_over_large_groups(tmp_path):
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = session.run(None, {session.get_inputs()[0].name: x.numpy()})[0]
     h = x.double().reshape(1, 4, -1)
-    exact = ((h - h.mean(-1, keepdim=True)) / torch.sqrt(h.var(-1, unbiased=False, keepdim=True) + 1e-5))
+    exact = (h - h.mean(-1, keepdim=True)) / torch.sqrt(h.var(-1, unbiased=False, keepdim=True) + 1e-5)
     w, b = norm.weight.detach().double().view(1, 8, 1, 1, 1), norm.bias.detach().double().view(1, 8, 1, 1, 1)
     exact = exact.reshape(x.shape) * w + b
     assert np.abs(got - exact.numpy()).max() <= 1e-5

@@ -29,7 +29,9 @@ def test_dense_emulation_matches_spconv_eval(channels, out, density, seed):
     dense = SparseLiDAREncoder(1, channels, out)
     randomise(dense, seed)
     sparse = SpconvLiDAREncoder(1, channels, out)
-    assert [(k, v.shape) for k, v in dense.state_dict().items()] == [(k, v.shape) for k, v in sparse.state_dict().items()]
+    assert [(k, v.shape) for k, v in dense.state_dict().items()] == [
+        (k, v.shape) for k, v in sparse.state_dict().items()
+    ]
     sparse.load_state_dict(dense.state_dict(), strict=True)
     lidar = sweep(2, density, seed)
     with torch.no_grad():
@@ -55,8 +57,13 @@ def test_dense_emulation_matches_spconv_train_mode_and_empty_sweep():
 
 
 def test_whole_denoiser_with_either_backend_agrees():
-    tiny = RefinerConfig.from_dict({**RefinerConfig(base_channels=4, time_emb_dim=16, num_groups=4,
-                                                    lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=4).to_dict()})
+    tiny = RefinerConfig.from_dict(
+        {
+            **RefinerConfig(
+                base_channels=4, time_emb_dim=16, num_groups=4, lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=4
+            ).to_dict()
+        }
+    )
     dense = S2D2Denoiser(tiny).eval()
     sparse = S2D2Denoiser(tiny.replace(sparse_backend="spconv")).eval()
     sparse.load_state_dict(dense.state_dict(), strict=True)

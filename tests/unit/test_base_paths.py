@@ -52,8 +52,12 @@ def test_paths_that_apply_to_lmscnet_and_the_float32_ones_compute_eagers_functio
 
 
 def test_auto_takes_the_fastest_passed_path_of_the_record_and_eager_without_one(lmscnet):
-    record = {"eager": {"passed": True, "seconds": 3.0}, "compile": {"passed": True, "seconds": 2.5},
-              "bf16_autocast": {"passed": False, "seconds": 0.9}, "channels_last": {"passed": True, "seconds": 2.9}}
+    record = {
+        "eager": {"passed": True, "seconds": 3.0},
+        "compile": {"passed": True, "seconds": 2.5},
+        "bf16_autocast": {"passed": False, "seconds": 0.9},
+        "channels_last": {"passed": True, "seconds": 2.9},
+    }
     available = paths_for(lmscnet)
     assert select_base_path(record, available) == "compile"  # bf16 was faster but failed
     assert select_base_path(record, ["eager", "channels_last"]) == "channels_last"
@@ -82,6 +86,7 @@ def test_the_gate_passes_eagers_function_and_fails_a_path_that_changes_labels(lm
                 logits = runner(occupancy).clone()
                 logits[:, 3, ::50] += 1e3
                 return logits
+
         return Shifted()
 
     monkeypatch.setattr(gate, "build_base_runner", build)
@@ -110,8 +115,10 @@ def test_a_record_speaks_only_for_the_weights_it_measured(tmp_path):
     assert load_base_gate(tmp_path, "a" * 64) == {}
 
 
-@pytest.mark.parametrize("setting, sha_matches, expected", [
-    ("auto", True, "channels_last"), ("auto", False, "eager"), ("eager", True, "eager")])
+@pytest.mark.parametrize(
+    "setting, sha_matches, expected",
+    [("auto", True, "channels_last"), ("auto", False, "eager"), ("eager", True, "eager")],
+)
 def test_the_repository_runs_each_base_on_the_path_its_record_allows(tmp_path, setting, sha_matches, expected):
     from models.checkpoints import ModelCard
     from service.repository import CLIENT_BASE, ModelRepository
@@ -119,9 +126,14 @@ def test_the_repository_runs_each_base_on_the_path_its_record_allows(tmp_path, s
     root = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
     card = ModelCard.read(root / BASE_NAME)
     sha = weights_sha256_of(card) if sha_matches else "0" * 64
-    record = {"weights_sha256": sha, "paths": {"eager": {"passed": True, "seconds": 2.0},
-                                               "channels_last": {"passed": True, "seconds": 1.5},
-                                               "bf16_autocast": {"passed": False, "seconds": 0.5}}}
+    record = {
+        "weights_sha256": sha,
+        "paths": {
+            "eager": {"passed": True, "seconds": 2.0},
+            "channels_last": {"passed": True, "seconds": 1.5},
+            "bf16_autocast": {"passed": False, "seconds": 0.5},
+        },
+    }
     (root / BASE_NAME / "gate.json").write_text(json.dumps(record))
     repository = ModelRepository(root, grid_shape=SMALL_GRID, execution_path=setting)
     repository.load()
@@ -138,8 +150,22 @@ def test_gssc_gate_base_writes_the_record_beside_the_weights(tmp_path, capsys):
     from models.checkpoints import ModelCard
 
     root = build_tiny_repository(tmp_path / "repo", SMALL_GRID)
-    assert main(["gate-base", "--weights", str(root / BASE_NAME), "--paths", "channels_last", "--synthetic", "1",
-                 "--threads", "1"]) == 0
+    assert (
+        main(
+            [
+                "gate-base",
+                "--weights",
+                str(root / BASE_NAME),
+                "--paths",
+                "channels_last",
+                "--synthetic",
+                "1",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     record = json.loads((root / BASE_NAME / "gate.json").read_text())
     assert record["weights_sha256"] == weights_sha256_of(ModelCard.read(root / BASE_NAME))
     assert set(record["paths"]) == {"eager", "channels_last"}

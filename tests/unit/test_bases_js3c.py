@@ -138,7 +138,7 @@ def test_voxel_grouping_keeps_the_first_points_in_point_order():
     assert np.array_equal(coords, np.array(seen))  # voxels in order of first appearance
     for row, v in zip(table, coords):
         members = ids[(vox == v).all(1)][:5]
-        assert np.array_equal(row[: len(members)], members) and (row[len(members):] == 0).all()
+        assert np.array_equal(row[: len(members)], members) and (row[len(members) :] == 0).all()
 
 
 def test_index_feat_replaces_zero_indices_by_the_first():

@@ -57,8 +57,16 @@ def test_state_dict_layout_equals_the_official_listing(lmscnet_layout):
 def test_official_checkpoint_imports_strictly(tmp_path, lmscnet_layout, name):
     state = _random_state(lmscnet_layout, SS_DROPPED if name == "lmscnet-ss" else ())
     path = tmp_path / "LMSCNet.pth"
-    torch.save({"startEpoch": 80, "model": state, "optimizer": {"state": {}, "param_groups": []},
-                "scheduler": {"last_epoch": 79}, "config_dict": {"MODEL": {"TYPE": "LMSCNet"}}}, path)
+    torch.save(
+        {
+            "startEpoch": 80,
+            "model": state,
+            "optimizer": {"state": {}, "param_groups": []},
+            "scheduler": {"last_epoch": 79},
+            "config_dict": {"MODEL": {"TYPE": "LMSCNet"}},
+        },
+        path,
+    )
     model = import_official(name, path)
     loaded = model.state_dict()
     assert set(loaded) == set(state)
@@ -98,7 +106,11 @@ def test_multiscale_outputs_at_a_small_grid():
         scores = model.forward_multiscale(occ)
         full = model(occ)
     assert {k: tuple(v.shape) for k, v in scores.items()} == {
-        "1_1": (2, 20, 64, 64, 16), "1_2": (2, 20, 32, 32, 8), "1_4": (2, 20, 16, 16, 4), "1_8": (2, 20, 8, 8, 2)}
+        "1_1": (2, 20, 64, 64, 16),
+        "1_2": (2, 20, 32, 32, 8),
+        "1_4": (2, 20, 16, 16, 4),
+        "1_8": (2, 20, 8, 8, 2),
+    }
     assert torch.equal(full, scores["1_1"])
     ss = LMSCNet(grid=(64, 64, 16), single_scale=True)
     assert list(ss.forward_multiscale(occ)) == ["1_1"]

@@ -32,8 +32,12 @@ def official_model():
 
 
 def _is_official_spconv_key(key: str, shape) -> bool:
-    return (key.startswith("cylinder_3d_spconv_seg.") and key.endswith(".weight") and len(shape) == 5
-            and not key.startswith(DENSE_PREFIXES))
+    return (
+        key.startswith("cylinder_3d_spconv_seg.")
+        and key.endswith(".weight")
+        and len(shape) == 5
+        and not key.startswith(DENSE_PREFIXES)
+    )
 
 
 def test_parameter_count_is_the_published_one(official_model):
@@ -182,8 +186,17 @@ def test_runs_on_a_real_velodyne_scan_at_full_resolution(mini_root):
 def test_point_features_follow_the_official_voxel_dataset():
     from models.bases.scpnet import scpnet_point_features
 
-    pts = np.array([[0.0, -25.0, -2.0, 0.1], [51.1, 25.5, 4.3, 0.2], [10.05, 0.33, 1.0, 0.3],
-                    [60.0, 0.0, 0.0, 0.4], [5.0, 0.0, -2.5, 0.5], [51.2, 0.0, 0.0, 0.6]], dtype=np.float32)
+    pts = np.array(
+        [
+            [0.0, -25.0, -2.0, 0.1],
+            [51.1, 25.5, 4.3, 0.2],
+            [10.05, 0.33, 1.0, 0.3],
+            [60.0, 0.0, 0.0, 0.4],
+            [5.0, 0.0, -2.5, 0.5],
+            [51.2, 0.0, 0.0, 0.6],
+        ],
+        dtype=np.float32,
+    )
     feats, index = scpnet_point_features(torch.from_numpy(pts))
     # cut: outside [0, 51.2] x [-25.6, 25.6] x [-2, 4.4], compared (as upstream's numpy does) in float64,
     # so float32(51.2) = 51.2000008 is outside too

@@ -10,8 +10,15 @@ from models.registry import ARCHITECTURES
 from models.semkitti import read_bits
 
 # One U-Net level keeps the grid divisor at 2 so the T = 100 loop runs on an 8^3 grid in seconds.
-TINY = {"base_channels": 4, "channel_mult": [1], "time_emb_dim": 8, "num_groups": 2,
-        "lidar_channels": [2, 2], "lidar_out_channels": 2, "num_mid_blocks": 1}
+TINY = {
+    "base_channels": 4,
+    "channel_mult": [1],
+    "time_emb_dim": 8,
+    "num_groups": 2,
+    "lidar_channels": [2, 2],
+    "lidar_out_channels": 2,
+    "num_mid_blocks": 1,
+}
 
 
 @pytest.fixture(autouse=True)

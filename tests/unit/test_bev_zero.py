@@ -74,9 +74,13 @@ def test_requests_with_different_bev_rules_are_not_batched_together():
 
     occupancy, labels = hand_built_scene()
     refiner = RecordingRefiner()
-    RefinementPipeline(refiner).run_batch([PipelineRequest(occupancy, labels, bev="zero"),
-                                           PipelineRequest(occupancy, labels),
-                                           PipelineRequest(occupancy, labels, bev="zero")])
+    RefinementPipeline(refiner).run_batch(
+        [
+            PipelineRequest(occupancy, labels, bev="zero"),
+            PipelineRequest(occupancy, labels),
+            PipelineRequest(occupancy, labels, bev="zero"),
+        ]
+    )
     assert [b.shape[0] for b in refiner.bevs] == [2, 1]
     assert not refiner.bevs[0].any() and refiner.bevs[1].sum() == 16 * 16
 
@@ -104,7 +108,8 @@ def in_process(repository, occupancy, bev):
     base, _ = load_checkpoint(repository / BASE_NAME)
     refiner, card = load_checkpoint(repository / REFINER_NAME)
     return RefinementPipeline(refiner, base, DiffusionSchedule.from_dict(card.schedule))(
-        occupancy=occupancy, steps=1, bev=bev).labels
+        occupancy=occupancy, steps=1, bev=bev
+    ).labels
 
 
 def test_the_rest_and_oip_parameters_select_the_rule(client):
@@ -121,16 +126,27 @@ def test_the_rest_and_oip_parameters_select_the_rule(client):
         assert response.headers["x-gssc-bev"] == bev
         labels = np.frombuffer(response.content, np.uint8).reshape(SMALL_GRID)
         np.testing.assert_array_equal(labels, expected[bev])
-        request = {"inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, len(body)],
-                               "data": list(body)}],
-                   "outputs": [{"name": "labels"}], "parameters": {"steps": 1, "bev": bev}}
-        response = client.post(f"/v2/models/{REFINER_NAME}/infer", content=json.dumps(request),
-                               headers={"Content-Type": "application/json"})
+        request = {
+            "inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, len(body)], "data": list(body)}],
+            "outputs": [{"name": "labels"}],
+            "parameters": {"steps": 1, "bev": bev},
+        }
+        response = client.post(
+            f"/v2/models/{REFINER_NAME}/infer",
+            content=json.dumps(request),
+            headers={"Content-Type": "application/json"},
+        )
         assert response.status_code == 200, response.text
         out = response.json()["outputs"][0]
         np.testing.assert_array_equal(np.asarray(out["data"], np.uint8).reshape(SMALL_GRID), expected[bev])
-    assert "bev must be one of" in error_of(client.post(f"/v2/models/{REFINER_NAME}/infer", content=json.dumps(
-        {**request, "parameters": {"bev": "derived"}}), headers={"Content-Type": "application/json"}), 422)
+    assert "bev must be one of" in error_of(
+        client.post(
+            f"/v2/models/{REFINER_NAME}/infer",
+            content=json.dumps({**request, "parameters": {"bev": "derived"}}),
+            headers={"Content-Type": "application/json"},
+        ),
+        422,
+    )
     assert client.post("/v1/complete", content=body, params={"bev": "derived"}).status_code == 422
 
 
@@ -145,21 +161,60 @@ def test_gssc_refine_bev_zero(tmp_path, mini_root):
     model = make_tiny_refiner(tmp_path / "tiny")
     outputs = {}
     for bev in ("base", "zero"):
-        assert main(["refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output",
-                     str(tmp_path / f"out-{bev}"), "--sequences", "08", "--model", str(model), "--execution-path", "eager",
-                     "--bev", bev]) == 0
-        outputs[bev] = raw_to_train(read_labels(tmp_path / f"out-{bev}" / "sequences" / "08" / "predictions" / "000000.label"))
+        assert (
+            main(
+                [
+                    "refine",
+                    "--dataset",
+                    str(dataset),
+                    "--base-predictions",
+                    str(base),
+                    "--output",
+                    str(tmp_path / f"out-{bev}"),
+                    "--sequences",
+                    "08",
+                    "--model",
+                    str(model),
+                    "--execution-path",
+                    "eager",
+                    "--bev",
+                    bev,
+                ]
+            )
+            == 0
+        )
+        outputs[bev] = raw_to_train(
+            read_labels(tmp_path / f"out-{bev}" / "sequences" / "08" / "predictions" / "000000.label")
+        )
     from models.checkpoints import load_checkpoint
     from models.schedulers import DiffusionSchedule
 
     refiner, card = load_checkpoint(model)
     pipe = RefinementPipeline(refiner, None, DiffusionSchedule.from_dict(card.schedule))
     occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
-    base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label")).reshape(GRID_SHAPE)
+    base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label")).reshape(
+        GRID_SHAPE
+    )
     for bev in ("base", "zero"):
         expected = pipe(occupancy=occupancy, base_labels=base_labels, steps=1, bev=bev).labels
         np.testing.assert_array_equal(outputs[bev].reshape(GRID_SHAPE), expected)
     # the rules differ for this random refiner, so the comparison above tells them apart
     assert not np.array_equal(outputs["base"], outputs["zero"])
-    assert main(["refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output",
-                 str(tmp_path / "srv"), "--server", "http://127.0.0.1:9", "--bev", "zero"]) == 2
+    assert (
+        main(
+            [
+                "refine",
+                "--dataset",
+                str(dataset),
+                "--base-predictions",
+                str(base),
+                "--output",
+                str(tmp_path / "srv"),
+                "--server",
+                "http://127.0.0.1:9",
+                "--bev",
+                "zero",
+            ]
+        )
+        == 2
+    )

@@ -37,8 +37,10 @@ KINDS = ("project", "official-run", "official-pt", "lmscnet")
 
 def random_state(module: torch.nn.Module, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {k: (torch.randn(v.shape, generator=g) * 0.02 if v.is_floating_point() else v.clone())
-            for k, v in module.state_dict().items()}
+    return {
+        k: (torch.randn(v.shape, generator=g) * 0.02 if v.is_floating_point() else v.clone())
+        for k, v in module.state_dict().items()
+    }
 
 
 def parameter_names(module: torch.nn.Module) -> set[str]:
@@ -58,15 +60,25 @@ class Release:
         else:
             self.module = S2D2Denoiser(RefinerConfig(base_channels=8))
         self.state = random_state(self.module)
-        self.weights = {"project": root / "model.safetensors", "official-run": root / "model_ema.safetensors",
-                        "official-pt": root / "checkpoint_v1.0.0.pt", "lmscnet": root / "LMSCNet.pth"}[kind]
+        self.weights = {
+            "project": root / "model.safetensors",
+            "official-run": root / "model_ema.safetensors",
+            "official-pt": root / "checkpoint_v1.0.0.pt",
+            "lmscnet": root / "LMSCNet.pth",
+        }[kind]
         self.config = root / "config.json"
         self.write(self.state)
 
     def write(self, state: dict) -> None:
         if self.kind == "project":
-            card = ModelCard(name="tiny", kind="refiner", architecture="s2d2", config={"preset": "s2d2-tiny"},
-                             grid=(32, 32, 16), schedule=DiffusionSchedule().to_dict())
+            card = ModelCard(
+                name="tiny",
+                kind="refiner",
+                architecture="s2d2",
+                config={"preset": "s2d2-tiny"},
+                grid=(32, 32, 16),
+                schedule=DiffusionSchedule().to_dict(),
+            )
             save_checkpoint(self.root, self.module, card)
             save_file(state, str(self.weights))
             self.rehash()
@@ -75,8 +87,9 @@ class Release:
             self.config.write_text(json.dumps(OFFICIAL_CONFIG))
         elif self.kind == "official-pt":
             params = parameter_names(self.module)
-            torch.save({"model_state_dict": state, "ema_shadow": {k: v for k, v in state.items() if k in params}},
-                       self.weights)
+            torch.save(
+                {"model_state_dict": state, "ema_shadow": {k: v for k, v in state.items() if k in params}}, self.weights
+            )
             self.config.write_text(json.dumps(OFFICIAL_CONFIG))
         else:
             torch.save({"model": state, "epoch": 80}, self.weights)
@@ -185,8 +198,12 @@ def test_a_mismatched_state_dict_names_the_key(release, change):
         release.load()
     message = check_one_line(info.value, release.weights) if release.kind != "lmscnet" else str(info.value)
     assert key in message
-    assert {"missing": "missing keys", "extra": "unexpected keys", "shape": "shape mismatches",
-            "dtype": "dtype mismatches"}[change] in message
+    assert {
+        "missing": "missing keys",
+        "extra": "unexpected keys",
+        "shape": "shape mismatches",
+        "dtype": "dtype mismatches",
+    }[change] in message
     if release.kind == "lmscnet":
         assert "LMSCNet" in message and "\n" not in message
 
@@ -227,8 +244,9 @@ def test_describe_exits_2_with_the_one_line(tmp_path, capsys):
 
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "clients.cli", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "clients.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
 
 
 def test_every_command_exits_2_with_one_line_and_no_traceback(tmp_path, mini_root):
@@ -243,8 +261,21 @@ def test_every_command_exits_2_with_one_line_and_no_traceback(tmp_path, mini_roo
     make_base_predictions(dataset, base, keys)
     commands = {
         "describe": ["describe", "--weights", str(evil), "--no-flops"],
-        "refine": ["refine", "--dataset", str(dataset), "--base-predictions", str(base), "--output",
-                   str(tmp_path / "out"), "--sequences", "08", "--model", str(evil), "--execution-path", "eager"],
+        "refine": [
+            "refine",
+            "--dataset",
+            str(dataset),
+            "--base-predictions",
+            str(base),
+            "--output",
+            str(tmp_path / "out"),
+            "--sequences",
+            "08",
+            "--model",
+            str(evil),
+            "--execution-path",
+            "eager",
+        ],
         "profile": ["profile", "--weights", str(evil), "--paths", "eager", "--no-peaks", "--repeats", "1"],
         "heldout": ["heldout", "--scenes", "1", "--seed", "7", "--base", str(evil), "--refiner", str(evil)],
     }

@@ -21,9 +21,17 @@ from models.schedulers import DiffusionSchedule
 
 
 def card(**overrides) -> ModelCard:
-    fields = dict(name="tiny-test", kind="refiner", architecture="s2d2", config={"preset": "s2d2-tiny"},
-                  grid=(32, 32, 16), class_names=[f"c{i}" for i in range(20)], schedule=DiffusionSchedule().to_dict(),
-                  metrics={}, notes="random weights for tests; never validated")
+    fields = dict(
+        name="tiny-test",
+        kind="refiner",
+        architecture="s2d2",
+        config={"preset": "s2d2-tiny"},
+        grid=(32, 32, 16),
+        class_names=[f"c{i}" for i in range(20)],
+        schedule=DiffusionSchedule().to_dict(),
+        metrics={},
+        notes="random weights for tests; never validated",
+    )
     fields.update(overrides)
     return ModelCard(**fields)
 

@@ -16,9 +16,27 @@ from clients.cli import main
 from models import semkitti as sk
 
 REPO = Path(__file__).resolve().parents[2]
-NAMES = ["car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
-         "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation", "trunk",
-         "terrain", "pole", "traffic-sign"]
+NAMES = [
+    "car",
+    "bicycle",
+    "motorcycle",
+    "truck",
+    "other-vehicle",
+    "person",
+    "bicyclist",
+    "motorcyclist",
+    "road",
+    "parking",
+    "sidewalk",
+    "other-ground",
+    "building",
+    "fence",
+    "vegetation",
+    "trunk",
+    "terrain",
+    "pole",
+    "traffic-sign",
+]
 
 
 def _write_frame(root: Path, seq: str, fid: str, target, invalid, pred=None, pred_root: Path | None = None):
@@ -81,9 +99,24 @@ def test_eval_prints_official_lines_writes_scores_and_json(tiny, tmp_path):
     data, preds = tiny
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "clients.cli", "eval", "--dataset", str(data), "--predictions", str(preds),
-         "--output", str(out), "--json", str(tmp_path / "r.json")],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "eval",
+            "--dataset",
+            str(data),
+            "--predictions",
+            str(preds),
+            "--output",
+            str(out),
+            "--json",
+            str(tmp_path / "r.json"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines() == EXPECTED_LINES
@@ -113,8 +146,24 @@ def test_eval_user_tiers_and_sequences(tiny, tmp_path, capsys):
     data, preds = tiny
     tiers = tmp_path / "tiers.yaml"
     tiers.write_text(yaml.safe_dump({"tiers": [{"name": "all", "weight": 2.5, "classes": NAMES}]}))
-    rc = main(["eval", "-d", str(data), "-p", str(preds), "--sequences", "8", "--output", str(tmp_path),
-               "--json", str(tmp_path / "r.json"), "--sc-tiers", str(tiers), "--no-progress"])
+    rc = main(
+        [
+            "eval",
+            "-d",
+            str(data),
+            "-p",
+            str(preds),
+            "--sequences",
+            "8",
+            "--output",
+            str(tmp_path),
+            "--json",
+            str(tmp_path / "r.json"),
+            "--sc-tiers",
+            str(tiers),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["sc_miou"] == pytest.approx(report["miou"])  # uniform weights
@@ -167,8 +216,10 @@ def test_wrong_size_and_train_id_predictions_fail_clearly(tiny, tmp_path, capsys
     train[0:10, 0:10, 0] = 9  # road written as its train id
     for fid in ("000000", "000005"):
         sk.write_labels(preds / f"{fid}.label", train)
-    assert main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path),
-                 "--no-progress"]) == 2
+    assert (
+        main(["eval", "-d", str(tiny[0]), "-p", str(tmp_path / "preds"), "--output", str(tmp_path), "--no-progress"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "000000.label" in err and "TRAIN ids" in err and "train_to_raw" in err
     assert not (tmp_path / "scores.txt").exists()

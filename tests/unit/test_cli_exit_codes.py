@@ -37,27 +37,50 @@ USAGE_ERRORS = [
     ("fit-bands", ["fit-bands", "--root", "{tmp}/no-root", "--out", "{tmp}/bands.json"], "no-root/sequences"),
     ("realscans", ["realscans", "--real", "{tmp}/no-real"], "real data root not found"),
     ("train", ["train", "base", "--config", "{tmp}/no-config.yaml"], "no-config.yaml does not exist"),
-    ("eval", ["eval", "-d", "{tmp}", "--sc-tiers", "{tmp}/no-tiers.yaml", "--output", "{tmp}"],
-     "SC-mIoU tier file not found"),
+    (
+        "eval",
+        ["eval", "-d", "{tmp}", "--sc-tiers", "{tmp}/no-tiers.yaml", "--output", "{tmp}"],
+        "SC-mIoU tier file not found",
+    ),
     ("dwiou", ["dwiou", "--iou", "150", "0", "0", "--rate", "2"], "percent in [0, 100]"),
     ("profile", ["profile", "--repeats", "0"], "--repeats must be >= 1"),
     ("profile", ["profile", "--grid", "60x64x16"], "every axis must be divisible by 16"),
     ("describe", ["describe", "no-such-model"], "unknown model 'no-such-model'"),
-    ("export", ["export", "triton", "--model", "{tmp}", "--out", "{tmp}/triton", "--max-batch-size", "0"],
-     "--max-batch-size must be >= 1"),
+    (
+        "export",
+        ["export", "triton", "--model", "{tmp}", "--out", "{tmp}/triton", "--max-batch-size", "0"],
+        "--max-batch-size must be >= 1",
+    ),
     ("render", ["render", "--out", "{tmp}/render", "--base", "{tmp}/no-base.label"], "no-base.label"),
-    ("refine", ["refine", "--dataset", "{tmp}/kitti", "--base-predictions", "{tmp}/kitti", "--output", "{tmp}/out",
-                "--sequences", "08"], "no frames (voxels/*.bin)"),
+    (
+        "refine",
+        [
+            "refine",
+            "--dataset",
+            "{tmp}/kitti",
+            "--base-predictions",
+            "{tmp}/kitti",
+            "--output",
+            "{tmp}/out",
+            "--sequences",
+            "08",
+        ],
+        "no frames (voxels/*.bin)",
+    ),
     ("bench", ["bench", "--server", "http://127.0.0.1:9", "--requests", "0"], "--requests must be >= 1"),
-    ("bench", ["bench", "--server", "http://127.0.0.1:9", "--reference", "http://127.0.0.1:9", "--concurrency", "2"],
-     "one at a time"),
+    (
+        "bench",
+        ["bench", "--server", "http://127.0.0.1:9", "--reference", "http://127.0.0.1:9", "--concurrency", "2"],
+        "one at a time",
+    ),
     ("serve", ["serve", "--config", "{tmp}/no-settings.yaml"], "no-settings.yaml does not exist"),
     ("import", ["import", "official", "{tmp}/no-checkpoint.pt", "--out", "{tmp}/imported"], "no-checkpoint.pt"),
 ]
 
 
-@pytest.mark.parametrize("command,argv,fragment", USAGE_ERRORS,
-                         ids=[f"{c}-{i}" for i, (c, _, _) in enumerate(USAGE_ERRORS)])
+@pytest.mark.parametrize(
+    "command,argv,fragment", USAGE_ERRORS, ids=[f"{c}-{i}" for i, (c, _, _) in enumerate(USAGE_ERRORS)]
+)
 def test_bad_input_exits_2_with_one_line(command, argv, fragment, tmp_path, capsys):
     (tmp_path / "kitti" / "sequences" / "08" / "voxels").mkdir(parents=True)  # a dataset without sweeps
     rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
@@ -83,8 +106,14 @@ def tiny_refiner(tmp_path) -> Path:
     from models.refiner import S2D2Denoiser
     from models.schedulers import DiffusionSchedule
 
-    card = ModelCard(name="tiny", kind="refiner", architecture="s2d2", config={"preset": "s2d2-tiny"},
-                     grid=(32, 32, 16), schedule=DiffusionSchedule().to_dict())
+    card = ModelCard(
+        name="tiny",
+        kind="refiner",
+        architecture="s2d2",
+        config={"preset": "s2d2-tiny"},
+        grid=(32, 32, 16),
+        schedule=DiffusionSchedule().to_dict(),
+    )
     save_checkpoint(tmp_path / "tiny", S2D2Denoiser("s2d2-tiny"), card)
     return tmp_path / "tiny"
 
@@ -99,8 +128,22 @@ def test_a_model_of_the_wrong_kind_exits_2(tiny_refiner, tmp_path, capsys):
     root = tmp_path / "kitti"
     (root / "sequences" / "00" / "voxels").mkdir(parents=True)
     write_bits(root / "sequences" / "00" / "voxels" / "000000.bin", np.zeros((256, 256, 32), bool))
-    assert main(["dump-base", "--model", str(tiny_refiner), "--root", str(root), "--sequences", "00",
-                 "--out", str(tmp_path / "dump")]) == 2
+    assert (
+        main(
+            [
+                "dump-base",
+                "--model",
+                str(tiny_refiner),
+                "--root",
+                str(root),
+                "--sequences",
+                "00",
+                "--out",
+                str(tmp_path / "dump"),
+            ]
+        )
+        == 2
+    )
     lines = stderr_lines(capsys)
     assert lines == [f"gssc dump-base: {tiny_refiner} holds a 'refiner' model, not a base"], lines
     assert not (tmp_path / "dump").exists()
@@ -125,8 +168,10 @@ def _pools_file(tmp_path: Path, sha256: str) -> Path:
         path = getattr(frame, kind)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(kind.encode())
-    spec = {"generator": GENERATOR_VERSION,
-            "pools": {"p": {"out": str(pool), "seed": 0, "scenes": 1, "split_name": "valid", "sha256": sha256}}}
+    spec = {
+        "generator": GENERATOR_VERSION,
+        "pools": {"p": {"out": str(pool), "seed": 0, "scenes": 1, "split_name": "valid", "sha256": sha256}},
+    }
     path = tmp_path / "pools.yaml"
     path.write_text(yaml.safe_dump(spec))
     return path

@@ -17,12 +17,20 @@ GRID = (16, 16, 8)
 
 
 def _answer(labels: np.ndarray, bev: np.ndarray) -> httpx.Response:
-    return httpx.Response(200, content=labels.tobytes() + bev.tobytes(), headers={
-        "X-GSSC-Outputs": f"labels:uint8:{'x'.join(map(str, labels.shape))},bev:uint8:{'x'.join(map(str, bev.shape))}",
-        "Server-Timing": "queue;dur=1.50, refiner;dur=20.00, total;dur=30.00",
-        "X-GSSC-Model": "s2d2-x", "X-GSSC-Base": "client", "X-GSSC-Steps": "1", "X-GSSC-TTA": "none",
-        "X-GSSC-End-To-End-FPS": "3.2300", "X-GSSC-DW-VRU-IoU": "0.5=0.2960;1=0.4990",
-    })
+    return httpx.Response(
+        200,
+        content=labels.tobytes() + bev.tobytes(),
+        headers={
+            "X-GSSC-Outputs": f"labels:uint8:{'x'.join(map(str, labels.shape))},bev:uint8:{'x'.join(map(str, bev.shape))}",
+            "Server-Timing": "queue;dur=1.50, refiner;dur=20.00, total;dur=30.00",
+            "X-GSSC-Model": "s2d2-x",
+            "X-GSSC-Base": "client",
+            "X-GSSC-Steps": "1",
+            "X-GSSC-TTA": "none",
+            "X-GSSC-End-To-End-FPS": "3.2300",
+            "X-GSSC-DW-VRU-IoU": "0.5=0.2960;1=0.4990",
+        },
+    )
 
 
 @pytest.fixture()
@@ -44,9 +52,13 @@ def test_complete_sends_base_and_sweep_and_parses_outputs(sleeps):
 
     with GSSCClient("http://svc", transport=httpx.MockTransport(handler)) as c:
         result = c.complete(occupancy=occ, base_labels=base, steps=1)
-    assert seen["params"]["input"] == "base" and seen["params"]["dtype"] == "uint8" and seen["params"]["base"] == "client"
+    assert (
+        seen["params"]["input"] == "base" and seen["params"]["dtype"] == "uint8" and seen["params"]["base"] == "client"
+    )
     assert seen["body"][: base.size] == base.tobytes()
-    assert np.array_equal(np.unpackbits(np.frombuffer(seen["body"][base.size:], np.uint8)).reshape(GRID).astype(bool), occ)
+    assert np.array_equal(
+        np.unpackbits(np.frombuffer(seen["body"][base.size :], np.uint8)).reshape(GRID).astype(bool), occ
+    )
     assert np.array_equal(result.labels, base[::-1]) and result.bev.shape == GRID[:2]
     assert result.timings_s == pytest.approx({"queue": 0.0015, "refiner": 0.02, "total": 0.03})
     assert result.end_to_end_fps == pytest.approx(3.23) and result.dw_vru_iou == {"0.5": 0.296, "1": 0.499}
@@ -57,9 +69,11 @@ def test_complete_sends_base_and_sweep_and_parses_outputs(sleeps):
 
 def test_retries_429_and_503_honouring_retry_after(sleeps):
     labels = np.zeros(GRID, np.uint8)
-    script = [httpx.Response(429, json={"error": "queue full"}, headers={"Retry-After": "2"}),
-              httpx.Response(503, json={"error": "not ready"}, headers={"Retry-After": "7"}),
-              _answer(labels, labels.max(axis=2))]
+    script = [
+        httpx.Response(429, json={"error": "queue full"}, headers={"Retry-After": "2"}),
+        httpx.Response(503, json={"error": "not ready"}, headers={"Retry-After": "7"}),
+        _answer(labels, labels.max(axis=2)),
+    ]
     with GSSCClient("http://svc", transport=httpx.MockTransport(lambda r: script.pop(0)), backoff_s=0.01) as c:
         result = c.complete(occupancy=np.zeros(GRID, bool))
     assert result.attempts == 3
@@ -105,8 +119,10 @@ def test_async_client_retries_and_parses(monkeypatch):
 
     monkeypatch.setattr(client_mod.asyncio, "sleep", fake_sleep)
     labels = np.ones(GRID, np.uint8)
-    script = [httpx.Response(503, headers={"Retry-After": "1"}, json={"error": "warming up"}),
-              _answer(labels, labels.max(axis=2))]
+    script = [
+        httpx.Response(503, headers={"Retry-After": "1"}, json={"error": "warming up"}),
+        _answer(labels, labels.max(axis=2)),
+    ]
 
     async def main():
         async with AsyncGSSCClient("http://svc", transport=httpx.MockTransport(lambda r: script.pop(0))) as c:
@@ -123,12 +139,22 @@ def test_v2_binary_extension_round_trip():
     def handler(request: httpx.Request) -> httpx.Response:
         n = int(request.headers["Inference-Header-Content-Length"])
         header = json.loads(request.content[:n])
-        assert header["inputs"][0] == {"name": "x", "shape": [2, 3, 4], "datatype": "FP32",
-                                       "parameters": {"binary_data_size": 96}}
+        assert header["inputs"][0] == {
+            "name": "x",
+            "shape": [2, 3, 4],
+            "datatype": "FP32",
+            "parameters": {"binary_data_size": 96},
+        }
         data = np.frombuffer(request.content[n:], np.float32).reshape(2, 3, 4)
         out = (data * 2).astype(np.float32).tobytes()
-        head = json.dumps({"model_name": "m", "outputs": [{"name": "y", "datatype": "FP32", "shape": [2, 3, 4],
-                                                           "parameters": {"binary_data_size": len(out)}}]}).encode()
+        head = json.dumps(
+            {
+                "model_name": "m",
+                "outputs": [
+                    {"name": "y", "datatype": "FP32", "shape": [2, 3, 4], "parameters": {"binary_data_size": len(out)}}
+                ],
+            }
+        ).encode()
         return httpx.Response(200, content=head + out, headers={"Inference-Header-Content-Length": str(len(head))})
 
     with GSSCClient("http://svc", transport=httpx.MockTransport(handler)) as c:

@@ -69,7 +69,8 @@ def test_a_compiling_repository_writes_its_kernels_into_the_setting(clean_env, t
     assert written, "inductor wrote nothing into the compile cache"
     assert any(p.suffix in (".so", ".py", ".cpp") for p in written), sorted(p.name for p in written)[:10]
     out = repository.pipeline(repository.default_refiner, repository.default_base)(
-        occupancy=np.zeros(SMALL_GRID, dtype=bool), steps=1)
+        occupancy=np.zeros(SMALL_GRID, dtype=bool), steps=1
+    )
     assert out.labels.shape == SMALL_GRID
 
 

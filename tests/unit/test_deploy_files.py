@@ -49,7 +49,9 @@ def get_routes(app):
 
 @pytest.fixture(scope="module")
 def http(app):
-    return TestClient(app, base_url="http://localhost")  # no `with`: the lifespan (model loading) does not run, as before warm-up
+    return TestClient(
+        app, base_url="http://localhost"
+    )  # no `with`: the lifespan (model loading) does not run, as before warm-up
 
 
 def _docs(name):
@@ -79,7 +81,9 @@ def test_deployment_probes_and_ports_point_at_real_routes(name, get_routes, http
     assert c["securityContext"]["readOnlyRootFilesystem"] is True
     assert any(env["GSSC_COMPILE_CACHE_DIR"].startswith(path + "/") for path in mounts.values())
     assert {v["name"] for v in pod["spec"]["volumes"]} >= set(mounts)
-    assert set(env) <= {f"GSSC_{f.upper()}" for f in ServiceSettings.model_fields}, "env names a setting that does not exist"
+    assert set(env) <= {f"GSSC_{f.upper()}" for f in ServiceSettings.model_fields}, (
+        "env names a setting that does not exist"
+    )
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         get = c[probe]["httpGet"]
         assert get["port"] in ports and get["path"] in get_routes, (probe, get)
@@ -136,7 +140,11 @@ def test_service_hpa_and_kustomization_fit_the_deployment():
     for d in (dep, gpu):  # every Service port names a port of both pods
         assert {p["targetPort"] for p in svc["spec"]["ports"]} <= {p["name"] for p in _container(d)["ports"]}
     assert hpa["kind"] == "HorizontalPodAutoscaler" and hpa["apiVersion"] == "autoscaling/v2"
-    assert hpa["spec"]["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": dep["metadata"]["name"]}
+    assert hpa["spec"]["scaleTargetRef"] == {
+        "apiVersion": "apps/v1",
+        "kind": "Deployment",
+        "name": dep["metadata"]["name"],
+    }
     assert 1 <= hpa["spec"]["minReplicas"] <= hpa["spec"]["maxReplicas"]
     assert all((DEPLOY / "k8s" / r).is_file() for r in kust["resources"])
 
@@ -167,6 +175,7 @@ def test_dashboard_queries_only_metrics_the_service_declares():
     assert used and used <= declared, used - declared
     for stage in {m for e in exprs for m in re.findall(r'stage="([a-z_]+)"', e)}:
         from service.telemetry import STAGES
+
         assert stage in STAGES
 
 
@@ -211,9 +220,14 @@ def _pbtxt_tensors(text: str, section: str) -> list[dict]:
     out = []
     for block in re.findall(r"\{(.*?)\n  \}", body, re.S):
         dims = [int(d) for d in re.search(r"dims: \[([^\]]*)\]", block).group(1).split(",") if d.strip()]
-        out.append({"name": re.search(r'name: "([^"]+)"', block).group(1),
-                    "data_type": re.search(r"data_type: (\w+)", block).group(1), "dims": dims,
-                    "reshape": "reshape" in block})
+        out.append(
+            {
+                "name": re.search(r'name: "([^"]+)"', block).group(1),
+                "data_type": re.search(r"data_type: (\w+)", block).group(1),
+                "dims": dims,
+                "reshape": "reshape" in block,
+            }
+        )
     return out
 
 
@@ -258,6 +272,7 @@ def test_triton_config_names_the_exported_graph_tensors(tmp_path):
     bev[:, 0] = 1
     lidar = np.zeros((2, 1, x, y, z), np.float32)
     lidar[:, 0, :4, :4, :2] = 1
-    (logits,) = sess.run(None, {"x_t": one_hot, "t": np.array([99, 99], np.int64), "x_src": one_hot, "bev": bev,
-                                "lidar": lidar})
+    (logits,) = sess.run(
+        None, {"x_t": one_hot, "t": np.array([99, 99], np.int64), "x_src": one_hot, "bev": bev, "lidar": lidar}
+    )
     assert logits.shape == (2, 20, x, y, z)

@@ -200,8 +200,10 @@ def test_path_matches_eager_fp32(name, small_model, small_inputs, reference_logi
     with torch.inference_mode():
         reference_later = small_model(x_later, t_later, x_src, bev, lidar)
     # the first step (the pipeline's x_t = x_src, first=True), then a later one on the same conditioning
-    for out, reference in ((backend.step(x_src, t, cond, first=True), reference_logits),
-                           (backend.step(x_later, t_later, cond, first=False), reference_later)):
+    for out, reference in (
+        (backend.step(x_src, t, cond, first=True), reference_logits),
+        (backend.step(x_later, t_later, cond, first=False), reference_later),
+    ):
         assert out.dtype == torch.float32 and out.shape == reference.shape
         assert torch.isfinite(out).all()
         scale = float(reference.abs().max())
@@ -378,6 +380,7 @@ def test_native_bf16_detection_agrees_with_the_kernels_cpu_flags():
     assert ok == expected, (why, sorted(f for f in flags if "bf16" in f or "amx" in f))
     assert why
 
+
 def test_build_backend_rejects_unknown_and_wrong_device_paths(small_model):
     with pytest.raises(KeyError, match="known"):
         build_backend("warp_drive", small_model)
@@ -414,15 +417,20 @@ def test_gate_passes_an_exact_path_and_fails_a_perturbed_one(small_model, tmp_pa
     assert loaded["fast"]["passed"] and not loaded["noisy"]["passed"]
     assert load_gate_results("unit-test-model", tmp_path, weights="other weights") == {}
     assert load_gate_results("unit-test-model", tmp_path, weights_sha256="ab" * 32) == {}  # none on record
-    save_gate_results("unit-test-model", results, "a checkpoint", scenes, (32, 32, 32), tmp_path,
-                      weights_sha256="cd" * 32)
+    save_gate_results(
+        "unit-test-model", results, "a checkpoint", scenes, (32, 32, 32), tmp_path, weights_sha256="cd" * 32
+    )
     assert load_gate_results("unit-test-model", tmp_path, weights_sha256="cd" * 32)["fast"]["passed"]
     assert load_gate_results("unit-test-model", tmp_path, weights_sha256="ab" * 32) == {}  # other weights
     assert path.is_file()
     # stored as if "noisy" were the fast_bf16 path: the selection must skip it for the exact one
     as_paths = {"fast_bf16": loaded["noisy"], "fast": loaded["fast"]}
-    assert select_default_path("cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"],
-                               native_bf16_cpu=True) == "fast"
+    assert (
+        select_default_path(
+            "cpu", gate_results=as_paths, speed_order=["fast_bf16", "fast", "eager"], native_bf16_cpu=True
+        )
+        == "fast"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -439,8 +447,27 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
     zoo = Path(__file__).resolve().parents[2] / "models" / "legacy" / "s2d2-tiny-ps3-demo"
     out = tmp_path / "profile.json"
     # the bundled (s2d2-tiny) refiner widened to s2d2-small: a trained function at twice the width
-    assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--grid", "32x32x16",
-                 "--paths", "fast", "--repeats", "1", "--no-peaks", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "profile",
+                "--model",
+                "s2d2-small",
+                "--widen-from",
+                str(zoo),
+                "--grid",
+                "32x32x16",
+                "--paths",
+                "fast",
+                "--repeats",
+                "1",
+                "--no-peaks",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out.read_text())
     assert data["default"] in EXECUTION_PATHS.names() and data["grid"] == [32, 32, 16]
     assert data["fastest_allowed"] in ("eager", "fast")  # both exact, both allowed
@@ -448,13 +475,24 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
     rows = {row["name"]: row for row in data["paths"]}
     assert set(rows) == {"eager", "fast"}
     for row in rows.values():
-        assert {"seconds", "speedup", "paired_speedup", "paired_ratios", "first_call_seconds", "peak_rss_mb",
-                "gflops"} <= set(row) and row["seconds"] > 0
+        assert {
+            "seconds",
+            "speedup",
+            "paired_speedup",
+            "paired_ratios",
+            "first_call_seconds",
+            "peak_rss_mb",
+            "gflops",
+        } <= set(row) and row["seconds"] > 0
     assert {"first_call_s", "rounds_median_s", "drift", "flagged"} <= set(data["reference_drift"])
     assert rows["eager"]["speedup"] == 1.0 and rows["fast"]["agreement"] == 1.0
     assert "eager" in capsys.readouterr().out
-    assert main(["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--weights", str(zoo),
-                 "--grid", "32x32x16"]) == 2
+    assert (
+        main(
+            ["profile", "--model", "s2d2-small", "--widen-from", str(zoo), "--weights", str(zoo), "--grid", "32x32x16"]
+        )
+        == 2
+    )
     capsys.readouterr()
     # four stride-2 levels: 8 is not divisible by 2**4; a clear error, before any model is built
     assert main(["profile", "--model", "s2d2-tiny", "--grid", "64x64x8", "--paths", "eager"]) == 2
@@ -501,6 +539,7 @@ def test_profile_flags_a_reference_that_drifts_after_the_other_paths_are_built(m
                 if Drifting.calls > 1:
                     _time.sleep(0.3)
                 return backend.step(*args, **kwargs)
+
         return Drifting()
 
     monkeypatch.setattr(paths, "build_backend", build)

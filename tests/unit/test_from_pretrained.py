@@ -35,8 +35,7 @@ def constructor_calls(path: Path) -> list[int]:
 
 
 def test_no_module_assembles_a_pipeline_by_hand():
-    found = {str(p.relative_to(REPO)): constructor_calls(p)
-             for d in SOURCES for p in sorted((REPO / d).rglob("*.py"))}
+    found = {str(p.relative_to(REPO)): constructor_calls(p) for d in SOURCES for p in sorted((REPO / d).rglob("*.py"))}
     assert {p: lines for p, lines in found.items() if lines} == {}
     # the check sees a hand assembly where there is one
     sample = REPO / "tests" / "unit" / "test_pipeline.py"
@@ -93,8 +92,10 @@ def test_gpu_bench_assembles_through_from_pretrained(tmp_path, spy):
     gpu_bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gpu_bench)
     out = tmp_path / "gpu.json"
-    assert gpu_bench.main(["--dry-run", "--model", "s2d2-tiny", "--paths", "eager", "--repeats", "1",
-                           "--json", str(out)]) == 0
+    assert (
+        gpu_bench.main(["--dry-run", "--model", "s2d2-tiny", "--paths", "eager", "--repeats", "1", "--json", str(out)])
+        == 0
+    )
     assert len(spy) == 1 and spy[0]["kwargs"]["backend"] is not None
 
 
@@ -124,8 +125,15 @@ def test_the_gate_record_travels_with_the_weights(tmp_path):
     plain = tmp_path / "plain"
     shutil.copytree(gated, plain)
     card = ModelCard.read(gated / REFINER_NAME)
-    path = save_gate_results(card.name, {"fast_compile": PathResult(passed=False, agreement=0.5)}, "test weights",
-                             [], SMALL_GRID, weights_sha256=card_weights_sha256(card), model_dir=gated / REFINER_NAME)
+    path = save_gate_results(
+        card.name,
+        {"fast_compile": PathResult(passed=False, agreement=0.5)},
+        "test weights",
+        [],
+        SMALL_GRID,
+        weights_sha256=card_weights_sha256(card),
+        model_dir=gated / REFINER_NAME,
+    )
     assert path == gated / REFINER_NAME / GATE_FILE
     assert RefinementPipeline.from_pretrained(repository=gated).execution_path == "fast"
     assert RefinementPipeline.from_pretrained(repository=plain).execution_path == "fast_compile"

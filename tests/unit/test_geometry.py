@@ -33,13 +33,16 @@ def test_voxelising_real_scan_reproduces_official_v10_bin(mini_root, key):
 
 
 def test_voxel_index_by_hand():
-    pts = np.array([
-        [0.1, 0.1, 0.1, 0.0],     # -> (0, 128, 10): the sensor's voxel
-        [51.1, -25.5, -1.9, 0.0],  # -> (255, 0, 0)
-        [51.2, 0.0, 0.0, 0.0],    # x = 51.2 is outside
-        [-0.01, 0.0, 0.0, 0.0],   # x < 0 is outside
-        [10.0, 0.0, 4.3, 0.0],    # z voxel 31: inside in v1.1, shifted out in v1.0
-    ], dtype=np.float32)
+    pts = np.array(
+        [
+            [0.1, 0.1, 0.1, 0.0],  # -> (0, 128, 10): the sensor's voxel
+            [51.1, -25.5, -1.9, 0.0],  # -> (255, 0, 0)
+            [51.2, 0.0, 0.0, 0.0],  # x = 51.2 is outside
+            [-0.01, 0.0, 0.0, 0.0],  # x < 0 is outside
+            [10.0, 0.0, 4.3, 0.0],  # z voxel 31: inside in v1.1, shifted out in v1.0
+        ],
+        dtype=np.float32,
+    )
     v11 = g.voxelize(pts)
     assert sorted(map(tuple, np.argwhere(v11))) == [(0, 128, 10), (50, 128, 31), (255, 0, 0)]
     v10 = g.voxelize(pts, version="v1.0")
@@ -118,7 +121,9 @@ def _as_np(x):
     return x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-@pytest.mark.parametrize("spatial,shape", [("3d", (2, 3, 8, 8, 4)), ("3d", (8, 8, 4)), ("bev", (3, 8, 8)), ("bev", (8, 8))])
+@pytest.mark.parametrize(
+    "spatial,shape", [("3d", (2, 3, 8, 8, 4)), ("3d", (8, 8, 4)), ("bev", (3, 8, 8)), ("bev", (8, 8))]
+)
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
 def test_every_element_followed_by_its_inverse_is_identity(spatial, shape, kind):
     rng = np.random.default_rng(4)
@@ -146,8 +151,8 @@ def test_eight_distinct_elements_and_z_untouched():
 
 def test_elements_as_defined_in_spec():
     x = np.arange(3 * 3 * 2).reshape(3, 3, 2)
-    np.testing.assert_array_equal(g.d4_apply(x, 1), x[::-1])           # flip x
-    np.testing.assert_array_equal(g.d4_apply(x, 2), x[:, ::-1])        # flip y
+    np.testing.assert_array_equal(g.d4_apply(x, 1), x[::-1])  # flip x
+    np.testing.assert_array_equal(g.d4_apply(x, 2), x[:, ::-1])  # flip y
     np.testing.assert_array_equal(g.d4_apply(x, 4), np.rot90(x, 1, axes=(0, 1)))  # rot90 in x-y
     np.testing.assert_array_equal(g.d4_apply(x, 7), np.rot90(x[::-1, ::-1], 1, axes=(0, 1)))
 

@@ -19,10 +19,30 @@ def test_gpu_bench_script_runs_end_to_end_in_dry_run_mode(tmp_path):
     wheels = tmp_path / "wheels"
     wheels.mkdir()
     out = tmp_path / "gpu.json"
-    env = {**os.environ, "GSSC_BENCH_VENV": str(Path(sys.executable).parents[1]), "PYTHON": sys.executable,
-           "OMP_NUM_THREADS": "1"}
-    run = subprocess.run(["bash", str(REPO / "deploy" / "gpu_bench.sh"), str(wheels), "--dry-run", "--model", "s2d2-tiny",
-                          "--repeats", "2", "--json", str(out)], env=env, capture_output=True, text=True, timeout=600)
+    env = {
+        **os.environ,
+        "GSSC_BENCH_VENV": str(Path(sys.executable).parents[1]),
+        "PYTHON": sys.executable,
+        "OMP_NUM_THREADS": "1",
+    }
+    run = subprocess.run(
+        [
+            "bash",
+            str(REPO / "deploy" / "gpu_bench.sh"),
+            str(wheels),
+            "--dry-run",
+            "--model",
+            "s2d2-tiny",
+            "--repeats",
+            "2",
+            "--json",
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "DRY RUN on the CPU" in run.stdout
     result = json.loads(out.read_text())
@@ -35,6 +55,7 @@ def test_gpu_bench_script_runs_end_to_end_in_dry_run_mode(tmp_path):
 
 
 def test_gpu_bench_without_a_gpu_and_without_dry_run_is_a_clear_error():
-    run = subprocess.run([sys.executable, str(REPO / "deploy" / "gpu_bench.py")], capture_output=True, text=True,
-                         timeout=300)
+    run = subprocess.run(
+        [sys.executable, str(REPO / "deploy" / "gpu_bench.py")], capture_output=True, text=True, timeout=300
+    )
     assert run.returncode == 2 and "no CUDA device" in run.stderr and "--dry-run" in run.stderr

@@ -14,9 +14,26 @@ from models.semkitti import FormatError
 
 # docs/method.md, "Label map", written as train id -> raw ids (the brute-force reference's own copy of the table).
 TRAIN_TO_RAWS = {
-    0: [0], 1: [10, 252], 2: [11], 3: [15], 4: [18, 258], 5: [13, 16, 20, 256, 257, 259], 6: [30, 254],
-    7: [31, 253], 8: [32, 255], 9: [40, 60], 10: [44], 11: [48], 12: [49], 13: [50], 14: [51], 15: [70],
-    16: [71], 17: [72], 18: [80], 19: [81],
+    0: [0],
+    1: [10, 252],
+    2: [11],
+    3: [15],
+    4: [18, 258],
+    5: [13, 16, 20, 256, 257, 259],
+    6: [30, 254],
+    7: [31, 253],
+    8: [32, 255],
+    9: [40, 60],
+    10: [44],
+    11: [48],
+    12: [49],
+    13: [50],
+    14: [51],
+    15: [70],
+    16: [71],
+    17: [72],
+    18: [80],
+    19: [81],
 }
 RAW_LOOKUP = {raw: train for train, raws in TRAIN_TO_RAWS.items() for raw in raws}
 SCORED_RAW = sorted(RAW_LOOKUP)
@@ -67,7 +84,8 @@ def test_matches_brute_force_over_several_frames():
     assert s.completion_iou == pytest.approx(completion, abs=1e-12)
     assert s.vru_iou == pytest.approx(sum(iou[6:9]) / 3, abs=1e-12)
     assert s.frames == 3 and int(s.confusion.sum()) == sum(
-        int(((inv != 1) & np.isin(t, SCORED_RAW)).sum()) for _, t, inv in frames)
+        int(((inv != 1) & np.isin(t, SCORED_RAW)).sum()) for _, t, inv in frames
+    )
 
 
 def test_absent_classes_count_zero_in_miou():
@@ -186,7 +204,12 @@ def test_official_lines_and_scores_by_hand():
     s = conf.compute()
     lines = s.official_lines()
     # car IoU 3/4, road IoU 0, mIoU 0.75/19; precision 3/4, recall 3/4, completion 3/5
-    assert lines[:4] == ["Validation set:", "IoU avg 0.039", "IoU class 1 [car] = 0.750", "IoU class 2 [bicycle] = 0.000"]
+    assert lines[:4] == [
+        "Validation set:",
+        "IoU avg 0.039",
+        "IoU class 1 [car] = 0.750",
+        "IoU class 2 [bicycle] = 0.000",
+    ]
     assert lines[-4:] == ["Precision =\t75.0", "Recall =\t75.0", "IoU Cmpltn =\t60.0", "mIoU SSC =\t3.95"]
     assert len(lines) == 2 + 19 + 4
     scores = s.official_scores()
@@ -200,9 +223,27 @@ def test_official_lines_and_scores_by_hand():
 
 # --- SC-mIoU --------------------------------------------------------------------------------------
 
-NAMES = ["car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
-         "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation", "trunk",
-         "terrain", "pole", "traffic-sign"]
+NAMES = [
+    "car",
+    "bicycle",
+    "motorcycle",
+    "truck",
+    "other-vehicle",
+    "person",
+    "bicyclist",
+    "motorcyclist",
+    "road",
+    "parking",
+    "sidewalk",
+    "other-ground",
+    "building",
+    "fence",
+    "vegetation",
+    "trunk",
+    "terrain",
+    "pole",
+    "traffic-sign",
+]
 
 
 def test_default_tiers_cover_every_class_once():
@@ -217,10 +258,18 @@ def test_sc_miou_by_hand():
     iou[9] = 0.9  # road
     uniform = m.parse_sc_tiers({"tiers": [{"name": "all", "weight": 1, "classes": NAMES}]})
     assert m.sc_miou(iou, uniform) == pytest.approx(1.5 / 19)
-    two = m.parse_sc_tiers({"tiers": [
-        {"name": "vru", "weight": 3, "classes": ["person", "bicyclist", "motorcyclist"]},
-        {"name": "rest", "weight": 1, "classes": [n for n in NAMES if n not in ("person", "bicyclist", "motorcyclist")]},
-    ]})
+    two = m.parse_sc_tiers(
+        {
+            "tiers": [
+                {"name": "vru", "weight": 3, "classes": ["person", "bicyclist", "motorcyclist"]},
+                {
+                    "name": "rest",
+                    "weight": 1,
+                    "classes": [n for n in NAMES if n not in ("person", "bicyclist", "motorcyclist")],
+                },
+            ]
+        }
+    )
     assert m.sc_miou(iou, two) == pytest.approx((3 * 0.6 + 0.9) / (3 * 3 + 16))
     assert m.sc_miou(iou[1:], two) == pytest.approx((3 * 0.6 + 0.9) / 25)  # the [19] form
 
@@ -229,8 +278,9 @@ def test_sc_tiers_validation(tmp_path):
     with pytest.raises(ValueError, match=r"classes \['traffic-sign'\] are in no tier"):
         m.parse_sc_tiers({"tiers": [{"name": "a", "weight": 1, "classes": NAMES[:-1]}]})
     with pytest.raises(ValueError, match="'car' is in tiers 'a' and 'b'"):
-        m.parse_sc_tiers({"tiers": [{"name": "a", "weight": 1, "classes": NAMES},
-                                    {"name": "b", "weight": 1, "classes": ["car"]}]})
+        m.parse_sc_tiers(
+            {"tiers": [{"name": "a", "weight": 1, "classes": NAMES}, {"name": "b", "weight": 1, "classes": ["car"]}]}
+        )
     with pytest.raises(ValueError, match="unknown class 'cars'"):
         m.parse_sc_tiers({"tiers": [{"name": "a", "weight": 1, "classes": ["cars"]}]})
     with pytest.raises(ValueError, match=">= 0"):
@@ -249,7 +299,7 @@ def test_sc_tiers_validation(tmp_path):
 def test_dw_iou_by_hand():
     assert m.dw_iou(0.5, 2.0, 1.0) == pytest.approx(0.75)  # 1 - 0.5^2
     assert m.dw_iou(0.2, 1.0) == pytest.approx(0.2)
-    assert m.dw_iou(0.1, 10.0, 0.5) == pytest.approx(1 - 0.9 ** 5)
+    assert m.dw_iou(0.1, 10.0, 0.5) == pytest.approx(1 - 0.9**5)
     np.testing.assert_allclose(m.dw_iou([0.0, 1.0], 3.0), [0.0, 1.0])
     # DW-VRU-IoU is the mean of per-class DW-IoU, not DW of the mean
     assert m.dw_vru_iou([0.5, 0.0, 0.0], 2.0) == pytest.approx(0.25)

@@ -113,8 +113,9 @@ def test_run_batch_is_one_forward_per_step_and_equals_single_requests(tiny):
 def test_mixed_requests_are_grouped_and_kept_in_order(tiny):
     (o1, l1), (o2, l2) = scene(7), scene(8)
     pipe = RefinementPipeline(tiny)
-    outs = pipe.run_batch([PipelineRequest(o1, l1, steps=1), PipelineRequest(o2, l2, steps=0),
-                           PipelineRequest(o2, l2, steps=1)])
+    outs = pipe.run_batch(
+        [PipelineRequest(o1, l1, steps=1), PipelineRequest(o2, l2, steps=0), PipelineRequest(o2, l2, steps=1)]
+    )
     assert np.array_equal(outs[1].labels, l2) and outs[1].confidence is None
     assert np.array_equal(outs[0].labels, pipe(occupancy=o1, base_labels=l1, steps=1).labels)
     assert np.array_equal(outs[2].base_labels, l2)

@@ -19,18 +19,21 @@ def _xyz(i, j, k):
 
 def test_points_take_the_label_of_their_voxel_and_ignored_ids_are_not_scored():
     pred = np.zeros((256, 256, 32), np.uint8)
-    pred[10, 20, 3] = 9     # road
-    pred[11, 20, 3] = 1     # car
-    pts = np.array([
-        _xyz(10, 20, 3),    # road point on a road voxel: TP road
-        _xyz(10, 20, 3),    # car point on the road voxel: FP road, FN car
-        _xyz(11, 20, 3),    # car on car: TP car
-        _xyz(12, 20, 3),    # car on an empty voxel: FN car (prediction 0)
-        _xyz(10, 20, 3),    # unlabelled (0): ignored
-        _xyz(10, 20, 3),    # outlier (1): ignored
-        _xyz(10, 20, 3),    # other-structure (52): maps to no class, ignored
-        [60.0, 0.0, 0.0],   # outside the grid
-    ], np.float32)
+    pred[10, 20, 3] = 9  # road
+    pred[11, 20, 3] = 1  # car
+    pts = np.array(
+        [
+            _xyz(10, 20, 3),  # road point on a road voxel: TP road
+            _xyz(10, 20, 3),  # car point on the road voxel: FP road, FN car
+            _xyz(11, 20, 3),  # car on car: TP car
+            _xyz(12, 20, 3),  # car on an empty voxel: FN car (prediction 0)
+            _xyz(10, 20, 3),  # unlabelled (0): ignored
+            _xyz(10, 20, 3),  # outlier (1): ignored
+            _xyz(10, 20, 3),  # other-structure (52): maps to no class, ignored
+            [60.0, 0.0, 0.0],  # outside the grid
+        ],
+        np.float32,
+    )
     raw = np.array([40, 10, 252, 10, 0, 1, 52, 40], np.uint16)  # 252 moving-car -> car
     conf = PointConfusion()
     conf.add(pred, pts, raw)

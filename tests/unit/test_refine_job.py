@@ -45,8 +45,15 @@ def dataset(tmp_path, mini_root):
 
 
 def _job(tmp, **kw):
-    return RefineJob(dataset=tmp / "kitti", base_predictions=tmp / "base", output=tmp / "out", split="test",
-                     sequences=["11", "12"], backoff_s=0.0, **kw)
+    return RefineJob(
+        dataset=tmp / "kitti",
+        base_predictions=tmp / "base",
+        output=tmp / "out",
+        split="test",
+        sequences=["11", "12"],
+        backoff_s=0.0,
+        **kw,
+    )
 
 
 def _frame_sum(tmp, key):
@@ -106,7 +113,9 @@ def test_a_persistent_failure_is_reported_and_blocks_the_zip(dataset):
     assert "injected failure" in report.failed[keys[2]]
     assert refiner.calls.count(_frame_sum(tmp, keys[2])) == 2
     assert report.refined == 2 and not (tmp / "sub.zip").exists()
-    done = [json.loads(line)["frame"] for line in (tmp / "out" / ".gssc-refine" / "done.jsonl").read_text().splitlines()]
+    done = [
+        json.loads(line)["frame"] for line in (tmp / "out" / ".gssc-refine" / "done.jsonl").read_text().splitlines()
+    ]
     assert sorted(done) == sorted(keys[:2])
 
 

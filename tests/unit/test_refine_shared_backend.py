@@ -80,8 +80,15 @@ class OldCaching:
 
 
 def _refine(tmp, model_dir, workers: int, name: str) -> dict[str, bytes]:
-    job = RefineJob(dataset=tmp / "kitti", base_predictions=tmp / "base", output=tmp / name, split="test",
-                    sequences=["11"], workers=workers, backoff_s=0.0)
+    job = RefineJob(
+        dataset=tmp / "kitti",
+        base_predictions=tmp / "base",
+        output=tmp / name,
+        split="test",
+        sequences=["11"],
+        workers=workers,
+        backoff_s=0.0,
+    )
     report = run_refine(job, LocalRefiner(model_dir, threads=1, execution_path="fast"))
     assert report.ok and report.refined == 3
     return {p.name: p.read_bytes() for p in (tmp / name).rglob("*.label")}

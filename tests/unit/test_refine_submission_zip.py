@@ -31,8 +31,13 @@ def _predictions(root: Path, keys: list[str]) -> list[Frame]:
 
 def test_zip_has_directory_entries_and_one_file_per_frame(tmp_path):
     frames = _predictions(tmp_path / "pred", ["11/000000", "11/000005", "13/000000"])
-    zip_path = write_submission_zip(tmp_path / "pred", tmp_path / "sub.zip", frames, split="test",
-                                    description="name: test\npdf url: -\ncode url: -\n")
+    zip_path = write_submission_zip(
+        tmp_path / "pred",
+        tmp_path / "sub.zip",
+        frames,
+        split="test",
+        description="name: test\npdf url: -\ncode url: -\n",
+    )
     expected = {"11": ["000000", "000005"], "13": ["000000"]}
     assert validator_problems(zip_path, expected) == []
     check_submission_zip(zip_path, frames_by_sequence(frames))
@@ -74,7 +79,9 @@ def test_check_rejects_a_zip_without_directory_entries(tmp_path):
 def test_check_rejects_a_wrongly_sized_prediction(tmp_path):
     zip_path = tmp_path / "bad.zip"
     with zipfile.ZipFile(zip_path, "w") as zf:
-        for d in ["sequences/"] + [x for s in TEST_SEQUENCES for x in (f"sequences/{s}/", f"sequences/{s}/predictions/")]:
+        for d in ["sequences/"] + [
+            x for s in TEST_SEQUENCES for x in (f"sequences/{s}/", f"sequences/{s}/predictions/")
+        ]:
             zf.writestr(d, b"")
         zf.writestr("sequences/11/predictions/000000.label", np.zeros(2_097_152, np.uint8).tobytes())  # uint8!
     with pytest.raises(SubmissionError, match="2097152 bytes, expected 4194304"):

@@ -119,6 +119,7 @@ def test_time_modulation_is_scale_not_one_plus_scale():
 
 # --- the sparse LiDAR encoder against a brute-force dense reference -----------------------------
 
+
 def dense_reference_encoder(enc: SparseLiDAREncoder, lidar: torch.Tensor) -> list[torch.Tensor]:
     """Submanifold semantics on dense tensors: conv3d of masked features, keep only active sites, BN and
     ReLU at active sites only (inactive stay 0); stride-2 sparse conv: dense conv stride 2, active iff
@@ -199,6 +200,7 @@ def test_denoiser_trains_end_to_end():
 
 
 # --- gssc describe -------------------------------------------------------------------------------
+
 
 def test_describe_full_reports_the_official_counts(capsys):
     import json

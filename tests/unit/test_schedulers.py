@@ -147,8 +147,8 @@ def test_posterior_is_normalised_and_batched_by_t():
     log_q = s2d2_posterior_log(x_t, x0, src, t, schedule)
     torch.testing.assert_close(log_q.exp().sum(1), torch.ones(3, 4, 4))
     for b in range(3):
-        single = s2d2_posterior_log(x_t[b:b + 1], x0[b:b + 1], src[b:b + 1], int(t[b]), schedule)
-        torch.testing.assert_close(log_q[b:b + 1], single)
+        single = s2d2_posterior_log(x_t[b : b + 1], x0[b : b + 1], src[b : b + 1], int(t[b]), schedule)
+        torch.testing.assert_close(log_q[b : b + 1], single)
 
 
 def test_posterior_rejects_bad_inputs():
@@ -234,7 +234,11 @@ def test_strided_multinomial_step_is_bayes_over_the_skipped_steps():
     scheduler = MultinomialScheduler(DiffusionSchedule())
     assert scheduler.set_timesteps(4) == [99, 66, 33, 0]
     for x_t in range(k):
-        out = scheduler.step(torch.log(torch.tensor(x0, dtype=torch.float32)).view(1, k), t,
-                             onehot(x_t, k).float(), torch.Generator().manual_seed(0))
+        out = scheduler.step(
+            torch.log(torch.tensor(x0, dtype=torch.float32)).view(1, k),
+            t,
+            onehot(x_t, k).float(),
+            torch.Generator().manual_seed(0),
+        )
         expected = (jump[:, x_t] + 1e-10) * (x0 @ marginal + 1e-10)
         np.testing.assert_allclose(out.log_probs.exp()[0].numpy(), expected / expected.sum(), atol=1e-6)

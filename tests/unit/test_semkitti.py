@@ -45,7 +45,9 @@ def _entries(manifest, suffixes, under="semantickitti_mini_v1.0/"):
 
 
 def test_manifest_lists_the_real_files(manifest):
-    assert len(_entries(manifest, (".bin", ".invalid", ".occluded"), "semantickitti_mini_v1.0/sequences/08/voxels")) == 30
+    assert (
+        len(_entries(manifest, (".bin", ".invalid", ".occluded"), "semantickitti_mini_v1.0/sequences/08/voxels")) == 30
+    )
     assert len(_entries(manifest, (".label",), "semantickitti_mini_v1.0/sequences/")) == 4
 
 
@@ -172,6 +174,7 @@ def test_scan_and_point_label_errors(tmp_path):
 def test_point_label_halves():
     # semantic = low 16 bits, instance = high 16 bits
     import tempfile
+
     with tempfile.NamedTemporaryFile(suffix=".label") as fh:
         np.array([(7 << 16) | 252, 40], dtype=np.uint32).tofile(fh.name)
         sem, inst = sk.read_point_labels(fh.name)
@@ -181,9 +184,37 @@ def test_point_label_halves():
 # --- label maps (expected values typed in from docs/method.md, "Label map") --------------------------
 
 SPEC_RAW_TO_TRAIN = {
-    0: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9, 44: 10, 48: 11,
-    49: 12, 50: 13, 51: 14, 60: 9, 70: 15, 71: 16, 72: 17, 80: 18, 81: 19, 252: 1, 253: 7, 254: 6,
-    255: 8, 256: 5, 257: 5, 258: 4, 259: 5,
+    0: 0,
+    10: 1,
+    11: 2,
+    13: 5,
+    15: 3,
+    16: 5,
+    18: 4,
+    20: 5,
+    30: 6,
+    31: 7,
+    32: 8,
+    40: 9,
+    44: 10,
+    48: 11,
+    49: 12,
+    50: 13,
+    51: 14,
+    60: 9,
+    70: 15,
+    71: 16,
+    72: 17,
+    80: 18,
+    81: 19,
+    252: 1,
+    253: 7,
+    254: 6,
+    255: 8,
+    256: 5,
+    257: 5,
+    258: 4,
+    259: 5,
 }
 SPEC_TRAIN_TO_RAW = [0, 10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81]
 

@@ -23,10 +23,16 @@ def test_chunked_arrays_spliced_in_equal_one_json_dumps(dtype, size):
     array = (rng.random(size) * 300).astype(dtype) if dtype != "bool" else rng.random(size) < 0.5
     other = rng.integers(0, 20, 7).astype("u1")
     text = 'client "gssc-raw-0" text \ud800'.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
-    content = {"id": text, "outputs": [{"name": "a", "data": deps.json_array(array)},
-                                       {"name": "b", "data": deps.json_array(other)}], "x": 1.5}
-    expected = {"id": text, "outputs": [{"name": "a", "data": array.tolist()}, {"name": "b", "data": other.tolist()}],
-                "x": 1.5}
+    content = {
+        "id": text,
+        "outputs": [{"name": "a", "data": deps.json_array(array)}, {"name": "b", "data": deps.json_array(other)}],
+        "x": 1.5,
+    }
+    expected = {
+        "id": text,
+        "outputs": [{"name": "a", "data": array.tolist()}, {"name": "b", "data": other.tolist()}],
+        "x": 1.5,
+    }
     assert deps.json_bytes(content) == reference(expected)
 
 

@@ -35,8 +35,9 @@ def test_a_wildcard_bind_adds_ip_addresses_and_the_machine_name(bind):
         assert not policy.allows(host), host
 
 
-@pytest.mark.parametrize("bind,address", [("10.1.2.3", "10.1.2.3:8000"), ("fd00::7", "[fd00::7]:8000"),
-                                          ("gssc.internal", "gssc.internal")])
+@pytest.mark.parametrize(
+    "bind,address", [("10.1.2.3", "10.1.2.3:8000"), ("fd00::7", "[fd00::7]:8000"), ("gssc.internal", "gssc.internal")]
+)
 def test_a_specific_bind_adds_its_address_only(bind, address):
     policy = HostPolicy.from_settings(ServiceSettings(host=bind))
     assert policy.allows(address) and policy.allows("127.0.0.1:8000")
@@ -45,7 +46,9 @@ def test_a_specific_bind_adds_its_address_only(bind, address):
 
 
 def test_allowed_hosts_replaces_the_default_and_keeps_the_loopback_names():
-    policy = HostPolicy.from_settings(ServiceSettings(host="0.0.0.0", allowed_hosts="GSSC.example.com, *.svc.cluster.local,::1"))
+    policy = HostPolicy.from_settings(
+        ServiceSettings(host="0.0.0.0", allowed_hosts="GSSC.example.com, *.svc.cluster.local,::1")
+    )
     for host in ["gssc.example.com:443", "a.b.svc.cluster.local", "[::1]:80", "localhost", "127.0.0.1"]:
         assert policy.allows(host), host
     for host in FOREIGN + ["10.0.0.5", "svc.cluster.local", "gssc.example.com.attacker.example"]:
@@ -54,9 +57,20 @@ def test_allowed_hosts_replaces_the_default_and_keeps_the_loopback_names():
     assert HostPolicy.from_settings(ServiceSettings(allowed_hosts=["a.example", "b.example"])).allows("b.example")
 
 
-@pytest.mark.parametrize("value,name", [("Example.COM:80", "example.com"), ("example.com.", "example.com"),
-                                        ("[::1]:8000", "::1"), ("[::1]", "::1"), ("::1", None), ("[::1", None),
-                                        ("a:b", None), ("host:80x", None), ("", None)])
+@pytest.mark.parametrize(
+    "value,name",
+    [
+        ("Example.COM:80", "example.com"),
+        ("example.com.", "example.com"),
+        ("[::1]:8000", "::1"),
+        ("[::1]", "::1"),
+        ("::1", None),
+        ("[::1", None),
+        ("a:b", None),
+        ("host:80x", None),
+        ("", None),
+    ],
+)
 def test_host_header_values(value, name):
     assert host_name(value) == name
 
@@ -69,5 +83,7 @@ def test_settings_reject_what_is_not_a_host_or_an_origin():
     with pytest.raises(ValueError, match="is not an origin"):
         ServiceSettings(cors_origins="https://app.example.com/path")
     assert ServiceSettings(cors_origins="https://app.example.com/, http://localhost:3000").cors_origins == (
-        "https://app.example.com", "http://localhost:3000")
+        "https://app.example.com",
+        "http://localhost:3000",
+    )
     assert ServiceSettings(allowed_hosts="").allowed_hosts is None and ServiceSettings().cors_origins == ()

@@ -97,7 +97,9 @@ def test_paste_reaches_the_minimum_counts_in_order_under_the_shared_budget():
     bank = ObjectBank()
     bank.add(ObjectInstance(PERSON, np.ones((2, 2, 8), bool), "p"))  # 32 voxels
     bank.add(ObjectInstance(TRUCK, np.ones((10, 5, 6), bool), "t"))  # 300 voxels
-    out, report = paste_rare_objects(labels, bank, np.random.default_rng(3), {TRUCK: 600, PERSON: 64}, budget_voxels=10_000)
+    out, report = paste_rare_objects(
+        labels, bank, np.random.default_rng(3), {TRUCK: 600, PERSON: 64}, budget_voxels=10_000
+    )
     assert (out == TRUCK).sum() >= 600 and (out == PERSON).sum() >= 64
     assert report.voxels[TRUCK] == (out == TRUCK).sum() and report.voxels[PERSON] == (out == PERSON).sum()
     # nothing that was there changed, and every pasted voxel was empty before
@@ -110,7 +112,9 @@ def test_paste_reaches_the_minimum_counts_in_order_under_the_shared_budget():
             z0 = zs[(xs == x) & (ys == y)].min()
             assert out[x, y, z0 - 1] in (ROAD, PARKING, cls)
     # a tight budget stops the later class: trucks come before persons in the fixed order
-    out2, report2 = paste_rare_objects(labels, bank, np.random.default_rng(3), {TRUCK: 600, PERSON: 64}, budget_voxels=620)
+    out2, report2 = paste_rare_objects(
+        labels, bank, np.random.default_rng(3), {TRUCK: 600, PERSON: 64}, budget_voxels=620
+    )
     assert report2.voxels[TRUCK] == 600 and report2.voxels[PERSON] == 0
     assert report2.budget_left == 20
 

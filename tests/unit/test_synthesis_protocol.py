@@ -18,18 +18,21 @@ from models.synthesis.halo import HaloConfig, render_sweep
 
 TINY = (20, 16, 8)
 TINY_CONFIG = HaloConfig(
-    elevations_deg=(-25.0, -12.0, -4.0, 0.0, 3.0), num_azimuths=24, origin_voxel=(0.0, 8.0, 4.0),
-    max_range_m=6.0, ego_box_m=None,
+    elevations_deg=(-25.0, -12.0, -4.0, 0.0, 3.0),
+    num_azimuths=24,
+    origin_voxel=(0.0, 8.0, 4.0),
+    max_range_m=6.0,
+    ego_box_m=None,
 )
 TINY_DRIVE = DriveConfig(revolution_azimuths=40)
 
 
 def _tiny_scene() -> np.ndarray:
     occ = np.zeros(TINY, dtype=bool)
-    occ[:, :, 0] = True           # the ground layer
-    occ[6:8, 3:6, 1:5] = True     # a box left of the path
-    occ[12, 9:14, 1:7] = True     # a wall on the right
-    occ[15:17, 7:9, 1:3] = True   # a low object ahead
+    occ[:, :, 0] = True  # the ground layer
+    occ[6:8, 3:6, 1:5] = True  # a box left of the path
+    occ[12, 9:14, 1:7] = True  # a wall on the right
+    occ[15:17, 7:9, 1:3] = True  # a low object ahead
     return occ
 
 
@@ -60,8 +63,11 @@ def test_invalid_is_what_no_pose_of_the_drive_reached_by_a_brute_force_ray_walk(
     occ = _tiny_scene()
     rng = np.random.default_rng(3)
     observed = occ & (rng.random(TINY) < 0.05)  # stands in for the frame's sweep
-    poses = [Pose((0.0, 8.0, 4.0), 0.0, revolution=False), Pose((9.0, 8.0, 4.0), 0.1, True),
-             Pose((14.5, 7.5, 4.0), -0.2, True)]
+    poses = [
+        Pose((0.0, 8.0, 4.0), 0.0, revolution=False),
+        Pose((9.0, 8.0, 4.0), 0.1, True),
+        Pose((14.5, 7.5, 4.0), -0.2, True),
+    ]
     masks = drive_masks(occ, observed, poses, TINY_CONFIG, TINY_DRIVE)
 
     frame_az = [-90.0 + 180.0 * k / 24 for k in range(24)]
@@ -85,8 +91,15 @@ def test_the_next_candidate_after_a_return_lies_0_25_m_past_the_hit():
     # one horizontal beam along +x through a solid block from x-voxel 5 on (1.0 m)
     occ = np.zeros((16, 3, 3), dtype=bool)
     occ[5:12, 1, 1] = True
-    cfg = HaloConfig(elevations_deg=(0.0,), num_azimuths=1, azimuth_range_deg=(0.0, 1.0),
-                     origin_voxel=(0.0, 1.5, 1.5), max_range_m=3.0, sigma_range_m=0.0, sigma_angle_rad=0.0)
+    cfg = HaloConfig(
+        elevations_deg=(0.0,),
+        num_azimuths=1,
+        azimuth_range_deg=(0.0, 1.0),
+        origin_voxel=(0.0, 1.5, 1.5),
+        max_range_m=3.0,
+        sigma_range_m=0.0,
+        sigma_angle_rad=0.0,
+    )
     res = render_sweep(occ, np.random.default_rng(0), cfg)
     ranges = sorted(res.returns[:, 2].astype(np.float64).tolist())
     # first sample in voxel 5: step 20 (1.00 m); Alg. 1: t <- t + 0.2 m, then + 0.05 m before the

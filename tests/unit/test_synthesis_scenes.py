@@ -10,11 +10,30 @@ from models.synthesis import generate_pair, scene_seed_sequence
 from models.synthesis.scenes import GROUND_CLASSES, generate_scene
 
 # docs/method.md, "Label map": voxel class frequencies over the SemanticKITTI training set (train ids 0..19)
-SPEC_FREQUENCIES = np.array([
-    5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5, 2.83696e5,
-    2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7, 1.5719652e7,
-    1.58442623e8, 2.061623e6, 3.6970522e7, 1.151988e6, 3.34146e5,
-])
+SPEC_FREQUENCIES = np.array(
+    [
+        5.41773033e9,
+        1.57835390e7,
+        1.25136e5,
+        1.18809e5,
+        6.46799e5,
+        8.21951e5,
+        2.62978e5,
+        2.83696e5,
+        2.0475e5,
+        6.16887030e7,
+        4.502961e6,
+        4.4883650e7,
+        2.269923e6,
+        5.6840218e7,
+        1.5719652e7,
+        1.58442623e8,
+        2.061623e6,
+        3.6970522e7,
+        1.151988e6,
+        3.34146e5,
+    ]
+)
 
 
 @pytest.fixture(scope="module")

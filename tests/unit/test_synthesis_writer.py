@@ -28,14 +28,39 @@ def test_split_names_map_to_the_official_sequences():
 def test_synth_writes_frames_the_readers_accept_and_scene_i_does_not_depend_on_n(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["synth", "--scenes", "2", "--seed", "4", "--out", str(a), "--split-name", "valid"]) == 0
-    assert main(["synth", "--scenes", "1", "--start", "1", "--seed", "4", "--out", str(b), "--split-name", "valid"]) == 0
+    assert (
+        main(["synth", "--scenes", "1", "--start", "1", "--seed", "4", "--out", str(b), "--split-name", "valid"]) == 0
+    )
     frames = list_frames(a, "valid", require=("occupancy", "label", "invalid", "occluded", "scan", "point_label"))
     assert [f.frame_id for f in frames] == ["000000", "000001"]
     for kind in ("bin", "label", "invalid", "occluded"):
-        assert (a / f"sequences/08/voxels/000001.{kind}").read_bytes() == (b / f"sequences/08/voxels/000001.{kind}").read_bytes()
+        assert (a / f"sequences/08/voxels/000001.{kind}").read_bytes() == (
+            b / f"sequences/08/voxels/000001.{kind}"
+        ).read_bytes()
     pair = generate_pair(4, 1)
     raw = read_labels(frames[1].label_path)
-    assert raw.dtype == np.uint16 and set(np.unique(raw).tolist()) <= {0, 10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81}
+    assert raw.dtype == np.uint16 and set(np.unique(raw).tolist()) <= {
+        0,
+        10,
+        11,
+        15,
+        18,
+        20,
+        30,
+        31,
+        32,
+        40,
+        44,
+        48,
+        49,
+        50,
+        51,
+        70,
+        71,
+        72,
+        80,
+        81,
+    }
     assert np.array_equal(raw_to_train(raw), pair.labels)
     assert np.array_equal(read_bits(frames[1].occupancy_path), pair.occupancy)
     assert np.array_equal(read_bits(frames[1].invalid_path), pair.invalid)

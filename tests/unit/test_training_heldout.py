@@ -12,8 +12,8 @@ from models.heldout import paired_bootstrap
 def _scene(tp_road: int, fp_road: int, n_empty: int = 100) -> np.ndarray:
     conf = np.zeros((20, 20), dtype=np.int64)
     conf[0, 0] = n_empty
-    conf[9, 9] = tp_road      # road predicted road
-    conf[9, 0] = fp_road      # road predicted where the truth is empty
+    conf[9, 9] = tp_road  # road predicted road
+    conf[9, 0] = fp_road  # road predicted where the truth is empty
     return conf
 
 
@@ -48,8 +48,13 @@ def test_markdown_tables_list_every_variant_and_class():
 
     scores = SSCScores.from_confusion(_scene(10, 2), frames=1).to_dict()
     boot = {"delta_miou": 0.0, "ci95": [0.0, 0.0], "resamples": 10, "scenes": 1}
-    out = {"base": scores, "refined_n1": scores, "refined_n1_empty_base": scores, "trivial_all_road": scores,
-           "bootstrap": {"refined_n1_minus_base": boot, "refined_n1_minus_refined_n1_empty_base": boot}}
+    out = {
+        "base": scores,
+        "refined_n1": scores,
+        "refined_n1_empty_base": scores,
+        "trivial_all_road": scores,
+        "bootstrap": {"refined_n1_minus_base": boot, "refined_n1_minus_refined_n1_empty_base": boot},
+    }
     text = markdown_tables(out)
     assert "| refined_n1 | 1 |" in text and "| traffic-sign |" in text and "| road |" in text
     assert "| refined_n1_empty_base | 1 |" in text and "| trivial_all_road | 1 |" in text

@@ -24,11 +24,50 @@ from models.training.losses import (
 
 # The frequency table of docs/method.md, "Training objective" and the voxel counts of "Label map", typed
 # in again here (not imported from the code).
-SPEC_FREQ = [.9501, .0053, .0001, .0001, .0001, .0005, .0005, .0001, .0001, .0109, .0010, .0108, .0001,
-             .0037, .0002, .0076, .0010, .0081, .0004, .0003]
-SPEC_COUNTS = [5.41773033e9, 1.57835390e7, 1.25136e5, 1.18809e5, 6.46799e5, 8.21951e5, 2.62978e5,
-               2.83696e5, 2.0475e5, 6.16887030e7, 4.502961e6, 4.4883650e7, 2.269923e6, 5.6840218e7,
-               1.5719652e7, 1.58442623e8, 2.061623e6, 3.6970522e7, 1.151988e6, 3.34146e5]
+SPEC_FREQ = [
+    0.9501,
+    0.0053,
+    0.0001,
+    0.0001,
+    0.0001,
+    0.0005,
+    0.0005,
+    0.0001,
+    0.0001,
+    0.0109,
+    0.0010,
+    0.0108,
+    0.0001,
+    0.0037,
+    0.0002,
+    0.0076,
+    0.0010,
+    0.0081,
+    0.0004,
+    0.0003,
+]
+SPEC_COUNTS = [
+    5.41773033e9,
+    1.57835390e7,
+    1.25136e5,
+    1.18809e5,
+    6.46799e5,
+    8.21951e5,
+    2.62978e5,
+    2.83696e5,
+    2.0475e5,
+    6.16887030e7,
+    4.502961e6,
+    4.4883650e7,
+    2.269923e6,
+    5.6840218e7,
+    1.5719652e7,
+    1.58442623e8,
+    2.061623e6,
+    3.6970522e7,
+    1.151988e6,
+    3.34146e5,
+]
 
 
 def test_class_balanced_weights_follow_the_spec_recipe():
@@ -57,7 +96,7 @@ def test_downsample_labels_matches_a_block_by_block_rule():
     for bx in range(2):
         for by in range(2):
             for bz in range(2):
-                block = labels[0, 2 * bx:2 * bx + 2, 2 * by:2 * by + 2, 2 * bz:2 * bz + 2].ravel()
+                block = labels[0, 2 * bx : 2 * bx + 2, 2 * by : 2 * by + 2, 2 * bz : 2 * bz + 2].ravel()
                 n0, n255 = (block == 0).sum(), (block == 255).sum()
                 if n0 + n255 > 0.95 * 8:
                     want = 0 if n0 > n255 else 255
@@ -127,7 +166,7 @@ def _posterior(x_t, x0, src, alpha, abar_prev):
 def test_diffusion_objective_kl_and_ce_terms_by_hand():
     torch.manual_seed(3)
     k, shape = 20, (2, 2, 1)
-    labels = torch.tensor([[[[0], [1]], [[9], [255]]]])          # [1, 2, 2, 1]
+    labels = torch.tensor([[[[0], [1]], [[9], [255]]]])  # [1, 2, 2, 1]
     base = torch.tensor([[[[0], [9]], [[9], [0]]]])
     observed = torch.tensor([[[[False], [True]], [[False], [True]]]])
     x_src = one_hot_grid(base)
@@ -151,8 +190,8 @@ def test_diffusion_objective_kl_and_ce_terms_by_hand():
             continue
         n_valid += 1
         x0 = np.eye(k)[lab[v]]
-        log_q = _posterior(xt[:, v:v + 1], x0[:, None], src[:, v:v + 1], alpha, abar_prev)[:, 0]
-        log_p = _posterior(xt[:, v:v + 1], probs[:, v:v + 1], src[:, v:v + 1], alpha, abar_prev)[:, 0]
+        log_q = _posterior(xt[:, v : v + 1], x0[:, None], src[:, v : v + 1], alpha, abar_prev)[:, 0]
+        log_p = _posterior(xt[:, v : v + 1], probs[:, v : v + 1], src[:, v : v + 1], alpha, abar_prev)[:, 0]
         kl = float(np.sum(np.exp(log_q) * (log_q - log_p)))
         w = (1 - probs[lab[v], v]) ** 2 * cbw[lab[v]]
         w *= 10.0 if lab[v] > 0 else 1.0
@@ -174,8 +213,9 @@ def test_diffusion_objective_lovasz_terms_over_all_and_occupied_voxels():
     logits = one_hot_grid(pred) * 60.0
     x = one_hot_grid(pred)
     cfg = DiffusionLossConfig(lovasz_all_weight=1.0, lovasz_occupied_weight=0.0, ce_weight=0.0)
-    out = diffusion_objective(logits, x, labels, x, torch.tensor([99]), torch.zeros(1, 2, 2, 1, dtype=torch.bool),
-                              DiffusionSchedule(), cfg)
+    out = diffusion_objective(
+        logits, x, labels, x, torch.tensor([99]), torch.zeros(1, 2, 2, 1, dtype=torch.bool), DiffusionSchedule(), cfg
+    )
     p, g = pred.numpy().ravel(), labels.numpy().ravel()
     want_all = np.mean([1 - _iou(p, g, c) for c in (1, 9)])  # class 1: 1/3 ; class 9: 1/2
     occ = g > 0

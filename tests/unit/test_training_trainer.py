@@ -22,22 +22,34 @@ def toy_root(tmp_path_factory):
 
 
 def _config(root, out, task="refiner", steps=3, **optim):
-    model = ({"architecture": "s2d2", "config": {"preset": "s2d2-tiny"}} if task == "refiner"
-             else {"architecture": "lmscnet-ss", "config": {}})
-    return TrainConfig.from_dict({
-        "task": task, "name": f"test-{task}", "seed": 7, "model": model,
-        "data": {"sources": [{"root": str(root), "sequences": ["00"],
-                              "base_predictions": str(root / "base_predictions")}],
-                 "crop_xy": [16, 16] if task == "refiner" else [32, 32]},
-        "optim": {"steps": steps, "batch_size": 2, "lr": 1e-3, "ema_decay": 0.9, **optim},
-        "output": {"dir": str(out), "log_every": 1, "checkpoint_every": 1000},
-    })
+    model = (
+        {"architecture": "s2d2", "config": {"preset": "s2d2-tiny"}}
+        if task == "refiner"
+        else {"architecture": "lmscnet-ss", "config": {}}
+    )
+    return TrainConfig.from_dict(
+        {
+            "task": task,
+            "name": f"test-{task}",
+            "seed": 7,
+            "model": model,
+            "data": {
+                "sources": [
+                    {"root": str(root), "sequences": ["00"], "base_predictions": str(root / "base_predictions")}
+                ],
+                "crop_xy": [16, 16] if task == "refiner" else [32, 32],
+            },
+            "optim": {"steps": steps, "batch_size": 2, "lr": 1e-3, "ema_decay": 0.9, **optim},
+            "output": {"dir": str(out), "log_every": 1, "checkpoint_every": 1000},
+        }
+    )
 
 
 @pytest.mark.parametrize("task", ["base", "refiner"])
 def test_one_step_decreases_the_loss_on_a_fixed_batch(toy_root, tmp_path, task):
-    trainer = Trainer(_config(toy_root, tmp_path / "run", task=task, grad_clip=None, micro_batch=2),
-                      show_progress=False)
+    trainer = Trainer(
+        _config(toy_root, tmp_path / "run", task=task, grad_clip=None, micro_batch=2), show_progress=False
+    )
     positions = trainer.positions(0)
     batch = trainer.pool.batch(positions)
     trainer.pool.batch = lambda _positions: batch  # every step sees this batch
@@ -67,8 +79,9 @@ def test_resume_continues_bit_for_bit(toy_root, tmp_path):
         assert torch.equal(a, b), name
     for name, a in straight.ema.shadow.items():
         assert torch.equal(a, resumed.ema.shadow[name]), name
-    assert torch.equal(torch.tensor(straight.optimizer.param_groups[0]["lr"]),
-                       torch.tensor(resumed.optimizer.param_groups[0]["lr"]))
+    assert torch.equal(
+        torch.tensor(straight.optimizer.param_groups[0]["lr"]), torch.tensor(resumed.optimizer.param_groups[0]["lr"])
+    )
     log_a = [json.loads(l) for l in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     log_b = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert [r["loss"] for r in log_a[1:]] == [r["loss"] for r in log_b]
@@ -91,9 +104,11 @@ def test_ema_update_matches_its_formula():
 
 
 def test_augmentation_transforms_every_grid_alike(toy_root):
-    pool = TrainingPool([SourceSpec(root=str(toy_root), sequences=["00"],
-                                    base_predictions=str(toy_root / "base_predictions"))],
-                        seed=3, crop_xy=(64, 64))
+    pool = TrainingPool(
+        [SourceSpec(root=str(toy_root), sequences=["00"], base_predictions=str(toy_root / "base_predictions"))],
+        seed=3,
+        crop_xy=(64, 64),
+    )
     seen = set()
     for position in range(12):
         s = pool.sample(position)

@@ -27,13 +27,20 @@ KEYS = ["08/000000", "08/000001", "08/000002"]
 def tiny_pair(seed: int, index: int) -> ScenePair:
     """A valid pair at the full grid: a road slab, a car column whose height says the index."""
     labels = np.zeros(GRID_SHAPE, np.uint8)
-    labels[:, :, 0] = 9                     # road
-    labels[100, 120, 1:2 + index] = 1       # car
+    labels[:, :, 0] = 9  # road
+    labels[100, 120, 1 : 2 + index] = 1  # car
     occupancy = labels > 0
     points = np.array([[1.0, 2.0, -1.5, 0.0], [3.0, 0.5, -1.6, 0.0]], np.float32)
-    return ScenePair(labels=labels, occupancy=occupancy, invalid=np.zeros(GRID_SHAPE, bool),
-                     occluded=np.zeros(GRID_SHAPE, bool), points=points,
-                     point_labels=np.array([9, 1], np.uint8), seed=seed, index=index)
+    return ScenePair(
+        labels=labels,
+        occupancy=occupancy,
+        invalid=np.zeros(GRID_SHAPE, bool),
+        occluded=np.zeros(GRID_SHAPE, bool),
+        points=points,
+        point_labels=np.array([9, 1], np.uint8),
+        seed=seed,
+        index=index,
+    )
 
 
 class Stub:
@@ -167,7 +174,7 @@ def test_concurrent_first_calls_generate_once(monkeypatch, tmp_path):
             t.join(30)
         assert len({id(s) for s in seen}) == 1 and states == [GENERATING] * 8
         deadline = time.monotonic() + 30
-        while not stub.calls and time.monotonic() < deadline:   # the thread reaches the generator
+        while not stub.calls and time.monotonic() < deadline:  # the thread reaches the generator
             time.sleep(0.01)
         time.sleep(0.1)
         assert _generator_threads() == 1 and stub.calls == [(DEMO_SEED, 0)]
@@ -241,7 +248,7 @@ def test_samples_route_offers_the_demo_scenes_without_a_path(monkeypatch, tmp_pa
         assert first.status_code == 200
         assert first.json() == {"source": "demo", "demo": "generating", "samples": []}
         _assert_no_path(first, tmp_path)
-        assert http.get("/viewer/samples/08/000000/sweep").status_code == 404   # not ready yet
+        assert http.get("/viewer/samples/08/000000/sweep").status_code == 404  # not ready yet
     finally:
         release.set()
     deadline = time.monotonic() + 30
@@ -262,10 +269,10 @@ def test_samples_route_offers_the_demo_scenes_without_a_path(monkeypatch, tmp_pa
     gt = http.get("/viewer/samples/08/000001/ground_truth")
     assert gt.status_code == 200 and gt.content == (root / "000001.label").read_bytes()
     assert http.get("/viewer/samples/08/000001/base").status_code == 404
-    assert http.get("/viewer/samples/08/000003/sweep").status_code == 404         # not a demo scene
-    assert http.get("/viewer/samples/08/000001/invalid").status_code == 404       # unknown kind
-    assert http.get("/viewer/samples/8/000001/sweep").status_code == 404          # two-digit sequence
-    assert http.get("/viewer/samples/08/1/sweep").status_code == 404              # six-digit frame
+    assert http.get("/viewer/samples/08/000003/sweep").status_code == 404  # not a demo scene
+    assert http.get("/viewer/samples/08/000001/invalid").status_code == 404  # unknown kind
+    assert http.get("/viewer/samples/8/000001/sweep").status_code == 404  # two-digit sequence
+    assert http.get("/viewer/samples/08/1/sweep").status_code == 404  # six-digit frame
     assert http.get("/viewer/samples/..%2F..%2Fetc/000000/sweep").status_code == 404
     for response in (http.get("/viewer/samples/08/000003/sweep"), http.get("/viewer/samples/08/000001/base")):
         _assert_no_path(response, tmp_path)
@@ -286,8 +293,11 @@ def test_samples_route_names_the_dataset_setting_not_its_path(monkeypatch, tmp_p
     monkeypatch.setenv("GSSC_VIEWER_SAMPLES", str(root))
     listed = _app_client().get("/viewer/samples")
     _assert_no_path(listed, tmp_path)
-    assert listed.json() == {"source": "GSSC_VIEWER_SAMPLES", "demo": "disabled",
-                             "samples": [{"key": "08/000004", "ground_truth": False, "base": False}]}
+    assert listed.json() == {
+        "source": "GSSC_VIEWER_SAMPLES",
+        "demo": "disabled",
+        "samples": [{"key": "08/000004", "ground_truth": False, "base": False}],
+    }
     assert stub.calls == [] and not (tmp_path / "demo").exists()
 
 

@@ -83,7 +83,11 @@ def test_incompatible_widenings_are_refused():
     with pytest.raises(ValueError, match="channel_mult"):
         widen_denoiser(narrow, RefinerConfig(channel_mult=(1, 2, 4, 4)))
     with pytest.raises(ValueError, match="not a multiple"):
-        widen_denoiser(narrow, RefinerConfig(base_channels=6, num_groups=2, time_emb_dim=20,
-                                             lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=6))
+        widen_denoiser(
+            narrow,
+            RefinerConfig(
+                base_channels=6, num_groups=2, time_emb_dim=20, lidar_channels=(4, 4, 8, 8, 8), lidar_out_channels=6
+            ),
+        )
     with pytest.raises(ValueError, match="group"):
         groupnorm_channel_map(4, 12, 4, 6)
