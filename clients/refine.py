@@ -63,12 +63,17 @@ def resolve_model_dir(model: str | None, repository: str | os.PathLike | None = 
     """A checkpoint directory from ``model``: an existing directory path, or a name inside the
     model repository, or (``None``) the refiner named by the repository's ``deployment.json``
     (:func:`models.deployment.resolve_model_dir`; its errors as :class:`RefineError`)."""
+    from models.deployment import deployment_model_dir
     from models.deployment import resolve_model_dir as resolve
 
     try:
+        if model is None:
+            return deployment_model_dir("refiner", repository)
         return resolve(model, "refiner", repository)
-    except ValueError as exc:
-        raise RefineError(str(exc).replace("no refiner given", "no --model given", 1)) from None
+    except (FileNotFoundError, ValueError) as exc:
+        raise RefineError(
+            f"no --model given and no usable default refiner: {exc}" if model is None else str(exc)
+        ) from None
 
 
 def check_refiner_card(card, model_dir) -> None:

@@ -172,7 +172,12 @@ def main(argv=None) -> int:
 
         model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})  # default schedule
         pipe = RefinementPipeline.from_pretrained(
-            card=model_card, module=model, backend=fastest[2], base=base.to(DEVICE).eval(), device=DEVICE
+            card=model_card,
+            module=model,
+            backend=fastest[2],
+            execution_path=fastest[0],
+            base=base.to(DEVICE).eval(),
+            device=DEVICE,
         )
         pipe(occupancy=occupancy, steps=1)  # warm-up
         _sync()

@@ -113,31 +113,6 @@ def _as_tensor(value, name: str) -> torch.Tensor:
     raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(value).__name__}")
 
 
-def build_refiner_backend(
-    card,
-    module,
-    execution_path: str = "auto",
-    device: str = "cpu",
-    compile_cache_dir: str | os.PathLike | None = None,
-    model_dir: str | os.PathLike | None = None,
-) -> tuple[str, object]:
-    """(the concrete path name, the backend) of ``execution_path`` for the refiner ``module`` of model
-    card ``card`` (``auto``: the fastest path its fidelity gate, ``<model_dir>/gate.json`` for these
-    weights, allows). A
-    compiling path first points inductor at the persistent compile cache. ``ValueError`` names an
-    unknown path, ``RuntimeError`` one unavailable here."""
-    from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
-
-    path = path_for_card(execution_path, card, device, model_dir)
-    if EXECUTION_PATHS.get(path).compiles:
-        from models.backends.compile_cache import use_compile_cache
-
-        use_compile_cache(compile_cache_dir)  # the next process reuses the kernels compiled here
-    backend = build_backend(path, module, device)
-    backend.execution_path = path
-    return path, backend
-
-
 class RefinementPipeline:
     """``RefinementPipeline(refiner, base=None, schedule=None, device="cpu")``.
 
@@ -193,7 +168,7 @@ class RefinementPipeline:
         deployment's base, loaded here). ``execution_path``: a name in
         :data:`models.backends.paths.EXECUTION_PATHS` or ``auto`` (the fastest path this refiner's stored
         fidelity gate allows on ``device``); ``backend``: an already built backend to share instead (one
-        compilation for several pipelines). A compiling path gets the persistent compile cache
+        compilation for several pipelines; ``execution_path`` then names its path). A compiling path gets the persistent compile cache
         (``compile_cache_dir``, default the user cache). The pipeline's ``card``, ``execution_path`` and
         ``model_dir`` say what was assembled. Raises ``ValueError`` naming the problem (unknown model,
         not a refiner, unknown or unavailable path)."""
@@ -205,9 +180,15 @@ class RefinementPipeline:
             module, card = load_checkpoint(model_dir, device=device)
         if card.kind != "refiner":
             raise ValueError(f"{model_dir or card.name}: model {card.name!r} is a {card.kind!r}, not a refiner")
-        path = getattr(backend, "execution_path", None)
         if backend is None:
-            path, backend = build_refiner_backend(card, module, execution_path, device, compile_cache_dir, model_dir)
+            from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
+
+            execution_path = path_for_card(execution_path, card, device, model_dir)  # auto: by the gate record
+            if EXECUTION_PATHS.get(execution_path).compiles:
+                from models.backends.compile_cache import use_compile_cache
+
+                use_compile_cache(compile_cache_dir)  # the next process reuses the kernels compiled here
+            backend = build_backend(execution_path, module, device)
         if isinstance(base, (str, os.PathLike)):
             base_dir = resolve_model_dir(None if base == "default" else base, "base", repository)
             base_module, base_card = load_checkpoint(base_dir, device=device)
@@ -215,7 +196,7 @@ class RefinementPipeline:
                 raise ValueError(f"{base_dir}: model {base_card.name!r} is a {base_card.kind!r}, not a base")
             base = base_module.to(device)
         pipe = cls(backend, base, DiffusionSchedule.from_dict(card.schedule or {}), device=device)
-        pipe.card, pipe.execution_path, pipe.model_dir = card, path, model_dir
+        pipe.card, pipe.execution_path, pipe.model_dir = card, execution_path, model_dir
         return pipe
 
     # -- public API ---------------------------------------------------------------------------

@@ -24,7 +24,8 @@ import numpy as np
 import zstandard
 
 from models.geometry import voxelize
-from models.outputs import LABEL_ENCODINGS, OUTPUTS, OutputUnavailable, output_names
+from models.outputs import OUTPUTS, OutputUnavailable, output_names
+from models.outputs import check_encoding as check_label_encoding
 from models.semkitti import KNOWN_RAW_IDS, NUM_CLASSES, RAW_TO_TRAIN
 from service.errors import BadInput, PayloadTooLarge, UnprocessableInput, UnsupportedMediaType
 
@@ -253,9 +254,11 @@ def decode_binary_input(data: bytes, grid: Grid, kind: str, dtype: str | None, m
 
 
 def check_encoding(encoding: str) -> str:
-    """``encoding`` if it is a label encoding (:data:`models.outputs.LABEL_ENCODINGS`), else 400."""
-    if encoding not in LABEL_ENCODINGS:
-        raise BadInput(f"unknown label encoding {encoding!r}; use one of {LABEL_ENCODINGS}")
+    """``encoding`` if it is a label encoding (:func:`models.outputs.check_encoding`), else 400."""
+    try:
+        check_label_encoding(encoding)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
     return encoding
 
 

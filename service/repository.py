@@ -293,8 +293,7 @@ class ModelRepository:
         """The refiner's backend, built once and shared by all its pipelines (one compilation); the
         pipelines run one at a time (the batcher's single worker, or warm-up before it starts)."""
         if refiner not in self._backends:
-            from models.backends.paths import EXECUTION_PATHS, path_for_card
-            from models.pipeline import build_refiner_backend
+            from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
 
             loaded = self.models[refiner]
             # auto: the fastest path this refiner's stored fidelity gate (for these weights) allows
@@ -303,9 +302,7 @@ class ModelRepository:
             )
             if EXECUTION_PATHS.get(path).compiles:
                 self._use_compile_cache()  # a bad directory: a RepositoryError naming the setting
-            path, backend = build_refiner_backend(
-                loaded.card, loaded.module, path, self.device, self.compile_cache_dir, loaded.directory
-            )
+            backend = build_backend(path, loaded.module, self.device)
             if self.device == "cpu" and self.execution_path == "auto":
                 from models.backends.paths import native_bf16
 
@@ -327,11 +324,13 @@ class ModelRepository:
 
         loaded = self.models[refiner]
         base_module = None if base == CLIENT_BASE else self._base_runner(base)
+        backend = self._backend(refiner)  # built first: execution_path_of names its path
         return RefinementPipeline.from_pretrained(
             loaded.directory,
             card=loaded.card,
             module=loaded.module,
-            backend=self._backend(refiner),
+            backend=backend,
+            execution_path=self.execution_path_of(refiner),
             base=base_module,
             device=self.device,
         )

@@ -10,6 +10,7 @@ on the backend's device.
 
 from __future__ import annotations
 
+import abc
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -24,17 +25,17 @@ class DenoiserBackend(Protocol):
     def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor: ...
 
 
-class StepBackend:
+class StepBackend(abc.ABC):
     """Shared conveniences over ``prepare`` / ``step`` (subclasses define both and ``name``)."""
 
     name = "backend"
     config = None
 
-    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> Any:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def prepare(self, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor) -> Any: ...
 
-    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor: ...
 
     def __call__(
         self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor
@@ -51,10 +52,10 @@ class ForwardBackend(StepBackend):
     """A backend over a plain ``forward(x_t, t, x_src, bev, lidar) -> logits`` (a stand-in, a network
     without prepared conditioning): ``prepare`` keeps the request's tensors, ``step`` calls ``forward``."""
 
+    @abc.abstractmethod
     def forward(
         self, x_t: torch.Tensor, t: torch.Tensor, x_src: torch.Tensor, bev: torch.Tensor, lidar: torch.Tensor
-    ) -> torch.Tensor:
-        raise NotImplementedError
+    ) -> torch.Tensor: ...
 
     def prepare(self, x_src, bev, lidar):
         return x_src, bev, lidar

@@ -55,6 +55,8 @@ class DenseCompilePieces(nn.Module):
     """The pieces on the wrapped ``net`` (an :class:`S2D2Denoiser` in any dtype / memory format; it is
     not modified). ``reference``: the float32 network whose kernels the first-step embedding sums."""
 
+    uses_first_step = True  # the first step's embedding is one conv with the summed kernels
+
     def __init__(self, net: S2D2Denoiser, reference: S2D2Denoiser | None = None):
         super().__init__()
         self.net = net

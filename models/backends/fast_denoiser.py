@@ -437,6 +437,8 @@ class FastS2D2Denoiser(nn.Module):
     ``reference`` is not modified (its weights are copied). ``compute_dtype`` float32 or bfloat16 for
     the dense convs and activations; conditioning is prepared in float32 and cast."""
 
+    uses_first_step = True  # the first step's embedding is one conv with the summed kernels
+
     def __init__(
         self, reference: S2D2Denoiser, compute_dtype: torch.dtype = torch.float32, compile_tails: bool = False
     ):

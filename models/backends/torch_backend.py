@@ -52,8 +52,6 @@ class TorchBackend(StepBackend):
 
             pieces = DenseCompilePieces(net, reference=self.module)
         self._pieces = pieces
-        # whether the pieces compute the first step differently (else one compiled graph serves all steps)
-        self._first_matters = path == "compile_bf16"
         self._step = pieces.step
         if path in ("compile", "compile_bf16"):
             self._step = torch.compile(pieces.step, dynamic=False)
@@ -80,7 +78,7 @@ class TorchBackend(StepBackend):
     def step(self, x_t, t, cond, first: bool = False) -> torch.Tensor:
         state = cond.x_src if first else self._input(x_t)  # on the first step x_t is x_src
         with torch.inference_mode(), self._context():
-            logits = self._step(state, self._input(t, floating=False), cond, first and self._first_matters)
+            logits = self._step(state, self._input(t, floating=False), cond, first and self._pieces.uses_first_step)
         return logits.to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     def __repr__(self) -> str:

@@ -78,6 +78,7 @@ class UNetPieces(Protocol):
     the implementation's own ``prepare`` returned, ``temb`` what its ``time`` returned."""
 
     config: RefinerConfig
+    uses_first_step: bool  # whether ``embed`` computes the first step (``first=True``) differently
 
     def time(self, t: torch.Tensor) -> Any: ...
     def embed(self, x_t: torch.Tensor, cond: Any, first: bool) -> torch.Tensor: ...
@@ -168,6 +169,9 @@ class S2D2Denoiser(nn.Module):
     - ``lidar`` ``[B, 1, X, Y, Z]`` float32 binary sweep occupancy;
     returns ``[B, K, X, Y, Z]`` float32 logits of x̂_0. X, Y, Z must be divisible by ``2**levels`` (16).
     """
+
+    # the reference computes every step the same way (one compiled graph serves them all)
+    uses_first_step = False
 
     def __init__(self, config: RefinerConfig | dict | str | None = None):
         super().__init__()
