@@ -7,6 +7,12 @@ into a :class:`BaseRunner` with the same call. Paths:
 - ``channels_last``: the module's 3D heads on channels-last activations (bases that offer
   ``use_channels_last``; float32, the same function up to summation order);
 - ``compile``: ``torch.compile`` of the float32 module (static shapes: one graph per batch size);
+- ``compile_freeze``: the same with inductor's freezing: the weights become constants of the graph,
+  BatchNorm is folded into the preceding conv and the convolutions run as oneDNN-prepacked kernels
+  with their ReLU / addition fused (float32, the same function up to summation order). Freezing
+  applies only with autograd off and outside inference mode, so the call runs under ``no_grad`` with
+  inference mode switched off; the FX graph cache is off for it (a frozen graph loaded from that cache
+  ran at eager speed, 2.7-3.1 s against 1.55 s compiled afresh, LMSCNet at 256x256x32 on the EPYC);
 - ``bf16_autocast``: CPU autocast to bfloat16 (convolutions and matmuls in bf16, logits back to float32);
 - ``compile_bf16``: ``torch.compile`` under the same autocast.
 
@@ -73,6 +79,22 @@ def _autocast_bf16(call):
     return run
 
 
+def _compile_freeze(module: nn.Module):
+    import torch._inductor.config as inductor_config
+
+    compiled = torch.compile(module, dynamic=False)
+
+    def run(occupancy, scans=None):
+        with (
+            torch.inference_mode(False),
+            torch.no_grad(),
+            inductor_config.patch(freezing=True, fx_graph_cache=False),
+        ):
+            return compiled(occupancy, scans)
+
+    return run
+
+
 def _channels_last(module: nn.Module):
     return copy.deepcopy(module).use_channels_last(True)
 
@@ -90,6 +112,15 @@ BASE_PATHS.register(
 )
 BASE_PATHS.register(
     "compile", BasePath("compile", lambda m: torch.compile(m, dynamic=False), "float32 torch.compile", compiles=True)
+)
+BASE_PATHS.register(
+    "compile_freeze",
+    BasePath(
+        "compile_freeze",
+        _compile_freeze,
+        "float32 torch.compile with inductor freezing (BatchNorm folded, prepacked oneDNN convs)",
+        compiles=True,
+    ),
 )
 BASE_PATHS.register(
     "bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m), "CPU autocast to bfloat16, float32 logits")

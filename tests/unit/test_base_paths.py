@@ -36,7 +36,14 @@ def scenes(count: int = 2) -> list[BaseGateScene]:
 
 
 def test_paths_that_apply_to_lmscnet_and_the_float32_ones_compute_eagers_function(lmscnet):
-    assert set(paths_for(lmscnet)) == {"eager", "channels_last", "compile", "bf16_autocast", "compile_bf16"}
+    assert set(paths_for(lmscnet)) == {
+        "eager",
+        "channels_last",
+        "compile",
+        "compile_freeze",
+        "bf16_autocast",
+        "compile_bf16",
+    }
     occupancy = torch.from_numpy(scenes(1)[0].occupancy).float()[None, None]
     with torch.inference_mode():
         reference = lmscnet(occupancy)
@@ -49,6 +56,26 @@ def test_paths_that_apply_to_lmscnet_and_the_float32_ones_compute_eagers_functio
         bf16 = build_base_runner("bf16_autocast", lmscnet)(occupancy)
     assert bf16.dtype == torch.float32 and not torch.equal(bf16, reference)  # it computed in bfloat16
     assert float((bf16 - reference).abs().max()) < 0.1
+
+
+def test_the_frozen_compiled_base_computes_eagers_function_called_in_inference_mode(lmscnet):
+    """compile_freeze folds BatchNorm into the convs and runs with autograd off outside inference mode:
+    called from inside inference mode, as the pipeline calls a base, it computes eager's logits, gives a
+    float32 tensor the pipeline can use, and leaves the module's own weights untouched."""
+    occupancy = torch.from_numpy(scenes(1)[0].occupancy).float()[None, None]
+    before = {k: v.clone() for k, v in lmscnet.state_dict().items()}
+    runner = build_base_runner("compile_freeze", lmscnet)
+    with torch.inference_mode():
+        reference = lmscnet(occupancy)
+        out = runner(occupancy)
+        again = runner(occupancy)
+        labels = out.argmax(dim=1)  # the pipeline's use of it, still in inference mode
+    assert out.dtype == torch.float32 and out.shape == reference.shape
+    torch.testing.assert_close(out, reference, rtol=1e-4, atol=1e-4)
+    assert torch.equal(out, again)
+    assert float((labels == reference.argmax(dim=1)).float().mean()) >= 0.999
+    for k, v in lmscnet.state_dict().items():
+        assert torch.equal(v, before[k]), k
 
 
 def test_auto_takes_the_fastest_passed_path_of_the_record_and_eager_without_one(lmscnet):
