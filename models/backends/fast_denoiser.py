@@ -23,6 +23,13 @@
     request by :meth:`FastS2D2Denoiser.prepare`; the caller holds it and passes it to each of the N
     correction steps. On the first step (the caller says so: ``x_t`` is the one-hot base ``x_src``),
     ``voxel_embed(x_t) + ssc_embed(x_src)`` is one conv with the summed kernels.
+(e) **A conv of a one-hot grid is a table lookup.** ``conv3d(one_hot(labels), W, b)`` at a voxel is
+    ``b + sum over the 27 taps of W[:, labels(voxel + tap), tap]``: 27 gathers of a C-vector instead of
+    27 * K * C multiply-adds. With ``compile_tails`` (the compiled paths), :meth:`FastS2D2Denoiser.prepare`
+    checks in one fused pass that ``x_src`` is exactly one-hot and, if so, keeps its labels; the first
+    step's embedding and ``ssc_embed(x_src)`` are then :func:`onehot_conv3` (compiled) instead of a
+    20-channel conv on a channels-last copy of ``x_src``. A grid that is not exactly one-hot takes the
+    convs.
 
 These are pieces of the one U-Net walk :func:`models.refiner.unet.unet_step`; the walk itself is not
 copied here.
@@ -319,6 +326,15 @@ def channel_stats_group_norm(
     on the first (a two-pass variance) was fused by inductor into one slow loop nest (1.8 s per L0
     block); hiding it in a custom op that calls separately compiled reductions was fast on the main
     thread but ~40x slower on a worker thread (the service's), docs/performance.md."""
+    mean, scale = group_norm_statistics(x, groups, weight, eps)
+    return group_norm_apply(x, mean, scale, bias)
+
+
+def group_norm_statistics(
+    x: torch.Tensor, groups: int, weight: torch.Tensor | None, eps: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The statistics of :func:`channel_stats_group_norm`: ``(mean, scale)`` ``[B, C]`` float32, each
+    channel's group mean and ``weight * rsqrt(group variance + eps)`` (``weight`` None: 1)."""
     b, c = x.shape[:2]
     if c % groups:
         raise ValueError(f"{c} channels cannot be split into {groups} groups")
@@ -341,7 +357,15 @@ def channel_stats_group_norm(
     shape = (b, groups, c // groups)
     inv = torch.rsqrt(m2_g / (n * (c // groups)) + eps).expand(shape).reshape(b, c)
     mean = mean_g.expand(shape).reshape(b, c)
-    scale = inv if weight is None else inv * weight.float()
+    return mean, (inv if weight is None else inv * weight.float())
+
+
+def group_norm_apply(
+    x: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor | None
+) -> torch.Tensor:
+    """``(x - mean) * scale + bias`` per channel (``mean``, ``scale`` ``[B, C]``), in ``x.dtype``."""
+    b, c = x.shape[:2]
+    ones = (1,) * (x.ndim - 2)
     out = (x.float() - mean.view(b, c, *ones)) * scale.view(b, c, *ones)
     if bias is not None:
         out = out + bias.float().view(1, c, *ones)
@@ -369,11 +393,19 @@ def add_norm_modulate_silu(
     return F.silu(torch.addcmul(shift, stable_group_norm(h, groups, None, None, eps), scale))
 
 
+# The compiled tails compute a GroupNorm as two graphs, its statistics and then the element-wise rest,
+# where DenseCompilePieces keeps one: in one graph inductor fuses the reductions and the element-wise
+# output into a loop nest that is slow for some channel counts. Measured on the EPYC (2 threads), SiLU of
+# the GroupNorm of a channels-last float32 grid, one graph -> two: 99 -> 78 ms at 8 x 256x256x32,
+# 717 -> 154 ms at 16 x 256x256x32 (the s2d2-small decoder's L0 input), 64 -> 48 ms at 32 x 128x128x16,
+# and from a worker thread 544 -> 118 ms at 16 channels.
 def norm_silu_compiled(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int, eps: float
 ) -> torch.Tensor:
-    """:func:`norm_silu` for ``compile_tails``: the GroupNorm through :func:`channel_stats_group_norm`."""
-    return F.silu(channel_stats_group_norm(x, groups, weight, bias, eps))
+    """:func:`norm_silu` for ``compile_tails``: the GroupNorm of :func:`channel_stats_group_norm`, its
+    statistics and the element-wise rest compiled as two graphs (the comment above)."""
+    mean, scale = _compiled(group_norm_statistics)(x, groups, weight, eps)
+    return _compiled(_apply_silu)(x, mean, scale, bias)
 
 
 def add_norm_modulate_silu_compiled(
@@ -385,9 +417,67 @@ def add_norm_modulate_silu_compiled(
     groups: int,
     eps: float,
 ) -> torch.Tensor:
-    """:func:`add_norm_modulate_silu` for ``compile_tails`` (GroupNorm from per-channel statistics)."""
-    h = h + (layers if zindex is None else layers.index_select(-1, zindex))
-    return F.silu(torch.addcmul(shift, channel_stats_group_norm(h, groups, None, None, eps), scale))
+    """:func:`add_norm_modulate_silu` for ``compile_tails`` (GroupNorm from per-channel statistics; the
+    statistics of ``h + addend`` and the element-wise rest as two compiled graphs)."""
+    mean, inv = _compiled(_addend_statistics)(h, layers, zindex, groups, eps)
+    return _compiled(_apply_addend_modulate_silu)(h, layers, zindex, mean, inv, scale, shift)
+
+
+def _apply_silu(x: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    return F.silu(group_norm_apply(x, mean, scale, bias))
+
+
+def _with_addend(h: torch.Tensor, layers: torch.Tensor, zindex: torch.Tensor | None) -> torch.Tensor:
+    return h + (layers if zindex is None else layers.index_select(-1, zindex))
+
+
+def _addend_statistics(h, layers, zindex, groups: int, eps: float):
+    return group_norm_statistics(_with_addend(h, layers, zindex), groups, None, eps)
+
+
+def _apply_addend_modulate_silu(h, layers, zindex, mean, inv, scale, shift) -> torch.Tensor:
+    normed = group_norm_apply(_with_addend(h, layers, zindex), mean, inv, None)
+    return F.silu(torch.addcmul(shift, normed, scale))
+
+
+def onehot_labels(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(labels, exact)`` of ``x`` ``[B, K, X, Y, Z]``: ``labels`` ``[B, X, Y, Z]`` int64, the class whose
+    channel is 1, and ``exact`` a 0-d bool tensor, true iff every voxel of ``x`` is a one-hot vector
+    (exactly one channel equal to 1, every other exactly 0). One fused pass when compiled."""
+    ones = x == 1
+    count = ones.sum(1)
+    other = ((x != 0) & ~ones).any(1)
+    classes = torch.arange(x.shape[1], device=x.device).view(1, -1, 1, 1, 1)
+    labels = (ones * classes).sum(1)
+    return labels, ((count == 1) & ~other).all()
+
+
+def onehot_table(weight: torch.Tensor) -> torch.Tensor:
+    """The lookup table of a k3 Conv3d ``weight`` ``[C, K, 3, 3, 3]`` for :func:`onehot_conv3`:
+    ``[27, K + 1, C]`` float32, tap ``(dx, dy, dz)`` at row ``9 dx + 3 dy + dz``, class ``K`` a zero row
+    (the conv's zero padding)."""
+    c, k = weight.shape[:2]
+    table = torch.zeros(27, k + 1, c, dtype=torch.float32, device=weight.device)
+    table[:, :k] = weight.detach().float().permute(2, 3, 4, 1, 0).reshape(27, k, c)
+    return table
+
+
+def onehot_conv3(labels: torch.Tensor, table: torch.Tensor, bias: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``conv3d(one_hot(labels), W, bias, padding=1)`` as 27 table lookups (module docstring, (e)):
+    ``labels`` ``[B, X, Y, Z]`` int64, ``table`` :func:`onehot_table` of ``W`` -> ``[B, C, X, Y, Z]``
+    channels-last in ``dtype`` (summed in float32)."""
+    _, x, y, z = labels.shape
+    padded = F.pad(labels, (1, 1, 1, 1, 1, 1), value=table.shape[1] - 1)
+    acc = bias.float()
+    for k in range(27):
+        dx, dy, dz = k // 9, (k // 3) % 3, k % 3
+        acc = acc + table[k][padded[:, dx : dx + x, dy : dy + y, dz : dz + z]]
+    return acc.to(dtype).permute(0, 4, 1, 2, 3)
+
+
+def float32_contiguous(x: torch.Tensor) -> torch.Tensor:
+    """``x`` as a contiguous float32 tensor (the logits the backends return)."""
+    return x.to(torch.float32, memory_format=torch.contiguous_format)
 
 
 _COMPILED: dict[str, object] = {}
@@ -417,14 +507,16 @@ class Conditioning:
     ``addends[name]``: the block's ``bev_proj(bev_emb) + lidar_proj(bias field)`` as a ZProfile in the
     compute dtype with ``sparse[name]`` (targets, values) its LiDAR correction, or, on small / densely
     active levels, the block's full ``bev_proj(bev_emb) + lidar_proj(lidar_feat)`` tensor; ``x_src``
-    the request's one-hot base; ``ssc`` = ``ssc_embed(x_src)``, computed on the first later step
-    (the first step does not need it)."""
+    the request's one-hot base; ``labels`` its labels where ``x_src`` is exactly one-hot and the
+    embeddings are lookups (``compile_tails``), else None; ``ssc`` = ``ssc_embed(x_src)``, computed on
+    the first later step (the first step does not need it)."""
 
     x_src: torch.Tensor
     addends: dict[str, "ZProfile | torch.Tensor"]
     sparse: dict[str, tuple[torch.Tensor, torch.Tensor]]  # only for ZProfile addends
     zindex: dict[tuple, torch.Tensor] = field(default_factory=dict)  # ZProfile.index -> long tensor
     ssc: torch.Tensor | None = None
+    labels: torch.Tensor | None = None
 
 
 class FastS2D2Denoiser(nn.Module):
@@ -444,8 +536,8 @@ class FastS2D2Denoiser(nn.Module):
     ):
         super().__init__()
         self.compile_tails = compile_tails
-        self._norm_silu = _compiled(norm_silu_compiled) if compile_tails else norm_silu
-        self._tail = _compiled(add_norm_modulate_silu_compiled) if compile_tails else add_norm_modulate_silu
+        self._norm_silu = norm_silu_compiled if compile_tails else norm_silu  # each calls two compiled graphs
+        self._tail = add_norm_modulate_silu_compiled if compile_tails else add_norm_modulate_silu
         if compute_dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"compute_dtype must be float32 or bfloat16, got {compute_dtype}")
         self.config = reference.config
@@ -459,6 +551,10 @@ class FastS2D2Denoiser(nn.Module):
             b = reference.voxel_embed.bias + reference.ssc_embed.bias
         self.register_buffer("first_step_weight", w.to(compute_dtype).contiguous(memory_format=CHANNELS_LAST), False)
         self.register_buffer("first_step_bias", b.to(compute_dtype), False)
+        if compile_tails:  # (e): the one-hot embeddings as lookups, summed in float32
+            self._first_step_lookup = (onehot_table(w), b.detach().float())
+            self._ssc_lookup = (onehot_table(reference.ssc_embed.weight), reference.ssc_embed.bias.detach().float())
+            self._bev_lookup = (onehot_table(reference.bev_embed.weight), reference.bev_embed.bias.detach().float())
         # per block: [bev_proj | lidar_proj] kernels stacked along input channels, summed biases
         self._stacked_cond_weights = {}
         for name, _ in self._block_names():
@@ -494,9 +590,16 @@ class FastS2D2Denoiser(nn.Module):
         nz = x_src.shape[-1]
         # (a) bev_embed of the z-broadcast one-hot, and its avg-pooled levels, as ZProfiles
         bev3 = bev.float().unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3))
-        emb = F.conv3d(
-            bev3.contiguous(memory_format=CHANNELS_LAST), ref.bev_embed.weight, ref.bev_embed.bias, padding=1
-        )
+        bev_labels = None
+        if self.compile_tails:  # (e): a one-hot BEV's embedding as lookups
+            bev_labels, exact = _compiled(onehot_labels)(bev3)
+            bev_labels = bev_labels if bool(exact) else None
+        if bev_labels is not None:
+            emb = _compiled(onehot_conv3)(bev_labels, *self._bev_lookup, torch.float32)
+        else:
+            emb = F.conv3d(
+                bev3.contiguous(memory_format=CHANNELS_LAST), ref.bev_embed.weight, ref.bev_embed.bias, padding=1
+            )
         bev_levels = [ZProfile(emb, tuple(_axis_index(nz)))]
         for _ in range(cfg.num_levels):
             bev_levels.append(zprofile_avg_pool2(bev_levels[-1]))
@@ -523,7 +626,11 @@ class FastS2D2Denoiser(nn.Module):
             for a in addends.values()
             if isinstance(a, ZProfile)
         }
-        return Conditioning(x_src=x_src, addends=addends, sparse=sparse, zindex=zindex)
+        labels = None
+        if self.compile_tails:
+            labels, exact = _compiled(onehot_labels)(x_src)
+            labels = labels if bool(exact) else None
+        return Conditioning(x_src=x_src, addends=addends, sparse=sparse, zindex=zindex, labels=labels)
 
     # -- (c) time ------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -546,6 +653,12 @@ class FastS2D2Denoiser(nn.Module):
         """``voxel_embed(x_t) + ssc_embed(x_src)``; on the first step (``x_t`` is ``x_src``) one conv
         with the summed kernels."""
         dt = self.compute_dtype
+        if cond.labels is not None and (first or cond.ssc is None):
+            table, bias = self._first_step_lookup if first else self._ssc_lookup
+            embedded = _compiled(onehot_conv3)(cond.labels, table, bias, dt)
+            if first:
+                return embedded
+            cond.ssc = embedded
         if first:
             return F.conv3d(
                 x_t.to(dt).contiguous(memory_format=CHANNELS_LAST),
@@ -586,6 +699,8 @@ class FastS2D2Denoiser(nn.Module):
     def head(self, h: torch.Tensor) -> torch.Tensor:
         norm, _, conv = self.net.out_conv
         h = self._norm_silu(h, norm.weight, norm.bias, norm.num_groups, norm.eps)  # act is SiLU
+        if self.compile_tails:  # inductor's tiled transpose: about half the time of the eager copy
+            return _compiled(float32_contiguous)(conv(h))
         return conv(h).to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     # -- the denoiser --------------------------------------------------------------------------------

@@ -19,6 +19,9 @@ from models.backends.fast_denoiser import (
     channel_stats_group_norm,
     conv3d_guarded,
     onednn_bf16_hazard,
+    onehot_conv3,
+    onehot_labels,
+    onehot_table,
     sparse_lidar_levels,
     zprofile_avg_pool2,
     zprofile_conv3,
@@ -107,6 +110,42 @@ def test_zprofile_pool_and_add_into_equal_dense_ops(index):
     h = torch.randn(1, 4, 8, 6, len(index), generator=gen)
     expected = h + p.dense()
     torch.testing.assert_close(p.add_into_(h.clone()), expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_onehot_conv_is_the_dense_conv_of_the_one_hot_grid(dtype):
+    """(e): 27 table lookups = Conv3d(k3, zero padding) of the one-hot grid, faces and corners included,
+    for two scenes at once and a grid thinner than the kernel."""
+    gen = torch.Generator().manual_seed(3)
+    for shape in [(2, 12, 10, 8), (1, 6, 5, 1)]:
+        labels = torch.randint(0, 20, shape, generator=gen)
+        weight, bias = torch.randn(8, 20, 3, 3, 3, generator=gen), torch.randn(8, generator=gen)
+        one_hot = F.one_hot(labels, 20).permute(0, 4, 1, 2, 3).float()
+        expected = F.conv3d(one_hot.double(), weight.double(), bias.double(), padding=1)
+        out = onehot_conv3(labels, onehot_table(weight), bias, dtype)
+        assert out.dtype == dtype and out.shape == expected.shape
+        assert out.is_contiguous(memory_format=torch.channels_last_3d)
+        atol = 1e-5 if dtype == torch.float32 else 0.05 * float(expected.abs().max())
+        torch.testing.assert_close(out.double(), expected, rtol=0, atol=atol)
+
+
+def test_onehot_labels_accepts_exactly_one_hot_grids_only():
+    labels = torch.randint(0, 20, (2, 8, 8, 8), generator=torch.Generator().manual_seed(4))
+    one_hot = F.one_hot(labels, 20).permute(0, 4, 1, 2, 3).float()
+    got, exact = onehot_labels(one_hot)
+    assert bool(exact) and torch.equal(got, labels)
+    for change in ("soft", "two ones", "no class", "negative"):
+        x = one_hot.clone()
+        voxel = (1, slice(None), 3, 4, 5)
+        if change == "soft":
+            x[voxel] = 1.0 / 20
+        elif change == "two ones":
+            x[1, (int(labels[1, 3, 4, 5]) + 1) % 20, 3, 4, 5] = 1.0
+        elif change == "no class":
+            x[voxel] = 0.0
+        else:
+            x[1, (int(labels[1, 3, 4, 5]) + 1) % 20, 3, 4, 5] = -1.0
+        assert not bool(onehot_labels(x)[1]), change
 
 
 def test_sparse_correction_equals_dense_conv_of_the_sparse_field():
@@ -276,7 +315,17 @@ def test_compiled_paths_match_eager_fp32(name):
         references = (model(*inputs), model(x_later, t_later, x_src, bev, lidar))
     backend = build_backend(name, model, "cpu")
     cond = backend.prepare(x_src, bev, lidar)
+    if name == "fast_compile":  # the one-hot base: its embeddings are lookups (fast_denoiser, (e))
+        assert torch.equal(cond.labels, x_src.argmax(1))
     outs = (backend.step(x_src, t, cond, first=True), backend.step(x_later, t_later, cond, first=False))
+    if name == "fast_compile":  # a base that is not exactly one-hot takes the convs, same function
+        soft = _later_state(x_src, seed=6)
+        soft_cond = backend.prepare(soft, bev, lidar)
+        assert soft_cond.labels is None
+        with torch.inference_mode():
+            expected = model(x_later, t_later, soft, bev, lidar)
+        out = backend.step(x_later, t_later, soft_cond, first=False)
+        assert float((out - expected).abs().max()) <= 1e-5 * float(expected.abs().max())
     for out, reference in zip(outs, references):
         scale = float(reference.abs().max())
         err = float((out - reference).abs().max())
