@@ -360,10 +360,17 @@ class ModelRepository:
         occupancy = np.zeros(self.grid_shape, dtype=bool)
         occupancy[: self.grid_shape[0] // 4, :, : max(1, self.grid_shape[2] // 8)] = True  # a ground slab
         base_labels = np.where(occupancy, 9, 0).astype(np.uint8)  # road
+        # The exact reformulation takes a level's LiDAR conditioning in sparse form below 10 % active
+        # sites and dense above (FastS2D2Denoiser.structured_level), a compiled graph each: a scene
+        # active at 1 voxel in 8 compiles the dense form of every level, the slab the sparse one.
+        dense = np.zeros(self.grid_shape, dtype=bool)
+        dense[::2, ::2, ::2] = True
         for refiner in self.refiner_names():
             for base in ([self.default_base] if self.default_base else []) + [CLIENT_BASE]:
                 pipe = self.pipeline(refiner, base)
                 steps = 2 if self.compiles(refiner) else 1
+                if self.compiles(refiner):
+                    pipe(occupancy=dense, base_labels=np.where(dense, 9, 0).astype(np.uint8), steps=steps)
                 for _ in range(runs):
                     started = time.monotonic()
                     if base == CLIENT_BASE:

@@ -100,3 +100,32 @@ def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_pat
     repository.warm_up(1, max_batch_size=3)
     # per base (the deployment's and the client's): the single request(s), then one batch of 2 and of 3
     assert sorted(s for s in sizes if s > 1) == [2, 2, 3, 3], sizes
+
+
+@pytest.mark.slow
+def test_after_warm_up_a_real_looking_scene_compiles_nothing_new(clean_env, tmp_path):
+    """The reformulation takes each level's LiDAR conditioning sparse or dense by its share of active
+    sites, a compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
+    finest level, dense once dilated at the coarser ones, unlike the warm-up's slab) compiles nothing
+    while it is answered."""
+    import torch._dynamo.utils
+
+    from service.repository import ModelRepository
+    from support_service import build_tiny_repository
+
+    grid = (64, 64, 32)  # two levels of at least 16^3 voxels: the sparse form applies to both
+    root = build_tiny_repository(tmp_path / "repo", grid=grid)
+    repository = ModelRepository(
+        root, grid_shape=grid, execution_path="fast_compile", compile_cache_dir=tmp_path / "compile-cache"
+    )
+    repository.load()
+    repository.warm_up(1)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    rng = np.random.default_rng(0)
+    occupancy = rng.random(grid) < 0.03
+    labels = np.where(occupancy, rng.integers(1, 20, grid), 0).astype(np.uint8)
+    for base in (repository.default_base, "client"):
+        pipe = repository.pipeline(repository.default_refiner, base)
+        out = pipe(occupancy=occupancy, base_labels=labels if base == "client" else None, steps=2)
+        assert out.labels.shape == grid
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
