@@ -15,24 +15,9 @@ WORK=$(mktemp -d /tmp/gssc-walkthrough.XXXXXX)
 export GSSC_COMPILE_CACHE_DIR="$WORK/compile-cache"   # cold: the ready time includes the compilation
 SWEEP=../shared/data/real/semantickitti_mini_v1.0/sequences/08/voxels/000000.bin
 
-SERVER=
+# shellcheck source=deploy/server_lib.sh
+source deploy/server_lib.sh
 trap 'stop_server; rm -rf "$WORK"' EXIT
-stop_server() {
-  if [ -n "$SERVER" ]; then kill -TERM "$SERVER" 2>/dev/null || true; wait "$SERVER" 2>/dev/null || true; SERVER=; fi
-}
-# start_server LOG: starts `gssc serve`, waits until ready; READY_S: the seconds it took
-start_server() {
-  local start
-  start=$(date +%s.%N)
-  .venv/bin/gssc serve --port "$PORT" > "$1" 2>&1 &
-  SERVER=$!
-  until curl -sf "http://127.0.0.1:$PORT/v2/health/ready" > /dev/null; do
-    kill -0 "$SERVER" 2>/dev/null || { echo "the server exited; see $1" >&2; exit 1; }
-    sleep 1
-  done
-  READY_S=$(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$start" "$(date +%s.%N)")
-}
-
 start_server "$OUT/serve.log"
 echo "ready after ${READY_S} s (cold compile cache)" | tee "$OUT/ready.txt"
 curl -s "http://127.0.0.1:$PORT/v1/models" > "$OUT/models.json"
