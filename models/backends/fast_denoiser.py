@@ -26,10 +26,10 @@
 (e) **A conv of a one-hot grid is a table lookup.** ``conv3d(one_hot(labels), W, b)`` at a voxel is
     ``b + sum over the 27 taps of W[:, labels(voxel + tap), tap]``: 27 gathers of a C-vector instead of
     27 * K * C multiply-adds. With ``compile_tails`` (the compiled paths), :meth:`FastS2D2Denoiser.prepare`
-    checks in one fused pass that ``x_src`` is exactly one-hot and, if so, keeps its labels; the first
-    step's embedding and ``ssc_embed(x_src)`` are then :func:`onehot_conv3` (compiled) instead of a
-    20-channel conv on a channels-last copy of ``x_src``. A grid that is not exactly one-hot takes the
-    convs.
+    checks in one fused pass that ``x_src`` (and the z-broadcast BEV) is exactly one-hot and, if so,
+    keeps its labels; the first step's embedding, ``ssc_embed(x_src)`` and ``bev_embed`` are then
+    :func:`onehot_conv3` (compiled) instead of a 20-channel conv on a channels-last copy. A grid that
+    is not exactly one-hot takes the convs.
 
 These are pieces of the one U-Net walk :func:`models.refiner.unet.unet_step`; the walk itself is not
 copied here.
@@ -590,10 +590,7 @@ class FastS2D2Denoiser(nn.Module):
         nz = x_src.shape[-1]
         # (a) bev_embed of the z-broadcast one-hot, and its avg-pooled levels, as ZProfiles
         bev3 = bev.float().unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3))
-        bev_labels = None
-        if self.compile_tails:  # (e): a one-hot BEV's embedding as lookups
-            bev_labels, exact = _compiled(onehot_labels)(bev3)
-            bev_labels = bev_labels if bool(exact) else None
+        bev_labels = self._lookup_labels(bev3)  # (e): a one-hot BEV's embedding as lookups
         if bev_labels is not None:
             emb = _compiled(onehot_conv3)(bev_labels, *self._bev_lookup, torch.float32)
         else:
@@ -626,11 +623,17 @@ class FastS2D2Denoiser(nn.Module):
             for a in addends.values()
             if isinstance(a, ZProfile)
         }
-        labels = None
-        if self.compile_tails:
-            labels, exact = _compiled(onehot_labels)(x_src)
-            labels = labels if bool(exact) else None
-        return Conditioning(x_src=x_src, addends=addends, sparse=sparse, zindex=zindex, labels=labels)
+        return Conditioning(
+            x_src=x_src, addends=addends, sparse=sparse, zindex=zindex, labels=self._lookup_labels(x_src)
+        )
+
+    def _lookup_labels(self, x: torch.Tensor) -> torch.Tensor | None:
+        """The labels of ``x`` when its embeddings are lookups ((e): ``compile_tails`` and ``x`` exactly
+        one-hot), else None."""
+        if not self.compile_tails:
+            return None
+        labels, exact = _compiled(onehot_labels)(x)
+        return labels if bool(exact) else None
 
     # -- (c) time ------------------------------------------------------------------------------------
     @torch.no_grad()
