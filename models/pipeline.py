@@ -20,7 +20,7 @@ import torch
 
 from models.geometry import bev_topmost
 from models.schedulers import CorrectionScheduler, DiffusionSchedule
-from models.tta import TTA_MODES, View, fuse_views, tta_elements
+from models.tta import TTA_MODES, View, fuse_views, make_view, tta_elements
 
 log = logging.getLogger(__name__)
 
@@ -296,6 +296,12 @@ class RefinementPipeline:
         if need:
             occ = torch.stack([reqs[i].occupancy for i in need]).unsqueeze(1).to(self.device, torch.float32)
             scans = [reqs[i].scan for i in need] if getattr(self.base, "needs_scan", False) else None
+            labels_of = getattr(self.base, "labels", None)  # a compiled base path: its argmax in its graph
+            predicted = labels_of(occ, scans) if callable(labels_of) else None
+            if predicted is not None:
+                for j, i in enumerate(need):
+                    labels[i] = predicted[j].to(torch.int64)
+                return torch.stack(labels)
             with torch.inference_mode():
                 logits = self.base(occ, scans)
             if logits.device.type == "cpu":  # the strided argmax is slow on CPU; the same labels, cheaper
@@ -306,11 +312,11 @@ class RefinementPipeline:
                 labels[i] = predicted[j]
         return torch.stack(labels)
 
-    def _sample(
-        self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base"
-    ) -> torch.Tensor:
+    def _sample(self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base", final=None):
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
-        ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot."""
+        ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot.
+        ``final``: the backend's ``final_labels`` (``models.backends.base``), called for the last step
+        instead of ``step`` and the sampler's softmax (temperature 1 only): returns ``(labels, confidence)``."""
         k = self.num_classes
         scheduler = CorrectionScheduler(self.schedule)
         scheduler.set_timesteps(steps)
@@ -323,12 +329,16 @@ class RefinementPipeline:
         batch = x_src.shape[0]
         start = time.perf_counter()
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
+        last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
             if i:
                 start = time.perf_counter()  # the first step's time includes preparing the conditioning
-            logits = self.refiner.step(
-                x, torch.full((batch,), t, dtype=torch.int64, device=self.device), cond, first=i == 0
-            )
+            t_batch = torch.full((batch,), t, dtype=torch.int64, device=self.device)
+            if final is not None and i == last:  # x <- x̂_0 = softmax(logits): straight to its argmax and max
+                answer = final(x, t_batch, cond, first=i == 0)
+                step_times.append(time.perf_counter() - start)
+                return answer
+            logits = self.refiner.step(x, t_batch, cond, first=i == 0)
             step_times.append(time.perf_counter() - start)
             x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
         return x
@@ -354,8 +364,15 @@ class RefinementPipeline:
                 timings["refiner"] += time.perf_counter() - start_v
                 return probs_v.cpu()
 
-            probs = fuse_views(run_view, base_labels, lidar, tta, timings)
-            labels, confidence = labels_and_confidence(probs)
+            final = getattr(self.refiner, "final_labels", None)
+            if final is not None and tta == "none" and temperature == 1.0 and not any(r.return_probs for r in reqs):
+                view = make_view(0, base_labels, lidar, timings)  # the identity: the request's own frame
+                start_v = time.perf_counter()
+                labels, confidence = self._sample(view, steps, temperature, step_times, bev_mode, final)
+                timings["refiner"] += time.perf_counter() - start_v
+            else:
+                probs = fuse_views(run_view, base_labels, lidar, tta, timings)
+                labels, confidence = labels_and_confidence(probs)
         refined_bev = bev_topmost(labels.numpy())  # numpy: one pass, no int64 temporaries (torch: ~10x slower)
         elapsed = time.perf_counter() - total_start
         outputs = []
@@ -367,7 +384,7 @@ class RefinementPipeline:
                     base_labels=base_labels[b].to(torch.uint8).numpy(),
                     bev=refined_bev[b].astype(np.uint8, copy=False),
                     probs=probs[b].numpy().astype(np.float32) if (req.return_probs and probs is not None) else None,
-                    confidence=None if probs is None else confidence[b].numpy().astype(np.float32, copy=False),
+                    confidence=None if steps == 0 else confidence[b].numpy().astype(np.float32, copy=False),
                     timings=out_timings,
                 )
             )

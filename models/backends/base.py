@@ -6,6 +6,11 @@ pipeline) holds ``cond`` and knows whether a step is the first (``x_t`` is then 
 base); the backend keeps no per-request state, so threads may share it. Inputs are as
 :class:`models.refiner.S2D2Denoiser` takes them; ``step`` returns float32 logits ``[B, K, X, Y, Z]``
 on the backend's device.
+
+A backend may also offer ``final_labels(x_t, t, cond, first=...) -> (labels, confidence)`` (``[B, X, Y,
+Z]`` uint8 / int64 and float32, on the CPU): the argmax and the maximum of ``softmax(step(...))``, the
+sampler's last step at temperature 1, computed without materialising the probabilities. The pipeline
+uses it for a one-view request (no TTA) at temperature 1 that asks for no probabilities.
 """
 
 from __future__ import annotations

@@ -480,6 +480,23 @@ def float32_contiguous(x: torch.Tensor) -> torch.Tensor:
     return x.to(torch.float32, memory_format=torch.contiguous_format)
 
 
+def softmax_labels(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(labels, confidence)`` of ``softmax(logits, dim=1)`` in one pass over ``logits``
+    ``[B, K, X, Y, Z]`` (any layout; K < 256): ``labels`` ``[B, X, Y, Z]`` uint8, the first class of
+    largest logit, and ``confidence`` ``[B, X, Y, Z]`` float32, the largest probability
+    ``1 / sum_k exp(l_k - max_k l_k)``. The same as ``probs.argmax(dim=1)`` and ``probs.amax(dim=1)`` of
+    the probabilities, except where ``exp`` rounds two different logits to one probability (the
+    probabilities then tie and their argmax takes the first; this takes the larger logit). A voxel
+    holding NaN gets label K: the caller falls back (:meth:`FastS2D2Denoiser.final_labels`)."""
+    x = logits.float()
+    k = x.shape[1]
+    top = x.amax(dim=1, keepdim=True)
+    total = torch.exp(x - top).sum(dim=1)
+    index = torch.arange(k, dtype=torch.int32, device=x.device).view(1, k, *([1] * (x.ndim - 2)))
+    labels = torch.where(x == top, index, k).amin(dim=1).to(torch.uint8)
+    return labels, 1.0 / total
+
+
 _COMPILED: dict[str, object] = {}
 
 
@@ -699,12 +716,16 @@ class FastS2D2Denoiser(nn.Module):
     def up(self, i: int, x: torch.Tensor) -> torch.Tensor:
         return getattr(self.net, f"up{i}")(x)
 
-    def head(self, h: torch.Tensor) -> torch.Tensor:
+    def head_logits(self, h: torch.Tensor) -> torch.Tensor:
+        """The output head as it computes: logits in the compute dtype, channels-last."""
         norm, _, conv = self.net.out_conv
-        h = self._norm_silu(h, norm.weight, norm.bias, norm.num_groups, norm.eps)  # act is SiLU
+        return conv(self._norm_silu(h, norm.weight, norm.bias, norm.num_groups, norm.eps))  # act is SiLU
+
+    def head(self, h: torch.Tensor) -> torch.Tensor:
+        logits = self.head_logits(h)
         if self.compile_tails:  # inductor's tiled transpose: about half the time of the eager copy
-            return _compiled(float32_contiguous)(conv(h))
-        return conv(h).to(torch.float32, memory_format=torch.contiguous_format)  # one copy
+            return _compiled(float32_contiguous)(logits)
+        return logits.to(torch.float32, memory_format=torch.contiguous_format)  # one copy
 
     # -- the denoiser --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -714,6 +735,25 @@ class FastS2D2Denoiser(nn.Module):
         (the caller knows; the first correction step)."""
         check_step_inputs(x_t, t, tuple(cond.x_src.shape))
         return unet_step(self, x_t, t, cond, first)
+
+    @torch.no_grad()
+    def final_labels(
+        self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning, first: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The last correction step taken to its answer: ``(labels, confidence)`` ``[B, X, Y, Z]`` (uint8,
+        float32) of ``softmax(step(x_t, t, cond, first))`` (the sampler's last step at temperature 1:
+        x <- x̂_0), without the logits' contiguous copy, the softmax and the argmax as separate passes over
+        the K x X x Y x Z grid: one pass over the head's channels-last output (:func:`softmax_labels`,
+        compiled with ``compile_tails``). A grid holding NaN takes ``softmax`` and ``argmax`` as the
+        pipeline would (NaN counts as the maximum)."""
+        check_step_inputs(x_t, t, tuple(cond.x_src.shape))
+        logits = unet_step(self, x_t, t, cond, first, head=self.head_logits)
+        k = logits.shape[1]
+        labels, confidence = (_compiled(softmax_labels) if self.compile_tails else softmax_labels)(logits)
+        if k >= 256 or bool((labels == k).any()):
+            probs = torch.softmax(logits.float(), dim=1)
+            return probs.argmax(dim=1), probs.amax(dim=1)
+        return labels, confidence
 
     @torch.no_grad()
     def forward(self, x_t, t, x_src, bev, lidar) -> torch.Tensor:

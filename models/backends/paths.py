@@ -148,6 +148,14 @@ class FastBackend(StepBackend):
         with torch.inference_mode():
             return self.fast.step(x_t.to(self.device), t.to(self.device), cond, first)
 
+    def final_labels(self, x_t, t, cond, first: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """The last step to ``(labels, confidence)`` in one pass (:meth:`FastS2D2Denoiser.final_labels`),
+        on the CPU; the pipeline calls it for a one-view request at temperature 1 that wants no
+        probabilities (see ``models.backends.base``)."""
+        with torch.inference_mode():
+            labels, confidence = self.fast.final_labels(x_t.to(self.device), t.to(self.device), cond, first)
+        return labels.cpu(), confidence.cpu()
+
     def __repr__(self) -> str:
         return f"FastBackend(name={self.name!r}, dtype={self.fast.compute_dtype}, device={str(self.device)!r})"
 

@@ -38,18 +38,60 @@ log = logging.getLogger(__name__)
 
 AUTO = "auto"
 REFERENCE = "eager"
+NO_LABEL = 255  # first_max_labels of a voxel holding NaN
+
+
+def first_max_labels(logits: torch.Tensor) -> torch.Tensor:
+    """``logits`` ``[B, K, ...]`` (any layout, K < 255) -> ``[B, ...]`` uint8: the first class of largest
+    logit (``argmax(dim=1)``), as one reduction that vectorises across voxels; a voxel holding NaN gets
+    :data:`NO_LABEL` (the caller falls back to ``argmax``, where NaN counts as the maximum)."""
+    k = logits.shape[1]
+    top = logits.amax(dim=1, keepdim=True)
+    index = torch.arange(k, dtype=torch.int32, device=logits.device).view(1, k, *([1] * (logits.ndim - 2)))
+    return torch.where(logits == top, index, NO_LABEL).amin(dim=1).to(torch.uint8)
+
+
+class _Labels(nn.Module):
+    """``module``'s labels: :func:`first_max_labels` of its logits (compiled as one graph with it)."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor:
+        logits = self.module(occupancy, scans)
+        return first_max_labels(logits) if logits.shape[1] < NO_LABEL else logits.argmax(dim=1)
 
 
 class BaseRunner:
     """A base on one execution path: ``runner(occupancy, scans=None) -> float32 logits``; every other
-    attribute (``needs_scan``, ``config``, ...) is the module's."""
+    attribute (``needs_scan``, ``config``, ...) is the module's. ``labels_call`` (optional, a path that
+    compiles): the path's labels straight from its graph (:meth:`labels`)."""
 
-    def __init__(self, module: nn.Module, path: str, call: Callable[..., torch.Tensor] | None = None):
+    def __init__(
+        self,
+        module: nn.Module,
+        path: str,
+        call: Callable[..., torch.Tensor] | None = None,
+        labels_call: Callable[..., torch.Tensor] | None = None,
+    ):
         self.module, self.path = module, path
         self._call = module if call is None else call
+        self._labels_call = labels_call
 
     def __call__(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor:
         return self._call(occupancy, scans).float()
+
+    def labels(self, occupancy: torch.Tensor, scans=None) -> torch.Tensor | None:
+        """``[B, X, Y, Z]`` uint8 = ``argmax`` of the logits over classes, computed inside the path's
+        compiled graph (one pass over the logits instead of their own argmax); None where the path has no
+        such graph or the logits hold NaN (the caller then takes the logits)."""
+        if self._labels_call is None:
+            return None
+        labels = self._labels_call(occupancy, scans)
+        if labels.dtype == torch.uint8 and bool((labels == NO_LABEL).any()):
+            return None
+        return labels
 
     def eval(self) -> "BaseRunner":
         self.module.eval()
@@ -69,6 +111,8 @@ class BasePath:
     description: str
     compiles: bool = False
     applies: Callable[[nn.Module], bool] = lambda module: True
+    labels: Callable[[nn.Module], Callable[..., torch.Tensor]] | None = None  # its graph with the argmax
+    bf16: bool = False  # computes in bfloat16: ``auto`` takes it only where the CPU has native bfloat16
 
 
 def _autocast_bf16(call):
@@ -93,6 +137,11 @@ def _compile_freeze(module: nn.Module):
             return compiled(occupancy, scans)
 
     return run
+
+
+def _compile_freeze_labels(module: nn.Module):
+    """The frozen graph of ``module`` with its argmax (:class:`_Labels`), compiled on first use."""
+    return _compile_freeze(_Labels(module))
 
 
 def _channels_last(module: nn.Module):
@@ -120,10 +169,12 @@ BASE_PATHS.register(
         _compile_freeze,
         "float32 torch.compile with inductor freezing (BatchNorm folded, prepacked oneDNN convs)",
         compiles=True,
+        labels=_compile_freeze_labels,
     ),
 )
 BASE_PATHS.register(
-    "bf16_autocast", BasePath("bf16_autocast", lambda m: _autocast_bf16(m), "CPU autocast to bfloat16, float32 logits")
+    "bf16_autocast",
+    BasePath("bf16_autocast", lambda m: _autocast_bf16(m), "CPU autocast to bfloat16, float32 logits", bf16=True),
 )
 BASE_PATHS.register(
     "compile_bf16",
@@ -132,6 +183,7 @@ BASE_PATHS.register(
         lambda m: _autocast_bf16(torch.compile(m, dynamic=False)),
         "torch.compile under CPU bfloat16 autocast",
         compiles=True,
+        bf16=True,
     ),
 )
 
@@ -152,13 +204,26 @@ def build_base_runner(name: str, module: nn.Module, device: str = "cpu") -> Base
         raise ValueError(f"base execution path {name!r} is a CPU path; on {device} bases run eager")
     module = module.eval()
     call = path.build(module)
-    return BaseRunner(module, name, None if call is module else call)
+    return BaseRunner(module, name, None if call is module else call, path.labels(module) if path.labels else None)
 
 
-def select_base_path(gate: dict | None, available: list[str]) -> str:
+def select_base_path(gate: dict | None, available: list[str], native_bf16: bool | None = None) -> str:
     """``auto``: the fastest path the gate record (``{path: result}`` for these weights) measured and
-    passed, among ``available``; ``eager`` without a record."""
-    passed = {name: r for name, r in (gate or {}).items() if r.get("passed") and name in available and r.get("seconds")}
+    passed, among ``available``; ``eager`` without a record. A bfloat16 path only where this CPU computes
+    bfloat16 natively (``native_bf16``, default :func:`models.backends.paths.native_bf16`): emulated, it
+    is many times slower than float32, whatever its record measured on another machine."""
+    if native_bf16 is None:
+        from models.backends.paths import native_bf16 as detect
+
+        native_bf16 = detect()[0]
+    passed = {
+        name: r
+        for name, r in (gate or {}).items()
+        if r.get("passed")
+        and name in available
+        and r.get("seconds")
+        and (native_bf16 or not (name in BASE_PATHS and BASE_PATHS.get(name).bf16))
+    }
     if not passed:
         return REFERENCE
     return min(passed, key=lambda name: passed[name]["seconds"])

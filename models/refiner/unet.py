@@ -88,12 +88,15 @@ class UNetPieces(Protocol):
     def head(self, h: torch.Tensor) -> torch.Tensor: ...
 
 
-def unet_step(pieces: UNetPieces, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False) -> torch.Tensor:
+def unet_step(
+    pieces: UNetPieces, x_t: torch.Tensor, t: torch.Tensor, cond: Any, first: bool = False, head=None
+) -> torch.Tensor:
     """The denoiser's forward, written once: embed the state, ``num_levels`` encoder blocks each
     followed by a stride-2 down-sampling, the bottleneck blocks, and ``num_levels`` decoder blocks each
     after an up-sampling and the concatenated skip, then the output head. Block names (``enc{i}``,
     ``mid{j}``, ``dec{i}``) are the state_dict's; a block's ``level`` is its resolution (``num_levels``
-    for the bottleneck)."""
+    for the bottleneck). ``head``: another output head in place of ``pieces.head`` (a caller that wants
+    the head's output in another form)."""
     cfg = pieces.config
     levels = cfg.num_levels
     temb = pieces.time(t)
@@ -109,7 +112,7 @@ def unet_step(pieces: UNetPieces, x_t: torch.Tensor, t: torch.Tensor, cond: Any,
         h = pieces.up(i, h)
         h = torch.cat([h, skips[i]], dim=1)
         h = pieces.block(f"dec{i}", i, h, temb, cond)
-    return pieces.head(h)
+    return (pieces.head if head is None else head)(h)
 
 
 def check_step_inputs(x_t: torch.Tensor, t: torch.Tensor, shape: tuple[int, ...]) -> None:

@@ -13,7 +13,16 @@ import torch
 
 from models.bases import get_base
 from models.bases.gate import BaseGateScene, load_base_gate, run_base_gate, save_base_gate, weights_sha256_of
-from models.bases.paths import build_base_runner, paths_for, resolve_base_path, select_base_path
+from models.bases.paths import (
+    NO_LABEL,
+    BaseRunner,
+    _Labels,
+    build_base_runner,
+    first_max_labels,
+    paths_for,
+    resolve_base_path,
+    select_base_path,
+)
 from support_service import BASE_NAME, SMALL_GRID, build_tiny_repository
 
 GRID = (32, 32, 32)  # LMSCNet: Z is its channel count, every size divisible by 8
@@ -74,8 +83,41 @@ def test_the_frozen_compiled_base_computes_eagers_function_called_in_inference_m
     torch.testing.assert_close(out, reference, rtol=1e-4, atol=1e-4)
     assert torch.equal(out, again)
     assert float((labels == reference.argmax(dim=1)).float().mean()) >= 0.999
+    # its labels graph (the argmax inside the compiled graph), as the pipeline calls it
+    with torch.inference_mode():
+        graph_labels = runner.labels(occupancy)
+    assert graph_labels.dtype == torch.uint8 and graph_labels.shape == labels.shape
+    assert float((graph_labels.to(torch.int64) == reference.argmax(dim=1)).float().mean()) >= 0.999
     for k, v in lmscnet.state_dict().items():
         assert torch.equal(v, before[k]), k
+
+
+class FixedLogits(torch.nn.Module):
+    needs_scan = False
+
+    def __init__(self, logits: torch.Tensor):
+        super().__init__()
+        self.logits = logits
+
+    def forward(self, occupancy, scans=None):
+        return self.logits
+
+
+def test_labels_in_the_graph_are_the_first_maximal_class_and_nan_falls_back():
+    g = torch.Generator().manual_seed(0)
+    tied = torch.randint(0, 3, (2, 20, 4, 5, 6), generator=g).float()  # ties almost everywhere
+    for logits in (tied, tied.to(memory_format=torch.channels_last_3d), torch.randn(1, 20, 3, 3, 3, generator=g)):
+        labels = first_max_labels(logits)
+        assert labels.dtype == torch.uint8 and torch.equal(labels.to(torch.int64), logits.argmax(dim=1))
+    runner = BaseRunner(FixedLogits(tied), "test", labels_call=_Labels(FixedLogits(tied)))
+    assert torch.equal(runner.labels(torch.zeros(1)).to(torch.int64), tied.argmax(dim=1))
+    with_nan = tied.clone()
+    with_nan[1, 7, 0, 0, 0] = float("nan")
+    assert int(first_max_labels(with_nan)[1, 0, 0, 0]) == NO_LABEL
+    assert BaseRunner(FixedLogits(with_nan), "test", labels_call=_Labels(FixedLogits(with_nan))).labels(None) is None
+    assert BaseRunner(FixedLogits(tied), "eager").labels(None) is None  # no graph: the pipeline takes the logits
+    many = torch.randn(1, 300, 2, 2, 2, generator=g)
+    assert torch.equal(_Labels(FixedLogits(many))(None), many.argmax(dim=1))  # classes beyond uint8
 
 
 def test_auto_takes_the_fastest_passed_path_of_the_record_and_eager_without_one(lmscnet):
@@ -94,6 +136,10 @@ def test_auto_takes_the_fastest_passed_path_of_the_record_and_eager_without_one(
     assert resolve_base_path("auto", lmscnet, record, device="cuda") == "eager"
     with pytest.raises(ValueError, match="unknown base execution path 'fastest'"):
         resolve_base_path("fastest", lmscnet, record)
+    # a bfloat16 path that passed and was fastest where it was gated: only on a CPU with native bfloat16
+    passed_bf16 = dict(record, compile_bf16={"passed": True, "seconds": 0.6})
+    assert select_base_path(passed_bf16, available, native_bf16=True) == "compile_bf16"
+    assert select_base_path(passed_bf16, available, native_bf16=False) == "compile"
 
 
 def test_the_gate_passes_eagers_function_and_fails_a_path_that_changes_labels(lmscnet, monkeypatch):

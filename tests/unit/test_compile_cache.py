@@ -107,7 +107,7 @@ def test_after_warm_up_a_real_looking_scene_compiles_nothing_new(clean_env, tmp_
     """The reformulation takes each level's LiDAR conditioning sparse or dense by its share of active
     sites, a compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
     finest level, dense once dilated at the coarser ones, unlike the warm-up's slab) compiles nothing
-    while it is answered."""
+    while it is answered, with one correction step (the default request) or two."""
     import torch._dynamo.utils
 
     from service.repository import ModelRepository
@@ -126,6 +126,7 @@ def test_after_warm_up_a_real_looking_scene_compiles_nothing_new(clean_env, tmp_
     labels = np.where(occupancy, rng.integers(1, 20, grid), 0).astype(np.uint8)
     for base in (repository.default_base, "client"):
         pipe = repository.pipeline(repository.default_refiner, base)
-        out = pipe(occupancy=occupancy, base_labels=labels if base == "client" else None, steps=2)
-        assert out.labels.shape == grid
+        for steps in (1, 2):  # the default request's one step (first and last at once), then two
+            out = pipe(occupancy=occupancy, base_labels=labels if base == "client" else None, steps=steps)
+            assert out.labels.shape == grid
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs

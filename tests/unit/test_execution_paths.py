@@ -22,6 +22,7 @@ from models.backends.fast_denoiser import (
     onehot_conv3,
     onehot_labels,
     onehot_table,
+    softmax_labels,
     sparse_lidar_levels,
     zprofile_avg_pool2,
     zprofile_conv3,
@@ -198,6 +199,55 @@ def test_fast_fp32_equals_eager_on_first_and_later_steps(small_model, small_inpu
         expected = small_model(x_t, t2, x_src, bev, lidar)
     torch.testing.assert_close(out2, expected, rtol=0, atol=1e-5 * float(expected.abs().max()))
     torch.testing.assert_close(fast(x_t, t2, x_src, bev, lidar), out2, rtol=0, atol=0)  # forward = prepare + step
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
+def test_softmax_labels_is_the_argmax_and_max_of_the_softmax(layout):
+    """One pass over the logits gives what the pipeline computed from the probabilities: the first
+    maximal class (ties included: integer logits tie almost everywhere) and the largest probability."""
+    g = torch.Generator().manual_seed(3)
+    for logits in (
+        torch.randn(2, 20, 6, 5, 4, generator=g) * 4,
+        torch.randint(0, 3, (2, 20, 6, 5, 4), generator=g).float(),
+    ):
+        logits = logits.to(memory_format=layout)
+        probs = torch.softmax(logits, dim=1)
+        labels, confidence = softmax_labels(logits)
+        assert labels.dtype == torch.uint8 and confidence.dtype == torch.float32
+        assert torch.equal(labels.to(torch.int64), probs.argmax(dim=1))
+        torch.testing.assert_close(confidence, probs.amax(dim=1), rtol=1e-6, atol=0)
+    logits[1, 4, 2, 3, 1] = float("nan")
+    labels, _ = softmax_labels(logits)
+    assert int(labels[1, 2, 3, 1]) == 20 and int((labels == 20).sum()) == 1  # K: the caller falls back
+
+
+@pytest.mark.parametrize("first", [True, False])
+def test_final_labels_is_the_argmax_and_max_of_the_last_steps_softmax(small_model, small_inputs, first, monkeypatch):
+    fast = FastS2D2Denoiser(small_model, torch.float32)
+    _, t, x_src, bev, lidar = small_inputs
+    cond = fast.prepare(x_src, bev, lidar)
+    x_t = x_src if first else _later_state(x_src)
+    probs = torch.softmax(fast.step(x_t, t, cond, first=first), dim=1)
+    labels, confidence = fast.final_labels(x_t, t, cond, first=first)
+    assert labels.shape == probs.shape[:1] + probs.shape[2:]
+    assert torch.equal(labels.to(torch.int64), probs.argmax(dim=1))
+    torch.testing.assert_close(confidence, probs.amax(dim=1), rtol=1e-6, atol=0)
+    # a head whose output holds NaN: the same answer as softmax then argmax (NaN counts as the maximum)
+    # elsewhere too
+    head = fast.head_logits
+
+    def nan_head(h):
+        out = head(h).clone()
+        out[0, 3, 1, 2, 3] = float("nan")
+        return out
+
+    monkeypatch.setattr(fast, "head_logits", nan_head)
+    labels, confidence = fast.final_labels(x_t, t, cond, first=first)
+    # softmax spreads the NaN over the voxel's classes and argmax takes the first NaN: class 0
+    assert int(labels[0, 1, 2, 3]) == 0 and bool(torch.isnan(confidence[0, 1, 2, 3]))
+    mask = torch.ones_like(labels, dtype=torch.bool)
+    mask[0, 1, 2, 3] = False
+    assert torch.equal(labels[mask], probs.argmax(dim=1)[mask])
 
 
 def test_two_requests_prepared_at_once_each_get_their_own_answer(small_model, small_inputs):

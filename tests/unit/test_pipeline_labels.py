@@ -122,3 +122,33 @@ def test_base_labels_are_the_first_maximal_class_of_the_base_logits():
     base = TiedLogitsBase()
     out = RefinementPipeline(RandomLogits(), base=base)(occupancy=occupancy, steps=1)
     assert np.array_equal(out.base_labels, base.logits.argmax(dim=1)[0].numpy())
+
+
+@pytest.mark.parametrize("steps", [1, 2])
+def test_the_one_pass_last_step_gives_the_labels_of_the_probabilities(steps, monkeypatch):
+    """A backend with ``final_labels`` (the fast paths) takes a one-view request's last step straight to
+    labels and confidence; they are those of the probabilities the other route returns."""
+    from models.backends.paths import build_backend
+    from models.refiner import S2D2Denoiser
+
+    torch.manual_seed(0)
+    backend = build_backend("fast", S2D2Denoiser("s2d2-small").eval(), "cpu")
+    pipe = RefinementPipeline(backend)
+    scenes = [small_scene(seed, GRID) for seed in (4, 5)]
+    with_probs = pipe.run_batch([PipelineRequest(o, l, steps=steps, return_probs=True) for o, l in scenes])
+    calls = []
+    real = backend.final_labels
+    monkeypatch.setattr(backend, "final_labels", lambda *a, **k: calls.append(1) or real(*a, **k))
+    outs = pipe.run_batch([PipelineRequest(o, l, steps=steps) for o, l in scenes])
+    assert calls == [1]  # one call for the batch, on its last step
+    for out, ref in zip(outs, with_probs):
+        probs = torch.from_numpy(ref.probs)[None]
+        assert out.probs is None and out.labels.dtype == np.uint8
+        assert np.array_equal(out.labels, probs.argmax(dim=1)[0].numpy())
+        assert out.confidence.dtype == np.float32
+        np.testing.assert_allclose(out.confidence, probs.amax(dim=1)[0].numpy(), rtol=1e-6, atol=0)
+        assert np.array_equal(out.bev, ref.bev) and np.array_equal(out.base_labels, ref.base_labels)
+    # TTA and a temperature other than 1 take the probabilities: no one-pass call
+    pipe.run_batch([PipelineRequest(*scenes[0], steps=steps, tta="d4")])
+    pipe.run_batch([PipelineRequest(*scenes[0], steps=steps, temperature=0.5)])
+    assert calls == [1]
