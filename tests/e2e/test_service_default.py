@@ -1,6 +1,7 @@
 """The main job as the README starts it: a real uvicorn process on the bundled models/zoo with every
 setting at its default, so the refiner runs on ``auto``: the fastest path its stored fidelity gate
-(models/configs/fidelity/<card name>.json) lets through, compiled at warm-up, and the base on the
+(gate.json beside its weights, else models/configs/fidelity/<card name>.json) lets through, compiled at
+warm-up, and the base on the
 fastest path its gate record (gate.json beside its weights) passed. On a real sweep the served
 labels agree with the eager float32 reference in this process at least as well as the gate demands
 (>= 99.9 %, the fidelity gate's threshold: docs/performance.md), and a later-step request (the second
@@ -46,8 +47,10 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
     described = httpx.get(f"{default_service.url}/v1/models", timeout=30).json()
     refiner = next(m for m in described["models"] if m["name"] == described["default_refiner"])
     path = refiner["execution_path"]
-    gate_file = GATE_DIR / f"{refiner['name']}.json"
-    gate = json.loads(gate_file.read_text())["paths"] if gate_file.is_file() else {}
+    from models.fidelity import load_gate_results
+
+    refiner_dir = BUNDLED_REPOSITORY / refiner["name"]
+    gate = load_gate_results(refiner["name"], GATE_DIR, model_dir=refiner_dir)  # where the service reads it
     # a gated path, or an exact float32 one (the only kind auto takes on a CPU that emulates bfloat16)
     assert path != "eager" and (is_exact(path) or gate[path]["passed"]), (path, gate.get(path))
     assert f"runs on execution path {path}" in default_service.log()
