@@ -435,7 +435,36 @@ def run_paired(
         "ratio_min": float(ratios.min()),
         "ratio_max": float(ratios.max()),
         "ratio_iqr": [float(np.percentile(ratios, 25)), float(np.percentile(ratios, 75))],
+        "client_machine": client_machine(),
         "rows": rows,
+    }
+
+
+CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")  # what decides the CPU paths' speed
+
+
+def client_machine() -> dict:
+    """The machine the bench ran on (the servers' too when they run beside it, as in
+    deploy/bench_vs_eager.sh): processor, core count and the CPU flags of :data:`CPU_FLAGS` it has."""
+    import platform
+
+    flags: set[str] = set()
+    model = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model is None:
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:  # not Linux: no model name or flags recorded
+        pass
+    return {
+        "processor": model or platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpu_flags": [flag for flag in CPU_FLAGS if flag in flags],
     }
 
 

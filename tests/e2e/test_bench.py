@@ -4,6 +4,7 @@ count equals the increase of the server's own counter on /metrics (read here, in
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -120,6 +121,13 @@ def test_paired_comparison_of_two_servers(small_service, start_service, tiny_rep
     assert report["ratio_median"] == pytest.approx(sorted(ratios)[1] / 2 + sorted(ratios)[2] / 2)
     assert (completed_requests(small_service.url), completed_requests(other.url)) == (before[0] + 4, before[1] + 4)
     assert {"base", "refiner", "decode", "encode"} <= set(report["candidate"]["stages_mean_s"])
+    machine = report["client_machine"]  # the machine the figures belong to
+    assert machine["cpu_count"] == os.cpu_count() and set(machine["cpu_flags"]) <= {
+        "avx2",
+        "avx512f",
+        "avx512_bf16",
+        "amx_bf16",
+    }
     assert "interleaved pairs" in proc.stdout and "refiner" in proc.stdout
     bad = subprocess.run(
         cmd[:-2] + ["--concurrency", "2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120
