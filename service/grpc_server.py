@@ -416,14 +416,31 @@ async def _value(value):
     return value
 
 
+class _CheckedHealthServicer(health_aio.HealthServicer):
+    """grpc's health servicer whose ``Check`` first brings the status up to date (``refresh``), so a
+    check right after readiness changed agrees with ``/v2/health/ready``; ``Watch`` streams follow the
+    status as :class:`ReadinessHealth` polls it."""
+
+    def __init__(self, refresh):
+        super().__init__()
+        self._refresh = refresh
+
+    async def Check(self, request, context):  # noqa: N802 - the generated method name
+        await self._refresh()
+        return await super().Check(request, context)
+
+
 class ReadinessHealth:
     """The standard ``grpc.health.v1.Health`` service: SERVING for the server ('') and the
-    inference service once the models are warm, NOT_SERVING while loading or draining."""
+    inference service once the models are warm, NOT_SERVING while loading or draining. ``Check``
+    answers the readiness at the moment of the call; watchers get each change within
+    ``HEALTH_POLL_S``."""
 
     def __init__(self, state: ServiceState):
         self.state = state
-        self.servicer = health_aio.HealthServicer()
+        self.servicer = _CheckedHealthServicer(self.refresh)
         self._task: asyncio.Task | None = None
+        self._current: bool | None = None
 
     def serving(self) -> bool:
         return health._ready(self.state).status_code == 200
@@ -432,14 +449,18 @@ class ReadinessHealth:
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
         for service in ("", SERVICE_NAME):
             await self.servicer.set(service, status)
+        self._current = serving
+
+    async def refresh(self) -> None:
+        """Publish the readiness if it changed since the last publication (not after shutdown began:
+        the servicer then answers NOT_SERVING for good)."""
+        serving = self.serving()
+        if serving != self._current:
+            await self._publish(serving)
 
     async def _follow(self) -> None:
-        current = None
         while True:
-            serving = self.serving()
-            if serving != current:
-                await self._publish(serving)
-                current = serving
+            await self.refresh()
             await asyncio.sleep(HEALTH_POLL_S)
 
     async def start(self) -> None:
