@@ -23,7 +23,19 @@ pytestmark = pytest.mark.slow
 
 DRAIN_S = 5.0
 IN_FLIGHT = 6
-STEPS = 8  # about 1.5-2.7 s a request on the shared 2-core CPU: 6 of them are 2-3x the drain timeout
+STEPS = 8  # at least; about 1.5-2.7 s a request on a busy 2-core CPU, 0.75 s on a fast idle one
+
+
+def calibrated_steps(url: str, body: bytes) -> tuple[int, float]:
+    """Steps for a request of about a third of the drain timeout on this machine (at least STEPS), so
+    the running request ends inside the drain and IN_FLIGHT of them outlast it; and the seconds one
+    such request took (that request also gives the drain its service time estimate for the key)."""
+    start = time.monotonic()
+    assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
+    steps = min(100, max(STEPS, round(STEPS * (DRAIN_S / 3) / (time.monotonic() - start))))
+    start = time.monotonic()
+    assert httpx.post(url, content=body, params={"steps": steps}, timeout=120).status_code == 200
+    return steps, time.monotonic() - start
 
 
 @pytest.fixture(scope="module")
@@ -43,14 +55,12 @@ def test_sigterm_drains_within_the_timeout_and_exits_0(start_service, tiny_repos
         request_deadline_s=120,
     )
     url = f"{service.url}/v1/complete"
-    calibrate = time.monotonic()  # one request measures the service time of this key (the drain plans with it)
-    assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
-    one_s = time.monotonic() - calibrate
+    steps, one_s = calibrated_steps(url, body)  # the drain plans with the service time of this key
     answers: list[httpx.Response] = []
     lock = threading.Lock()
 
     def one() -> None:
-        response = httpx.post(url, content=body, params={"steps": STEPS}, timeout=120)
+        response = httpx.post(url, content=body, params={"steps": steps}, timeout=120)
         with lock:
             answers.append(response)
 
@@ -86,7 +96,8 @@ def test_sigterm_drains_within_the_timeout_and_exits_0(start_service, tiny_repos
     assert "Traceback" not in log and 'HTTP/1.1" 500' not in log and "Cancel" not in log, log[-3000:]
     assert log.index("draining for up to 5.0 s") < log.index("Shutting down")  # the drain ran before uvicorn's
     # the 200s left after SIGTERM: the drain answered them
-    assert log.count('"POST /v1/complete?steps=8 HTTP/1.1" 200') == 1 + statuses.count(200)
+    calibration = 1 + (steps == STEPS)  # the calibrating requests of this many steps
+    assert log.count(f'"POST /v1/complete?steps={steps} HTTP/1.1" 200') == calibration + statuses.count(200)
 
 
 def test_uvicorn_graceful_timeout_exceeds_the_drain_timeout():

@@ -38,7 +38,7 @@ class HoldAfterPrepare:
         self.first: int | None = None
         self.other_done = threading.Event()
         self.held = False
-        prepare, step = FastS2D2Denoiser.prepare, FastS2D2Denoiser.step
+        prepare = FastS2D2Denoiser.prepare
 
         def hooked_prepare(module, *args):
             cond = prepare(module, *args)
@@ -50,14 +50,19 @@ class HoldAfterPrepare:
                 self.held = self.other_done.wait(timeout=60)
             return cond
 
-        def hooked_step(module, *args, **kwargs):
-            out = step(module, *args, **kwargs)
-            if self.first is not None and threading.get_ident() != self.first:
-                self.other_done.set()
-            return out
+        def hooked(step):
+            def hooked_step(module, *args, **kwargs):
+                out = step(module, *args, **kwargs)
+                if self.first is not None and threading.get_ident() != self.first:
+                    self.other_done.set()
+                return out
+
+            return hooked_step
 
         monkeypatch.setattr(FastS2D2Denoiser, "prepare", hooked_prepare)
-        monkeypatch.setattr(FastS2D2Denoiser, "step", hooked_step)
+        # a step is either kind: ``step`` (logits) or ``final_labels`` (a last step straight to labels)
+        for name in ("step", "final_labels"):
+            monkeypatch.setattr(FastS2D2Denoiser, name, hooked(getattr(FastS2D2Denoiser, name)))
 
 
 class OldCaching:
@@ -65,18 +70,22 @@ class OldCaching:
     on the module and each step read it back from there (another thread can replace it in between)."""
 
     def __init__(self, monkeypatch):
-        prepare, step = FastS2D2Denoiser.prepare, FastS2D2Denoiser.step
+        prepare = FastS2D2Denoiser.prepare
 
         def old_prepare(module, *args):
             module.__dict__["_old_cond"] = prepare(module, *args)
             return None
 
-        def old_step(module, x_t, t, cond, first=False):
-            held = module.__dict__["_old_cond"]
-            return step(module, held.x_src if first else x_t, t, held, first)
+        def old(step):
+            def old_step(module, x_t, t, cond, first=False):
+                held = module.__dict__["_old_cond"]
+                return step(module, held.x_src if first else x_t, t, held, first)
+
+            return old_step
 
         monkeypatch.setattr(FastS2D2Denoiser, "prepare", old_prepare)
-        monkeypatch.setattr(FastS2D2Denoiser, "step", old_step)
+        for name in ("step", "final_labels"):
+            monkeypatch.setattr(FastS2D2Denoiser, name, old(getattr(FastS2D2Denoiser, name)))
 
 
 def _refine(tmp, model_dir, workers: int, name: str) -> dict[str, bytes]:
