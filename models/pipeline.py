@@ -63,6 +63,20 @@ class PipelineOutput:
     timings: dict = field(default_factory=dict)
 
 
+NO_LABEL = 255  # first_max_labels of a voxel holding NaN (by default)
+
+
+def first_max_labels(logits: torch.Tensor, top: torch.Tensor | None = None, missing: int = NO_LABEL) -> torch.Tensor:
+    """``logits`` ``[B, K, ...]`` (any layout, K < 255) -> ``[B, ...]`` uint8: the first class of largest
+    logit (``argmax(dim=1)``), as one reduction that vectorises across voxels (inside a compiled graph
+    too); ``top`` = ``logits.amax(dim=1, keepdim=True)`` when the caller has it. A voxel holding NaN
+    gets ``missing`` (the caller falls back to ``argmax``, where NaN counts as the maximum)."""
+    k = logits.shape[1]
+    top = logits.amax(dim=1, keepdim=True) if top is None else top
+    index = torch.arange(k, dtype=torch.int32, device=logits.device).view(1, k, *([1] * (logits.ndim - 2)))
+    return torch.where(logits == top, index, missing).amin(dim=1).to(torch.uint8)
+
+
 def labels_and_confidence(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``probs`` ``[B, K, X, Y, Z]`` float -> (``labels`` ``[B, X, Y, Z]`` uint8 when K <= 256 (else int64),
     ``confidence`` ``[B, X, Y, Z]`` same float dtype), equal to ``probs.argmax(dim=1)`` (the first maximal
@@ -298,18 +312,15 @@ class RefinementPipeline:
             scans = [reqs[i].scan for i in need] if getattr(self.base, "needs_scan", False) else None
             labels_of = getattr(self.base, "labels", None)  # a compiled base path: its argmax in its graph
             predicted = labels_of(occ, scans) if callable(labels_of) else None
-            if predicted is not None:
-                for j, i in enumerate(need):
-                    labels[i] = predicted[j].to(torch.int64)
-                return torch.stack(labels)
-            with torch.inference_mode():
-                logits = self.base(occ, scans)
-            if logits.device.type == "cpu":  # the strided argmax is slow on CPU; the same labels, cheaper
-                predicted = labels_and_confidence(logits)[0].to(torch.int64)
-            else:
-                predicted = logits.argmax(dim=1).cpu()
+            if predicted is None:
+                with torch.inference_mode():
+                    logits = self.base(occ, scans)
+                if logits.device.type == "cpu":  # the strided argmax is slow on CPU; the same labels, cheaper
+                    predicted = labels_and_confidence(logits)[0]
+                else:
+                    predicted = logits.argmax(dim=1).cpu()
             for j, i in enumerate(need):
-                labels[i] = predicted[j]
+                labels[i] = predicted[j].to(torch.int64)
         return torch.stack(labels)
 
     def _sample(self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base", final=None):
@@ -358,18 +369,16 @@ class RefinementPipeline:
         else:
             lidar = torch.stack([r.occupancy for r in reqs]).unsqueeze(1).to(torch.float32)
 
-            def run_view(view: View) -> torch.Tensor:
+            def run_view(view: View, final=None):
                 start_v = time.perf_counter()
-                probs_v = self._sample(view, steps, temperature, step_times, bev_mode)
+                out = self._sample(view, steps, temperature, step_times, bev_mode, final)
                 timings["refiner"] += time.perf_counter() - start_v
-                return probs_v.cpu()
+                return out if final is not None else out.cpu()
 
             final = getattr(self.refiner, "final_labels", None)
             if final is not None and tta == "none" and temperature == 1.0 and not any(r.return_probs for r in reqs):
-                view = make_view(0, base_labels, lidar, timings)  # the identity: the request's own frame
-                start_v = time.perf_counter()
-                labels, confidence = self._sample(view, steps, temperature, step_times, bev_mode, final)
-                timings["refiner"] += time.perf_counter() - start_v
+                # the identity view (the request's own frame), its last step straight to labels
+                labels, confidence = run_view(make_view(0, base_labels, lidar, timings), final)
             else:
                 probs = fuse_views(run_view, base_labels, lidar, tta, timings)
                 labels, confidence = labels_and_confidence(probs)

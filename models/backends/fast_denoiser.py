@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.pipeline import first_max_labels
 from models.refiner.lidar_encoder import (
     SparseLiDAREncoder,
     downsample_mask,
@@ -489,12 +490,9 @@ def softmax_labels(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     probabilities then tie and their argmax takes the first; this takes the larger logit). A voxel
     holding NaN gets label K: the caller falls back (:meth:`FastS2D2Denoiser.final_labels`)."""
     x = logits.float()
-    k = x.shape[1]
     top = x.amax(dim=1, keepdim=True)
     total = torch.exp(x - top).sum(dim=1)
-    index = torch.arange(k, dtype=torch.int32, device=x.device).view(1, k, *([1] * (x.ndim - 2)))
-    labels = torch.where(x == top, index, k).amin(dim=1).to(torch.uint8)
-    return labels, 1.0 / total
+    return first_max_labels(x, top, missing=x.shape[1]), 1.0 / total
 
 
 _COMPILED: dict[str, object] = {}

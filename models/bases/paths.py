@@ -32,23 +32,13 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from models.pipeline import NO_LABEL, first_max_labels
 from models.registry import Registry
 
 log = logging.getLogger(__name__)
 
 AUTO = "auto"
 REFERENCE = "eager"
-NO_LABEL = 255  # first_max_labels of a voxel holding NaN
-
-
-def first_max_labels(logits: torch.Tensor) -> torch.Tensor:
-    """``logits`` ``[B, K, ...]`` (any layout, K < 255) -> ``[B, ...]`` uint8: the first class of largest
-    logit (``argmax(dim=1)``), as one reduction that vectorises across voxels; a voxel holding NaN gets
-    :data:`NO_LABEL` (the caller falls back to ``argmax``, where NaN counts as the maximum)."""
-    k = logits.shape[1]
-    top = logits.amax(dim=1, keepdim=True)
-    index = torch.arange(k, dtype=torch.int32, device=logits.device).view(1, k, *([1] * (logits.ndim - 2)))
-    return torch.where(logits == top, index, NO_LABEL).amin(dim=1).to(torch.uint8)
 
 
 class _Labels(nn.Module):
