@@ -7,7 +7,6 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
-import re
 import secrets
 import time
 from typing import Annotated, Any
@@ -27,16 +26,12 @@ from service.errors import (
     UnsupportedMediaType,
 )
 from service.inference import ServiceState
+from service.routes.json_text import JSONTooDeep, parse_json
 
 MAX_JSON_DEPTH = 64
 """The deepest JSON nesting (objects and arrays) a request body may hold; deeper is 400. Python's
 parser recurses per level (a body nested 50,000 deep would raise RecursionError), and no valid
 request needs more than a handful of levels (OIP ``data`` of a ``[B, X, Y, Z]`` tensor: 6)."""
-_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
-_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
-_DEPTH_STEP = np.zeros(256, dtype=np.int8)
-_DEPTH_STEP[[ord("["), ord("{")]] = 1
-_DEPTH_STEP[[ord("]"), ord("}")]] = -1
 
 
 def get_state(request: Request) -> ServiceState:
@@ -179,8 +174,8 @@ async def read_body(request: Request, state: ServiceState) -> tuple[bytes, float
             chunks.append(chunk)
     except ClientDisconnect:  # closed mid-body: a client event (499), not a server error
         raise ClientGone(f"the client disconnected after {size:,} bytes of the body") from None
-    body = decode_content(
-        b"".join(chunks), request.headers.get("content-encoding"), state.settings.max_decompressed_bytes
+    body = await off_loop(  # a 24 MiB zstd body decodes in a worker thread, not on the event loop
+        decode_content, b"".join(chunks), request.headers.get("content-encoding"), state.settings.max_decompressed_bytes
     )
     return body, time.monotonic() - started
 
@@ -282,23 +277,13 @@ async def json_response(content: Any, headers: dict[str, str] | None = None) -> 
     return Response(await off_loop(json_bytes, content), media_type="application/json", headers=headers)
 
 
-def json_depth(body: bytes) -> int:
-    """The deepest nesting of objects and arrays in ``body`` (brackets inside strings do not count),
-    found without parsing: strings are cut out, the remaining brackets summed (+1 open, -1 close)."""
-    brackets = _JSON_STRING.sub(b"", body).translate(None, _NOT_BRACKETS)
-    if not brackets:
-        return 0
-    return int(np.cumsum(_DEPTH_STEP[np.frombuffer(brackets, dtype=np.uint8)], dtype=np.int64).max())
-
-
 def parse_json_object(body: bytes, what: str) -> dict[str, Any]:
     """A JSON object from ``body``; 400 naming the problem otherwise (malformed, not UTF-8, nested
     deeper than :data:`MAX_JSON_DEPTH`, an integer of more digits than Python converts)."""
-    depth = json_depth(body)
-    if depth > MAX_JSON_DEPTH:
-        raise BadInput(f"{what}: JSON nested too deep: {depth} levels of objects or arrays, at most {MAX_JSON_DEPTH}")
-    try:
-        data = json.loads(body)
+    try:  # json.loads in pieces: a worker thread running it keeps the GIL for no more than a few ms
+        data = parse_json(body, MAX_JSON_DEPTH)
+    except JSONTooDeep as exc:
+        raise BadInput(f"{what}: {exc}") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, int digit limit
         raise BadInput(f"{what}: malformed JSON ({exc})") from None
     if not isinstance(data, dict):

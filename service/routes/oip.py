@@ -457,6 +457,13 @@ def _encode_outputs(results: list[InferenceResult], prepared) -> tuple[list[dict
     return out_specs, chunks
 
 
+def _decode_infer(request: Request, state, body: bytes, name: str) -> tuple[dict, PreparedInference]:
+    """Worker-thread side of :func:`infer`: the request's JSON header and its prepared inference."""
+    header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
+    prepared = prepare_inference(state, header, binary, name, on_model=lambda model: label_model(request, model))
+    return header, prepared
+
+
 @router.post(
     "/models/{name}/infer",
     summary="Inference (JSON tensors or the binary tensor extension)",
@@ -481,8 +488,7 @@ async def infer(name: str, request: Request, state: State, version: str | None =
     started = time.monotonic()
     _check_model(state, name, version)
     body, _ = await read_body(request, state)
-    header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
-    prepared = prepare_inference(state, header, binary, name, on_model=lambda model: label_model(request, model))
+    header, prepared = await off_loop(_decode_infer, request, state, body, name)  # parsing holds no event loop
     decode_s = time.monotonic() - started
     results = await run_prepared(state, prepared, decode_s, request.is_disconnected)
 

@@ -140,7 +140,20 @@ async def _complete(
     request: Request, state, body: bytes, started: float, query: dict, binary_kind: str | None, binary_dtype: str | None
 ) -> tuple:
     """Decode, run and return (result, output names, encoding, is_json). The decode stage runs from
-    ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher."""
+    ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher;
+    it runs in a worker thread (:func:`off_loop`), so no body holds the event loop while it is parsed."""
+    key, decoded, outputs, encoding, is_json = await off_loop(
+        _decode_complete, request, state, body, query, binary_kind, binary_dtype
+    )
+    decode_s = time.monotonic() - started
+    result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
+    return result, outputs, encoding, is_json
+
+
+def _decode_complete(
+    request: Request, state, body: bytes, query: dict, binary_kind: str | None, binary_dtype: str | None
+) -> tuple:
+    """Worker-thread side of :func:`_complete`: (batch key, decoded input, output names, encoding, is_json)."""
     is_json = media_type(request) == "application/json"
     if is_json:
         req = _validate(CompleteJSONRequest, parse_json_object(body, "/v1/complete"))
@@ -171,9 +184,7 @@ async def _complete(
         decoded = codecs.decode_binary_input(
             body, grid, binary_kind or "occupancy", binary_dtype, state.settings.max_scan_points
         )
-    decode_s = time.monotonic() - started
-    result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
-    return result, outputs, encoding, is_json
+    return key, decoded, outputs, encoding, is_json
 
 
 @router.post(
@@ -293,6 +304,23 @@ async def list_models(state: State) -> dict:
     }
 
 
+def _decode_evaluate(request: Request, state, body: bytes) -> tuple:
+    """Worker-thread side of :func:`evaluate`: (batch key, decoded input, target raw ids, invalid mask)."""
+    req = _validate(EvaluateRequest, parse_json_object(body, "/v1/evaluate"))
+    grid = state.grid
+    target_bytes = codecs.b64decode(req.target, "target")
+    expected = grid.num_voxels * 2
+    if len(target_bytes) != expected:
+        raise BadInput(f"target: expected {expected:,} bytes of uint16 raw ids, got {len(target_bytes):,}")
+    target = np.frombuffer(target_bytes, dtype="<u2").reshape(grid.shape)
+    invalid = None
+    if req.invalid is not None:
+        invalid = codecs.decode_occupancy(codecs.b64decode(req.invalid, "invalid"), grid, "packed")
+    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None, req.bev)
+    label_model(request, key.refiner)
+    return key, _decode_json_inputs(req, grid, state.settings.max_scan_points), target, invalid
+
+
 @router.post(
     "/evaluate",
     summary="Complete one sweep and score it against its ground truth",
@@ -309,19 +337,7 @@ async def evaluate(request: Request, state: State) -> JSONResponse:
     (DW-IoU)") of the refined labels. Scores are percent; DW values use the measured end-to-end rate."""
     started = time.monotonic()
     body, _ = await read_body(request, state)
-    req = _validate(EvaluateRequest, parse_json_object(body, "/v1/evaluate"))
-    grid = state.grid
-    target_bytes = codecs.b64decode(req.target, "target")
-    expected = grid.num_voxels * 2
-    if len(target_bytes) != expected:
-        raise BadInput(f"target: expected {expected:,} bytes of uint16 raw ids, got {len(target_bytes):,}")
-    target = np.frombuffer(target_bytes, dtype="<u2").reshape(grid.shape)
-    invalid = None
-    if req.invalid is not None:
-        invalid = codecs.decode_occupancy(codecs.b64decode(req.invalid, "invalid"), grid, "packed")
-    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None, req.bev)
-    label_model(request, key.refiner)
-    decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
+    key, decoded, target, invalid = await off_loop(_decode_evaluate, request, state, body)
     decode_s = time.monotonic() - started
     result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
     encode_started = time.monotonic()
