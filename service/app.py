@@ -11,21 +11,23 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import gc
 import importlib
 import importlib.util
 import logging
 import time
 
+import numpy as np
 from fastapi import FastAPI
 from fastapi.responses import Response
 from starlette.middleware.cors import CORSMiddleware
 
 from service.api_docs import install_api_docs
-from service.batching import Batcher
+from service.batching import Batcher, ComputeBudget
 from service.codecs import Grid
 from service.errors import install_error_handlers
-from service.inference import BatchKey, ServiceState, run_pipeline_batch
-from service.repository import ModelRepository, validated_vru_iou
+from service.inference import ServiceState, price, run_pipeline_batch
+from service.repository import CLIENT_BASE, ModelRepository, validated_vru_iou
 from service.routes import health, oip, v1
 from service.security import (
     CORS_EXPOSED_HEADERS,
@@ -41,6 +43,7 @@ from service.telemetry import METRICS_CONTENT_TYPE, Telemetry
 logger = logging.getLogger(__name__)
 
 VIEWER_MODULE = "service.viewer"
+MEASURE_RUNS = 2  # the step and base times the budget starts from: the last of these warm runs
 
 
 class RequestCounter:
@@ -91,9 +94,9 @@ async def _load_models(state: ServiceState) -> None:
         loop = asyncio.get_running_loop()
         try:
             await loop.run_in_executor(loading, repository.load)
-            warm_up_s = await loop.run_in_executor(
-                loading, repository.warm_up, settings.warmup_runs, settings.max_batch_size
-            )
+            await loop.run_in_executor(loading, repository.warm_up, settings.warmup_runs, settings.max_batch_size)
+            if settings.warmup_runs > 0:  # a warm pipeline: the step and base times the budget prices with
+                await loop.run_in_executor(loading, measure_costs, repository, state.budget)
         finally:
             loading.shutdown(wait=False)
         if settings.warmup_delay_s:
@@ -113,10 +116,13 @@ async def _load_models(state: ServiceState) -> None:
             max_wait_s=settings.max_wait_ms / 1000.0,
             queue_size=settings.queue_size,
             on_batch=state.telemetry.observe_batch,
+            estimate=lambda key: price(state, key),  # Retry-After on a cold server: the measured step time
         )
-        for (refiner, base, steps), seconds in warm_up_s.items():  # first estimates: Retry-After on a cold server
-            batcher.observe(BatchKey(refiner, base, steps, "none"), seconds)
         batcher.start()
+        # the loaded models are millions of long-lived objects: a full garbage collection walking them
+        # holds the GIL for 0.15 s (a body of 260,000 empty lists set off one per 0.1 s), so they move
+        # to the permanent generation, which collections do not walk
+        gc.freeze()
         state.repository, state.batcher = repository, batcher
         state.ready = True
         logger.info(
@@ -133,11 +139,42 @@ async def _load_models(state: ServiceState) -> None:
         logger.exception("loading the model repository failed")
 
 
+def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
+    """One warm run of every refiner on its default base (the warm-up's dummy sweep, its warm-up step
+    count): the step and base times :class:`ComputeBudget` prices requests with from the start."""
+    occupancy = np.zeros(repository.grid_shape, dtype=bool)
+    occupancy[: repository.grid_shape[0] // 4, :, : max(1, repository.grid_shape[2] // 8)] = True  # a ground slab
+    for refiner in repository.refiner_names():
+        base = repository.default_base or CLIENT_BASE
+        steps = 2 if repository.compiles(refiner) else 1
+        pipe = repository.pipeline(refiner, base)
+        for _ in range(MEASURE_RUNS):
+            if base == CLIENT_BASE:
+                labels = np.where(occupancy, 9, 0).astype(np.uint8)
+                output = pipe(occupancy=occupancy, base_labels=labels, steps=steps)
+            else:
+                output = pipe(occupancy=occupancy, steps=steps)
+            logger.debug("measured %s: %s", refiner, output.timings)
+        budget.observe(refiner, None if base == CLIENT_BASE else base, output.timings)
+        logger.info(
+            "priced %s: %.1f ms a refiner step, %s base %.1f ms",
+            refiner,
+            1000 * budget.step_s.get(refiner, 0.0),
+            base,
+            1000 * budget.base_s.get(base, 0.0),
+        )
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the app. ``settings=None`` reads :func:`service.settings.get_settings`."""
     settings = settings or get_settings()
     telemetry = Telemetry(max_batch_size=settings.max_batch_size)
-    state = ServiceState(settings=settings, telemetry=telemetry, grid=Grid(tuple(settings.grid_shape)))
+    state = ServiceState(
+        settings=settings,
+        telemetry=telemetry,
+        grid=Grid(tuple(settings.grid_shape)),
+        budget=ComputeBudget(settings.max_request_cost),
+    )
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -22,6 +22,11 @@ Requests with the same batch key (model, base, steps, TTA, outputs) are grouped,
   period anyway);
 - every accepted request's future is resolved exactly once (result or error), and the number of
   outputs of a batch is checked against the number of inputs.
+
+:class:`ComputeBudget` prices a request before it is queued (seconds of the worker it would take:
+the base, plus steps x TTA views x the refiner's step time, measured at warm-up and then averaged
+over the served requests) and refuses one over the limit with 422; its prices are also the batcher's
+service-time estimate for a batch key it has not measured yet (``Retry-After`` on a cold server).
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable, Hashable, Sequence
 
-from service.errors import ClientGone, DeadlineExceeded, NotReady, QueueFull, ServiceError
+from service.errors import ClientGone, DeadlineExceeded, NotReady, QueueFull, ServiceError, UnprocessableInput
 
 logger = logging.getLogger(__name__)
 
@@ -44,6 +49,56 @@ RunBatch = Callable[[Hashable, Sequence[Any]], Sequence[Any]]
 DRAIN_SAFETY = 1.5
 """While draining, a batch starts only if 1.5 x its predicted duration ends before the drain deadline:
 a batch cannot be interrupted, and one that overran would push the exit past the drain timeout."""
+
+
+COST_SETTING = "GSSC_MAX_REQUEST_COST"
+_SMOOTHING = 0.3  # weight of the newest measurement in the moving averages
+
+
+class ComputeBudget:
+    """Prices requests in seconds of the pipeline worker: ``base_s[base] + steps x views x
+    step_s[refiner]``. ``step_s`` is one denoiser forward of one view (its share of the view's
+    conditioning included), ``base_s`` one base forward; both are first measured at warm-up
+    (:meth:`observe` on a warm run's timings), then moving averages of the requests served. A model
+    not measured yet cannot be priced (:meth:`price` returns None) and its requests are admitted."""
+
+    def __init__(self, max_cost_s: float):
+        self.max_cost_s = max_cost_s
+        self.step_s: dict[str, float] = {}
+        self.base_s: dict[str, float] = {}
+
+    def observe(self, refiner: str, base: str | None, timings: dict) -> None:
+        """Fold one pipeline output's ``timings`` (``refiner_steps``: seconds of each forward, ``base``)
+        into the averages; ``base`` None: the base did not run (a client's own base prediction)."""
+        forwards = [float(t) for t in timings.get("refiner_steps") or [] if isinstance(t, (int, float))]
+        if forwards:
+            _fold(self.step_s, refiner, sum(forwards) / len(forwards))
+        if base is not None and isinstance(timings.get("base"), (int, float)):
+            _fold(self.base_s, base, float(timings["base"]))
+
+    def price(self, refiner: str, base: str | None, steps: int, views: int) -> float | None:
+        """Predicted seconds of one request alone (None: a model it needs is not measured yet)."""
+        base_s = 0.0 if base is None else self.base_s.get(base)
+        step_s = self.step_s.get(refiner) if steps else 0.0
+        if base_s is None or step_s is None:
+            return None
+        return base_s + steps * views * step_s
+
+    def check(self, refiner: str, base: str | None, steps: int, views: int, tta: str) -> None:
+        """422 naming the limit when the request's price exceeds it."""
+        cost = self.price(refiner, base, steps, views)
+        if cost is not None and cost > self.max_cost_s:
+            step_ms = 1000.0 * self.step_s.get(refiner, 0.0)
+            raise UnprocessableInput(
+                f"steps={steps}, tta={tta} is priced at {cost:.1f} s of compute ({steps} steps x {views} views x "
+                f"{step_ms:.1f} ms a step of {refiner}, plus the base), over the limit of {self.max_cost_s:g} s a "
+                f"request ({COST_SETTING}); ask for fewer steps or views"
+            )
+
+
+def _fold(averages: dict, key: str, seconds: float) -> None:
+    known = averages.get(key)
+    averages[key] = seconds if known is None else (1 - _SMOOTHING) * known + _SMOOTHING * seconds
 
 
 @dataclass(eq=False)  # identity: items are compared by ``in`` (their payloads are arrays)
@@ -76,6 +131,7 @@ class Batcher:
         max_wait_s: float,
         queue_size: int,
         on_batch: Callable[[int], None] | None = None,
+        estimate: Callable[[Hashable], float | None] | None = None,
     ):
         if max_batch_size < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("max_batch_size and queue_size must be >= 1 and max_wait_s >= 0")
@@ -84,6 +140,7 @@ class Batcher:
         self.max_wait_s = max_wait_s
         self.queue_size = queue_size
         self._on_batch = on_batch
+        self._estimate = estimate  # a key's predicted batch duration before one was measured (ComputeBudget)
         self._pending: collections.deque[WorkItem] = collections.deque()
         self._wakeup: asyncio.Event | None = None
         self._worker: asyncio.Task | None = None
@@ -166,12 +223,16 @@ class Batcher:
 
     def service_s(self, key: Hashable) -> float:
         """The expected duration of one batch of ``key``: its moving average. For a key never seen:
-        a key with a step count (``BatchKey``) scales the nearest measured step count of the same
-        model, base and TTA by (steps + 1) / (measured steps + 1) (the base costs about a step);
-        otherwise the mean over the keys measured so far (1 s before any measurement)."""
+        the ``estimate`` (the compute budget's price, from the measured step and base times) when it
+        has one; else a key with a step count (``BatchKey``) scales the nearest measured step count of
+        the same model, base and TTA by (steps + 1) / (measured steps + 1) (the base costs about a
+        step); otherwise the mean over the keys measured so far (1 s before any measurement)."""
         known = self._service_s.get(key)
         if known is not None:
             return known
+        estimated = self._estimate(key) if self._estimate is not None else None
+        if estimated is not None:
+            return estimated
         steps = getattr(key, "steps", None)
         if isinstance(steps, int):
             alike = [

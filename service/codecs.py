@@ -275,7 +275,9 @@ def parse_outputs(value: str | list[str] | None) -> tuple[str, ...]:
     """``"labels,bev"`` or ``["labels", "bev"]`` -> validated output names, labels by default."""
     if value is None or value == "" or value == []:
         return ("labels",)
-    names = [v.strip() for v in (value.split(",") if isinstance(value, str) else value) if v.strip()]
+    names = [v.strip() for v in (value.split(",") if isinstance(value, str) else value)]
+    if not all(names):  # "labels," or "": an output nobody named, which would run the pipeline for nothing
+        raise UnprocessableInput(f"outputs {list(names)} hold a blank name; choose from {list(output_names())}")
     known = output_names()
     unknown = [n for n in names if n not in known]
     if unknown:

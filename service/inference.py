@@ -11,8 +11,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable, NamedTuple
 
+from models.geometry import d4_elements
+from models.outputs import OUTPUTS
 from models.tta import TTA_MODES
-from service.batching import Batcher
+from service.batching import Batcher, ComputeBudget
 from service.codecs import DecodedInput, Grid
 from service.errors import NotReady, UnprocessableInput
 from service.repository import CLIENT_BASE, ModelRepository
@@ -39,6 +41,7 @@ class ServiceState:
     grid: Grid
     repository: ModelRepository | None = None
     batcher: Batcher | None = None
+    budget: ComputeBudget | None = None  # prices requests before they are queued (max_request_cost)
     ready: bool = False
     load_error: str | None = None
     draining: bool = False
@@ -126,7 +129,30 @@ def resolve_key(
             f"bev must be one of {BEV_MODES} (base: derived from the base prediction, the "
             f"default; zero: the official no-TTA script's all-zero BEV), got {bev!r}"
         )
-    return BatchKey(refiner, base_name, steps, tta, bev)
+    key = BatchKey(refiner, base_name, steps, tta, bev)
+    if state.budget is not None:
+        state.budget.check(key.refiner, _base_run(key), key.steps, len(d4_elements(key.tta)), key.tta)
+    return key
+
+
+def _base_run(key: BatchKey) -> str | None:
+    """The base the pipeline runs for ``key`` (None: the client sent its own base prediction)."""
+    return None if key.base == CLIENT_BASE else key.base
+
+
+def price(state: ServiceState, key: BatchKey) -> float | None:
+    """``key``'s predicted seconds of the pipeline worker (:class:`ComputeBudget`), None if unpriced."""
+    if state.budget is None:
+        return None
+    return state.budget.price(key.refiner, _base_run(key), key.steps, len(d4_elements(key.tta)))
+
+
+def check_outputs(names: tuple[str, ...], key: BatchKey) -> None:
+    """422 before any model runs for an output this request cannot give (one that needs a refiner
+    step, with steps = 0)."""
+    for name in names:
+        if OUTPUTS.get(name).needs_steps and key.steps == 0:
+            raise UnprocessableInput(f"{name} needs at least one refiner step (steps >= 1); this request has steps=0")
 
 
 async def run_inference(
@@ -176,6 +202,8 @@ def _observed(state: ServiceState, key: BatchKey, item, output, decode_s: float)
     """Record one frame's per-stage telemetry; its :class:`InferenceResult`."""
     telemetry = state.telemetry
     timings = dict(getattr(output, "timings", {}) or {})
+    if state.budget is not None:
+        state.budget.observe(key.refiner, _base_run(key), timings)
     telemetry.observe_stage("queue", item.queue_s)
     telemetry.observe_stage("decode", decode_s)
     for stage in ("base", "bev", "tta"):

@@ -27,7 +27,7 @@ from models.outputs import LABEL_ENCODINGS, OUTPUTS, output_names
 from service import codecs
 from service.codecs import DecodedInput
 from service.errors import BadInput, NotFound
-from service.inference import BatchKey, InferenceResult, finish, resolve_key, run_inferences
+from service.inference import BatchKey, InferenceResult, check_outputs, finish, resolve_key, run_inferences
 from service.routes.deps import (
     State,
     json_array,
@@ -414,6 +414,7 @@ def prepare_inference(
     )
     if on_model is not None:
         on_model(key.refiner)
+    check_outputs(tuple(name for name, _ in requested), key)
     frames = _decode_inputs(state, inputs)
     if len(frames) > state.settings.queue_size:
         raise BadInput(

@@ -26,7 +26,7 @@ from models.tta import TTA_MODES
 from service import codecs
 from service.codecs import DecodedInput
 from service.errors import BadInput, UnprocessableInput
-from service.inference import finish, resolve_key, run_inference
+from service.inference import check_outputs, finish, resolve_key, run_inference
 from service.repository import card_summary
 from service.routes.deps import (
     State,
@@ -184,6 +184,7 @@ def _decode_complete(
         decoded = codecs.decode_binary_input(
             body, grid, binary_kind or "occupancy", binary_dtype, state.settings.max_scan_points
         )
+    check_outputs(outputs, key)
     return key, decoded, outputs, encoding, is_json
 
 

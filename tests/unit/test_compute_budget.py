@@ -1,0 +1,62 @@
+"""The compute budget (``service.batching.ComputeBudget``): a request's price is the base plus steps x
+TTA views x the refiner's measured step time; the default limit (``max_request_cost``, seconds)
+admits steps=4 with D4 and refuses steps=100 with D4 at the bundled refiner's CPU speed (the issue's
+figure: about 35 s a D4 step, 8 views); its prices are the batcher's service-time estimate for a key
+never measured, so a cold server's Retry-After comes from the warm-up's step time."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from service.batching import Batcher, ComputeBudget
+from service.errors import UnprocessableInput
+from service.inference import BatchKey
+from service.settings import ServiceSettings
+
+CPU_D4_STEP_S = 35.0  # one correction step over the 8 D4 views, bundled refiner, CPU (issue 27)
+CPU_BASE_S = 1.0
+
+
+def measured(step_s: float, base_s: float) -> ComputeBudget:
+    budget = ComputeBudget(ServiceSettings().max_request_cost)
+    budget.observe("s2d2", "lmscnet", {"refiner_steps": [step_s, step_s], "base": base_s})
+    return budget
+
+
+def test_the_default_admits_4_d4_steps_and_refuses_100_at_cpu_speed():
+    budget = measured(CPU_D4_STEP_S / 8, CPU_BASE_S)
+    budget.check("s2d2", "lmscnet", 4, 8, "d4")  # 4 x 35 s + 1 s = 141 s
+    with pytest.raises(UnprocessableInput) as refused:
+        budget.check("s2d2", "lmscnet", 100, 8, "d4")  # 3,501 s
+    message = refused.value.message
+    assert "GSSC_MAX_REQUEST_COST" in message and "limit of 300 s" in message and "3501.0 s" in message
+
+
+def test_the_price_is_base_plus_steps_times_views_times_the_step_time():
+    budget = measured(0.5, 2.0)
+    assert budget.price("s2d2", "lmscnet", 3, 8) == pytest.approx(2.0 + 3 * 8 * 0.5)
+    assert budget.price("s2d2", None, 3, 1) == pytest.approx(1.5)  # a client base: no base runs
+    assert budget.price("s2d2", "lmscnet", 0, 8) == pytest.approx(2.0)
+    assert budget.price("other", "lmscnet", 1, 1) is None  # not measured yet: admitted unpriced
+    budget.observe("s2d2", "lmscnet", {"refiner_steps": [1.5], "base": 2.0})
+    assert budget.step_s["s2d2"] == pytest.approx(0.7 * 0.5 + 0.3 * 1.5)  # a moving average
+
+
+def test_a_cold_batcher_estimates_an_unseen_key_from_the_budget():
+    budget = measured(0.25, 0.5)
+
+    def estimate(key: BatchKey) -> float | None:
+        return budget.price(key.refiner, key.base, key.steps, 8 if key.tta == "d4" else 1)
+
+    async def run() -> tuple[float, float]:
+        batcher = Batcher(
+            lambda key, payloads: payloads, max_batch_size=1, max_wait_s=0, queue_size=4, estimate=estimate
+        )
+        unseen = batcher.service_s(BatchKey("s2d2", "lmscnet", 8, "none"))
+        batcher.observe(BatchKey("s2d2", "lmscnet", 8, "none"), 9.0)  # once measured, the measurement wins
+        return unseen, batcher.service_s(BatchKey("s2d2", "lmscnet", 8, "none"))
+
+    unseen, seen = asyncio.run(run())
+    assert unseen == pytest.approx(0.5 + 8 * 0.25) and seen == 9.0
