@@ -34,6 +34,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dump_base",
     "heldout",
     "baselines",
+    "real",
     "describe",
     "import_official",
 )
