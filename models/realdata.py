@@ -157,7 +157,7 @@ def accumulate(
 ) -> np.ndarray:
     """Step 1. ``scans``: ``(xyz [N, 3] in the scan's own sensor frame, raw semantic ids [N], 4x4 into the
     target frame)``. -> raw label per voxel (uint16 ``grid_shape``): the most frequent raw id of the voxel's
-    points (ties to the smaller id), unlabelled and outlier joined as 0 (= empty)."""
+    points (a tie to the smaller id), unlabelled and outlier joined as 0 (= empty)."""
     origin = grid_origin(version)
     keys, bins = [], []
     for xyz, raw, matrix in scans:
@@ -178,8 +178,8 @@ def accumulate(
     nb = _RAW_IDS.size
     pair, count = np.unique(key * nb + b, return_counts=True)
     voxel, bin_ = pair // nb, pair % nb
-    # per voxel the bin with the most points; np.unique sorts by (voxel, bin), so among equal counts the
-    # first (smallest raw id) wins when taking the stable maximum
+    # per voxel the bin with the most points, a tie to the smaller raw id (the first maximum over the
+    # labels in ascending order, as a histogram kept in a sorted map gives it): unlabelled wins its ties
     order = np.lexsort((bin_, -count, voxel))
     voxel, bin_ = voxel[order], bin_[order]
     first = np.ones(voxel.size, dtype=bool)

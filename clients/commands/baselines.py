@@ -15,6 +15,8 @@ from clients.errors import UsageError
 log = logging.getLogger("gssc.baselines")
 
 REAL_DEFAULT = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
+# the height-band rule fitted on the real validation sequence 09 (`gssc fit-bands --real-split val`)
+REAL_BANDS = Path(__file__).resolve().parents[2] / "models" / "configs" / "baselines" / "height_bands_real_val.json"
 
 
 def add_parser(subparsers) -> None:
@@ -24,7 +26,13 @@ def add_parser(subparsers) -> None:
         description="For each z layer, the most frequent occupied class among the observed voxels of every frame "
         "under --root (voxels/*.bin and *.label). Fit it on a validation seed, never on a held-out one.",
     )
-    f.add_argument("--root", type=Path, required=True, help="SemanticKITTI root with labels (e.g. data/ps3_v2_val)")
+    f.add_argument("--root", type=Path, default=None, help="SemanticKITTI root with labels (e.g. data/ps3_v2_val)")
+    f.add_argument(
+        "--real-split",
+        choices=("train", "val"),
+        default=None,
+        help="instead of --root: the labelled points of a split of the real sample (models.real_eval)",
+    )
     f.add_argument("--sequences", nargs="+", default=None, help="sequences to read (default: every one)")
     f.add_argument("--out", type=Path, required=True, help="write the rule (JSON) here")
     f.set_defaults(func=run_fit)
@@ -48,6 +56,36 @@ def add_parser(subparsers) -> None:
         default="v1.1",
         help="grid convention the models were trained in (default v1.1, the synthetic pairs')",
     )
+    r.add_argument(
+        "--split",
+        choices=("train", "val", "heldout"),
+        default=None,
+        help="score a split of the real sample (--sample) at point and voxel level, with bootstrap intervals "
+        "(models.real_eval); without it, the labelled frames of --real at point level only",
+    )
+    r.add_argument(
+        "--sample",
+        type=Path,
+        default=None,
+        help="the real sample root (default ../shared/data/real/semantickitti_sample_v1.0)",
+    )
+    r.add_argument(
+        "--base-weights",
+        choices=("live", "ema"),
+        default="ema",
+        help="with --split: the base's weights (ema falls back to live where a card has no EMA)",
+    )
+    r.add_argument("--refiner-weights", choices=("live", "ema"), default="ema", help="with --split: the refiner's")
+    r.add_argument(
+        "--variants",
+        default=",".join(
+            ("base", "refined_n1", "refined_n1_d4", "refined_n1_empty_base", "trivial_height_bands", "trivial_all_road")
+        ),
+        help="with --split: comma-separated variants to score",
+    )
+    r.add_argument("--resamples", type=int, default=2000, help="with --split: bootstrap resamples")
+    r.add_argument("--png", type=Path, default=None, help="with --split: write the per-class plot here")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--json", type=Path, default=None, help="write the results here")
     r.add_argument("--markdown", type=Path, default=None, help="write the result table here")
     r.set_defaults(func=run_realscans)
@@ -59,6 +97,17 @@ def run_fit(args: argparse.Namespace) -> int:
     from models.baselines import HeightBandRule
     from models.semkitti import list_frames, raw_to_train, read_bits, read_labels
 
+    if (args.root is None) == (args.real_split is None):
+        raise UsageError("give exactly one of --root and --real-split")
+    if args.real_split is not None:
+        from models.real_eval import fit_real_bands
+
+        rule = fit_real_bands(args.real_split)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rule.to_dict(), indent=2) + "\n")
+        print(" ".join(rule.to_dict()["names"]))
+        print(f"wrote {args.out}")
+        return 0
     try:
         frames = list_frames(
             args.root,
@@ -100,6 +149,8 @@ REAL_VARIANTS = (
 
 
 def run_realscans(args: argparse.Namespace) -> int:
+    if args.split is not None:
+        return run_split(args)
     import torch
 
     from models.baselines import DEFAULT_BANDS, HeightBandRule, ablation_prediction, trivial_predictions
@@ -197,3 +248,79 @@ def realscans_markdown(out: dict) -> str:
             f"| {v} | {f(s['miou'])} | {f(s['accuracy'])} | " + " | ".join(f(s["per_class"][c]) for c in present) + " |"
         )
     return "\n".join(lines) + "\n"
+
+
+def run_split(args: argparse.Namespace) -> int:
+    """``gssc realscans --split NAME``: models.real_eval over a split of the real sample."""
+    import torch
+
+    from models import real_eval
+    from models.baselines import HeightBandRule
+    from models.checkpoints import load_checkpoint
+    from models.deployment import resolve_model_dir
+    from models.pipeline import RefinementPipeline
+    from models.realdata import SAMPLE_ROOT
+
+    sample = args.sample or SAMPLE_ROOT
+    if not (sample / "velo_to_cam.tsv").is_file():
+        raise UsageError(f"real sample not found: {sample} (pass --sample)")
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    unknown = sorted(set(variants) - set(real_eval.VARIANTS))
+    if unknown or not variants:
+        raise UsageError(f"unknown variants {unknown}; choose from {', '.join(real_eval.VARIANTS)}")
+    try:
+        base_dir = resolve_model_dir(args.base, "base")
+        refiner_dir = resolve_model_dir(args.refiner, "refiner")
+    except (ValueError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+    base, base_card = load_checkpoint(base_dir, use_ema=args.base_weights == "ema")
+    refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=args.refiner_weights == "ema")
+    pipe = RefinementPipeline.from_pretrained(
+        refiner_dir, card=refiner_card, module=refiner, base=None, execution_path="eager"
+    )
+
+    def run_base(occupancy: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            logits = base(torch.from_numpy(occupancy).float()[None, None])
+        return logits.argmax(1)[0].to(torch.uint8).numpy()
+
+    bands_path = args.bands or REAL_BANDS
+    bands = HeightBandRule.read(bands_path)
+    predictor = real_eval.Predictor(base=run_base, pipeline=pipe, bands=bands, variants=variants)
+    torch.set_grad_enabled(False)
+    result = real_eval.evaluate_split(
+        args.split, predictor, root=sample, resamples=args.resamples, progress=not args.no_progress
+    )
+    result.update(
+        base_model=base_card.name,
+        base_weights=args.base_weights,
+        refiner_model=refiner_card.name,
+        refiner_weights=args.refiner_weights,
+        height_bands=bands.to_dict(),
+        command="gssc realscans " + " ".join(_argv_tail()),
+    )
+    pl = result["point_level"]
+    for v, s in pl["variants"].items():
+        ci = pl["bootstrap"]["intervals"][v]["miou"]
+        print(f"{v:>24}: point mIoU {s['miou']:6.2f} [{ci[0]:.2f}, {ci[1]:.2f}]  accuracy {s['accuracy']:6.2f}")
+    for v, s in result.get("voxel_level", {}).get("variants", {}).items():
+        print(f"{v:>24}: voxel mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(real_eval.markdown(result))
+        print(f"wrote {args.markdown}")
+    if args.png:
+        real_eval.plot_per_class(result, args.png)
+        print(f"wrote {args.png}")
+    return 0
+
+
+def _argv_tail() -> list[str]:
+    import sys
+
+    argv = sys.argv[1:]
+    return argv[argv.index("realscans") + 1 :] if "realscans" in argv else argv
