@@ -20,6 +20,11 @@ NOT_FOUND (unknown model), RESOURCE_EXHAUSTED (queue full; trailing metadata ``r
 seconds), DEADLINE_EXCEEDED (the client's deadline, or the service's ``request_deadline_s``, passed
 before the work started: the queued work is skipped), UNAVAILABLE (loading, draining; ``retry-after``),
 UNAUTHENTICATED (a token is set and ``authorization: Bearer <token>`` metadata is missing or wrong).
+A message that does not decode as the RPC's request is INVALID_ARGUMENT (a stream item: its
+``error_message``); the protocol's RPCs this service does not implement (repository control, shared
+memory, statistics, trace and log settings) are UNIMPLEMENTED, naming the RPC. Every call and stream
+item is counted by its status (CANCELLED when the client left, DEADLINE_EXCEEDED when its deadline
+passed).
 
 :func:`install_grpc` attaches the server to an app's lifespan: it listens from startup (answering
 UNAVAILABLE until the models are warm), and stops after the app's drain at shutdown.
@@ -36,6 +41,7 @@ from typing import Any, AsyncIterator
 
 import grpc
 import numpy as np
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from tritonclient.grpc import model_config_pb2 as mc
@@ -221,6 +227,34 @@ def max_message_bytes(settings: ServiceSettings) -> tuple[int, int]:
 DEADLINE_SLACK_S = 0.5
 
 
+def cancelled_code(context) -> grpc.StatusCode:
+    """The status of a call cancelled under the service: its deadline passing, or the client leaving."""
+    remaining = context.time_remaining()
+    if remaining is not None and remaining <= DEADLINE_SLACK_S:
+        return grpc.StatusCode.DEADLINE_EXCEEDED
+    return grpc.StatusCode.CANCELLED
+
+
+class Undecodable:
+    """A request message that did not decode (what the RPC's handler gets instead of the message)."""
+
+    def __init__(self, message_name: str, error: Exception):
+        self.message = f"the request is not a valid {message_name} message ({error}); send a serialized {message_name}"
+
+
+def _decoder(message_class):
+    """A request deserializer that returns :class:`Undecodable` instead of raising (grpc would answer
+    UNKNOWN and log a traceback)."""
+
+    def decode(data: bytes):
+        try:
+            return message_class.FromString(data)
+        except (DecodeError, RuntimeWarning, ValueError) as exc:
+            return Undecodable(message_class.DESCRIPTOR.full_name, exc)
+
+    return decode
+
+
 class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     """``inference.GRPCInferenceService`` on the service state the HTTP routes use."""
 
@@ -253,12 +287,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                 self._authorize(context)
             return await handler()
         except asyncio.CancelledError:  # the client left or its deadline passed: its queued work is skipped
-            remaining = context.time_remaining()
-            code = (
-                grpc.StatusCode.DEADLINE_EXCEEDED
-                if remaining is not None and remaining <= DEADLINE_SLACK_S
-                else grpc.StatusCode.CANCELLED
-            )
+            code = cancelled_code(context)
             raise
         except Exception as exc:
             error = grpc_error(exc)
@@ -273,6 +302,26 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         """``name`` for the telemetry label if it names a served refiner, else ''."""
         repository = self.state.repository
         return name if repository is not None and name in repository.refiner_names() else ""
+
+    async def undecodable(self, method: str, request: Undecodable, context):
+        """INVALID_ARGUMENT for a message that did not decode (after the token check), counted."""
+
+        async def handler():
+            raise GrpcError(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+
+        return await self._call(method, context, handler, authorize=method not in _OPEN_METHODS)
+
+    async def unimplemented(self, method: str, context):
+        """UNIMPLEMENTED naming the RPC (after the token check), counted, no traceback."""
+
+        async def handler():
+            raise GrpcError(
+                grpc.StatusCode.UNIMPLEMENTED,
+                f"{SERVICE_NAME}/{method} is not implemented by this service; it implements "
+                f"{', '.join(IMPLEMENTED_METHODS)}",
+            )
+
+        return await self._call(method, context, handler)
 
     # --- health and metadata
     async def ServerLive(self, request, context):
@@ -372,11 +421,20 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         pending: asyncio.Queue = asyncio.Queue(maxsize=self.state.settings.queue_size)
 
         async def one(request) -> pb.ModelStreamInferResponse:
+            if isinstance(request, Undecodable):
+                request, error = pb.ModelInferRequest(), GrpcError(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+            else:
+                error = None
             labels = {"model": self._known_model(request.model_name)}
             code = grpc.StatusCode.OK
             try:
+                if error is not None:
+                    raise error
                 response, _ = await self._infer(request, context, labels)
                 return pb.ModelStreamInferResponse(infer_response=response)
+            except asyncio.CancelledError:  # the stream ended under it: the client left or its deadline passed
+                code = cancelled_code(context)
+                raise
             except Exception as exc:
                 error = grpc_error(exc)
                 code = error.code
@@ -414,6 +472,56 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
 
 async def _value(value):
     return value
+
+
+_OPEN_METHODS = ("ServerLive", "ServerReady")  # answered without the token, as the HTTP health routes
+_METHODS = pb.DESCRIPTOR.services_by_name["GRPCInferenceService"].methods
+IMPLEMENTED_METHODS = tuple(
+    m.name
+    for m in _METHODS
+    if getattr(InferenceServicer, m.name) is not getattr(pb_grpc.GRPCInferenceServiceServicer, m.name)
+)
+
+
+def _behaviour(servicer: InferenceServicer, method: str):
+    """The handler grpc calls for ``method``: the servicer's own, or :meth:`InferenceServicer.unimplemented`;
+    a message that did not decode goes to :meth:`InferenceServicer.undecodable`."""
+    if method not in IMPLEMENTED_METHODS:
+
+        async def refuse(request, context):
+            return await servicer.unimplemented(method, context)
+
+        return refuse
+    implementation = getattr(servicer, method)
+
+    async def call(request, context):  # grpc.aio awaits only a coroutine function's result
+        if isinstance(request, Undecodable):
+            return await servicer.undecodable(method, request, context)
+        return await implementation(request, context)
+
+    return call
+
+
+def add_inference_service(servicer: InferenceServicer, server) -> None:
+    """Register ``inference.GRPCInferenceService`` as ``service_pb2_grpc`` would, but with requests that
+    fail to decode and RPCs not implemented answered by the servicer (a status and a sentence, counted)
+    instead of grpc's UNKNOWN with an ERROR traceback."""
+    handlers = {}
+    for method in _METHODS:
+        decode = _decoder(getattr(pb, method.input_type.name))
+        encode = getattr(pb, method.output_type.name).SerializeToString
+        if method.client_streaming and method.server_streaming:
+            behaviour = servicer.ModelStreamInfer
+            handlers[method.name] = grpc.stream_stream_rpc_method_handler(
+                behaviour, request_deserializer=decode, response_serializer=encode
+            )
+        elif not (method.client_streaming or method.server_streaming):
+            handlers[method.name] = grpc.unary_unary_rpc_method_handler(
+                _behaviour(servicer, method.name), request_deserializer=decode, response_serializer=encode
+            )
+        else:  # no such RPC in the protocol today; grpc answers UNIMPLEMENTED for an unregistered one
+            continue
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
 
 
 class _CheckedHealthServicer(health_aio.HealthServicer):
@@ -489,7 +597,7 @@ class GrpcServer:
         self.server = grpc.aio.server(
             options=[("grpc.max_receive_message_length", receive), ("grpc.max_send_message_length", send)]
         )
-        pb_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceServicer(state), self.server)
+        add_inference_service(InferenceServicer(state), self.server)
         self.health = ReadinessHealth(state)
         health_pb2_grpc.add_HealthServicer_to_server(self.health.servicer, self.server)
         self.port: int | None = None

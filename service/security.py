@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import ipaddress
 import logging
-import re
 import socket
+import urllib.parse
 from dataclasses import dataclass
 
 from service.errors import error_response
@@ -49,18 +49,43 @@ CORS_EXPOSED_HEADERS = (
 )
 
 
-_TOKEN_IN_QUERY = re.compile(r"([?&]token=)[^&\s]*")
+TOKEN_QUERY = "token"
+
+
+def is_token_parameter(raw_name: str) -> bool:
+    """Whether a query parameter's name as sent (``token``, ``%74oken``, ``TOKEN``...) names the token:
+    the access log's redaction and the pages' token check (:func:`query_token`) use this one test."""
+    return urllib.parse.unquote_plus(raw_name).lower() == TOKEN_QUERY
+
+
+def query_token(query_string: str) -> str | None:
+    """The first token query parameter's value (decoded), whatever the spelling of its name."""
+    for name, value in urllib.parse.parse_qsl(query_string, keep_blank_values=True):
+        if name.lower() == TOKEN_QUERY:
+            return value
+    return None
+
+
+def redact_query(text: str) -> str:
+    """``text`` (a path with its query) with the value of every token parameter replaced."""
+    path, sep, query = text.partition("?")
+    if not sep:
+        return text
+    parts = query.split("&")
+    for index, part in enumerate(parts):
+        name, _, _ = part.partition("=")
+        if is_token_parameter(name):
+            parts[index] = f"{name}=<redacted>"
+    return f"{path}?{'&'.join(parts)}"
 
 
 class RedactTokenFilter(logging.Filter):
-    """Blanks ``?token=...`` in uvicorn's access log lines (a browser opens ``/viewer?token=<token>``;
-    the token must not end up in the log)."""
+    """Blanks the token query parameter (``?token=...`` in any spelling) in uvicorn's access log lines
+    (a browser opens ``/viewer?token=<token>``; the token must not end up in the log)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if isinstance(record.args, tuple) and any(isinstance(a, str) and "token=" in a for a in record.args):
-            record.args = tuple(
-                _TOKEN_IN_QUERY.sub(r"\1<redacted>", a) if isinstance(a, str) else a for a in record.args
-            )
+        if isinstance(record.args, tuple) and any(isinstance(a, str) and "?" in a for a in record.args):
+            record.args = tuple(redact_query(a) if isinstance(a, str) else a for a in record.args)
         return True
 
 

@@ -27,6 +27,7 @@ from service.errors import (
 )
 from service.inference import ServiceState
 from service.routes.json_text import JSONTooDeep, parse_json
+from service.security import TOKEN_QUERY, query_token
 
 MAX_JSON_DEPTH = 64
 """The deepest JSON nesting (objects and arrays) a request body may hold; deeper is 400. Python's
@@ -42,7 +43,6 @@ State = Annotated[ServiceState, Depends(get_state)]
 
 
 TOKEN_COOKIE = "gssc_token"
-TOKEN_QUERY = "token"
 SIMPLE_CONTENT_TYPES = ("text/plain", "application/x-www-form-urlencoded", "multipart/form-data")
 """The content types of a CORS "simple request": a browser POSTs them to any origin without a
 preflight, so a route that accepted them could be driven by any web page."""
@@ -72,7 +72,7 @@ def require_page_token(request: Request, state: State) -> None:
     """The token check of the browser pages (``/docs``, ``/redoc``, ``/openapi.json``, ``/viewer``):
     the bearer header, or the ``token`` query parameter (a link a browser can open), or the
     ``gssc_token`` cookie that :func:`remember_token` sets after a query-parameter visit."""
-    presented = _bearer(request) or request.query_params.get(TOKEN_QUERY) or request.cookies.get(TOKEN_COOKIE)
+    presented = _bearer(request) or _query_token(request) or request.cookies.get(TOKEN_COOKIE)
     _check_token(
         presented,
         state,
@@ -81,10 +81,14 @@ def require_page_token(request: Request, state: State) -> None:
     )
 
 
+def _query_token(request: Request) -> str | None:
+    return query_token(request.scope.get("query_string", b"").decode("latin-1"))
+
+
 def remember_token(request: Request, response: Response) -> Response:
     """After a page was opened with ``?token=`` (already checked), keep the token in an HttpOnly,
     SameSite=Strict cookie so the page's own requests (scripts, the OpenAPI document) carry it."""
-    token = request.query_params.get(TOKEN_QUERY)
+    token = _query_token(request)
     if token and request.app.state.service.settings.api_token is not None:
         response.set_cookie(
             TOKEN_COOKIE, token, httponly=True, samesite="strict", path="/", secure=request.url.scheme == "https"

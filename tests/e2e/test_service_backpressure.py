@@ -3,7 +3,9 @@ one request per batch):
 
 - a 429's ``Retry-After`` is the predicted wait for the work ahead (the measured service time of the
   request's model and step count times the queue ahead): it lies within a factor of 2 of the wait
-  measured until that work has been answered, also on a cold server (the warm-up's timing);
+  measured until that work has been answered; on a cold server (the step and base times measured
+  after warm-up, no request served yet) within a factor of 1.5 (it was 2.4x the wait when it came
+  from the warm-up's single timed run scaled by the step count);
 - an OIP request of several frames that does not fit the queue is refused whole and holds no slot:
   single requests sent right after it are admitted;
 - a request whose batch has started is answered (200) past its deadline; one still queued at its
@@ -66,9 +68,9 @@ def service(start_service, tiny_repository_small_grid):
     )
 
 
-def _retry_after_and_wait_when_full(service, body, label: str) -> tuple[int, float]:
+def _retry_after_and_wait_when_full(service, body, label: str, factor: float = 2.0) -> tuple[int, float]:
     """Fill ``service`` (one running, the queue full), send one more request: it must be refused with a
-    Retry-After within a factor of 2 of the time until the work ahead of it was answered (all 200)."""
+    Retry-After within ``factor`` of the time until the work ahead of it was answered (all 200)."""
     url = f"{service.url}/v1/complete"
     answers: list[httpx.Response] = []
     threads = send_in_background(url, body, 1 + QUEUE, answers)  # one running, the queue full
@@ -82,7 +84,7 @@ def _retry_after_and_wait_when_full(service, body, label: str) -> tuple[int, flo
     waited = time.monotonic() - refused_at  # until the work ahead of it was answered
     print(f"{label}: Retry-After {retry_after} s, waited {waited:.2f} s")
     assert [r.status_code for r in answers] == [200] * (1 + QUEUE)
-    assert retry_after / 2 <= waited <= 2 * retry_after, (retry_after, waited)
+    assert retry_after / factor <= waited <= factor * retry_after, (retry_after, waited)
     return retry_after, waited
 
 
@@ -95,8 +97,9 @@ def test_retry_after_is_within_a_factor_of_2_of_the_measured_wait(service, body)
 
 
 def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny_repository_small_grid, body):
-    """No request served yet: the estimate comes from the warm-up's timed run (N = 1), scaled to the
-    request's step count by (N + 1) / 2; it still lies within a factor of 2 of the measured wait."""
+    """No request served yet: the estimate is the compute budget's price (the base and step times of
+    the warm runs after warm-up, times the request's steps), within a factor of 1.5 of the measured
+    wait (measured: Retry-After 10 s for a wait of 8.9 s on the shared 2-core CPU)."""
     cold = start_service(
         tiny_repository_small_grid,
         grid_shape=SMALL_GRID,
@@ -106,7 +109,7 @@ def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny
         torch_threads=1,
         request_deadline_s=120,
     )
-    _retry_after_and_wait_when_full(cold, body, "cold")
+    _retry_after_and_wait_when_full(cold, body, "cold", factor=1.5)
 
 
 def test_a_refused_multi_frame_request_holds_no_queue_slot(service, body):
