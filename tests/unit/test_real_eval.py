@@ -128,3 +128,45 @@ def test_realscans_split_refuses_unknown_variants(tmp_path):
 
     assert main(["realscans", "--split", "val", "--variants", "base,magic"]) == 2
     assert main(["realscans", "--split", "val", "--sample", str(tmp_path)]) == 2
+
+
+def test_training_root_feeds_the_trainer(street, tmp_path):
+    """`gssc real-targets` output: each scan's own sweep, its accumulated target where known and ignored
+    elsewhere, read by the trainer's pool; a base trains on it (finite loss, resumable state)."""
+    import math
+
+    from models.training.config import TrainConfig
+    from models.training.datasets import SourceSpec, SSCFrames
+    from models.training.trainer import Trainer
+
+    root, scans = street
+    (seq,) = realdata.open_sequences(["00"], root)
+    out = tmp_path / "real_train"
+    assert realdata.write_training_root([seq], out, progress=False) == ["00/000000", "00/000001"]
+    frames = SSCFrames(SourceSpec(root=str(out), sequences=["00"]))
+    sample = frames.load(0)
+    target = seq.build_target("000000", seq.scan_ids)
+    assert np.array_equal(sample["occupancy"], realdata.input_sweep(*scans["000000"]))
+    known = target.known & (target.labels != 255)
+    assert np.array_equal(sample["labels"] == 255, ~known)
+    assert np.array_equal(sample["labels"][known], target.labels[known])
+    assert (sample["labels"] == 13).sum() > 0 and (sample["labels"] == 9).sum() > 0  # wall and road
+    cfg = TrainConfig.from_dict(
+        {
+            "task": "base",
+            "name": "test-real-base",
+            "model": {"architecture": "lmscnet-ss", "config": {}},
+            "data": {
+                "sources": [{"root": str(out), "sequences": ["00"]}],
+                "crop_xy": [32, 32],
+                "crop_around_occupied": True,
+            },
+            "optim": {"steps": 2, "batch_size": 2, "micro_batch": 2, "lr": 1e-3},
+            "output": {"dir": str(tmp_path / "run"), "log_every": 1, "checkpoint_every": 1},
+        }
+    )
+    trainer = Trainer(cfg, show_progress=False)
+    values = trainer.train_step()
+    assert math.isfinite(values["loss"]) and values["loss"] > 0
+    trainer.save_state()
+    assert Trainer(cfg, show_progress=False).step == 1

@@ -34,7 +34,7 @@ optim:
   lr_schedule: cosine
   min_lr: 1.0e-5
   grad_clip: 1.0
-  steps: 2000
+  steps: 1000
   batch_size: 2
   micro_batch: 2
   ema_decay: 0.995
@@ -45,5 +45,5 @@ output:
   checkpoint_every: 100
   export_dir: runs/real_base_v1/export
   onnx: false
-  deploy_weights: live
+  deploy_weights: ema   # the export holds both; deploy/training/choose_real.py picks one on validation
 notes: "LMSCNet (lmscnet-ps3-v2, synthetic PS3 v2) fine-tuned on the real SemanticKITTI sample, training sequences 00-04, 06, 07 (70 scans): accumulated partial targets, known region only; ENet class weights. Data: KITTI (CC BY-NC-SA 3.0) and SemanticKITTI (CC BY-NC-SA 4.0): these weights are for non-commercial research only."
