@@ -3,6 +3,7 @@ origins may call it cross-origin (CORS, off unless ``cors_origins`` names them).
 
 ``RequestGuard`` is an ASGI middleware that runs before any route:
 
+- a request with more than one ``Host`` header gets 400 ``{"error": ...}``;
 - a request whose ``Host`` header is not an allowed name gets 400 ``{"error": ...}`` naming the host
   and ``GSSC_ALLOWED_HOSTS``. A DNS-rebinding page reaches a loopback service under the attacker's
   own domain name, which its browser sends as ``Host``; so on a loopback bind only the loopback names
@@ -192,6 +193,11 @@ class RequestGuard:
             await self.app(scope, receive, send)
             return
         host = _header(scope, b"host")
+        hosts = sum(1 for key, _ in scope.get("headers") or () if key == b"host")
+        if hosts > 1:  # which one a proxy, a cache or a route read is anyone's guess (request smuggling)
+            message = f"{hosts} Host headers; a request carries exactly one (RFC 9112, section 3.2)"
+            await error_response(400, message)(scope, receive, send)
+            return
         if not self.hosts.allows(host):
             shown = "no Host header" if host is None else f"Host {host!r}"
             message = (

@@ -29,6 +29,7 @@ import threading
 
 import uvicorn
 
+from service.connections import CONNECTION_ROUTE, bounded_protocol
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -70,12 +71,17 @@ class DrainingServer(uvicorn.Server):
 
 def serve(app, settings: ServiceSettings) -> None:
     """Run ``app`` (from :func:`service.app.create_app`) until SIGTERM/SIGINT, then drain and return."""
+    telemetry = app.state.service.telemetry
     config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
         timeout_graceful_shutdown=graceful_timeout_s(settings),
+        # the connection limits (service.connections): idle and header timeouts, header size and count,
+        # open connections
+        http=bounded_protocol(settings, lambda status: telemetry.count_request(CONNECTION_ROUTE, "", status)),
+        timeout_keep_alive=settings.keep_alive_timeout_s,
     )
     DrainingServer(config, app).run()
     left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]

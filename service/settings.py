@@ -85,6 +85,29 @@ class ServiceSettings(BaseSettings):
         20.0, gt=0.0, description="longest stall while a request body arrives (no bytes for this long): 408"
     )
 
+    # --- connections (service.connections; a proxy in front sets the same: deploy/nginx.conf, deploy/envoy.yaml)
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0.0,
+        description="longest time from a request's first byte until its request line and headers are "
+        "complete: 408 and the connection closes",
+    )
+    keep_alive_timeout_s: float = Field(
+        5.0,
+        gt=0.0,
+        description="longest idle time of a connection with no request under way (a new connection "
+        "before its first byte, or kept alive between requests): then it is closed",
+    )
+    max_connections: int = Field(
+        1000, ge=1, description="open HTTP connections; one more is answered 503 (Retry-After) and closed at once"
+    )
+    max_header_bytes: int = Field(
+        32 * 1024,
+        ge=1024,
+        description="largest request line plus headers, bytes on the wire: 431 and the connection closes",
+    )
+    max_header_count: int = Field(100, ge=8, description="most header fields a request may carry: 431")
+
     # --- network
     host: str = Field("127.0.0.1", description="bind address (loopback unless deliberately exposed)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
