@@ -15,6 +15,10 @@ origins may call it cross-origin (CORS, off unless ``cors_origins`` names them).
 - a CORS preflight (``OPTIONS`` with ``Origin`` and ``Access-Control-Request-Method``) from an origin
   that ``cors_origins`` does not list gets 403 ``{"error": ...}`` naming the origin and
   ``GSSC_CORS_ORIGINS``; a listed origin's preflight is answered by Starlette's ``CORSMiddleware``.
+- a request that carries a body (any method but GET, HEAD and OPTIONS, or a body on those) with an
+  ``Origin`` that is neither the service's own (the ``Host`` it was sent to) nor listed in
+  ``cors_origins`` gets 403 before its body is read: a page's ``fetch(..., {mode: "no-cors"})`` needs
+  no preflight, and its answer, unreadable to the page, would still have cost the work.
 """
 
 from __future__ import annotations
@@ -172,6 +176,28 @@ class HostPolicy:
         )
 
 
+_DEFAULT_PORTS = {"http": ":80", "https": ":443"}
+_BODYLESS_METHODS = ("GET", "HEAD", "OPTIONS")
+
+
+def same_origin(origin: str, host: str | None) -> bool:
+    """Whether ``origin`` (``scheme://host[:port]``) names the ``Host`` the request was sent to (the
+    service's own pages, e.g. the viewer, send their origin on every POST)."""
+    scheme, sep, authority = origin.strip().lower().partition("://")
+    if not sep or host is None:
+        return False
+    default = _DEFAULT_PORTS.get(scheme, "")
+    host = host.strip().lower()
+    return authority.removesuffix(default) == host.removesuffix(default)
+
+
+def carries_body(scope) -> bool:
+    if scope["method"] not in _BODYLESS_METHODS:
+        return True
+    length = _header(scope, b"content-length")
+    return _header(scope, b"transfer-encoding") is not None or (length is not None and length.strip() not in ("", "0"))
+
+
 def _header(scope, name: bytes) -> str | None:
     for key, value in scope.get("headers") or ():
         if key == name:
@@ -212,7 +238,7 @@ class RequestGuard:
             and origin is not None
             and _header(scope, b"access-control-request-method") is not None
         )
-        if preflight and "*" not in self.cors_origins and origin.rstrip("/") not in self.cors_origins:
+        if origin is not None and (preflight or carries_body(scope)) and not self._allows(origin, host):
             why = (
                 f"{ORIGINS_SETTING} does not list it"
                 if self.cors_origins
@@ -222,3 +248,6 @@ class RequestGuard:
             await error_response(403, message)(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+    def _allows(self, origin: str, host: str | None) -> bool:
+        return "*" in self.cors_origins or origin.rstrip("/") in self.cors_origins or same_origin(origin, host)

@@ -159,3 +159,8 @@ def metric_value(text: str, name: str, **labels) -> float:
             if sample.name == name and all(sample.labels.get(k) == str(v) for k, v in labels.items()):
                 return float(sample.value)
     return 0.0
+
+
+OCTET_STREAM = {"Content-Type": "application/octet-stream"}
+"""The headers of a binary body: a body without ``Content-Type`` is 415 (a browser's ``no-cors``
+fetch sends none), so every binary POST names its type."""

@@ -101,9 +101,16 @@ def media_type(request: Request) -> str:
     return (request.headers.get("content-type") or "").split(";")[0].strip().lower()
 
 
+PREFLIGHTED_HEADERS = ("inference-header-content-length",)
+"""Headers a browser sends cross-origin only after a preflight (they are not CORS-safelisted): a
+request carrying one is no ``no-cors`` request, so it may come without a ``Content-Type`` (the
+official ``tritonclient.http`` sends binary OIP requests so: its header length and no type)."""
+
+
 def refuse_simple_content_types(accepted: str):
-    """A dependency: 415 naming ``accepted`` for a body of one of :data:`SIMPLE_CONTENT_TYPES`
-    (this blocks cross-origin simple POSTs; no ``Content-Type`` at all is still fine)."""
+    """A dependency: 415 naming ``accepted`` for a body of one of :data:`SIMPLE_CONTENT_TYPES`, and for
+    a body without ``Content-Type`` unless a :data:`PREFLIGHTED_HEADERS` header comes with it: a
+    browser's ``fetch(..., {mode: "no-cors"})`` of a Blob or an ArrayBuffer sends none, without asking."""
 
     def check(request: Request) -> None:
         media = media_type(request)
@@ -111,6 +118,11 @@ def refuse_simple_content_types(accepted: str):
             raise UnsupportedMediaType(
                 f"Content-Type {media} is not accepted on {request.url.path} (a browser may send it from any "
                 f"web page without asking); send {accepted}"
+            )
+        if not media and not any(name in request.headers for name in PREFLIGHTED_HEADERS):
+            raise UnsupportedMediaType(
+                f"a body without Content-Type is not accepted on {request.url.path} (a browser may send one from "
+                f"any web page without asking); send {accepted}"
             )
 
     return Depends(check)

@@ -191,7 +191,7 @@ def _decode_complete(
 @router.post(
     "/complete",
     openapi_extra={"requestBody": _BINARY_BODY},
-    dependencies=[refuse_simple_content_types(f"{BINARY} (or no Content-Type) or application/json")],
+    dependencies=[refuse_simple_content_types(f"{BINARY} or application/json")],
     summary="Complete one sweep: dense labels (+ BEV, confidence), binary or JSON",
     responses={200: {"content": {BINARY: {}, "application/json": {}}}},
 )

@@ -23,7 +23,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
 INFER = f"/v2/models/{REFINER_NAME}/infer"
 LOOP_BOUND_S = 0.050
@@ -144,7 +144,7 @@ def test_a_request_over_the_compute_budget_is_422_naming_the_limit(service, clie
     pytest.importorskip("tritonclient.grpc", reason="tritonclient[grpc] is a test extra")
     before = batches_run(client)
     messages = [
-        error_of(client.post("/v1/complete", content=packed, params=OVER_BUDGET), 422),
+        error_of(client.post("/v1/complete", content=packed, params=OVER_BUDGET, headers=OCTET_STREAM), 422),
         error_of(client.post(INFER, json=oip_body(packed, OVER_BUDGET)), 422),
     ]
     with pytest.raises(grpc.RpcError) as refused:
@@ -156,7 +156,7 @@ def test_a_request_over_the_compute_budget_is_422_naming_the_limit(service, clie
         assert "steps=100, tta=d4" in message and "100 steps x 8 views" in message, message
     assert batches_run(client) == before  # refused before it was queued
     # within the budget: served, on every transport
-    assert client.post("/v1/complete", content=packed, params={"steps": 1}).status_code == 200
+    assert client.post("/v1/complete", content=packed, params={"steps": 1}, headers=OCTET_STREAM).status_code == 200
     assert client.post(INFER, json=oip_body(packed, {"steps": 1})).status_code == 200
     assert grpc_infer(service, packed, {"steps": 1}).outputs[0].name == "labels"
 
@@ -171,7 +171,9 @@ def test_a_request_over_the_compute_budget_is_422_naming_the_limit(service, clie
 )
 def test_outputs_a_request_cannot_give_are_422_before_any_model_runs(client, packed, params, outputs, needle):
     before = batches_run(client)
-    v1 = client.post("/v1/complete", content=packed, params={**params, "outputs": ",".join(outputs)})
+    v1 = client.post(
+        "/v1/complete", content=packed, params={**params, "outputs": ",".join(outputs)}, headers=OCTET_STREAM
+    )
     assert needle in error_of(v1, 422)
     assert needle in error_of(client.post(INFER, json=oip_body(packed, params, outputs)), 422)
     assert batches_run(client) == before

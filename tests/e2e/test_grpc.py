@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from models.semkitti import GRID_SHAPE, read_bits
-from support_service import REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
 
 pytestmark = pytest.mark.slow
 tritonclient_grpc = pytest.importorskip("tritonclient.grpc", reason="tritonclient[grpc] is a test extra")
@@ -68,6 +68,7 @@ def rest_labels(grpc_service, sweeps) -> dict[str, tuple[np.ndarray, np.ndarray]
             content=np.packbits(sweep.reshape(-1)).tobytes(),
             params={"outputs": "labels,bev", "steps": 1},
             timeout=TIMEOUT_S,
+            headers=OCTET_STREAM,
         )
         assert response.status_code == 200, response.text
         body = response.content

@@ -32,6 +32,7 @@ from support_official import (
     write_scpnet,
     write_v1_pt,
 )
+from support_service import OCTET_STREAM
 
 pytestmark = pytest.mark.slow
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -229,6 +230,7 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
             content=np.packbits(sweep.reshape(-1)).tobytes(),
             params={"outputs": "labels", "steps": 1, "model": refiner_name},
             timeout=TIMEOUT_S,
+            headers=OCTET_STREAM,
         )
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-model"] == refiner_name
@@ -273,6 +275,7 @@ def test_a_real_server_serves_the_official_scan_bases(release, scan_bases_reposi
             content=scan.tobytes(),
             timeout=TIMEOUT_S,
             params={"input": "scan", "outputs": "labels", "steps": 0, "base": f"{name}-official"},
+            headers=OCTET_STREAM,
         )
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-base"] == f"{name}-official"

@@ -21,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
 pytestmark = pytest.mark.slow
 
@@ -47,7 +47,7 @@ def wait_in_flight(service, count: int) -> None:
 
 def send_in_background(url: str, body: bytes, count: int, answers: list) -> list[threading.Thread]:
     def one() -> None:
-        answers.append(httpx.post(url, content=body, params={"steps": STEPS}, timeout=120))
+        answers.append(httpx.post(url, content=body, params={"steps": STEPS}, timeout=120, headers=OCTET_STREAM))
 
     threads = [threading.Thread(target=one) for _ in range(count)]
     for t in threads:
@@ -76,7 +76,7 @@ def _retry_after_and_wait_when_full(service, body, label: str, factor: float = 2
     threads = send_in_background(url, body, 1 + QUEUE, answers)  # one running, the queue full
     wait_in_flight(service, 1 + QUEUE)
     refused_at = time.monotonic()
-    refused = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60)
+    refused = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM)
     assert "queue full" in error_of(refused, 429)
     retry_after = int(refused.headers["retry-after"])
     for t in threads:
@@ -91,7 +91,9 @@ def _retry_after_and_wait_when_full(service, body, label: str, factor: float = 2
 def test_retry_after_is_within_a_factor_of_2_of_the_measured_wait(service, body):
     url = f"{service.url}/v1/complete"
     for _ in range(2):  # measure the service time of this model and step count
-        assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
+        assert (
+            httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM).status_code == 200
+        )
     retry_after, waited = _retry_after_and_wait_when_full(service, body, "warm")
     assert retry_after >= 3  # 3 queued requests of > 1 s each ahead, plus the running one's remainder
 
@@ -150,7 +152,7 @@ def test_started_work_is_answered_past_its_deadline(start_service, tiny_reposito
     while metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_batch_size_count") < 1:
         assert time.monotonic() < deadline, "the first request never started"
         time.sleep(0.01)
-    queued = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60)  # waits behind it
+    queued = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM)  # waits behind it
     for t in threads:
         t.join(60)
     (started,) = answers

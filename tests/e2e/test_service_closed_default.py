@@ -8,7 +8,8 @@ bound to 127.0.0.1 as every test server is):
   ``GSSC_CORS_ORIGINS`` answers the listed origins' preflights and marks their answers;
 - the body routes refuse the content types a browser POSTs cross-origin without a preflight
   (``text/plain``, ``application/x-www-form-urlencoded``, ``multipart/form-data``) with 415 naming the
-  accepted types; ``application/octet-stream`` and no ``Content-Type`` at all still work;
+  accepted types; ``application/octet-stream`` still works, no ``Content-Type`` is 415 too (but for
+  an OIP binary request, whose ``Inference-Header-Content-Length`` a browser must preflight);
 - with a token set, ``/docs``, ``/redoc``, ``/openapi.json`` and every ``/viewer`` route need it
   (header, ``?token=`` which sets an HttpOnly cookie, or that cookie); health and ``/metrics`` stay
   open; the cookie never opens the API routes;
@@ -26,7 +27,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import REFINER_NAME, SMALL_GRID, error_of, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, sparse_occupancy
 
 TOKEN = "closed-by-default-token"
 INFER = f"/v2/models/{REFINER_NAME}/infer"
@@ -97,6 +98,7 @@ def configured_service(start_service, tiny_repository_small_grid):
 
 
 def assert_serving(client: httpx.Client, packed: bytes, **kwargs) -> None:
+    kwargs["headers"] = {**OCTET_STREAM, **kwargs.get("headers", {})}
     response = client.post("/v1/complete", content=packed, params={"steps": 1}, **kwargs)
     assert response.status_code == 200, response.text[:500]
     assert response.headers["x-gssc-outputs"] == "labels:uint8:32x32x16"
@@ -215,7 +217,7 @@ def test_cors_origins_answers_the_listed_origins_only(configured_service, packed
 @pytest.mark.parametrize(
     "path,accepted",
     [
-        ("/v1/complete", "send application/octet-stream (or no Content-Type) or application/json"),
+        ("/v1/complete", "send application/octet-stream or application/json"),
         ("/v1/evaluate", "send application/json"),
         (INFER, "send application/json, or application/octet-stream with Inference-Header-Content-Length"),
         (
@@ -234,8 +236,7 @@ def test_simple_request_content_types_are_415(client, service, packed, path, con
     )
 
 
-def test_octet_stream_and_no_content_type_still_work(client, service, packed):
-    assert_serving(client, packed)  # httpx sends no Content-Type for raw content
+def test_octet_stream_and_json_still_work(client, service, packed):
     assert_serving(client, packed, headers={"Content-Type": "application/octet-stream"})
     response = client.post(
         INFER,
@@ -289,7 +290,9 @@ def test_the_page_cookie_never_opens_the_api_and_health_stays_open(token_service
         for path in ["/v1/models", f"/v2/models/{REFINER_NAME}"]:
             assert error_of(c.get(path), 401) == "missing bearer token: send 'Authorization: Bearer <token>'"
             assert error_of(c.get(path, params={"token": TOKEN}), 401).startswith("missing bearer token")
-        assert error_of(c.post("/v1/complete", content=packed), 401).startswith("missing bearer token")
+        assert error_of(c.post("/v1/complete", content=packed, headers=OCTET_STREAM), 401).startswith(
+            "missing bearer token"
+        )
     with httpx.Client(base_url=token_service.url, timeout=60) as c:
         for path in ["/livez", "/readyz", "/v2/health/live", "/v2/health/ready", "/metrics"]:
             assert c.get(path).status_code == 200, path

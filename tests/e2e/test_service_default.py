@@ -18,7 +18,7 @@ import pytest
 from models.backends.paths import is_exact
 from models.semkitti import GRID_SHAPE, read_bits
 from service.repository import BUNDLED_REPOSITORY, DEPLOYMENT_FILE
-from support_service import metric_value
+from support_service import OCTET_STREAM, metric_value
 
 pytestmark = pytest.mark.slow
 TIMEOUT_S = 300
@@ -75,6 +75,7 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
         content=np.packbits(sweep.reshape(-1)).tobytes(),
         params={"outputs": "labels", "steps": 1},
         timeout=TIMEOUT_S,
+        headers=OCTET_STREAM,
     )
     assert response.status_code == 200, response.text
     served = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
@@ -96,6 +97,7 @@ def test_default_service_refines_on_a_gated_fast_path_with_the_references_labels
         content=np.packbits(sweep.reshape(-1)).tobytes(),
         params={"outputs": "labels", "steps": 2},
         timeout=TIMEOUT_S,
+        headers=OCTET_STREAM,
     )
     assert later.status_code == 200, later.text
     assert len(later.content) == int(np.prod(GRID_SHAPE))

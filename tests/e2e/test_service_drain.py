@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
 pytestmark = pytest.mark.slow
 
@@ -31,10 +31,10 @@ def calibrated_steps(url: str, body: bytes) -> tuple[int, float]:
     the running request ends inside the drain and IN_FLIGHT of them outlast it; and the seconds one
     such request took (that request also gives the drain its service time estimate for the key)."""
     start = time.monotonic()
-    assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60).status_code == 200
+    assert httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM).status_code == 200
     steps = min(100, max(STEPS, round(STEPS * (DRAIN_S / 3) / (time.monotonic() - start))))
     start = time.monotonic()
-    assert httpx.post(url, content=body, params={"steps": steps}, timeout=120).status_code == 200
+    assert httpx.post(url, content=body, params={"steps": steps}, timeout=120, headers=OCTET_STREAM).status_code == 200
     return steps, time.monotonic() - start
 
 
@@ -60,7 +60,7 @@ def test_sigterm_drains_within_the_timeout_and_exits_0(start_service, tiny_repos
     lock = threading.Lock()
 
     def one() -> None:
-        response = httpx.post(url, content=body, params={"steps": steps}, timeout=120)
+        response = httpx.post(url, content=body, params={"steps": steps}, timeout=120, headers=OCTET_STREAM)
         with lock:
             answers.append(response)
 
@@ -77,7 +77,7 @@ def test_sigterm_drains_within_the_timeout_and_exits_0(start_service, tiny_repos
     service.process.send_signal(signal.SIGTERM)
     ready = httpx.get(f"{service.url}/v2/health/ready", timeout=5)
     assert "shutting down" in error_of(ready, 503)
-    refused = httpx.post(url, content=body, params={"steps": 1}, timeout=10)
+    refused = httpx.post(url, content=body, params={"steps": 1}, timeout=10, headers=OCTET_STREAM)
     assert "shutting down" in error_of(refused, 503) and int(refused.headers["retry-after"]) >= 1
 
     code = service.process.wait(DRAIN_S + 10)
@@ -154,11 +154,13 @@ def test_a_batch_longer_than_the_drain_timeout_gets_503_and_the_exit_keeps_the_t
     )
     url = f"{service.url}/v1/complete"
     calibrate = time.monotonic()
-    assert httpx.post(url, content=body, params={"steps": 4}, timeout=60).status_code == 200
+    assert httpx.post(url, content=body, params={"steps": 4}, timeout=60, headers=OCTET_STREAM).status_code == 200
     long_steps = min(100, max(40, int(4 * 4 * drain_s / max(time.monotonic() - calibrate, 0.05))))
     answers: list[httpx.Response] = []
     thread = threading.Thread(
-        target=lambda: answers.append(httpx.post(url, content=body, params={"steps": long_steps}, timeout=300))
+        target=lambda: answers.append(
+            httpx.post(url, content=body, params={"steps": long_steps}, timeout=300, headers=OCTET_STREAM)
+        )
     )
     thread.start()
     wait_in_flight(service, 1)

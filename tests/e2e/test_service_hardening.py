@@ -34,7 +34,7 @@ import zstandard
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 
-from support_service import REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
 PACKED = SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8
 INFER = f"/v2/models/{REFINER_NAME}/infer"
@@ -69,7 +69,9 @@ def packed() -> bytes:
 
 def assert_serving(client: httpx.Client, packed: bytes) -> None:
     """A good request still gets its answer."""
-    response = client.post("/v1/complete", content=packed, params={"outputs": "labels,bev", "steps": 1})
+    response = client.post(
+        "/v1/complete", content=packed, params={"outputs": "labels,bev", "steps": 1}, headers=OCTET_STREAM
+    )
     assert response.status_code == 200, response.text[:500]
     assert response.headers["x-gssc-outputs"] == "labels:uint8:32x32x16,bev:uint8:32x32"
     assert len(response.content) == PACKED * 8 + 32 * 32
@@ -243,7 +245,7 @@ def test_client_closing_mid_body_is_499_without_traceback(client, service, packe
 
 
 def test_unknown_v1_query_parameters_are_400(client, packed):
-    message = error_of(client.post("/v1/complete", content=packed, params={"step": 100}), 400)
+    message = error_of(client.post("/v1/complete", content=packed, params={"step": 100}, headers=OCTET_STREAM), 400)
     assert "unknown query parameters ['step']" in message
     for known in ("steps", "model", "base", "tta", "outputs", "encoding", "input", "dtype"):
         assert f"'{known}'" in message
@@ -257,16 +259,24 @@ def test_unknown_v1_query_parameters_are_400(client, packed):
 def test_compressed_bodies_with_trailing_garbage_are_400(client, packed):
     good = gzip.compress(packed)
     message = error_of(
-        client.post("/v1/complete", content=good + b"garbage", headers={"Content-Encoding": "gzip"}), 400
+        client.post("/v1/complete", content=good + b"garbage", headers={**OCTET_STREAM, "Content-Encoding": "gzip"}),
+        400,
     )
     assert "gzip" in message and "trailing garbage" in message
     message = error_of(
-        client.post("/v1/complete", content=zlib.compress(packed) + b"\0", headers={"Content-Encoding": "deflate"}), 400
+        client.post(
+            "/v1/complete",
+            content=zlib.compress(packed) + b"\0",
+            headers={**OCTET_STREAM, "Content-Encoding": "deflate"},
+        ),
+        400,
     )
     assert "deflate" in message and "trailing garbage" in message
     frame = zstandard.ZstdCompressor().compress(packed)
     for tail in (b"x", b"garbage!" * 4, b"\0\0\0"):
-        message = error_of(client.post("/v1/complete", content=frame + tail, headers={"Content-Encoding": "zstd"}), 400)
+        message = error_of(
+            client.post("/v1/complete", content=frame + tail, headers={**OCTET_STREAM, "Content-Encoding": "zstd"}), 400
+        )
         assert "zstd body is corrupt" in message
     # what RFC 1952 and the zstd format allow still works: several gzip members, several zstd frames
     half = len(packed) // 2
@@ -277,7 +287,7 @@ def test_compressed_bodies_with_trailing_garbage_are_400(client, packed):
             zstandard.ZstdCompressor().compress(packed[:half]) + zstandard.ZstdCompressor().compress(packed[half:]),
         ),
     ):
-        response = client.post("/v1/complete", content=body, headers={"Content-Encoding": coding})
+        response = client.post("/v1/complete", content=body, headers={**OCTET_STREAM, "Content-Encoding": coding})
         assert response.status_code == 200, (coding, response.text)
     assert_serving(client, packed)
 

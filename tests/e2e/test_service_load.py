@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
 
 pytestmark = pytest.mark.slow
 logger = logging.getLogger(__name__)
@@ -50,7 +50,9 @@ def test_bounded_concurrent_load_ends_every_request_explicitly(start_service, ti
         with httpx.Client(timeout=30) as client:
             if time.monotonic() - started > MAX_DURATION_S:
                 return
-            response = client.post(f"{service.url}/v1/complete", content=body, params={"steps": 1 + i % 3})
+            response = client.post(
+                f"{service.url}/v1/complete", content=body, params={"steps": 1 + i % 3}, headers=OCTET_STREAM
+            )
             if response.status_code == 429:
                 assert int(response.headers["retry-after"]) >= 1
             if response.status_code != 200:
@@ -95,7 +97,9 @@ def test_graceful_shutdown_drains_accepted_requests(start_service, tiny_reposito
     results: list[int] = []
 
     def one() -> None:
-        response = httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 6}, timeout=120)
+        response = httpx.post(
+            f"{service.url}/v1/complete", content=body, params={"steps": 6}, timeout=120, headers=OCTET_STREAM
+        )
         results.append(response.status_code)
 
     threads = [threading.Thread(target=one) for _ in range(3)]
@@ -130,7 +134,9 @@ def test_disconnected_client_work_is_cancelled(start_service, tiny_repository_sm
     results: list[int] = []
 
     def slow() -> None:
-        response = httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 8}, timeout=120)
+        response = httpx.post(
+            f"{service.url}/v1/complete", content=body, params={"steps": 8}, timeout=120, headers=OCTET_STREAM
+        )
         results.append(response.status_code)
 
     blocker = threading.Thread(target=slow)
@@ -141,7 +147,7 @@ def test_disconnected_client_work_is_cancelled(start_service, tiny_repository_sm
         time.sleep(0.02)
     # a second request queues behind the running one; its client gives up and closes the connection
     with pytest.raises(httpx.ReadTimeout):
-        httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 1}, timeout=0.5)
+        httpx.post(f"{service.url}/v1/complete", content=body, params={"steps": 1}, timeout=0.5, headers=OCTET_STREAM)
     blocker.join(120)
     assert results == [200]
     deadline = time.monotonic() + 30

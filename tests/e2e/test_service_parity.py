@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from models.semkitti import GRID_SHAPE, PACKED_BYTES, read_bits
-from support_service import BASE_NAME, REFINER_NAME
+from support_service import BASE_NAME, OCTET_STREAM, REFINER_NAME
 
 pytestmark = pytest.mark.slow
 TIMEOUT_S = 300
@@ -43,6 +43,7 @@ def test_httpx_gets_the_in_process_labels(live_service, sweep, expected):
         content=np.packbits(sweep.reshape(-1)).tobytes(),
         params={"outputs": "labels,bev", "steps": 1},
         timeout=TIMEOUT_S,
+        headers=OCTET_STREAM,
     )
     assert response.status_code == 200, response.text
     assert response.headers["x-gssc-outputs"] == "labels:uint8:256x256x32,bev:uint8:256x256"

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support_service import SMALL_GRID
+from support_service import OCTET_STREAM, SMALL_GRID
 
 pytestmark = pytest.mark.slow
 
@@ -262,6 +262,7 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
             "tta": "none",
         },
         timeout=600,
+        headers=OCTET_STREAM,
     )
     assert answer.status_code == 200, answer.text
     n = occupancy.size

@@ -20,6 +20,7 @@ from service.settings import ServiceSettings
 from support_service import (
     BASE_NAME,
     FIXTURE_VRU_IOU_PERCENT,
+    OCTET_STREAM,
     REFINER_NAME,
     SMALL_GRID,
     build_tiny_repository,
@@ -87,6 +88,7 @@ def test_binary_complete_equals_the_pipeline_run_directly(client, reference, occ
         "/v1/complete",
         content=np.packbits(occupancy).tobytes(),
         params={"outputs": "labels,bev,confidence,base_labels", "steps": 2},
+        headers=OCTET_STREAM,
     )
     assert response.status_code == 200, response.text
     expected = reference(occupancy=occupancy, steps=2)
@@ -103,7 +105,9 @@ def test_binary_complete_equals_the_pipeline_run_directly(client, reference, occ
 
 def test_raw_encoding_and_json_variant_carry_the_same_labels(client, reference, occupancy):
     expected = reference(occupancy=occupancy, steps=1).labels
-    raw = client.post("/v1/complete", content=np.packbits(occupancy).tobytes(), params={"encoding": "raw"})
+    raw = client.post(
+        "/v1/complete", content=np.packbits(occupancy).tobytes(), params={"encoding": "raw"}, headers=OCTET_STREAM
+    )
     assert raw.status_code == 200, raw.text
     np.testing.assert_array_equal(split_outputs(raw)["labels"], TRAIN_TO_RAW[expected])
     body = {"occupancy": base64.b64encode(np.packbits(occupancy).tobytes()).decode(), "outputs": ["labels", "bev"]}
@@ -123,12 +127,16 @@ def test_client_base_prediction_with_its_sweep_in_both_dtypes(client, reference,
     expected = reference(occupancy=occupancy, base_labels=base_train, steps=1).labels
     packed = np.packbits(occupancy).tobytes()
     train = client.post(
-        "/v1/complete", content=base_train.tobytes() + packed, params={"input": "base", "dtype": "uint8"}
+        "/v1/complete",
+        content=base_train.tobytes() + packed,
+        params={"input": "base", "dtype": "uint8"},
+        headers=OCTET_STREAM,
     )
     raw = client.post(
         "/v1/complete",
         content=TRAIN_TO_RAW[base_train].astype("<u2").tobytes() + packed,
         params={"input": "base", "dtype": "uint16"},
+        headers=OCTET_STREAM,
     )
     for response in (train, raw):
         assert response.status_code == 200, response.text
@@ -148,7 +156,7 @@ def test_scan_is_voxelised_server_side(client, reference):
             rng.uniform(0, 1, 3000),
         ]
     ).astype(np.float32)
-    response = client.post("/v1/complete", content=points.tobytes(), params={"input": "scan"})
+    response = client.post("/v1/complete", content=points.tobytes(), params={"input": "scan"}, headers=OCTET_STREAM)
     assert response.status_code == 200, response.text
     occupancy = voxelize(points, version="v1.1", grid_shape=SMALL_GRID)
     assert occupancy.sum() > 100
@@ -165,7 +173,7 @@ COMPRESSORS = {
 @pytest.mark.parametrize("coding", sorted(COMPRESSORS))
 def test_compressed_request_body_is_decoded(client, reference, occupancy, coding):
     body = COMPRESSORS[coding](np.packbits(occupancy).tobytes())
-    response = client.post("/v1/complete", content=body, headers={"Content-Encoding": coding})
+    response = client.post("/v1/complete", content=body, headers={**OCTET_STREAM, "Content-Encoding": coding})
     assert response.status_code == 200, response.text
     np.testing.assert_array_equal(split_outputs(response)["labels"], reference(occupancy=occupancy, steps=1).labels)
 
@@ -203,7 +211,9 @@ def test_models_lists_the_cards(client):
 
 
 def test_evaluate_scores_like_a_brute_force_count(client, occupancy):
-    predicted = split_outputs(client.post("/v1/complete", content=np.packbits(occupancy).tobytes()))["labels"]
+    predicted = split_outputs(
+        client.post("/v1/complete", content=np.packbits(occupancy).tobytes(), headers=OCTET_STREAM)
+    )["labels"]
     rng = np.random.default_rng(9)
     target_train = predicted.copy()
     flip = rng.random(SMALL_GRID) < 0.3
@@ -240,13 +250,16 @@ def error_of(response, status: int) -> str:
 
 
 def test_wrong_size_is_400_naming_the_expected_size(client):
-    message = error_of(client.post("/v1/complete", content=bytes(PACKED + 1)), 400)
+    message = error_of(client.post("/v1/complete", content=bytes(PACKED + 1), headers=OCTET_STREAM), 400)
     assert "wrong size" in message and f"{PACKED:,}" in message
 
 
 def test_wrong_dtype_is_400_on_rest_and_inference_protocol(client):
     message = error_of(
-        client.post("/v1/complete", content=bytes(VOXELS * 4), params={"input": "base", "dtype": "int32"}), 400
+        client.post(
+            "/v1/complete", content=bytes(VOXELS * 4), params={"input": "base", "dtype": "int32"}, headers=OCTET_STREAM
+        ),
+        400,
     )
     assert "int32" in message and "uint16" in message
     request = {"inputs": [{"name": "occupancy", "datatype": "FP32", "shape": [1, PACKED], "data": [0.0] * PACKED}]}
@@ -255,15 +268,17 @@ def test_wrong_dtype_is_400_on_rest_and_inference_protocol(client):
 
 
 def test_truncated_body_is_400(client):
-    message = error_of(client.post("/v1/complete", content=bytes(PACKED - 100)), 400)
+    message = error_of(client.post("/v1/complete", content=bytes(PACKED - 100), headers=OCTET_STREAM), 400)
     assert "truncated" in message and f"{PACKED - 100:,}" in message
     cut = zstandard.ZstdCompressor().compress(bytes(range(256)) * 8)[:-6]
-    message = error_of(client.post("/v1/complete", content=cut, headers={"Content-Encoding": "zstd"}), 400)
+    message = error_of(
+        client.post("/v1/complete", content=cut, headers={**OCTET_STREAM, "Content-Encoding": "zstd"}), 400
+    )
     assert "zstd" in message and "truncated" in message
 
 
 def test_oversized_body_is_413(client):
-    message = error_of(client.post("/v1/complete", content=bytes(65 * 1024)), 413)
+    message = error_of(client.post("/v1/complete", content=bytes(65 * 1024), headers=OCTET_STREAM), 413)
     assert "limit" in message and "65,536" in message
 
 
@@ -271,12 +286,16 @@ def test_oversized_body_is_413(client):
 def test_zstd_bomb_is_413(client, coding):
     bomb = COMPRESSORS[coding](bytes(64 << 20))  # 64 MiB of zeros in a few kB
     assert len(bomb) < 64 * 1024
-    message = error_of(client.post("/v1/complete", content=bomb, headers={"Content-Encoding": coding}), 413)
+    message = error_of(
+        client.post("/v1/complete", content=bomb, headers={**OCTET_STREAM, "Content-Encoding": coding}), 413
+    )
     assert "decompresses to more than the limit of 65,536 bytes" in message
 
 
 def test_unknown_model_is_404_listing_the_known_names(client):
-    message = error_of(client.post("/v1/complete", content=bytes(PACKED), params={"model": "nope"}), 404)
+    message = error_of(
+        client.post("/v1/complete", content=bytes(PACKED), params={"model": "nope"}, headers=OCTET_STREAM), 404
+    )
     assert "nope" in message and REFINER_NAME in message
     message = error_of(client.post("/v2/models/nope/infer", json={"inputs": []}), 404)
     assert REFINER_NAME in message
@@ -308,7 +327,7 @@ def test_malformed_inference_protocol_json_is_400(client):
         client.post(
             f"/v2/models/{REFINER_NAME}/infer",
             content=head + bytes(10),
-            headers={"Inference-Header-Content-Length": str(len(head))},
+            headers={**OCTET_STREAM, "Inference-Header-Content-Length": str(len(head))},
         ),
         400,
     )
@@ -336,8 +355,8 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
     ok = metric_value(before, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="200")
     bad = metric_value(before, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="400")
     for _ in range(2):
-        assert client.post("/v1/complete", content=bytes(PACKED)).status_code == 200
-    assert client.post("/v1/complete", content=bytes(3)).status_code == 400
+        assert client.post("/v1/complete", content=bytes(PACKED), headers=OCTET_STREAM).status_code == 200
+    assert client.post("/v1/complete", content=bytes(3), headers=OCTET_STREAM).status_code == 400
     text = client.get("/metrics").text
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="200") == ok + 2
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="400") == bad + 1

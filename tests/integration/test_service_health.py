@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import ServiceSettings
-from support_service import SMALL_GRID, build_tiny_repository, load_failure
+from support_service import OCTET_STREAM, SMALL_GRID, build_tiny_repository, load_failure
 
 
 def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
@@ -18,7 +18,9 @@ def test_ready_only_after_warm_up_while_live_throughout(tmp_path):
     settings = ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, warmup_runs=1, warmup_delay_s=1.5)
     timeline = []
     with TestClient(create_app(settings), base_url="http://localhost") as client:
-        early = client.post("/v1/complete", content=bytes(SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8))
+        early = client.post(
+            "/v1/complete", content=bytes(SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8), headers=OCTET_STREAM
+        )
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             ready = client.get("/v2/health/ready").status_code

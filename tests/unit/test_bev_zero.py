@@ -14,6 +14,7 @@ import torch
 
 from models.backends.base import ForwardBackend
 from models.pipeline import RefinementPipeline
+from support_service import OCTET_STREAM
 
 GRID = (16, 16, 16)
 
@@ -121,7 +122,7 @@ def test_the_rest_and_oip_parameters_select_the_rule(client):
     expected = {bev: in_process(repository, occupancy, bev) for bev in ("base", "zero")}
     for bev in ("base", "zero"):
         params = {"outputs": "labels", "steps": 1} | ({"bev": bev} if bev != "base" else {})
-        response = client.post("/v1/complete", content=body, params=params)
+        response = client.post("/v1/complete", content=body, params=params, headers=OCTET_STREAM)
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-bev"] == bev
         labels = np.frombuffer(response.content, np.uint8).reshape(SMALL_GRID)
@@ -147,7 +148,7 @@ def test_the_rest_and_oip_parameters_select_the_rule(client):
         ),
         422,
     )
-    assert client.post("/v1/complete", content=body, params={"bev": "derived"}).status_code == 422
+    assert client.post("/v1/complete", content=body, params={"bev": "derived"}, headers=OCTET_STREAM).status_code == 422
 
 
 def test_gssc_refine_bev_zero(tmp_path, mini_root):
