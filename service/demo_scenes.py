@@ -15,7 +15,12 @@ The scenes are generated once, in a background thread, into a cache root and reu
 - one :class:`DemoScenes` per root (``demo_scenes_for``), a lock so that concurrent first requests
   start one generation, and an advisory file lock (``flock``) so that two server processes sharing a
   cache root do not write the same files at once;
-- ``GSSC_VIEWER_DEMO=0`` (or ``false``, ``no``, ``off``) turns demo scenes off.
+- ``GSSC_VIEWER_DEMO=0`` (or ``false``, ``no``, ``off``) turns demo scenes off;
+- after the synthetic scenes the same thread writes the real scene ``real/08/000000``
+  (``service.demo_real``: frame 08/000000 of the real sample with its accumulated target and known
+  region) under ``<root>/real`` with its own marker, so a root finished before it existed gains it
+  without generating the synthetic scenes again; without the sample it is absent (logged), and a
+  failure to build it is logged and leaves the synthetic scenes ready.
 
 Nothing here is sent to clients but the status words and the sample keys: never a path.
 """
@@ -31,6 +36,7 @@ import threading
 from pathlib import Path
 
 from models.semkitti import Frame
+from service import demo_real
 
 logger = logging.getLogger("gssc.viewer")
 
@@ -91,16 +97,28 @@ class DemoScenes:
     """The demo scenes of one cache root: ``status()`` reports what is ready, ``start()`` starts the
     generation in a daemon thread unless the root is finished or a generation runs already."""
 
-    def __init__(self, root: Path, *, seed: int = DEMO_SEED, count: int = DEMO_SCENES, version: str | None = None):
+    def __init__(
+        self,
+        root: Path,
+        *,
+        seed: int = DEMO_SEED,
+        count: int = DEMO_SCENES,
+        version: str | None = None,
+        real_sample: Path | None = None,
+    ):
         self.root = Path(root)
         self.seed = int(seed)
         self.count = int(count)
         self.version = version or generator_version()
+        # the real sample's root (service.demo_real.real_sample_root() by default)
+        self.real_sample = Path(real_sample) if real_sample is not None else demo_real.real_sample_root()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._ready: list[int] = []
+        self._real_ready = False
         self._state = IDLE
         self.error: str | None = None  # for the server log and tests; never sent to clients
+        self.real_error: str | None = None  # why the real scene is absent (server log and tests)
 
     # ---- the finished-root marker ------------------------------------------------------------
     @property
@@ -130,8 +148,25 @@ class DemoScenes:
         return demo_frame(self.root, index)
 
     def ready_frames(self) -> list[Frame]:
+        """The synthetic scenes ready so far."""
         with self._lock:
             return [self.frame(i) for i in self._ready]
+
+    def real_frame(self) -> Frame | None:
+        """The real scene's frame once it is on disk, else None."""
+        with self._lock:
+            return demo_real.real_frame(self.root) if self._real_ready else None
+
+    def _real_wanted(self) -> bool:
+        """The real scene is still to be written: the sample is there and the root lacks it."""
+        if demo_real.finished(self.root):
+            return False
+        if not demo_real.sample_available(self.real_sample):
+            if self.real_error is None:
+                self.real_error = f"the real sample is not under {self.real_sample}"
+                logger.info("viewer demo: %s (set %s): no real scene", self.real_error, demo_real.REAL_SAMPLE_ENV)
+            return False
+        return True
 
     def status(self) -> str:
         with self._lock:
@@ -142,8 +177,9 @@ class DemoScenes:
         with self._lock:
             if self._state in (READY, GENERATING, ERROR):
                 return self._state
-            if self.finished():
+            if self.finished() and not self._real_wanted():
                 self._ready = list(range(self.count))
+                self._real_ready = demo_real.finished(self.root)
                 self._state = READY
                 return self._state
             self._state = GENERATING
@@ -180,12 +216,21 @@ class DemoScenes:
                 if not self.finished():  # another process may have finished it while we waited
                     self._generate()
                     self._write_marker()
-            if not self.finished():
-                raise RuntimeError("the demo root is incomplete after generation")
+                if not self.finished():
+                    raise RuntimeError("the demo root is incomplete after generation")
+                with self._lock:
+                    self._ready = list(range(self.count))
+                if self._real_wanted():
+                    self._generate_real()
             with self._lock:
-                self._ready = list(range(self.count))
+                self._real_ready = demo_real.finished(self.root)
                 self._state = READY
-            logger.info("viewer demo scenes ready (%d held-out scenes of seed %d)", self.count, self.seed)
+            logger.info(
+                "viewer demo scenes ready (%d held-out scenes of seed %d%s)",
+                self.count,
+                self.seed,
+                ", and the real scene " + demo_real.REAL_KEY if self._real_ready else "",
+            )
         except Exception as exc:  # the page reports "error"; the details go to the server log only
             with self._lock:
                 self._state = ERROR
@@ -207,6 +252,15 @@ class DemoScenes:
             with self._lock:
                 self._ready.append(index)
 
+    def _generate_real(self) -> None:
+        """The real scene; a failure is logged and leaves it absent (the synthetic scenes stay ready)."""
+        logger.info("building the viewer's real demo scene %s (about 15 s)", demo_real.REAL_KEY)
+        try:
+            demo_real.write_real_scene(self.root, demo_real.load_real_scene(self.real_sample))
+        except Exception as exc:
+            self.real_error = f"{type(exc).__name__}: {exc}"
+            logger.exception("building the viewer's real demo scene failed; it is not offered")
+
 
 _registry: dict[tuple, DemoScenes] = {}
 _registry_lock = threading.Lock()
@@ -217,11 +271,12 @@ def demo_scenes_for(root: Path | None = None) -> DemoScenes:
     current generator version."""
     root = Path(root) if root is not None else demo_root()
     version = generator_version()
-    key = (str(root.absolute()), version)
+    real_sample = demo_real.real_sample_root()
+    key = (str(root.absolute()), version, str(real_sample))
     with _registry_lock:
         scenes = _registry.get(key)
         if scenes is None:
-            scenes = _registry[key] = DemoScenes(root, version=version)
+            scenes = _registry[key] = DemoScenes(root, version=version, real_sample=real_sample)
         return scenes
 
 

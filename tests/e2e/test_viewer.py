@@ -1,7 +1,12 @@
 """The viewer page in headless Chromium against a real server: all panels render, and a screenshot
 shows the SemanticKITTI palette (docs/method.md, "Label map", RGB = the dataset's BGR reversed) at known pixels of a
 known scene. Expected colours and pixel positions come from docs/method.md, "Label map" and the orientation documented
-in clients/render.py (row r <-> x = X-1-r//s, column c <-> y = Y-1-c//s), not from the page's code."""
+in clients/render.py (row r <-> x = X-1-r//s, column c <-> y = Y-1-c//s), not from the page's code.
+
+The demo scenes: the held-out synthetic scene and the real sweep ``real/08/000000`` of the real sample (its
+accumulated target, the unknown region hatched, the scores the official evaluator gives, computed here from
+the files and /v1/complete's answer, the scale bar and the sensor); a screenshot of the real scene
+(GSSC_VIEWER_REAL_SCREENSHOT, e.g. docs/img/viewer_real_scene.png). Without ground truth the panel says so."""
 
 from __future__ import annotations
 
@@ -38,6 +43,10 @@ RGB = {
     "building": (255, 200, 0),
     "empty": (0, 0, 0),
 }
+# the page's documented hatch of the unknown region (service/static/viewer.html: HATCH), not palette colours
+HATCH_DARK, HATCH_LIGHT = (96, 96, 96), (150, 150, 150)
+HATCH_RGB = {HATCH_DARK, HATCH_LIGHT}
+SENSOR_RGB = (220, 0, 0)
 PALETTE_RGB = {
     (0, 0, 0),
     (100, 150, 245),
@@ -159,24 +168,121 @@ def _canvas_rgb(page, element_id: str) -> np.ndarray:
     return _pixels(base64.b64decode(url.split(",", 1)[1]))
 
 
-def _screenshot_path(tmp_path) -> Path:
-    value = os.environ.get("GSSC_VIEWER_SCREENSHOT", "").strip()
+def _screenshot_path(tmp_path, env: str = "GSSC_VIEWER_SCREENSHOT", name: str = "viewer_heldout.png") -> Path:
+    value = os.environ.get(env, "").strip()
     if not value:
-        return tmp_path / "viewer_heldout.png"
+        return tmp_path / name
     path = Path(value)
     return path if path.is_absolute() else Path(__file__).resolve().parents[2] / path
 
 
 DEMO_SCALE = 2
 DEMO_TIMEOUT_MS = 420_000  # three scenes at ~6-8 s each on one core, slower while other jobs run
+REAL_KEY = "real/08/000000"
+REAL_TIMEOUT_MS = 600_000  # the synthetic scenes, then the real target (~15 s alone on one core)
 
 
-def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
+@pytest.fixture(scope="module")
+def demo_service(start_service, tmp_path_factory):
+    """The bundled models with the demo scenes on, in a fresh cache root shared by this module's demo tests."""
+    demo_dir = tmp_path_factory.mktemp("viewer_demo") / "demo"
+    service = start_service(None, warmup_runs=0, env={"GSSC_VIEWER_DEMO": "1", "GSSC_VIEWER_DEMO_DIR": str(demo_dir)})
+    return service, demo_dir
+
+
+def expected_truth_image(truth: np.ndarray, invalid: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the ground-truth panel the page documents, the pixels of unknown columns). A column is unknown when
+    none of its scored voxels (not invalid) holds a class and some voxel is invalid; there pixel (r, c) is
+    the dark grey where ((r + c) >> 2) & 1 == 0, else the colour of the column's topmost class in the whole
+    target (clients/render.py), or the light grey where it has none. Elsewhere clients/render.py's image of
+    the scored voxels."""
+    from clients.render import labels_bev_rgb, to_image_orientation
+
+    def pixels(columns: np.ndarray) -> np.ndarray:
+        return np.repeat(np.repeat(to_image_orientation(columns), scale, axis=0), scale, axis=1)
+
+    scored = np.where(invalid, 255, truth).astype(np.uint8)
+    classes = (truth > 0) & (truth != 255)
+    unknown = pixels(~(classes & ~invalid).any(axis=-1) & invalid.any(axis=-1))
+    known_image, full_image = labels_bev_rgb(scored, scale), labels_bev_rgb(truth, scale)
+    r, c = np.indices(unknown.shape)
+    dark = (((r + c) >> 2) & 1) == 0
+    hatch = np.where(pixels(classes.any(axis=-1))[..., None], full_image, np.array(HATCH_LIGHT, np.uint8))
+    hatch = np.where(dark[..., None], np.array(HATCH_DARK, np.uint8), hatch)
+    return np.where(unknown[..., None], hatch, known_image), unknown
+
+
+def assert_truth_panel(image: np.ndarray, truth: np.ndarray, invalid: np.ndarray, scale: int) -> float:
+    """The ground-truth panel is :func:`expected_truth_image`; returns the share of unknown pixels."""
+    expected, unknown = expected_truth_image(truth, invalid, scale)
+    agree = np.all(image == expected, axis=-1)
+    assert agree[~unknown].all(), f"ground truth panel: {agree[~unknown].mean():.4%} of the known pixels match"
+    assert agree[unknown].all(), f"ground truth panel: {agree[unknown].mean():.4%} of the unknown pixels match"
+    return float(unknown.mean())
+
+
+def official_scores(prediction: np.ndarray, truth_raw: np.ndarray, invalid: np.ndarray) -> dict:
+    """The official evaluator on raw ids and the .invalid mask, as ``gssc eval`` reads the files."""
+    from models.metrics import SSCConfusion
+    from models.semkitti import train_to_raw
+
+    confusion = SSCConfusion()
+    confusion.add_raw(train_to_raw(prediction), truth_raw, invalid)
+    return confusion.compute().to_dict()
+
+
+def complete_for(url: str, occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What /v1/complete answers for a sweep (the page asks the same: input=occupancy, steps 1, no TTA):
+    (refined, base) uint8 train ids."""
+    import httpx
+
+    answer = httpx.post(
+        f"{url}/v1/complete",
+        content=np.packbits(occupancy.reshape(-1)).tobytes(),
+        params={
+            "input": "occupancy",
+            "dtype": "packed",
+            "outputs": "labels,base_labels",
+            "encoding": "train",
+            "steps": 1,
+            "tta": "none",
+        },
+        timeout=600,
+        headers=OCTET_STREAM,
+    )
+    assert answer.status_code == 200, answer.text
+    assert answer.headers["X-GSSC-Outputs"].split(",")[0].startswith("labels:")
+    n = occupancy.size
+    refined = np.frombuffer(answer.content[:n], np.uint8).reshape(occupancy.shape)
+    base = np.frombuffer(answer.content[n : 2 * n], np.uint8).reshape(occupancy.shape)
+    return refined, base
+
+
+def shown_scores(page, names) -> dict[str, float]:
+    page.wait_for_function("document.getElementById('scores').dataset.state === 'shown'", timeout=60_000)
+    return {name: float(page.inner_text(f"#scores [data-score='{name}']")) for name in names}
+
+
+def assert_strip(page, panel: str, scale: int) -> None:
+    """Under the panel: the sensor at x = 0, y = 25.6 m (docs/method.md: the grid spans y in [-25.6, 25.6) m
+    from x = 0), i.e. continuous voxel column y = 128, image column (256 - 128) s on the bottom edge; and
+    a 10 m bar = 50 voxels = 50 s pixels."""
+    strip = _canvas_rgb(page, f"strip-{panel}")
+    column = 128 * scale
+    assert page.locator(f"#strip-{panel}").get_attribute("data-sensor-column") == str(column)
+    assert tuple(int(v) for v in strip[10, column]) == SENSOR_RGB, strip[10, column]
+    assert page.locator(f"#strip-{panel}").get_attribute("data-scale-m") == "10"
+    assert page.locator(f"#strip-{panel}").get_attribute("data-scale-px") == str(50 * scale)
+    assert (strip[16, 4 : 4 + 50 * scale] == 0).all(), "the 10 m bar is not black over its 50 voxels"
+
+
+def test_viewer_opens_on_the_heldout_demo_scene(demo_service, tmp_path):
     """The bundled models with the demo scenes on (a fresh cache root): /viewer shows "preparing demo
     scenes…", polls, selects held-out scene 08/000000 of seed 9999 and completes it through
     POST /v1/complete; the sweep and ground-truth panels equal clients/render.py's images of the files
     the server generated, base and refined equal its images of what /v1/complete answers for that
-    sweep, every panel holds non-background pixels, and a screenshot of the panels is saved
+    sweep, every panel holds non-background pixels, the unknown region (the scene's .invalid) is hatched,
+    the scores are the official evaluator's, and a screenshot of the panels is saved
     (GSSC_VIEWER_SCREENSHOT, else tmp_path)."""
     playwright = pytest.importorskip("playwright.sync_api")
     if shutil.which(CHROMIUM) is None:
@@ -187,8 +293,7 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
     from models.semkitti import GRID_SHAPE, raw_to_train, read_bits, read_labels
     from models.synthesis.pairs import GENERATOR_VERSION
 
-    demo_dir = tmp_path / "demo"
-    service = start_service(None, warmup_runs=0, env={"GSSC_VIEWER_DEMO": "1", "GSSC_VIEWER_DEMO_DIR": str(demo_dir)})
+    service, demo_dir = demo_service
     assert not demo_dir.exists(), "the demo scenes must be generated lazily, not before the viewer asks"
     shot = _screenshot_path(tmp_path)
     shot.parent.mkdir(parents=True, exist_ok=True)
@@ -222,7 +327,10 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
                     f"panel {panel} was not drawn"
                 )
                 shots[panel] = _canvas_rgb(page, f"panel-{panel}")
+                assert_strip(page, panel, DEMO_SCALE)
             assert int(page.locator("#voxels3d").get_attribute("data-points")) > 0
+            scores = shown_scores(page, ("base-miou", "refined-miou", "base-completion"))
+            assert "no ground truth" not in page.inner_text("#figure-ground_truth")
             box = page.locator(".panels").bounding_box()
             legend = page.locator("#legend").bounding_box()
             bottom = legend["y"] + legend["height"]
@@ -242,37 +350,19 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
 
     # what the server generated: held-out scene 0 of seed 9999 under this generator version
     listed = httpx.get(f"{service.url}/viewer/samples", timeout=30)
-    assert listed.json()["source"] == "demo" and str(tmp_path) not in listed.text
-    assert [s["key"] for s in listed.json()["samples"]] == ["08/000000", "08/000001", "08/000002"]
+    assert listed.json()["source"] == "demo" and str(demo_dir) not in listed.text
+    assert [s["key"] for s in listed.json()["samples"]][:3] == ["08/000000", "08/000001", "08/000002"]
     marker = json.loads((demo_dir / "viewer_demo.json").read_text())
     assert marker["generator"] == GENERATOR_VERSION and marker["seed"] == 9999 and marker["scenes"] == 3
     voxels = demo_dir / "sequences" / "08" / "voxels"
     occupancy = read_bits(voxels / "000000.bin")
-    truth = raw_to_train(read_labels(voxels / "000000.label"))
-    # what /v1/complete answers for that sweep (the page asked the same: input=occupancy, steps 1, no TTA)
-    answer = httpx.post(
-        f"{service.url}/v1/complete",
-        content=np.packbits(occupancy.reshape(-1)).tobytes(),
-        params={
-            "input": "occupancy",
-            "dtype": "packed",
-            "outputs": "labels,base_labels",
-            "encoding": "train",
-            "steps": 1,
-            "tta": "none",
-        },
-        timeout=600,
-        headers=OCTET_STREAM,
-    )
-    assert answer.status_code == 200, answer.text
-    n = occupancy.size
-    refined = np.frombuffer(answer.content[:n], np.uint8).reshape(GRID_SHAPE)
-    base = np.frombuffer(answer.content[n : 2 * n], np.uint8).reshape(GRID_SHAPE)
-    assert answer.headers["X-GSSC-Outputs"].split(",")[0].startswith("labels:")
+    truth_raw = read_labels(voxels / "000000.label")
+    truth = raw_to_train(truth_raw)
+    invalid = read_bits(voxels / "000000.invalid").astype(bool)
+    refined, base = complete_for(service.url, occupancy)
 
     expected = {
         "sweep": sweep_bev_rgb(occupancy, DEMO_SCALE),
-        "ground_truth": labels_bev_rgb(truth, DEMO_SCALE),
         "base": labels_bev_rgb(base, DEMO_SCALE),
         "refined": labels_bev_rgb(refined, DEMO_SCALE),
     }
@@ -282,12 +372,152 @@ def test_viewer_opens_on_the_heldout_demo_scene(start_service, tmp_path):
         assert drawn > 0.02, f"panel {panel}: only {drawn:.2%} of its pixels are not background"
         colours = {tuple(int(v) for v in px) for px in np.unique(image.reshape(-1, 3), axis=0)}
         if panel != "sweep":
-            assert colours <= PALETTE_RGB, (panel, colours - PALETTE_RGB)
+            assert colours <= PALETTE_RGB | HATCH_RGB, (panel, colours - PALETTE_RGB - HATCH_RGB)
+        if panel == "ground_truth":
+            assert_truth_panel(image, truth, invalid, DEMO_SCALE)
+            continue
         agree = np.all(image == expected[panel], axis=-1).mean()
         assert agree == 1.0, f"panel {panel}: {agree:.4%} of its pixels match clients/render.py"
+    for name, prediction in (("base", base), ("refined", refined)):
+        official = official_scores(prediction, truth_raw, invalid)
+        assert scores[f"{name}-miou"] == round(official["miou"], 1), (name, scores, official["miou"])
+    assert scores["base-completion"] == round(official_scores(base, truth_raw, invalid)["completion_iou"], 1)
     assert shot.is_file() and shot.stat().st_size > 10_000
     screenshot = _pixels(shot.read_bytes())
     assert screenshot.shape[1] >= 4 * Y * DEMO_SCALE, screenshot.shape  # the four panels side by side
+
+
+def test_viewer_shows_the_real_scene_its_unknown_region_and_its_scores(demo_service, tmp_path):
+    """The real demo scene ``real/08/000000`` (frame 08/000000 of the real sample, held-out sequence 08):
+    the sweep panel is clients/render.py's image of the frame's own v1.1 sweep (models.realdata), base and
+    refined of /v1/complete's answer, the ground truth of the accumulated target outside its unknown region
+    (at least the official .invalid and the top layer), the unknown columns hatched and named in the
+    legend; the scores shown are the official evaluator's on the known region and PointConfusion's at the
+    scan's labelled points; the scale bar and the sensor are drawn; a screenshot is saved
+    (GSSC_VIEWER_REAL_SCREENSHOT, else tmp_path). Then an uploaded sweep without ground truth: the panel
+    says "no ground truth", no scores, and the note describes the upload, not the demo scenes."""
+    playwright = pytest.importorskip("playwright.sync_api")
+    if shutil.which(CHROMIUM) is None:
+        pytest.fail(f"{CHROMIUM} is missing: `make browser` (apt-get install chromium) installs it")
+    from clients.render import labels_bev_rgb, sweep_bev_rgb
+    from models.point_eval import PointConfusion
+    from models.realdata import SAMPLE_ROOT, open_sequences, v10_to_v11
+    from models.semkitti import GRID_SHAPE, raw_to_train, read_bits, read_labels
+
+    if not (SAMPLE_ROOT / "velo_to_cam.tsv").is_file():
+        raise RuntimeError(f"the real sample is missing at {SAMPLE_ROOT} (../shared beside the checkout)")
+    service, demo_dir = demo_service
+    shot = _screenshot_path(tmp_path, "GSSC_VIEWER_REAL_SCREENSHOT", "viewer_real_scene.png")
+    shot.parent.mkdir(parents=True, exist_ok=True)
+    X, Y, _ = GRID_SHAPE
+    with playwright.sync_playwright() as p:
+        browser = _launch(p)
+        try:
+            page = browser.new_page(viewport={"width": 2300, "height": 1500}, device_scale_factor=1)
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{service.url}/viewer")
+            page.fill("#scale", str(DEMO_SCALE))
+            # on a finished root the page opens on the first demo scene at once: wait until it is shown
+            page.wait_for_function(
+                "!['idle', 'running'].includes(document.body.dataset.state)", timeout=DEMO_TIMEOUT_MS
+            )
+            assert page.evaluate("document.body.dataset.state") in ("ready", "done"), page.inner_text("#status")
+            page.wait_for_selector(f"#sample option[value='{REAL_KEY}']", state="attached", timeout=REAL_TIMEOUT_MS)
+            page.wait_for_function("document.body.dataset.state !== 'running'", timeout=DEMO_TIMEOUT_MS)
+            page.select_option("#sample", REAL_KEY)
+            page.wait_for_function(
+                "document.body.dataset.state === 'error' || (document.body.dataset.state === 'done'"
+                f" && document.body.dataset.shown === '{REAL_KEY}')",
+                timeout=DEMO_TIMEOUT_MS,
+            )
+            assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
+            shots = {
+                panel: _canvas_rgb(page, f"panel-{panel}") for panel in ("sweep", "base", "refined", "ground_truth")
+            }
+            for panel in shots:
+                assert_strip(page, panel, DEMO_SCALE)
+            scores = shown_scores(
+                page,
+                [
+                    f"{v}-{k}"
+                    for v in ("base", "refined")
+                    for k in ("miou", "completion", "point-miou", "point-accuracy")
+                ],
+            )
+            assert "unknown" in page.inner_text("#legend-unknown")
+            note = page.inner_text("#samples-note")
+            assert "real" in note and "08/000000" in note and "unknown" in note, note
+            assert "known region" in page.inner_text("#scores")
+            page.wait_for_function("document.body.dataset.samples === 'ready'", timeout=REAL_TIMEOUT_MS)
+            top = page.locator("#samples-note").bounding_box()
+            box = page.locator(".panels").bounding_box()
+            table = page.locator("#scores").bounding_box()
+            page.screenshot(
+                path=str(shot),
+                full_page=True,
+                clip={
+                    "x": 0,
+                    "y": top["y"] - 4,
+                    "width": box["x"] + box["width"] + 8,
+                    "height": table["y"] + table["height"] - top["y"] + 8,
+                },
+            )
+
+            # an uploaded sweep without ground truth: says so, no scores, the note is about the upload
+            sweep_file = tmp_path / "uploaded_sweep.bin"
+            sweep_file.write_bytes((demo_dir / "real" / "sequences" / "08" / "voxels" / "000000.bin").read_bytes())
+            page.set_input_files("#file-sweep", str(sweep_file))
+            page.click("#run")
+            page.wait_for_function(
+                "['done', 'error'].includes(document.body.dataset.state) && document.body.dataset.shown === 'upload'",
+                timeout=DEMO_TIMEOUT_MS,
+            )
+            assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
+            assert page.locator("#nogt").is_visible() and "no ground truth" in page.inner_text("#figure-ground_truth")
+            assert not page.locator("#panel-ground_truth").is_visible()
+            assert "no ground truth" in page.inner_text("#scores")
+            upload_note = page.inner_text("#samples-note")
+            assert "uploaded sweep uploaded_sweep.bin" in upload_note, upload_note
+            assert "demo" not in upload_note and "held-out" not in upload_note and "real" not in upload_note
+            assert not errors, errors
+        finally:
+            browser.close()
+
+    # what the page should have shown, from the sample itself and /v1/complete
+    (seq,) = open_sequences(["08"], SAMPLE_ROOT)
+    occupancy = seq.input_sweep("000000")
+    voxels = demo_dir / "real" / "sequences" / "08" / "voxels"
+    assert np.array_equal(read_bits(voxels / "000000.bin"), occupancy)
+    invalid = read_bits(voxels / "000000.invalid").astype(bool)
+    official_invalid = v10_to_v11(read_bits(SAMPLE_ROOT / "sequences" / "08" / "voxels" / "000000.invalid"), fill=1)
+    assert not (official_invalid.astype(bool) & ~invalid).any(), "a voxel of the official .invalid is scored"
+    assert invalid[:, :, -1].all() and 0.05 < invalid.mean() < 0.95, invalid.mean()
+    truth_raw = read_labels(voxels / "000000.label")
+    truth = raw_to_train(truth_raw)
+    refined, base = complete_for(service.url, occupancy)
+    for panel, expected in (
+        ("sweep", sweep_bev_rgb(occupancy, DEMO_SCALE)),
+        ("base", labels_bev_rgb(base, DEMO_SCALE)),
+        ("refined", labels_bev_rgb(refined, DEMO_SCALE)),
+    ):
+        assert shots[panel].shape == (X * DEMO_SCALE, Y * DEMO_SCALE, 3), (panel, shots[panel].shape)
+        agree = np.all(shots[panel] == expected, axis=-1).mean()
+        assert agree == 1.0, f"panel {panel}: {agree:.4%} of its pixels match clients/render.py"
+    unknown_share = assert_truth_panel(shots["ground_truth"], truth, invalid, DEMO_SCALE)
+    assert unknown_share > 0.05, f"only {unknown_share:.2%} of the ground-truth panel is unknown"
+    points, semantic = seq.scan("000000")
+    for name, prediction in (("base", base), ("refined", refined)):
+        official = official_scores(prediction, truth_raw, invalid)
+        assert scores[f"{name}-miou"] == round(official["miou"], 1), (name, scores, official)
+        assert scores[f"{name}-completion"] == round(official["completion_iou"], 1), (name, scores, official)
+        at_points = PointConfusion()
+        at_points.add(prediction, points, semantic, "v1.1")
+        expected = at_points.scores()
+        assert scores[f"{name}-point-miou"] == round(expected["miou"], 1), (name, scores, expected["miou"])
+        assert scores[f"{name}-point-accuracy"] == round(expected["accuracy"], 1), (name, scores)
+    assert shot.is_file() and shot.stat().st_size > 10_000
+    assert _pixels(shot.read_bytes()).shape[1] >= 4 * Y * DEMO_SCALE
 
 
 def test_viewer_offers_samples_from_a_dataset_root(monkeypatch, tmp_path, mini_root):
@@ -307,8 +537,8 @@ def test_viewer_offers_samples_from_a_dataset_root(monkeypatch, tmp_path, mini_r
     http = TestClient(create_app(ServiceSettings()), base_url="http://localhost")
     listed = http.get("/viewer/samples").json()["samples"]
     assert listed == [
-        {"key": "08/000000", "ground_truth": False, "base": True},
-        {"key": "08/000005", "ground_truth": True, "base": False},
+        {"key": "08/000000", "ground_truth": False, "base": True, "invalid": False, "points": False},
+        {"key": "08/000005", "ground_truth": True, "base": False, "invalid": False, "points": False},
     ]
     sweep = http.get("/viewer/samples/08/000000/sweep")
     assert sweep.status_code == 200
