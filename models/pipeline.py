@@ -13,7 +13,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -61,6 +61,16 @@ class PipelineOutput:
     probs: np.ndarray | None
     confidence: np.ndarray | None
     timings: dict = field(default_factory=dict)
+
+
+class PipelineCancelled(Exception):
+    """Raised by :meth:`RefinementPipeline.run_batch` when its ``cancelled`` check returned True between
+    two correction steps (or TTA views): nobody waits for the batch any more. ``forwards`` is the
+    number of denoiser forwards the batch had run."""
+
+    def __init__(self, forwards: int):
+        super().__init__(f"cancelled after {forwards} denoiser forwards")
+        self.forwards = forwards
 
 
 NO_LABEL = 255  # first_max_labels of a voxel holding NaN (by default)
@@ -228,9 +238,13 @@ class RefinementPipeline:
         request = PipelineRequest(occupancy, base_labels, scan, steps, tta, return_probs, temperature, bev)
         return self.run_batch([request])[0]
 
-    def run_batch(self, requests: Sequence[PipelineRequest]) -> list[PipelineOutput]:
+    def run_batch(
+        self, requests: Sequence[PipelineRequest], *, cancelled: Callable[[], bool] | None = None
+    ) -> list[PipelineOutput]:
         """Refine a batch: requests sharing (grid, steps, tta, temperature) share one denoiser forward per
-        step. Returns one output per request, in order."""
+        step. Returns one output per request, in order. ``cancelled`` (optional) is asked before every
+        correction step of every view (so between TTA views too); when it returns True the batch stops
+        there with :class:`PipelineCancelled`, at most one step after nobody waits for it."""
         requests = list(requests)
         if not requests:
             return []
@@ -241,7 +255,7 @@ class RefinementPipeline:
             groups.setdefault((grid, req.steps, req.tta, float(req.temperature), req.bev), []).append(i)
         for (grid, steps, tta, temperature, bev), indices in groups.items():
             group = [prepared[i][0] for i in indices]
-            for i, out in zip(indices, self._run_group(group, grid, steps, tta, temperature, bev)):
+            for i, out in zip(indices, self._run_group(group, grid, steps, tta, temperature, bev, cancelled)):
                 outputs[i] = out
         return outputs  # type: ignore[return-value]
 
@@ -323,7 +337,16 @@ class RefinementPipeline:
                 labels[i] = predicted[j].to(torch.int64)
         return torch.stack(labels)
 
-    def _sample(self, view: View, steps: int, temperature: float, step_times: list, bev_mode: str = "base", final=None):
+    def _sample(
+        self,
+        view: View,
+        steps: int,
+        temperature: float,
+        step_times: list,
+        bev_mode: str = "base",
+        final=None,
+        cancelled: Callable[[], bool] | None = None,
+    ):
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
         ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot.
         ``final``: the backend's ``final_labels`` (``models.backends.base``), called for the last step
@@ -339,10 +362,14 @@ class RefinementPipeline:
         x = x_src
         batch = x_src.shape[0]
         start = time.perf_counter()
+        if cancelled is not None and cancelled():  # before this view's conditioning, its first step
+            raise PipelineCancelled(len(step_times))
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
         last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
             if i:
+                if cancelled is not None and cancelled():  # between two correction steps
+                    raise PipelineCancelled(len(step_times))
                 start = time.perf_counter()  # the first step's time includes preparing the conditioning
             t_batch = torch.full((batch,), t, dtype=torch.int64, device=self.device)
             if final is not None and i == last:  # x <- x̂_0 = softmax(logits): straight to its argmax and max
@@ -355,7 +382,14 @@ class RefinementPipeline:
         return x
 
     def _run_group(
-        self, reqs: list[PipelineRequest], grid, steps: int, tta: str, temperature: float, bev_mode: str = "base"
+        self,
+        reqs: list[PipelineRequest],
+        grid,
+        steps: int,
+        tta: str,
+        temperature: float,
+        bev_mode: str = "base",
+        cancelled: Callable[[], bool] | None = None,
     ) -> list[PipelineOutput]:
         total_start = time.perf_counter()
         timings = {"base": 0.0, "bev": 0.0, "refiner": 0.0, "tta": 0.0}
@@ -371,7 +405,7 @@ class RefinementPipeline:
 
             def run_view(view: View, final=None):
                 start_v = time.perf_counter()
-                out = self._sample(view, steps, temperature, step_times, bev_mode, final)
+                out = self._sample(view, steps, temperature, step_times, bev_mode, final, cancelled)
                 timings["refiner"] += time.perf_counter() - start_v
                 return out if final is not None else out.cpu()
 

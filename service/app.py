@@ -111,7 +111,10 @@ async def _load_models(state: ServiceState) -> None:
             else:
                 state.telemetry.set_validated_vru_iou(name, vru)
         batcher = Batcher(
-            lambda key, payloads: run_pipeline_batch(repository, key, payloads),
+            # the pipeline asks between steps whether anyone still waits (a client gone, a deadline passed)
+            lambda key, payloads, cancelled: run_pipeline_batch(repository, key, payloads, cancelled),
+            cancellable=True,
+            on_cancelled=state.telemetry.count_cancelled,
             max_batch_size=settings.max_batch_size,
             max_wait_s=settings.max_wait_ms / 1000.0,
             queue_size=settings.queue_size,

@@ -10,9 +10,13 @@ Requests with the same batch key (model, base, steps, TTA, outputs) are grouped,
   or none, so a refused request holds no queue slot;
 - a closing batcher refuses new work with 503 (:class:`NotReady`);
 - a request whose work has not started by its deadline gets 504 (:class:`DeadlineExceeded`) and its
-  work is skipped; work already started is answered with its result, even past the deadline;
-- a request whose client disconnected is cancelled: skipped if still queued, its result dropped if
-  its batch already ran (a forward pass cannot be interrupted);
+  work is skipped;
+- a request whose client disconnected is cancelled: skipped if still queued;
+- with ``cancellable`` (the service's pipeline), a running batch is asked between two correction
+  steps whether anyone still waits for it: once every request of the batch is cancelled or past its
+  deadline, the pipeline stops there (within one step; :class:`service.errors.WorkStopped`), each
+  request gets 499 (:class:`ClientGone`) or 504 and the worker takes the next batch at once; without
+  it, started work runs to its end (its result dropped if nobody waits);
 - shutdown (:meth:`Batcher.close`) stops intake and drains within the drain timeout: queued work
   predicted not to finish by then gets 503 at once (and again before each batch starts), work still
   queued at the timeout gets 503, a running batch finishes if it can by the timeout; one still
@@ -35,13 +39,22 @@ import asyncio
 import collections
 import concurrent.futures
 import contextlib
+import functools
 import logging
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable, Hashable, Sequence
 
-from service.errors import ClientGone, DeadlineExceeded, NotReady, QueueFull, ServiceError, UnprocessableInput
+from service.errors import (
+    ClientGone,
+    DeadlineExceeded,
+    NotReady,
+    QueueFull,
+    ServiceError,
+    UnprocessableInput,
+    WorkStopped,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +145,8 @@ class Batcher:
         queue_size: int,
         on_batch: Callable[[int], None] | None = None,
         estimate: Callable[[Hashable], float | None] | None = None,
+        cancellable: bool = False,
+        on_cancelled: Callable[[str, str], None] | None = None,
     ):
         if max_batch_size < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("max_batch_size and queue_size must be >= 1 and max_wait_s >= 0")
@@ -141,6 +156,9 @@ class Batcher:
         self.queue_size = queue_size
         self._on_batch = on_batch
         self._estimate = estimate  # a key's predicted batch duration before one was measured (ComputeBudget)
+        # run_batch(key, payloads, cancelled) takes a stop check (see the module docstring)
+        self._cancellable = cancellable
+        self._on_cancelled = on_cancelled or (lambda reason, stage: None)  # (client_gone | deadline, queued | running)
         self._pending: collections.deque[WorkItem] = collections.deque()
         self._wakeup: asyncio.Event | None = None
         self._worker: asyncio.Task | None = None
@@ -192,6 +210,7 @@ class Batcher:
                     time.monotonic() - started,
                 )
                 for item in self._running_items:
+                    item.cancelled = True  # the pipeline stops at its next step: the thread ends soon
                     self._resolve_error(
                         item,
                         NotReady(
@@ -386,10 +405,12 @@ class Batcher:
             batch = self._take_batch()
             draining_miss = self._closing and now + DRAIN_SAFETY * self.service_s(first.key) > self._drain_deadline
             for item in batch:
-                if item.cancelled or item.future.done():
-                    self._resolve_error(item, ClientGone("cancelled before it ran"))
-                elif now >= item.deadline:
+                if now >= item.deadline:  # first: a gRPC call past its deadline is cancelled too
                     self._resolve_error(item, DeadlineExceeded("the deadline passed while the request was queued"))
+                    self._on_cancelled("deadline", "queued")
+                elif item.cancelled or item.future.done():
+                    self._resolve_error(item, ClientGone("cancelled before it ran"))
+                    self._on_cancelled("client_gone", "queued")
                 elif draining_miss:
                     self._resolve_error(item, self._draining_error())
                 else:
@@ -403,12 +424,21 @@ class Batcher:
                 self._on_batch(len(live))
             started = time.monotonic()
             self._running, self._running_items = (first.key, started), live
+            stopped = False
             try:
-                results = await loop.run_in_executor(
-                    self._executor, self._run_batch, first.key, [item.payload for item in live]
-                )
+                arguments = [first.key, [item.payload for item in live]]
+                if self._cancellable:
+                    arguments.append(functools.partial(_nobody_waits, live))
+                results = await loop.run_in_executor(self._executor, self._run_batch, *arguments)
                 if len(results) != len(live):
                     raise RuntimeError(f"the pipeline returned {len(results)} outputs for {len(live)} inputs")
+            except WorkStopped as exc:  # every request of the batch left or passed its deadline
+                stopped = True
+                stopped_at = time.monotonic()
+                for item in live:
+                    reason = "deadline" if stopped_at >= item.deadline else "client_gone"
+                    self._resolve_error(item, _stopped_error(item, reason, exc.message))
+                    self._on_cancelled(reason, "running")
             except ServiceError as exc:
                 for item in live:
                     self._resolve_error(item, exc)
@@ -422,7 +452,8 @@ class Batcher:
                         item.future.set_result(result)
             finally:
                 self._running, self._running_items = None, []
-                self.observe(first.key, time.monotonic() - started)
+                if not stopped:  # a stopped batch's time says nothing about the key's service time
+                    self.observe(first.key, time.monotonic() - started)
 
     def _draining_error(self) -> NotReady:
         return NotReady(
@@ -450,3 +481,18 @@ class Batcher:
             item.future.set_exception(exc)
             # nobody may await a cancelled item's future; mark the exception retrieved
             item.future.exception()
+
+
+def _nobody_waits(items: Sequence[WorkItem]) -> bool:
+    """The stop check a running batch's pipeline asks between steps (from the worker thread: it only
+    reads flags and times): every request of the batch was cancelled or is past its deadline."""
+    now = time.monotonic()
+    return all(item.cancelled or now >= item.deadline for item in items)
+
+
+def _stopped_error(item: WorkItem, reason: str, how: str) -> ServiceError:
+    if reason == "client_gone":
+        return ClientGone(f"the client disconnected; {how}")
+    return DeadlineExceeded(
+        f"no answer within the deadline of {item.deadline - item.enqueued_at:.1f} s: {how} when it passed"
+    )

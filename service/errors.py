@@ -87,6 +87,13 @@ class DeadlineExceeded(ServiceError):
     status = 504
 
 
+class WorkStopped(ServiceError):
+    """The pipeline stopped a running batch between two steps because nobody waited for it any more
+    (each request then gets :class:`ClientGone` or :class:`DeadlineExceeded`)."""
+
+    status = 499
+
+
 class ClientGone(ServiceError):
     """The client disconnected before its answer was ready (its work was cancelled). The status is
     nginx's 499 convention; nobody reads this response, but the request still ends exactly once."""

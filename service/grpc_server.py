@@ -386,7 +386,8 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             state, header, binary, request.model_name, on_model=lambda model: labels.__setitem__("model", model)
         )
         decode_s = time.monotonic() - started
-        results = await oip.run_prepared(state, prepared, decode_s, None)  # cancelled with the call
+        # cancelled with the call; the call's own deadline stops its work too (within a step once it runs)
+        results = await oip.run_prepared(state, prepared, decode_s, None, context.time_remaining())
         encode_started = time.monotonic()
         response = pb.ModelInferResponse(model_name=request.model_name, model_version=oip.MODEL_VERSION, id=request.id)
         for name, datatype, array, _ in oip.output_tensors(results, prepared):

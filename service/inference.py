@@ -16,7 +16,7 @@ from models.outputs import OUTPUTS
 from models.tta import TTA_MODES
 from service.batching import Batcher, ComputeBudget
 from service.codecs import DecodedInput, Grid
-from service.errors import NotReady, UnprocessableInput
+from service.errors import NotReady, UnprocessableInput, WorkStopped
 from service.repository import CLIENT_BASE, ModelRepository
 from service.settings import ServiceSettings
 from service.telemetry import Telemetry
@@ -83,9 +83,15 @@ class InferenceResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: list[DecodedInput]) -> list[Any]:
-    """Worker-thread side: one ``run_batch`` call for requests sharing ``key``."""
-    from models.pipeline import PipelineRequest
+def run_pipeline_batch(
+    repository: ModelRepository,
+    key: BatchKey,
+    payloads: list[DecodedInput],
+    cancelled: Callable[[], bool] | None = None,
+) -> list[Any]:
+    """Worker-thread side: one ``run_batch`` call for requests sharing ``key``; ``cancelled`` is asked
+    between correction steps (:class:`service.errors.WorkStopped` when it says stop)."""
+    from models.pipeline import PipelineCancelled, PipelineRequest
 
     repository.apply_threads()
     pipe = repository.pipeline(key.refiner, key.base)
@@ -95,7 +101,10 @@ def run_pipeline_batch(repository: ModelRepository, key: BatchKey, payloads: lis
         )
         for p in payloads
     ]
-    return pipe.run_batch(requests)
+    try:
+        return pipe.run_batch(requests, cancelled=cancelled)
+    except PipelineCancelled as exc:
+        raise WorkStopped(f"its work stopped after {exc.forwards} denoiser forwards") from None
 
 
 def resolve_key(
@@ -172,9 +181,11 @@ async def run_inferences(
     frames: list[DecodedInput],
     decode_s: float,
     is_disconnected: Callable[[], Awaitable[bool]] | None,
+    deadline_s: float | None = None,
 ) -> list[InferenceResult]:
     """Queue the frames of one request together (all admitted or none: a refused request holds no
-    queue slot) and wait for every pipeline output; an error on one frame cancels the others."""
+    queue slot) and wait for every pipeline output; an error on one frame cancels the others. The
+    deadline is ``request_deadline_s``, or the caller's own ``deadline_s`` (a gRPC call's) if sooner."""
     repository, batcher = state.require_ready()
     for decoded in frames:
         if (
@@ -189,7 +200,10 @@ async def run_inferences(
             raise UnprocessableInput(
                 "the refiner conditions on the sweep: send its packed occupancy with the base prediction (or steps=0)"
             )
-    items = batcher.submit_many(key, frames, state.settings.request_deadline_s)
+    deadline = (
+        state.settings.request_deadline_s if deadline_s is None else min(deadline_s, state.settings.request_deadline_s)
+    )
+    items = batcher.submit_many(key, frames, deadline)
     state.telemetry.in_flight.inc(len(items))
     try:
         outputs = await batcher.wait_all(items, is_disconnected)

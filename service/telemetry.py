@@ -6,6 +6,9 @@
 - ``gssc_stage_latency_seconds{stage}``: queue, decode, base, bev, refiner_step, tta, encode, total;
 - ``gssc_batch_size``: requests per pipeline batch;
 - ``gssc_requests_in_flight``: accepted work not answered yet;
+- ``gssc_work_cancelled_total{reason,stage}``: accepted work nobody waited for any more (reason
+  ``client_gone``: the client disconnected or cancelled its call; ``deadline``: its deadline passed),
+  skipped while ``queued`` or stopped between two correction steps while ``running``;
 - ``gssc_end_to_end_fps``: the rolling end-to-end rate, 1 / mean total latency of the last
   ``window`` answered inference requests (the rate one sensor stream gets when it sends its next
   sweep as soon as the previous answer arrives);
@@ -27,6 +30,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from models.metrics import dw_vru_iou
 
+CANCEL_REASONS = ("client_gone", "deadline")
 STAGES = ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total")
 DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
 VRU_NAMES = ("person", "bicyclist", "motorcyclist")
@@ -66,6 +70,15 @@ class Telemetry:
         self.in_flight = Gauge(
             "gssc_requests_in_flight", "Accepted inference requests not answered yet.", registry=self.registry
         )
+        self.work_cancelled = Counter(
+            "gssc_work_cancelled",
+            "Accepted inference work nobody waited for any more, skipped (queued) or stopped within a step (running).",
+            ("reason", "stage"),
+            registry=self.registry,
+        )
+        for reason in CANCEL_REASONS:
+            for stage in ("queued", "running"):
+                self.work_cancelled.labels(reason, stage)
         self.end_to_end_fps = Gauge(
             "gssc_end_to_end_fps",
             "Rolling end-to-end rate, 1 / mean total latency, frames per second.",
@@ -104,6 +117,9 @@ class Telemetry:
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
         self.stage_latency.labels(stage).observe(max(0.0, float(seconds)))
+
+    def count_cancelled(self, reason: str, stage: str) -> None:
+        self.work_cancelled.labels(reason, stage).inc()
 
     def observe_batch(self, size: int) -> None:
         self.batch_size.observe(size)

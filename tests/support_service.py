@@ -164,3 +164,13 @@ def metric_value(text: str, name: str, **labels) -> float:
 OCTET_STREAM = {"Content-Type": "application/octet-stream"}
 """The headers of a binary body: a body without ``Content-Type`` is 415 (a browser's ``no-cors``
 fetch sends none), so every binary POST names its type."""
+
+
+def priced_seconds(log: str) -> tuple[float, float]:
+    """(refiner step, base) seconds a server measured after warm-up, from its log line
+    ``priced <refiner>: <ms> ms a refiner step, <base> base <ms> ms`` (service.app.measure_costs)."""
+    import re
+
+    found = re.search(r"priced \S+: ([\d.]+) ms a refiner step, \S+ base ([\d.]+) ms", log)
+    assert found, f"no 'priced' line in the server log:\n{log[-2000:]}"
+    return float(found.group(1)) / 1000, float(found.group(2)) / 1000

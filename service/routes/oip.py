@@ -424,10 +424,17 @@ def prepare_inference(
 
 
 async def run_prepared(
-    state, prepared: PreparedInference, decode_s: float, is_disconnected: Callable[[], Awaitable[bool]] | None
+    state,
+    prepared: PreparedInference,
+    decode_s: float,
+    is_disconnected: Callable[[], Awaitable[bool]] | None,
+    deadline_s: float | None = None,
 ) -> list[InferenceResult]:
-    """Queue every frame of ``prepared`` and wait for the results, in order."""
-    return await run_inferences(state, prepared.key, prepared.frames, decode_s, is_disconnected)  # all frames or none
+    """Queue every frame of ``prepared`` and wait for the results, in order (``deadline_s``: the
+    caller's own deadline, a gRPC call's, when sooner than ``request_deadline_s``)."""
+    return await run_inferences(  # all frames or none
+        state, prepared.key, prepared.frames, decode_s, is_disconnected, deadline_s
+    )
 
 
 def output_tensors(

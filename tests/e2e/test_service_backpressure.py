@@ -8,8 +8,8 @@ one request per batch):
   from the warm-up's single timed run scaled by the step count);
 - an OIP request of several frames that does not fit the queue is refused whole and holds no slot:
   single requests sent right after it are admitted;
-- a request whose batch has started is answered (200) past its deadline; one still queued at its
-  deadline gets 504 and its work never runs.
+- a request whose batch has started stops within a step once its deadline passes (504); one still
+  queued at its deadline gets 504 and its work never runs.
 """
 
 from __future__ import annotations
@@ -21,7 +21,15 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import (
+    OCTET_STREAM,
+    REFINER_NAME,
+    SMALL_GRID,
+    error_of,
+    metric_value,
+    priced_seconds,
+    sparse_occupancy,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -135,7 +143,10 @@ def test_a_refused_multi_frame_request_holds_no_queue_slot(service, body):
     assert [r.status_code for r in answers] == [200] * 4, [(r.status_code, r.text[:200]) for r in answers]
 
 
-def test_started_work_is_answered_past_its_deadline(start_service, tiny_repository_small_grid, body):
+def test_started_work_stops_within_a_step_once_its_deadline_passes(start_service, tiny_repository_small_grid, body):
+    """A request whose batch started runs past its deadline no longer: the pipeline stops at its next
+    step (504 naming how far it got), the worker is free, and one still queued at its deadline gets
+    504 without running."""
     service = start_service(
         tiny_repository_small_grid,
         grid_shape=SMALL_GRID,
@@ -147,7 +158,8 @@ def test_started_work_is_answered_past_its_deadline(start_service, tiny_reposito
     )
     url = f"{service.url}/v1/complete"
     answers: list[httpx.Response] = []
-    threads = send_in_background(url, body, 1, answers)  # starts at once, runs > 1 s
+    sent = time.monotonic()
+    threads = send_in_background(url, body, 1, answers)  # starts at once, would run > 1 s
     deadline = time.monotonic() + 30
     while metric_value(httpx.get(f"{service.url}/metrics", timeout=10).text, "gssc_batch_size_count") < 1:
         assert time.monotonic() < deadline, "the first request never started"
@@ -155,9 +167,19 @@ def test_started_work_is_answered_past_its_deadline(start_service, tiny_reposito
     queued = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM)  # waits behind it
     for t in threads:
         t.join(60)
+    answered_s = time.monotonic() - sent
     (started,) = answers
-    assert started.status_code == 200, started.text[:300]
-    assert float(started.headers["server-timing"].split("total;dur=")[1]) / 1000 > 0.5  # answered past 0.5 s
-    assert "had not started" in error_of(queued, 504)
+    message = error_of(started, 504)
+    assert "deadline of 0.5 s" in message and "its work stopped after" in message, message
+    step_s, base_s = priced_seconds(service.log())
+    # the deadline, plus the base or the step under way when it passed (and the answer's way back)
+    print(f"answered {answered_s:.2f} s after it was sent; a step {step_s:.2f} s, the base {base_s:.2f} s")
+    assert answered_s < 0.5 + base_s + 1.5 * step_s + 0.3, (answered_s, message)
+    assert answered_s < 0.5 + 0.5 * STEPS * step_s  # far from running its STEPS steps
+    # the queued request: skipped at its deadline, or (the worker was freed early) started and stopped
+    queued_message = error_of(queued, 504)
+    ran = "its work stopped after" in queued_message
+    assert ran or "queued" in queued_message or "had not started" in queued_message, queued_message
     metrics = httpx.get(f"{service.url}/metrics", timeout=10).text
-    assert metric_value(metrics, "gssc_batch_size_count") == 1  # the queued request's work never ran
+    assert metric_value(metrics, "gssc_batch_size_count") == 1 + ran
+    assert metric_value(metrics, "gssc_work_cancelled_total", reason="deadline", stage="running") == 1 + ran

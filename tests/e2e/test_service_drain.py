@@ -140,8 +140,8 @@ def test_a_batch_longer_than_the_drain_timeout_gets_503_and_the_exit_keeps_the_t
     start_service, tiny_repository_small_grid, body
 ):
     """The running batch alone outlasts the drain: at the timeout its request gets a JSON 503 naming
-    that, and the process exits 0 without waiting for the forward pass (it would be killed at the
-    orchestrator's grace period anyway)."""
+    that, its work stops at the next step, and the process exits 0 within the timeout (without waiting
+    for a forward pass still under way: it would be killed at the orchestrator's grace period anyway)."""
     drain_s = 2.0
     service = start_service(
         tiny_repository_small_grid,
@@ -172,7 +172,9 @@ def test_a_batch_longer_than_the_drain_timeout_gets_503_and_the_exit_keeps_the_t
     assert len(answers) == 1
     assert "still running when its drain timeout passed" in error_of(answers[0], 503)
     assert int(answers[0].headers["retry-after"]) >= 1
-    assert "outlasts the drain timeout" in log and "exiting without waiting" in log, log[-3000:]
+    # its request was answered and marked cancelled: the pipeline stops at its next step, so the exit
+    # seldom finds the thread still in a forward pass (when it does, it does not wait for it)
+    assert "outlasts the drain timeout" in log, log[-3000:]
 
 
 def test_a_body_still_uploading_at_sigterm_gets_503_at_once(start_service, tiny_repository_small_grid, body):
