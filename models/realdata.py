@@ -18,8 +18,9 @@ docs/method.md ("Real scans") holds the facts this module relies on; in short:
   3. :func:`fill_from_above`: a voxel that is not occupied takes the label of the nearest occupied voxel
      above it in its column when every voxel in between (itself included) is empty and seen by no sensor;
   4. invalid: occluded by another voxel from every available sensor position, after the fill.
-- **Known region** (:attr:`RealTarget.known`): the voxels a partial target may be scored on: not invalid
-  for the partial grid, and not the official ``.invalid`` where the frame has one.
+- **Known region** (:attr:`RealTarget.known`): the voxels a partial target may be scored on: observed by a
+  scan (a point fell in it) or not invalid for the partial grid, and not the official ``.invalid`` where the
+  frame has one.
 
 Grids are ``[X, Y, Z]`` in the convention asked for (``"v1.1"`` by default, the models' own); the official
 v1.0 masks are shifted down one voxel for v1.1 (the top layer, which v1.0 does not hold, is unknown).
@@ -313,8 +314,8 @@ class RealTarget:
     """An accumulated voxel target in the asked convention.
 
     ``labels`` uint8 train ids (255 for voxels whose majority raw id maps to no class); ``invalid`` the
-    partial grid's invalid voxels; ``known`` the scoring region (not ``invalid``, not the official
-    ``.invalid`` where the frame has one); ``occluded`` occluded from the frame's own sensor position."""
+    partial grid's invalid voxels; ``known`` the scoring region (observed by a scan's points or not
+    ``invalid``; never the official ``.invalid`` where the frame has one); ``occluded`` occluded from the frame's own sensor position."""
 
     key: str
     labels: np.ndarray
@@ -390,7 +391,11 @@ class RealSequence:
         raw = accumulate(scans, version=version)
         target = build_from_raw(raw, to_voxel_coords(np.stack(sensors), version))
         official = self.official(frame_id, version)
-        known = ~target["invalid"]
+        # a voxel some scan's points fell in was seen by that scan's beam: its label is measured, whatever the
+        # line of sight from its centre says (on a grazing road that line runs through the next road voxels,
+        # so nearly every surface voxel reads invalid for a grid of ten nearby positions). Invalid matters for
+        # what the partial grid calls empty (or filled): there the answer is unknown
+        known = ~target["invalid"] | (raw != 0)
         if official is not None:
             known &= ~official["invalid"].astype(bool)
         if version == "v1.1":

@@ -4,7 +4,9 @@
 # the 2-core CPU. Every stage resumes: a training run stopped at its time limit (or killed) continues from its
 # state.pt when the same command runs again; finished target frames and base predictions are kept.
 #   1. training targets for sequences 00-04, 06, 07 (70 scans) and validation 09        ~20 min
-#   2. the base: lmscnet-ps3-v2 fine-tuned (base_lmscnet_real_v1.yaml)                     ~40 min
+#   2. the base: lmscnet-ps3-v2 fine-tuned in two stages (base_lmscnet_real_v1_stage1.yaml, 800 steps on a
+#      root whose known region left out the observed surface; base_lmscnet_real_v1.yaml, 500 steps on the
+#      corrected root; to redo stage 1 as it ran, write its root with models/realdata.py at commit 8536806)  ~60 min
 #   3. its weights (live / EMA) chosen on validation sequence 09 (base variants only)      ~3 min
 #   4. the base's predictions on the 70 training scans                                     ~4 min
 #   5. the refiner: s2d2-small-ps3-v2 fine-tuned on them (refiner_s2d2_small_real_v1.yaml) ~40 min
@@ -18,15 +20,16 @@ OUT=docs/training/real_v1
 mkdir -p "$OUT"
 
 $GSSC real-targets --split train --out data/real_v1_train --no-progress
+[ -f runs/real_base_v1/export/config.json ] || $GSSC train base --config models/configs/train/base_lmscnet_real_v1_stage1.yaml --no-progress
 $GSSC train base --config models/configs/train/base_lmscnet_real_v1.yaml --no-progress
 for w in live ema; do
-    [ -f "$OUT/val_base_$w.json" ] || $GSSC realscans --split val --base runs/real_base_v1/export --base-weights "$w" \
+    [ -f "$OUT/val_base_$w.json" ] || $GSSC realscans --split val --base runs/real_base_v1s2/export --base-weights "$w" \
         --variants base,trivial_height_bands,trivial_all_road --no-progress --json "$OUT/val_base_$w.json"
 done
-.venv/bin/python deploy/training/choose_real.py base runs/real_base_v1/export models/zoo/lmscnet-real-v1 \
+.venv/bin/python deploy/training/choose_real.py base runs/real_base_v1s2/export models/zoo/lmscnet-real-v1 \
     "$OUT/val_base_live.json" "$OUT/val_base_ema.json"
 $GSSC dump-base --model models/zoo/lmscnet-real-v1 --root data/real_v1_train --sequences 00,01,02,03,04,06,07 \
-    --out runs/real_base_v1/predictions
+    --out runs/real_base_v1s2/predictions
 $GSSC train refiner --config models/configs/train/refiner_s2d2_small_real_v1.yaml --no-progress
 for w in live ema; do
     [ -f "$OUT/val_refiner_$w.json" ] || $GSSC realscans --split val --base models/zoo/lmscnet-real-v1 \

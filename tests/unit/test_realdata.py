@@ -232,3 +232,18 @@ def test_splits_are_disjoint_and_named():
     assert realdata.SPLITS["heldout"] == ("08",) and realdata.SPLITS["val"] == ("09",)
     with pytest.raises(ValueError, match="unknown split"):
         realdata.open_sequences("test")
+
+
+@pytest.mark.slow
+def test_observed_surface_is_known(sample):
+    """Every voxel the frame's own beams hit (its sweep) is in the known region, as the official .bin never
+    meets the official .invalid: on a grazing road the line of sight from a voxel's centre crosses the next
+    road voxels, so a known region from line of sight alone would drop the road."""
+    (seq,) = realdata.open_sequences(["08"], sample)
+    target = seq.build_target("000000")
+    sweep = seq.input_sweep("000000")
+    sweep[:, :, -1] = False  # the top v1.1 layer is unknown by construction
+    assert target.known[sweep].mean() > 0.99
+    occupied = (target.labels != 0) & (target.labels != 255)
+    assert target.invalid[sweep].mean() > 0.5  # what line of sight alone says of the same voxels
+    assert target.known[occupied].mean() > 0.2

@@ -1,7 +1,7 @@
 # s2d2-small-real-v1: the bundled synthetic refiner (s2d2-small-ps3-v2) fine-tuned on the real sample's
 # training sequences 00-04, 06, 07, conditioned on lmscnet-real-v1's predictions for the same scans:
-#   gssc dump-base --model runs/real_base_v1/export --root data/real_v1_train \
-#       --sequences 00,01,02,03,04,06,07 --out runs/real_base_v1/predictions
+#   gssc dump-base --model models/zoo/lmscnet-real-v1 --root data/real_v1_train \
+#       --sequences 00,01,02,03,04,06,07 --out runs/real_base_v1s2/predictions
 # (the base trained on these scans, so its predictions here are better than on unseen streets: only 70
 # scans of 7 places exist, too few to hold some out of the base for the refiner).
 # Targets as base_lmscnet_real_v1.yaml (accumulated partial targets, known region only). The objective is
@@ -19,7 +19,7 @@ data:
   sources:
     - root: data/real_v1_train
       sequences: ["00", "01", "02", "03", "04", "06", "07"]
-      base_predictions: runs/real_base_v1/predictions
+      base_predictions: runs/real_base_v1s2/predictions
       ignore_invalid: true
   crop_xy: [48, 48]
   crop_around_occupied: true   # centred on an observed voxel: a crop with one occupied voxel breaks the LiDAR encoder's BatchNorm
@@ -36,7 +36,7 @@ optim:
   batch_size: 2
   micro_batch: 1
   ema_decay: 0.99
-  time_limit_s: 2400
+  time_limit_s: 1500
 loss:
   ce_weight: 1.0
   t_final_fraction: 0.5
