@@ -1,5 +1,6 @@
 """The bundled default models: deployment.json names a base and a refiner that load (sha256 verified),
-are trained (not the random initialisation) and carry held-out metrics with the data they came from."""
+are trained (not the random initialisation) and carry held-out metrics with the data they came from (held-out
+synthetic scenes, or the real sample's held-out sequence); a model trained on real scans says its licence."""
 
 from __future__ import annotations
 
@@ -26,7 +27,9 @@ def test_deployment_names_loadable_trained_models():
         moved = [n for n, p in fresh.named_parameters() if not torch.allclose(p, trained[n])]
         assert len(moved) > len(trained) // 2  # weights differ from an initialisation
         metrics = card.metrics
-        assert "data" in metrics and "generate_pair" in metrics["data"]
+        assert "data" in metrics and ("generate_pair" in metrics["data"] or "semantickitti_sample" in metrics["data"])
+        if "semantickitti_sample" in metrics["data"] or "real" in card.name:
+            assert "non-commercial" in card.notes, card.name
         assert 0.0 <= metrics["miou"] <= 100.0 and len(metrics["per_class"]) == 19
 
 
