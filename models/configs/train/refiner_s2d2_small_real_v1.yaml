@@ -32,7 +32,7 @@ optim:
   lr_schedule: cosine
   min_lr: 1.0e-6
   grad_clip: 1.0
-  steps: 600
+  steps: 200
   batch_size: 2
   micro_batch: 1
   ema_decay: 0.99
