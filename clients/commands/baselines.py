@@ -103,10 +103,8 @@ def run_fit(args: argparse.Namespace) -> int:
         from models.real_eval import fit_real_bands
 
         rule = fit_real_bands(args.real_split)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(rule.to_dict(), indent=2) + "\n")
         print(" ".join(rule.to_dict()["names"]))
-        print(f"wrote {args.out}")
+        _write(args.out, json.dumps(rule.to_dict(), indent=2) + "\n")
         return 0
     try:
         frames = list_frames(
@@ -226,13 +224,9 @@ def run_realscans(args: argparse.Namespace) -> int:
         f"refined N=1 {out['refined_n1_minus_best_trivial']:+.2f} pp"
     )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        _write(args.json, json.dumps(out, indent=2) + "\n")
     if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(realscans_markdown(out))
-        print(f"wrote {args.markdown}")
+        _write(args.markdown, realscans_markdown(out))
     return 0
 
 
@@ -306,13 +300,9 @@ def run_split(args: argparse.Namespace) -> int:
     for v, s in result.get("voxel_level", {}).get("variants", {}).items():
         print(f"{v:>24}: voxel mIoU {s['miou']:6.2f}  completion IoU {s['completion_iou']:6.2f}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        _write(args.json, json.dumps(result, indent=2) + "\n")
     if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(real_eval.markdown(result))
-        print(f"wrote {args.markdown}")
+        _write(args.markdown, real_eval.markdown(result))
     if args.png:
         real_eval.plot_per_class(result, args.png)
         print(f"wrote {args.png}")
@@ -324,3 +314,9 @@ def _argv_tail() -> list[str]:
 
     argv = sys.argv[1:]
     return argv[argv.index("realscans") + 1 :] if "realscans" in argv else argv
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    print(f"wrote {path}")
