@@ -15,7 +15,12 @@ parser for long without sending a request:
 - at most ``max_connections`` connections are open: one more is answered 503 with ``Retry-After``
   and closed at once (it was accepted until the process ran out of descriptors);
 - every answer here is a JSON ``{"error": ...}`` with ``Connection: close``, uvicorn's own 400 for
-  an unparsable request too, counted in ``gssc_requests_total`` (route ``connection``).
+  an unparsable request too, counted in ``gssc_requests_total`` (route ``connection``);
+- a refused connection is closed the way nginx's lingering close does it: the answer, then a FIN
+  (``write_eof``), reading paused, and the socket closed :data:`LINGER_S` later. Closing at once while
+  the client is still sending (the rest of a 64 MB header) makes the kernel answer with a reset that
+  can reach the client before it has read the refusal; with reading paused, the client's sends stall
+  on a full window instead of being buffered.
 
 The second ``Host`` header is refused by :class:`service.security.RequestGuard` (400, JSON).
 """
@@ -34,6 +39,8 @@ from service.settings import ServiceSettings
 CONNECTION_ROUTE = "connection"
 """The ``route`` label of the answers this module gives (no route ever saw the request)."""
 _LINE_OVERHEAD = 4  # ": " and CRLF of a header line, the spaces and CRLF of the request line
+LINGER_S = 1.0
+"""How long a refused connection stays half-closed (the answer sent, reading paused) before it closes."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         super().connection_made(transport)
         self._header_timer: TimerHandle | None = None
         self._refusal: tuple[int, str] | None = None
+        self._refused = False
         self._awaiting_headers = True
         self._header_bytes = self._header_count = self._wire_bytes = 0
         if len(self.connections) > self.limits.max_connections:
@@ -78,6 +86,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
                 f"too many open connections (the limit is {self.limits.max_connections}, GSSC_MAX_CONNECTIONS); "
                 "retry later",
                 retry_after=1,
+                linger=False,  # nothing was read: a close sends a FIN, not a reset
             )
             return
         # idle from the start, not only after a first response (uvicorn's keep-alive timer)
@@ -88,7 +97,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
-        if self.transport.is_closing():
+        if self.transport.is_closing() or self._refused:
             return
         awaiting = self._awaiting_headers
         if awaiting:
@@ -96,7 +105,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         super().data_received(data)
         # a read that began and ended inside the header block was all header bytes, counted as they
         # arrive: the parser's callbacks see a header only once it is complete
-        if awaiting and self._awaiting_headers and not self.transport.is_closing():
+        if awaiting and self._awaiting_headers and not self.transport.is_closing() and not self._refused:
             self._wire_bytes += len(data)
             if self._wire_bytes > self.limits.max_header_bytes:
                 self._refuse(431, self._too_large())
@@ -152,7 +161,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
 
     def _headers_too_slow(self) -> None:
         self._header_timer = None
-        if self._awaiting_headers and not self.transport.is_closing():
+        if self._awaiting_headers and not self.transport.is_closing() and not self._refused:
             self._refuse(
                 408,
                 f"the request line and headers were not complete within {self.limits.header_timeout_s:g} s "
@@ -164,7 +173,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         status, message = self._refusal or (400, f"{msg.rstrip('.')}: not a well-formed HTTP/1.1 request")
         self._refuse(status, message)
 
-    def _refuse(self, status: int, message: str, retry_after: int | None = None) -> None:
+    def _refuse(self, status: int, message: str, retry_after: int | None = None, linger: bool = True) -> None:
         self._cancel_header_timer()
         self._unset_keepalive_if_required()
         body = json.dumps({"error": message}).encode()
@@ -178,8 +187,14 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         ]
         if retry_after is not None:
             head.append(b"retry-after: %d\r\n" % retry_after)
+        self._refused = True
         self.transport.write(b"".join(head) + b"\r\n" + body)
-        self.transport.close()
+        if linger and self.transport.can_write_eof():
+            self.transport.pause_reading()
+            self.transport.write_eof()
+            self.loop.call_later(LINGER_S, self.transport.close)
+        else:
+            self.transport.close()
         self.on_refusal(status)
 
 
