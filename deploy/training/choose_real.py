@@ -5,7 +5,13 @@
 The criterion: point-level mIoU on the validation split of the variant the model makes (``base`` for a base,
 ``refined_n1`` for a refiner), from ``gssc realscans --split val`` with each weight set; a tie keeps the live
 weights. The export holds both files; the installed model holds the chosen one only, its card naming it.
-The choice is written to ``docs/training/real_v1/choice_<kind>.json``."""
+The choice is written to ``docs/training/real_v1/choice_<kind>.json``.
+
+    python deploy/training/choose_real.py compare OUT.json LABEL=VAL.json ...
+
+compares candidates that are not in one export (the refiner stopped at its time limit at step 135 and
+installed, then resumed to its 200 steps): the same criterion over the labelled validation results, the
+best named in ``OUT.json``; it installs nothing (the candidate's folder is named in its label)."""
 
 from __future__ import annotations
 
@@ -15,7 +21,28 @@ import sys
 from pathlib import Path
 
 
+def compare(out: str, candidates: list[str]) -> int:
+    scores = {}
+    for arg in candidates:
+        label, _, path = arg.partition("=")
+        result = json.loads(Path(path).read_text())
+        scores[label] = {
+            "file": path,
+            "refined_n1_point_miou": result["point_level"]["variants"]["refined_n1"]["miou"],
+            "refined_n1_point_accuracy": result["point_level"]["variants"]["refined_n1"]["accuracy"],
+        }
+    best = max(scores, key=lambda k: scores[k]["refined_n1_point_miou"])  # first of a tie: the listed order
+    record = {"criterion": "point mIoU of refined_n1, validation sequence 09", "candidates": scores, "chosen": best}
+    Path(out).write_text(json.dumps(record, indent=2) + "\n")
+    for k, v in scores.items():
+        print(f"{k}: point mIoU {v['refined_n1_point_miou']:.2f}, accuracy {v['refined_n1_point_accuracy']:.2f}")
+    print(f"-> {best}")
+    return 0
+
+
 def main(argv: list[str]) -> int:
+    if argv and argv[0] == "compare":
+        return compare(argv[1], argv[2:])
     kind, export, zoo, live_json, ema_json = argv
     variant = {"base": "base", "refiner": "refined_n1"}[kind]
     scores = {}

@@ -10,7 +10,7 @@
 #   3. its weights (live / EMA) chosen on validation sequence 09 (base variants only)      ~3 min
 #   4. the base's predictions on the 70 training scans                                     ~4 min
 #   5. the refiner: s2d2-small-ps3-v2 fine-tuned on them (refiner_s2d2_small_real_v1.yaml) ~40 min
-#   6. its weights (live / EMA) chosen on validation sequence 09 (N = 1)                   ~6 min
+#   6. its weights (live / EMA, step 135 / 200) chosen on validation sequence 09 (N = 1) ~12 min
 # Held-out sequence 08 is then scored once with the chosen pair (docs/results/real/, README "Real scans").
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -30,11 +30,24 @@ done
     "$OUT/val_base_live.json" "$OUT/val_base_ema.json"
 $GSSC dump-base --model models/zoo/lmscnet-real-v1 --root data/real_v1_train --sequences 00,01,02,03,04,06,07 \
     --out runs/real_base_v1s2/predictions
+# The refiner's run stops at its 1500 s time limit and resumes when the command runs again. Its first run stopped
+# at step 135: both weight sets were scored on 09 (val_refiner_{live,ema}_step135.json) and the EMA installed
+# (choice_refiner.json). Resumed to its 200 steps (two more runs), both were scored again (val_refiner_{live,ema}.json);
+# the step-135 EMA still scores best on 09, so it stays installed (choice_refiner_steps.json).
 $GSSC train refiner --config models/configs/train/refiner_s2d2_small_real_v1.yaml --no-progress
 for w in live ema; do
     [ -f "$OUT/val_refiner_$w.json" ] || $GSSC realscans --split val --base models/zoo/lmscnet-real-v1 \
         --refiner runs/real_refiner_v1/export --refiner-weights "$w" --variants base,refined_n1 --no-progress \
-        --json "$OUT/val_refiner_$w.json"
+        --json "$OUT/val_refiner_$w.json" --markdown "$OUT/val_refiner_$w.md"
 done
-.venv/bin/python deploy/training/choose_real.py refiner runs/real_refiner_v1/export models/zoo/s2d2-small-real-v1 \
-    "$OUT/val_refiner_live.json" "$OUT/val_refiner_ema.json"
+.venv/bin/python deploy/training/choose_real.py compare "$OUT/choice_refiner_steps.json" \
+    "step 135 EMA (installed, models/zoo/s2d2-small-real-v1)=$OUT/val_refiner_ema_step135.json" \
+    "step 135 live=$OUT/val_refiner_live_step135.json" \
+    "step 200 live (runs/real_refiner_v1/export)=$OUT/val_refiner_live.json" \
+    "step 200 EMA (runs/real_refiner_v1/export)=$OUT/val_refiner_ema.json"
+# Held-out sequence 08, scored once with the installed pair (every variant), and the cards' scores from it:
+[ -f docs/results/real/heldout_08_real_v1_pair.json ] || $GSSC realscans --split heldout --base lmscnet-real-v1 \
+    --refiner s2d2-small-real-v1 --no-progress --json docs/results/real/heldout_08_real_v1_pair.json \
+    --markdown docs/results/real/heldout_08_real_v1_pair.md --png docs/results/real/heldout_08_real_v1_pair.png
+.venv/bin/python deploy/training/card_real_scores.py docs/results/real/heldout_08_real_v1_pair.json \
+    models/zoo/lmscnet-real-v1 models/zoo/s2d2-small-real-v1
