@@ -1,9 +1,12 @@
-"""The app factory. ``create_app(settings)`` builds the FastAPI app; its lifespan starts loading the
-model repository (the bundled ``models/zoo`` unless configured) and warming every model up in the
-background, and only then reports ready: liveness answers 200 from the first moment, readiness
-503 until warm-up finishes. Shutdown drains accepted requests.
+"""The app factory. ``create_app(settings)`` builds the FastAPI app around the protocol-neutral core
+(:class:`service.dataplane.DataPlane`) and owns every frontend's lifespan: it starts the gRPC
+frontend when ``grpc_port`` is set, starts loading the model repository (the bundled ``models/zoo``
+unless configured) and warming every model up in the background, and only then reports ready:
+liveness answers 200 from the first moment, readiness 503 until warm-up finishes. Shutdown drains
+accepted requests, then stops gRPC.
 
-Run it with ``gssc serve`` or ``uvicorn --factory service.app:create_app``.
+Run it with ``gssc serve`` or ``uvicorn --factory service.app:create_app`` (the same app: with
+``GSSC_GRPC_PORT`` set, both serve gRPC).
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ from starlette.middleware.cors import CORSMiddleware
 from service.api_docs import install_api_docs
 from service.batching import Batcher, ComputeBudget
 from service.codecs import Grid
+from service.dataplane import DataPlane
 from service.errors import install_error_handlers
+from service.grpc_server import GrpcServer
 from service.inference import ServiceState, price, run_pipeline_batch
 from service.repository import CLIENT_BASE, ModelRepository, validated_vru_iou
 from service.routes import health, oip, v1
@@ -43,6 +48,7 @@ from service.telemetry import METRICS_CONTENT_TYPE, Telemetry
 logger = logging.getLogger(__name__)
 
 VIEWER_MODULE = "service.viewer"
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"  # as `gssc`'s own (clients.cli)
 MEASURE_RUNS = 2  # the step and base times the budget starts from: the last of these warm runs
 
 
@@ -168,9 +174,18 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
         )
 
 
+def log_to_stderr(level: str) -> None:
+    """Send the service's log records to stderr when nothing else takes them: ``uvicorn --factory``
+    configures only uvicorn's own loggers, so without this no line of the application would appear
+    (``gssc serve`` and a test run configure the root logger themselves; then this does nothing)."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=level.upper(), format=LOG_FORMAT)
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the app. ``settings=None`` reads :func:`service.settings.get_settings`."""
     settings = settings or get_settings()
+    log_to_stderr(settings.log_level)
     telemetry = Telemetry(max_batch_size=settings.max_batch_size)
     state = ServiceState(
         settings=settings,
@@ -179,8 +194,13 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         budget=ComputeBudget(settings.max_request_cost),
     )
 
+    plane = DataPlane(state)
+
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
+        grpc = GrpcServer(plane) if settings.grpc_port else None
+        if grpc is not None:  # listening from the start: UNAVAILABLE until the models are warm
+            await grpc.start()
         loader = asyncio.get_running_loop().create_task(_load_models(state), name="gssc-load-models")
         try:
             yield
@@ -191,6 +211,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                     await loader
             await state.drain()  # already done under `gssc serve` (service.server), idempotent
             state.ready = False
+            if grpc is not None:  # after the drain: accepted gRPC calls are answered as HTTP requests are
+                await grpc.stop()
             logger.info("shut down")
 
     # FastAPI's own /docs, /redoc load their assets from a CDN and ignore the token: service.api_docs
@@ -205,6 +227,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         "the Open Inference Protocol v2 and Prometheus metrics.",
     )
     app.state.service = state
+    app.state.dataplane = plane
     install_error_handlers(app)
     # outermost last: the counter sees every answer, the guard runs before CORS and the routes
     if settings.cors_origins:

@@ -1,12 +1,8 @@
 """Decoding and validating request bodies, encoding results.
 
-Inputs (grid ``(X, Y, Z)`` from the settings, 256 x 256 x 32 = 2,097,152 voxels by default):
-
-- ``occupancy``: the packed occupancy of one sweep, 1 bit a voxel, most significant bit first
-  (``X*Y*Z/8`` = 262,144 bytes), or ``dtype=uint8``: one byte a voxel, values 0/1;
-- ``scan``: a raw velodyne scan, float32 ``[N, 4]`` (x, y, z, remission), voxelised server-side;
-- ``base``: a base prediction, ``dtype=uint16`` raw SemanticKITTI ids (4,194,304 bytes) or
-  ``dtype=uint8`` train ids 0..19 (2,097,152 bytes), optionally followed by its packed sweep.
+The checks of one input frame (its size, its values) and of a body's content coding; which input
+takes which form and check is declared once in :mod:`service.inputs`; outputs are encoded through
+:mod:`models.outputs`.
 
 Every problem raises a :class:`service.errors.ServiceError` whose message names it (4xx).
 Bodies may carry ``Content-Encoding: zstd``; the decoded size is bounded.
@@ -29,9 +25,6 @@ from models.outputs import check_encoding as check_label_encoding
 from models.semkitti import KNOWN_RAW_IDS, NUM_CLASSES, RAW_TO_TRAIN
 from service.errors import BadInput, PayloadTooLarge, UnprocessableInput, UnsupportedMediaType
 
-INPUT_KINDS = ("occupancy", "scan", "base")
-OCCUPANCY_DTYPES = ("packed", "uint8")
-BASE_DTYPES = ("uint16", "uint8")
 SCAN_VOXEL_CONVENTION = "v1.1"
 _IGNORED_RAW = frozenset(int(r) for r in KNOWN_RAW_IDS if RAW_TO_TRAIN[r] == 255)
 
@@ -143,45 +136,47 @@ def b64encode(data: bytes) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Inputs
+# Inputs: the checks of one frame (service.inputs declares which input and form runs which)
 
 
-def _check_size(data: bytes, expected: int, what: str) -> None:
+def check_size(data: bytes | memoryview, expected: int, what: str) -> None:
     if len(data) < expected:
         raise BadInput(f"{what}: body truncated: got {len(data):,} bytes, expected {expected:,}")
     if len(data) > expected:
         raise BadInput(f"{what}: wrong size: got {len(data):,} bytes, expected {expected:,}")
 
 
-def decode_occupancy(data: bytes, grid: Grid, dtype: str = "packed") -> np.ndarray:
-    """Packed bits (MSB first) or uint8 0/1 per voxel -> bool ``[X, Y, Z]``."""
-    if dtype == "packed":
-        _check_size(data, grid.packed_bytes, f"occupancy (packed bits, {grid.shape})")
-        bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
-        return bits.reshape(grid.shape).astype(bool)
-    if dtype == "uint8":
-        _check_size(data, grid.num_voxels, f"occupancy (uint8 per voxel, {grid.shape})")
-        values = np.frombuffer(data, dtype=np.uint8)
-        if values.max(initial=0) > 1:
-            raise BadInput(
-                f"occupancy (uint8 per voxel) must hold 0 or 1, found {int(values.max())}; "
-                "send packed bits with dtype=packed"
-            )
-        return values.reshape(grid.shape).astype(bool)
-    raise BadInput(f"occupancy dtype {dtype!r} is not supported; use one of {OCCUPANCY_DTYPES}")
+def unpack_occupancy(bits: np.ndarray, grid: Grid) -> np.ndarray:
+    """Packed bits (MSB first), uint8 ``[X*Y*Z/8]`` -> bool ``[X, Y, Z]``."""
+    return np.unpackbits(bits.reshape(-1)).reshape(grid.shape).astype(bool)
 
 
-def decode_scan_points(data: bytes, max_points: int, dtype: str = "float32") -> np.ndarray:
-    """A velodyne scan, float32 ``[N, 4]`` little-endian (16 bytes a point)."""
-    if dtype != "float32":
-        raise BadInput(f"scan dtype {dtype!r} is not supported; a velodyne scan is float32 N x 4")
-    if len(data) == 0:
-        raise BadInput("scan: empty body; expected float32 N x 4 points")
-    if len(data) % 16:
+def occupancy_from_uint8(values: np.ndarray, grid: Grid) -> np.ndarray:
+    """One uint8 0/1 a voxel -> bool ``[X, Y, Z]``."""
+    if values.max(initial=0) > 1:
         raise BadInput(
-            f"scan: body truncated: {len(data):,} bytes is not a multiple of 16 (float32 x, y, z, remission)"
+            f"occupancy (uint8 per voxel) must hold 0 or 1, found {int(values.max())}; "
+            "send packed bits with dtype=packed"
         )
-    points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
+    return values.reshape(grid.shape).astype(bool)
+
+
+def decode_occupancy(data: bytes, grid: Grid, dtype: str = "packed") -> np.ndarray:
+    """Packed bits (MSB first) or uint8 0/1 per voxel -> bool ``[X, Y, Z]`` (a mask such as
+    ``/v1/evaluate``'s ``invalid``)."""
+    if dtype == "packed":
+        check_size(data, grid.packed_bytes, f"occupancy (packed bits, {grid.shape})")
+        return unpack_occupancy(np.frombuffer(data, dtype=np.uint8), grid)
+    if dtype == "uint8":
+        check_size(data, grid.num_voxels, f"occupancy (uint8 per voxel, {grid.shape})")
+        return occupancy_from_uint8(np.frombuffer(data, dtype=np.uint8), grid)
+    raise BadInput(f"occupancy dtype {dtype!r} is not supported; use one of ('packed', 'uint8')")
+
+
+def check_scan_points(points: np.ndarray, max_points: int) -> np.ndarray:
+    """A velodyne scan, float32 ``[N, 4]``: at least one point, at most ``max_points``, all finite."""
+    if points.shape[0] == 0:
+        raise BadInput("scan: empty body; expected float32 N x 4 points")
     if points.shape[0] > max_points:
         raise BadInput(f"scan: {points.shape[0]:,} points exceed the limit of {max_points:,}")
     bad = int((~np.isfinite(points)).sum())
@@ -195,58 +190,24 @@ def scan_to_occupancy(points: np.ndarray, grid: Grid) -> np.ndarray:
     return voxelize(points, version=SCAN_VOXEL_CONVENTION, grid_shape=grid.shape)
 
 
-def decode_base_labels(data: bytes, grid: Grid, dtype: str) -> np.ndarray:
-    """A base prediction -> uint8 train ids ``[X, Y, Z]``.
-
-    ``uint16``: raw SemanticKITTI ids (every id must be a known, non-ignored class);
-    ``uint8``: train ids 0..19."""
-    if dtype == "uint16":
-        _check_size(data, grid.num_voxels * 2, f"base prediction (uint16 raw ids, {grid.shape})")
-        raw = np.frombuffer(data, dtype="<u2")
-        present = {int(v) for v in np.unique(raw)}
-        unknown = sorted(present - KNOWN_RAW_IDS)
-        if unknown:
-            raise BadInput(f"base prediction: unknown raw SemanticKITTI ids {unknown[:10]}")
-        ignored = sorted(present & _IGNORED_RAW)
-        if ignored:
-            raise BadInput(f"base prediction: raw ids {ignored} are ignore classes, not predictions of the 20 classes")
-        return RAW_TO_TRAIN[raw.astype(np.int64)].reshape(grid.shape)
-    if dtype == "uint8":
-        _check_size(data, grid.num_voxels, f"base prediction (uint8 train ids, {grid.shape})")
-        train = np.frombuffer(data, dtype=np.uint8)
-        top = int(train.max(initial=0))
-        if top >= NUM_CLASSES:
-            raise BadInput(f"base prediction: train ids must lie in 0..{NUM_CLASSES - 1}, found {top}")
-        return train.reshape(grid.shape).copy()
-    raise BadInput(f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)")
+def train_ids_from_raw(raw: np.ndarray, grid: Grid) -> np.ndarray:
+    """Raw SemanticKITTI ids (uint16, every id a known, non-ignored class) -> uint8 train ids ``[X, Y, Z]``."""
+    present = {int(v) for v in np.unique(raw)}
+    unknown = sorted(present - KNOWN_RAW_IDS)
+    if unknown:
+        raise BadInput(f"base prediction: unknown raw SemanticKITTI ids {unknown[:10]}")
+    ignored = sorted(present & _IGNORED_RAW)
+    if ignored:
+        raise BadInput(f"base prediction: raw ids {ignored} are ignore classes, not predictions of the 20 classes")
+    return RAW_TO_TRAIN[raw.astype(np.int64)].reshape(grid.shape)
 
 
-def decode_binary_input(data: bytes, grid: Grid, kind: str, dtype: str | None, max_points: int) -> DecodedInput:
-    """One binary body of the given ``kind`` (see the module docstring)."""
-    if kind == "occupancy":
-        return DecodedInput(occupancy=decode_occupancy(data, grid, dtype or "packed"))
-    if kind == "scan":
-        points = decode_scan_points(data, max_points, dtype or "float32")
-        return DecodedInput(occupancy=scan_to_occupancy(points, grid), scan=points)
-    if kind == "base":
-        dtype = dtype or "uint8"
-        if dtype not in BASE_DTYPES:
-            raise BadInput(
-                f"base prediction dtype {dtype!r} is not supported; use uint16 (raw ids) or uint8 (train ids)"
-            )
-        label_bytes = grid.num_voxels * (2 if dtype == "uint16" else 1)
-        if len(data) == label_bytes + grid.packed_bytes:  # prediction followed by its sweep
-            return DecodedInput(
-                base_labels=decode_base_labels(data[:label_bytes], grid, dtype),
-                occupancy=decode_occupancy(data[label_bytes:], grid, "packed"),
-            )
-        if len(data) > label_bytes:
-            raise BadInput(
-                f"base prediction ({dtype}): wrong size: got {len(data):,} bytes, expected {label_bytes:,} "
-                f"(prediction only) or {label_bytes + grid.packed_bytes:,} (prediction + packed sweep)"
-            )
-        return DecodedInput(base_labels=decode_base_labels(data, grid, dtype))
-    raise BadInput(f"unknown input kind {kind!r}; use one of {INPUT_KINDS}")
+def train_ids_from_uint8(train: np.ndarray, grid: Grid) -> np.ndarray:
+    """Train ids 0..19 (uint8) -> uint8 train ids ``[X, Y, Z]``."""
+    top = int(train.max(initial=0))
+    if top >= NUM_CLASSES:
+        raise BadInput(f"base prediction: train ids must lie in 0..{NUM_CLASSES - 1}, found {top}")
+    return train.reshape(grid.shape).copy()
 
 
 # ---------------------------------------------------------------------------------------------

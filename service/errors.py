@@ -28,6 +28,11 @@ class ServiceError(Exception):
         self.headers = headers or {}
 
 
+class ListenError(OSError):
+    """A frontend cannot listen on its address (the port is taken, the host is not this machine's); the
+    message names the setting to change."""
+
+
 class BadInput(ServiceError):
     """The request body or its parameters are malformed (wrong size, dtype, value range)."""
 

@@ -2,12 +2,11 @@
 process and on the same event loop as uvicorn (``grpc.aio``), so the official ``tritonclient.grpc``
 (or Triton's C++ gRPC client) works against the service unchanged.
 
-It shares everything with the HTTP routes: the service state (the batcher, the model repository,
-the limits, telemetry and the bearer token) and the Open Inference Protocol's request handling
-(:func:`service.routes.oip.prepare_inference`, :func:`~service.routes.oip.output_tensors`): a gRPC
-request is turned into the protocol's request shape (a header and its binary tensor data) and
-checked and decoded by the very code the HTTP route runs, so inputs, parameters (``steps``, ``tta``,
-``base``, ``encoding``) and outputs (``labels``, ``bev``, ``base_labels``, ``confidence``) are the same.
+A thin adapter over the protocol-neutral core (:class:`service.dataplane.DataPlane`), as the HTTP
+routes are (it imports none of them): a ``ModelInferRequest``'s tensors go straight to arrays
+(``raw_input_contents`` viewed in place, typed ``contents`` from their lists) and into an
+:class:`~service.dataplane.InferRequest`, so inputs (:mod:`service.inputs`), parameters (``steps``,
+``tta``, ``base``, ``encoding``) and outputs (:mod:`models.outputs`) are the HTTP protocol's.
 The protocol definitions are the generated modules ``tritonclient[grpc]`` ships.
 
 RPCs: ServerLive, ServerReady, ModelReady, ServerMetadata, ModelMetadata, ModelConfig, ModelInfer
@@ -26,8 +25,9 @@ memory, statistics, trace and log settings) are UNIMPLEMENTED, naming the RPC. E
 item is counted by its status (CANCELLED when the client left, DEADLINE_EXCEEDED when its deadline
 passed).
 
-:func:`install_grpc` attaches the server to an app's lifespan: it listens from startup (answering
-UNAVAILABLE until the models are warm), and stops after the app's drain at shutdown.
+:class:`GrpcServer` is one frontend of the app (``service.app.create_app`` starts it in its lifespan
+when ``grpc_port`` is set): it listens from startup (answering UNAVAILABLE until the models are warm)
+and stops after the app's drain at shutdown.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from typing import Any, AsyncIterator
 
 import grpc
 import numpy as np
+from google.protobuf import json_format
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
@@ -48,9 +49,19 @@ from tritonclient.grpc import model_config_pb2 as mc
 from tritonclient.grpc import service_pb2 as pb
 from tritonclient.grpc import service_pb2_grpc as pb_grpc
 
-from service.errors import BadInput, NotReady, ServiceError
-from service.inference import ServiceState, finish
-from service.routes import health, oip
+from service.dataplane import (
+    DATATYPES,
+    MODEL_VERSION,
+    DataPlane,
+    InferRequest,
+    array_from_bytes,
+    check_parameters,
+    check_request_id,
+    check_shape,
+    requested_outputs,
+    response_parameters,
+)
+from service.errors import BadInput, ListenError, ServiceError
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -132,76 +143,68 @@ def _set_parameter(parameters, key: str, value: Any) -> None:
         parameters[key].string_param = str(value)
 
 
-def request_header(request: pb.ModelInferRequest) -> tuple[dict, bytes]:
-    """A ``ModelInferRequest`` as the protocol's JSON header and binary tensor data (what the HTTP
-    route reads), for :func:`service.routes.oip.prepare_inference`."""
-    raw = list(request.raw_input_contents)
+def _tensors(request: pb.ModelInferRequest) -> list[tuple[str, str, np.ndarray]]:
+    """The request's input tensors as (name, datatype, array of its shape): ``raw_input_contents``
+    viewed in place, typed ``contents`` from their lists; 400 naming the input otherwise."""
+    raw = request.raw_input_contents
     if raw and len(raw) != len(request.inputs):
         raise BadInput(
             f"raw_input_contents holds {len(raw)} tensors for {len(request.inputs)} inputs; "
             "send one raw tensor per input, in order"
         )
-    inputs = []
+    tensors = []
     for index, tensor in enumerate(request.inputs):
-        spec: dict[str, Any] = {"name": tensor.name, "datatype": tensor.datatype, "shape": list(tensor.shape)}
+        name, datatype = tensor.name, tensor.datatype
+        shape = check_shape(name, list(tensor.shape))
         given = [field.name for field, _ in tensor.contents.ListFields()]
         if raw:
             if given:
                 raise BadInput(
-                    f"input {tensor.name!r}: both raw_input_contents and typed contents "
-                    f"({', '.join(given)}); send one of them"
+                    f"input {name!r}: both raw_input_contents and typed contents ({', '.join(given)}); send one of them"
                 )
-            spec["parameters"] = {"binary_data_size": len(raw[index])}
-        else:
-            field = _CONTENTS.get(tensor.datatype)
-            if field is None and tensor.datatype in oip.DATATYPES:
-                raise BadInput(
-                    f"input {tensor.name!r}: {tensor.datatype} has no typed contents; send it in raw_input_contents"
-                )
-            wrong = [g for g in given if g != field]
-            if wrong:
-                raise BadInput(
-                    f"input {tensor.name!r}: {tensor.datatype} data goes in contents.{field}, "
-                    f"got contents.{', contents.'.join(wrong)}"
-                )
-            if field is not None:
-                spec["data"] = np.asarray(getattr(tensor.contents, field))
-        inputs.append(spec)
-    header: dict[str, Any] = {
-        "inputs": inputs,
-        "parameters": _parameters(request.parameters),
-        "outputs": [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs],
-    }
-    if request.id:
-        header["id"] = request.id
-    return header, b"".join(raw)
-
-
-def model_config(metadata: dict, settings: ServiceSettings) -> mc.ModelConfig:
-    """The Triton model configuration of a served refiner, from its OIP metadata: every input
-    optional (a request sends a subset), the batch dimension first (up to the queue size)."""
-
-    def tensors(kind, specs):
-        return [
-            kind(
-                name=s["name"],
-                data_type=mc.DataType.Value(f"TYPE_{s['datatype']}"),
-                dims=s["shape"][1:],
-                **({"optional": True} if kind is mc.ModelInput else {}),
+            tensors.append((name, datatype, array_from_bytes(name, datatype, shape, raw[index])))
+            continue
+        field = _CONTENTS.get(datatype)
+        if field is None:
+            if datatype in DATATYPES:
+                raise BadInput(f"input {name!r}: {datatype} has no typed contents; send it in raw_input_contents")
+            raise BadInput(f"input {name!r}: unsupported datatype {datatype!r}; known: {', '.join(DATATYPES)}")
+        wrong = [g for g in given if g != field]
+        if wrong:
+            raise BadInput(
+                f"input {name!r}: {datatype} data goes in contents.{field}, got contents.{', contents.'.join(wrong)}"
             )
-            for s in specs
-        ]
+        values = np.asarray(getattr(tensor.contents, field))
+        count = int(np.prod(shape))
+        if values.size != count:
+            raise BadInput(f"input {name!r}: contents.{field} holds {values.size} values, shape {shape} needs {count}")
+        dtype = DATATYPES[datatype]
+        if (
+            dtype.kind in "ui"
+            and values.size
+            and (values.min() < np.iinfo(dtype).min or values.max() > np.iinfo(dtype).max)
+        ):
+            raise BadInput(f"input {name!r}: values out of range for {datatype}")
+        tensors.append((name, datatype, values.astype(dtype).reshape(shape)))
+    return tensors
 
-    return mc.ModelConfig(
-        name=metadata["name"],
-        platform=metadata["platform"],
-        max_batch_size=settings.queue_size,
-        input=tensors(mc.ModelInput, metadata["inputs"]),
-        output=tensors(mc.ModelOutput, metadata["outputs"]),
-        dynamic_batching=mc.ModelDynamicBatching(
-            preferred_batch_size=[settings.max_batch_size],
-            max_queue_delay_microseconds=int(settings.max_wait_ms * 1000),
-        ),
+
+def infer_request(plane: DataPlane, request: pb.ModelInferRequest) -> InferRequest:
+    """A ``ModelInferRequest`` as the core's request (400 naming the field otherwise)."""
+    parameters = check_parameters(_parameters(request.parameters))
+    inputs = plane.tensor_inputs(_tensors(request))
+    outputs = [{"name": o.name, "parameters": _parameters(o.parameters)} for o in request.outputs]
+    return InferRequest(
+        inputs,
+        model=request.model_name,
+        version=request.model_version or None,
+        base=parameters.get("base"),
+        steps=parameters.get("steps"),
+        tta=parameters.get("tta"),
+        bev=parameters.get("bev"),
+        encoding=parameters.get("encoding", "train"),
+        outputs=tuple(name for name, _ in requested_outputs(outputs)),
+        id=check_request_id(request.id or None),
     )
 
 
@@ -256,10 +259,12 @@ def _decoder(message_class):
 
 
 class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
-    """``inference.GRPCInferenceService`` on the service state the HTTP routes use."""
+    """``inference.GRPCInferenceService`` over the core (:class:`~service.dataplane.DataPlane`) the HTTP
+    routes hold too."""
 
-    def __init__(self, state: ServiceState):
-        self.state = state
+    def __init__(self, plane: DataPlane):
+        self.plane = plane
+        self.state = plane.state
 
     # --- plumbing
     def _authorize(self, context: grpc.aio.ServicerContext) -> None:
@@ -331,33 +336,26 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
 
     async def ServerReady(self, request, context):
         async def handler():
-            return pb.ServerReadyResponse(ready=health._ready(self.state).status_code == 200)
+            return pb.ServerReadyResponse(ready=self.plane.ready().ready)
 
         return await self._call("ServerReady", context, handler, authorize=False)
 
     async def ModelReady(self, request, context):
         async def handler():
-            try:
-                await oip.model_ready(request.name, self.state, request.version or None)
-            except NotReady:
-                return pb.ModelReadyResponse(ready=False)
-            return pb.ModelReadyResponse(ready=health._ready(self.state).status_code == 200)
+            return pb.ModelReadyResponse(ready=self.plane.model_ready(request.name, request.version or None))
 
         return await self._call("ModelReady", context, handler, model=self._known_model(request.name))
 
     async def ServerMetadata(self, request, context):
         async def handler():
-            meta = await oip.server_metadata()
+            meta = self.plane.server_metadata()
             return pb.ServerMetadataResponse(name=meta["name"], version=meta["version"], extensions=meta["extensions"])
 
         return await self._call("ServerMetadata", context, handler)
 
-    async def _metadata(self, request) -> dict:
-        return await oip.model_metadata(request.name, self.state, request.version or None)
-
     async def ModelMetadata(self, request, context):
         async def handler():
-            meta = await self._metadata(request)
+            meta = self.plane.model_metadata(request.name, request.version or None)
             tensors = lambda specs: [pb.ModelMetadataResponse.TensorMetadata(**s) for s in specs]  # noqa: E731
             return pb.ModelMetadataResponse(
                 name=meta["name"],
@@ -371,7 +369,8 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
 
     async def ModelConfig(self, request, context):
         async def handler():
-            return pb.ModelConfigResponse(config=model_config(await self._metadata(request), self.state.settings))
+            config = self.plane.model_config(request.name, request.version or None)
+            return pb.ModelConfigResponse(config=json_format.ParseDict(config, mc.ModelConfig()))
 
         return await self._call("ModelConfig", context, handler, model=self._known_model(request.name))
 
@@ -379,22 +378,21 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def _infer(self, request: pb.ModelInferRequest, context, labels: dict) -> tuple[pb.ModelInferResponse, dict]:
         """One inference: (the response, the HTTP route's response headers)."""
         started = time.monotonic()
-        state = self.state
-        oip._check_model(state, request.model_name, request.model_version or None)
-        header, binary = request_header(request)
-        prepared = oip.prepare_inference(
-            state, header, binary, request.model_name, on_model=lambda model: labels.__setitem__("model", model)
-        )
-        decode_s = time.monotonic() - started
+        plane = self.plane
+        plane.check_model(request.model_name, request.model_version or None)
+        infer = infer_request(plane, request)
+        infer.started = started
         # cancelled with the call; the call's own deadline stops its work too (within a step once it runs)
-        results = await oip.run_prepared(state, prepared, decode_s, None, context.time_remaining())
+        answer = await plane.infer(
+            infer, on_model=lambda model: labels.__setitem__("model", model), deadline_s=context.time_remaining()
+        )
         encode_started = time.monotonic()
-        response = pb.ModelInferResponse(model_name=request.model_name, model_version=oip.MODEL_VERSION, id=request.id)
-        for name, datatype, array, _ in oip.output_tensors(results, prepared):
+        response = pb.ModelInferResponse(model_name=request.model_name, model_version=MODEL_VERSION, id=request.id)
+        for name, datatype, array in answer.tensors():
             response.outputs.add(name=name, datatype=datatype, shape=list(array.shape))
             response.raw_output_contents.append(np.ascontiguousarray(array).tobytes())
-        meta, headers = finish(state, results[0], time.monotonic() - encode_started, started)
-        for key, value in oip._flat_parameters(meta).items():
+        meta, headers = plane.finish(answer, time.monotonic() - encode_started)
+        for key, value in response_parameters(meta).items():
             _set_parameter(response.parameters, key, value)
         return response, headers
 
@@ -545,14 +543,14 @@ class ReadinessHealth:
     answers the readiness at the moment of the call; watchers get each change within
     ``HEALTH_POLL_S``."""
 
-    def __init__(self, state: ServiceState):
-        self.state = state
+    def __init__(self, plane: DataPlane):
+        self.plane = plane
         self.servicer = _CheckedHealthServicer(self.refresh)
         self._task: asyncio.Task | None = None
         self._current: bool | None = None
 
     def serving(self) -> bool:
-        return health._ready(self.state).status_code == 200
+        return self.plane.ready().ready
 
     async def _publish(self, serving: bool) -> None:
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
@@ -584,6 +582,13 @@ class ReadinessHealth:
         await self.servicer.enter_graceful_shutdown()
 
 
+GRPC_PORT_SETTING = "setting grpc_port (GSSC_GRPC_PORT, gssc serve --grpc-port; 0: no gRPC)"
+
+
+def grpc_listen_error(address: str, why: str) -> str:
+    return f"cannot listen for gRPC on {address}: {why}; choose another port: {GRPC_PORT_SETTING}"
+
+
 def _address(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
@@ -591,15 +596,20 @@ def _address(host: str, port: int) -> str:
 class GrpcServer:
     """The gRPC listener of one service process."""
 
-    def __init__(self, state: ServiceState):
-        self.state = state
-        settings = state.settings
+    def __init__(self, plane: DataPlane):
+        self.state = plane.state
+        settings = plane.state.settings
         receive, send = max_message_bytes(settings)
         self.server = grpc.aio.server(
-            options=[("grpc.max_receive_message_length", receive), ("grpc.max_send_message_length", send)]
+            options=[
+                ("grpc.max_receive_message_length", receive),
+                ("grpc.max_send_message_length", send),
+                # a taken port is an error, not a port two servers silently share (grpc's default on Linux)
+                ("grpc.so_reuseport", 0),
+            ]
         )
-        add_inference_service(InferenceServicer(state), self.server)
-        self.health = ReadinessHealth(state)
+        add_inference_service(InferenceServicer(plane), self.server)
+        self.health = ReadinessHealth(plane)
         health_pb2_grpc.add_HealthServicer_to_server(self.health.servicer, self.server)
         self.port: int | None = None
 
@@ -608,10 +618,10 @@ class GrpcServer:
         address = _address(settings.host, settings.grpc_port)
         try:
             self.port = self.server.add_insecure_port(address)
-        except RuntimeError as exc:
-            raise RuntimeError(f"cannot listen for gRPC on {address}: {exc}") from None
+        except RuntimeError:
+            self.port = 0
         if not self.port:
-            raise RuntimeError(f"cannot listen for gRPC on {address}")
+            raise ListenError(grpc_listen_error(address, "the port is in use or the address is not this machine's"))
         await self.server.start()
         await self.health.start()
         logger.info("gRPC (inference.GRPCInferenceService, grpc.health.v1) on %s", _address(settings.host, self.port))
@@ -620,25 +630,3 @@ class GrpcServer:
     async def stop(self, grace_s: float = STOP_GRACE_S) -> None:
         await self.health.stop()
         await self.server.stop(grace_s)
-
-
-def install_grpc(app) -> None:
-    """Serve gRPC beside ``app`` (from :func:`service.app.create_app`) for the app's lifetime, on
-    ``settings.grpc_port`` (0: not at all): listening from startup, stopped after the app's own
-    shutdown (its drain), so accepted gRPC calls are answered as HTTP requests are."""
-    state: ServiceState = app.state.service
-    if not state.settings.grpc_port:
-        return
-    inner = app.router.lifespan_context
-
-    @contextlib.asynccontextmanager
-    async def lifespan(asgi_app):
-        server = GrpcServer(state)
-        await server.start()
-        try:
-            async with inner(asgi_app) as value:
-                yield value
-        finally:
-            await server.stop()
-
-    app.router.lifespan_context = lifespan

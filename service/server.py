@@ -24,12 +24,15 @@ import logging
 import math
 import os
 import signal
+import socket
 import sys
 import threading
 
 import uvicorn
 
 from service.connections import CONNECTION_ROUTE, bounded_protocol
+from service.errors import ListenError
+from service.grpc_server import grpc_listen_error
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -69,8 +72,50 @@ class DrainingServer(uvicorn.Server):
         await super().shutdown(sockets)
 
 
+HTTP_PORT_SETTING = "setting port (GSSC_PORT, gssc serve --port)"
+
+
+def _bound_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` as uvicorn binds one (address reuse, no port sharing)."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def _address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def bind_listeners(settings: ServiceSettings) -> socket.socket:
+    """The HTTP socket, bound before anything starts, and the gRPC port checked free: a port clash is
+    :class:`~service.errors.ListenError` naming the setting, not a traceback from inside the server."""
+    try:
+        sock = _bound_socket(settings.host, settings.port)
+    except OSError as exc:
+        raise ListenError(
+            f"cannot listen for HTTP on {_address(settings.host, settings.port)}: {exc.strerror or exc}; "
+            f"choose another port: {HTTP_PORT_SETTING}"
+        ) from None
+    if settings.grpc_port:
+        try:
+            _bound_socket(settings.host, settings.grpc_port).close()
+        except OSError as exc:
+            sock.close()
+            raise ListenError(
+                grpc_listen_error(_address(settings.host, settings.grpc_port), exc.strerror or str(exc))
+            ) from None
+    return sock
+
+
 def serve(app, settings: ServiceSettings) -> None:
-    """Run ``app`` (from :func:`service.app.create_app`) until SIGTERM/SIGINT, then drain and return."""
+    """Run ``app`` (from :func:`service.app.create_app`) until SIGTERM/SIGINT, then drain and return;
+    :class:`~service.errors.ListenError` when a port is taken."""
+    sock = bind_listeners(settings)
     telemetry = app.state.service.telemetry
     config = uvicorn.Config(
         app,
@@ -83,7 +128,7 @@ def serve(app, settings: ServiceSettings) -> None:
         http=bounded_protocol(settings, lambda status: telemetry.count_request(CONNECTION_ROUTE, "", status)),
         timeout_keep_alive=settings.keep_alive_timeout_s,
     )
-    DrainingServer(config, app).run()
+    DrainingServer(config, app).run(sockets=[sock])
     left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
     if left:  # an abandoned batch or a warm-up still in a forward pass: do not wait for it
         logger.info(

@@ -111,12 +111,14 @@ class ServiceSettings(BaseSettings):
     # --- network
     host: str = Field("127.0.0.1", description="bind address (loopback unless deliberately exposed)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
-    grpc_port: int = Field(
-        8001,
+    grpc_port: int | None = Field(
+        None,
         ge=0,
         le=65535,
-        description="TCP port of the KServe v2 / Triton gRPC "
-        "protocol (service.grpc_server) on the same host, under `gssc serve`; 0 = no gRPC",
+        description="TCP port of the KServe v2 / Triton gRPC protocol (service.grpc_server) on the same host, a "
+        "setting of its own (not derived from port); the app serves it in its lifespan under `gssc serve` and "
+        "`uvicorn --factory` alike; None (unset) = 8001 under `gssc serve`, none under the bare app factory; "
+        "0 = no gRPC",
     )
     api_token: SecretStr | None = Field(
         None, description="bearer token required on every route but health and /metrics (API, docs, viewer)"

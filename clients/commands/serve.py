@@ -1,5 +1,8 @@
 """`gssc serve`: run the inference service (REST, Open Inference Protocol v2, /metrics) on uvicorn, and
-the KServe v2 / Triton gRPC protocol on the same event loop (``--grpc-port``, default 8001; 0 = off).
+the KServe v2 / Triton gRPC protocol on the same event loop: the app :func:`service.app.create_app`
+builds, as ``uvicorn --factory service.app:create_app`` runs it. The gRPC port is a setting of its own
+(``--grpc-port``, ``GSSC_GRPC_PORT``), not derived from ``--port``: unset, ``gssc serve`` listens on
+8001 (Triton's default); 0 = off. A port already taken is one line and exit 2.
 
 Settings come from ``GSSC_*`` environment variables and an optional settings file (``--config``,
 YAML or JSON, keys as in ``service.settings.ServiceSettings``); ``--host``/``--port`` win over both.
@@ -15,6 +18,9 @@ from clients.errors import UsageError
 
 log = logging.getLogger(__name__)
 
+DEFAULT_GRPC_PORT = 8001
+"""The gRPC port of ``gssc serve`` when no flag, environment variable or settings file names one."""
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -27,28 +33,20 @@ def add_parser(subparsers) -> None:
         "--config", type=Path, default=None, help="settings file (YAML or JSON), e.g. model_repository, max_batch_size"
     )
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, setting host)")
-    p.add_argument("--port", type=int, default=None, help="TCP port (default 8000, setting port)")
+    p.add_argument("--port", type=int, default=None, help="HTTP TCP port (default 8000, setting port, GSSC_PORT)")
     p.add_argument(
         "--grpc-port",
         type=int,
         default=None,
-        help="TCP port of the KServe v2 / Triton gRPC protocol on the same host (default 8001, setting "
-        "grpc_port, GSSC_GRPC_PORT); 0 = no gRPC",
+        help=f"TCP port of the KServe v2 / Triton gRPC protocol on the same host, its own setting whatever "
+        f"--port says (default {DEFAULT_GRPC_PORT}, setting grpc_port, GSSC_GRPC_PORT); 0 = no gRPC",
     )
     p.set_defaults(func=run)
 
 
-def build_app(settings):
-    """The service's app with the gRPC protocol beside it (``settings.grpc_port``; 0: HTTP only)."""
-    from service.app import create_app
-    from service.grpc_server import install_grpc
-
-    app = create_app(settings)
-    install_grpc(app)
-    return app
-
-
 def run(args) -> int:
+    from service.app import create_app
+    from service.errors import ListenError
     from service.server import serve
     from service.settings import CONFIG_FILE_ENV, ServiceSettings, read_settings_file
 
@@ -60,6 +58,8 @@ def run(args) -> int:
             k: v for k, v in (("host", args.host), ("port", args.port), ("grpc_port", args.grpc_port)) if v is not None
         }
         settings = ServiceSettings(**overrides)
+        if settings.grpc_port is None:
+            settings = settings.model_copy(update={"grpc_port": DEFAULT_GRPC_PORT})
     except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
         raise UsageError(f"cannot start the service: {exc}") from None
     log.info(
@@ -70,5 +70,8 @@ def run(args) -> int:
     )
     if settings.grpc_port:
         log.info("gRPC on %s:%d", settings.host, settings.grpc_port)
-    serve(build_app(settings), settings)  # drains on SIGTERM, then returns: exit 0
+    try:
+        serve(create_app(settings), settings)  # drains on SIGTERM, then returns: exit 0
+    except ListenError as exc:  # a port taken: one line naming the setting, exit 2
+        raise UsageError(str(exc)) from None
     return 0

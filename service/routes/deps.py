@@ -1,4 +1,4 @@
-"""Dependencies the routes share: the service state, the bearer-token checks (API routes; browser
+"""Dependencies the routes share: the service state and its core (:mod:`service.dataplane`), the bearer-token checks (API routes; browser
 pages), the refusal of the content types a browser sends cross-origin without asking, bounded body
 reading."""
 
@@ -16,6 +16,7 @@ from fastapi import Depends, Request, Response
 from starlette.requests import ClientDisconnect
 
 from service.codecs import decode_content
+from service.dataplane import DataPlane
 from service.errors import (
     BadInput,
     ClientGone,
@@ -40,6 +41,13 @@ def get_state(request: Request) -> ServiceState:
 
 
 State = Annotated[ServiceState, Depends(get_state)]
+
+
+def get_dataplane(request: Request) -> DataPlane:
+    return request.app.state.dataplane
+
+
+Plane = Annotated[DataPlane, Depends(get_dataplane)]
 
 
 TOKEN_COOKIE = "gssc_token"

@@ -11,25 +11,26 @@ in the JSON body and, for both, in response headers (``Server-Timing``, ``X-GSSC
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from models.metrics import SSCConfusion, dw_iou, dw_vru_iou
 from models.outputs import encode_labels
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
 from models.tta import TTA_MODES
 from service import codecs
-from service.codecs import DecodedInput
+from service.dataplane import InferRequest
 from service.errors import BadInput, UnprocessableInput
-from service.inference import check_outputs, finish, resolve_key, run_inference
+from service.inputs import INPUTS, InferInput, InputSpec, bytes_input, input_names, v1_binary_inputs, v1_spec
 from service.repository import card_summary
 from service.routes.deps import (
-    State,
+    Plane,
     json_response,
     label_model,
     media_type,
@@ -48,16 +49,11 @@ router = APIRouter(prefix="/v1", tags=["v1"], dependencies=[Depends(require_toke
 BINARY = "application/octet-stream"
 
 
-class CompleteJSONRequest(BaseModel):
-    """The JSON variant of ``/v1/complete``: base64 inputs; parameters as in the query."""
+class CompleteParameters(BaseModel):
+    """The parameters of the JSON variant of ``/v1/complete``, as in the query."""
 
     model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
-    occupancy: str | None = Field(None, description="base64 of the packed sweep occupancy (X*Y*Z/8 bytes)")
-    occupancy_dtype: Literal["packed", "uint8"] = "packed"
-    scan: str | None = Field(None, description="base64 of a float32 N x 4 velodyne scan (voxelised server-side)")
-    base_labels: str | None = Field(None, description="base64 of a base prediction")
-    base_dtype: Literal["uint16", "uint8"] = Field("uint8", description="uint16 raw ids or uint8 train ids")
     model: str | None = None
     base: str | None = None
     steps: int | None = Field(None, ge=0, le=100)
@@ -67,11 +63,44 @@ class CompleteJSONRequest(BaseModel):
     encoding: Literal["train", "raw"] | None = None
 
 
-class EvaluateRequest(CompleteJSONRequest):
-    """``/v1/evaluate``: a completion request plus its ground truth."""
+class EvaluateFields(BaseModel):
+    """What ``/v1/evaluate`` adds to a completion request: its ground truth."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
     target: str = Field(..., description="base64 of the ground-truth voxel labels, uint16 raw ids (a .label file)")
     invalid: str | None = Field(None, description="base64 of the packed .invalid mask (X*Y*Z/8 bytes)")
+
+
+def _input_fields(spec: InputSpec) -> dict:
+    """The JSON fields of one input (:mod:`service.inputs`): its base64 data and, with more than one
+    ``/v1`` form, the field naming the form."""
+    fields: dict = {spec.name: (str | None, Field(None, description=f"base64 of {spec.description}"))}
+    if spec.dtype_field is not None:
+        dtypes = tuple(f.dtype for f in spec.v1_forms())
+        forms = ", ".join(f"{f.dtype}: {f.what}" for f in spec.v1_forms())
+        fields[spec.dtype_field] = (Literal[dtypes], Field(dtypes[0], description=forms))
+    return fields
+
+
+@functools.lru_cache(maxsize=8)
+def _json_models(specs: tuple[InputSpec, ...]) -> tuple[type[BaseModel], type[BaseModel]]:
+    fields: dict = {}
+    for spec in specs:
+        fields.update(_input_fields(spec))
+    complete = create_model("CompleteJSONRequest", __base__=CompleteParameters, **fields)
+    complete.__doc__ = "The JSON variant of ``/v1/complete``: base64 inputs; parameters as in the query."
+    evaluate = create_model("EvaluateRequest", __base__=(complete, EvaluateFields))
+    evaluate.__doc__ = "``/v1/evaluate``: a completion request plus its ground truth."
+    return complete, evaluate
+
+
+def json_models() -> tuple[type[BaseModel], type[BaseModel]]:
+    """(the ``/v1/complete`` JSON body, the ``/v1/evaluate`` body) for the registered inputs."""
+    return _json_models(tuple(INPUTS.get(n) for n in input_names()))
+
+
+CompleteJSONRequest, EvaluateRequest = json_models()  # the OpenAPI schema's; requests use json_models()
 
 
 _BINARY_BODY = {
@@ -95,25 +124,19 @@ def _params(model, base, steps, tta, outputs, encoding, bev=None):
     }
 
 
-def _decode_json_inputs(req: CompleteJSONRequest, grid: codecs.Grid, max_points: int) -> DecodedInput:
-    decoded = DecodedInput()
-    if req.scan is not None:
-        points = codecs.decode_scan_points(codecs.b64decode(req.scan, "scan"), max_points)
-        decoded.scan = points
-        decoded.occupancy = codecs.scan_to_occupancy(points, grid)
-    if req.occupancy is not None:
-        if req.scan is not None:
-            raise BadInput("send either occupancy or scan, not both")
-        decoded.occupancy = codecs.decode_occupancy(
-            codecs.b64decode(req.occupancy, "occupancy"), grid, req.occupancy_dtype
-        )
-    if req.base_labels is not None:
-        decoded.base_labels = codecs.decode_base_labels(
-            codecs.b64decode(req.base_labels, "base_labels"), grid, req.base_dtype
-        )
-    if decoded.occupancy is None and decoded.base_labels is None:
-        raise BadInput("the request holds no input: send occupancy, scan or base_labels")
-    return decoded
+def _json_inputs(req: BaseModel, grid: codecs.Grid) -> list[InferInput]:
+    """The base64 inputs of a JSON body, each in the form its dtype field names."""
+    inputs = []
+    for name in input_names():
+        spec = INPUTS.get(name)
+        text = getattr(req, spec.name, None)
+        if text is None:
+            continue
+        form = spec.v1_form(getattr(req, spec.dtype_field) if spec.dtype_field else None)
+        inputs.append(bytes_input(spec, form, codecs.b64decode(text, spec.name), grid))
+    if not inputs:
+        raise BadInput(f"the request holds no input: send one of {', '.join(input_names())}")
+    return inputs
 
 
 def _validate(model_cls, data: dict):
@@ -124,11 +147,6 @@ def _validate(model_cls, data: dict):
         raise UnprocessableInput(f"invalid request: {problems}") from None
 
 
-def _output_arrays(output, names: tuple[str, ...], encoding: str) -> list[tuple[str, np.ndarray]]:
-    """(name, array) of each requested output (:mod:`models.outputs`), in request order."""
-    return [(name, codecs.encode_output(name, output, encoding)) for name in names]
-
-
 def _json_outputs(arrays: list[tuple[str, np.ndarray]]) -> dict[str, dict]:
     return {
         name: {"dtype": str(arr.dtype), "shape": list(arr.shape), "data": codecs.b64encode(arr.tobytes())}
@@ -136,56 +154,38 @@ def _json_outputs(arrays: list[tuple[str, np.ndarray]]) -> dict[str, dict]:
     }
 
 
-async def _complete(
-    request: Request, state, body: bytes, started: float, query: dict, binary_kind: str | None, binary_dtype: str | None
-) -> tuple:
-    """Decode, run and return (result, output names, encoding, is_json). The decode stage runs from
-    ``started`` (the request's arrival: reading the body included) to the hand-over to the batcher;
-    it runs in a worker thread (:func:`off_loop`), so no body holds the event loop while it is parsed."""
-    key, decoded, outputs, encoding, is_json = await off_loop(
-        _decode_complete, request, state, body, query, binary_kind, binary_dtype
-    )
-    decode_s = time.monotonic() - started
-    result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
-    return result, outputs, encoding, is_json
-
-
-def _decode_complete(
-    request: Request, state, body: bytes, query: dict, binary_kind: str | None, binary_dtype: str | None
-) -> tuple:
-    """Worker-thread side of :func:`_complete`: (batch key, decoded input, output names, encoding, is_json)."""
+def _complete_request(
+    request: Request, plane, body: bytes, query: dict, binary_kind: str, binary_dtype: str | None
+) -> tuple[InferRequest, bool]:
+    """(the core's request, is_json) of a ``/v1/complete`` body (runs in a worker thread:
+    :func:`off_loop`, so no body holds the event loop while it is parsed)."""
     is_json = media_type(request) == "application/json"
+    grid = plane.state.grid
     if is_json:
-        req = _validate(CompleteJSONRequest, parse_json_object(body, "/v1/complete"))
+        req = _validate(json_models()[0], parse_json_object(body, "/v1/complete"))
         params = {k: (getattr(req, k) if getattr(req, k) is not None else v) for k, v in query.items()}
+        sent = [INPUTS.get(n) for n in input_names() if getattr(req, n, None) is not None]
     else:
         params, req = dict(query), None
-    outputs = codecs.parse_outputs(params["outputs"])
-    encoding = params["encoding"] or "train"
-    grid = state.grid
+        sent = [v1_spec(binary_kind)]
+    infer_request = InferRequest(
+        [],
+        model=params["model"],
+        base=params["base"],
+        steps=params["steps"],
+        tta=params["tta"],
+        bev=params["bev"],
+        encoding=params["encoding"] or "train",
+        outputs=codecs.parse_outputs(params["outputs"]),
+    )
+    # names first: an unknown model is a 404 (counted under no model) before any decoding work
+    infer_request.key = plane.resolve(infer_request, any("base_labels" in spec.fills for spec in sent))
+    label_model(request, infer_request.key.refiner)
     if req is not None:
-        # names first: an unknown model is a 404 before any decoding work
-        key = resolve_key(
-            state,
-            params["model"],
-            params["base"],
-            params["steps"],
-            params["tta"],
-            req.base_labels is not None,
-            params["bev"],
-        )
-        label_model(request, key.refiner)
-        decoded = _decode_json_inputs(req, grid, state.settings.max_scan_points)
+        infer_request.inputs = _json_inputs(req, grid)
     else:
-        key = resolve_key(
-            state, params["model"], params["base"], params["steps"], params["tta"], binary_kind == "base", params["bev"]
-        )
-        label_model(request, key.refiner)
-        decoded = codecs.decode_binary_input(
-            body, grid, binary_kind or "occupancy", binary_dtype, state.settings.max_scan_points
-        )
-    check_outputs(outputs, key)
-    return key, decoded, outputs, encoding, is_json
+        infer_request.inputs = v1_binary_inputs(body, binary_kind, binary_dtype, grid)
+    return infer_request, is_json
 
 
 @router.post(
@@ -197,7 +197,7 @@ def _decode_complete(
 )
 async def complete(
     request: Request,
-    state: State,
+    plane: Plane,
     model: Annotated[
         str | None, Query(description="refiner name (GET /v1/models); default from deployment.json")
     ] = None,
@@ -216,28 +216,35 @@ async def complete(
         Literal["train", "raw"] | None, Query(description="labels as uint8 train ids or uint16 raw ids")
     ] = None,
     input: Annotated[
-        Literal["occupancy", "scan", "base"], Query(description="what the binary body holds")
+        str, Query(description=f"what the binary body holds: {', '.join(INPUTS.get(n).v1 for n in input_names())}")
     ] = "occupancy",
     dtype: Annotated[
-        str | None, Query(description="occupancy: packed|uint8; scan: float32; base: uint16|uint8")
+        str | None,
+        Query(
+            description="; ".join(
+                f"{INPUTS.get(n).v1}: {'|'.join(f.dtype for f in INPUTS.get(n).v1_forms())}" for n in input_names()
+            )
+        ),
     ] = None,
 ) -> Response:
     started = time.monotonic()
-    body, _ = await read_body(request, state)
-    result, names, encoding, is_json = await _complete(
-        request, state, body, started, _params(model, base, steps, tta, outputs, encoding, bev), input, dtype
+    body, _ = await read_body(request, plane.state)
+    query = _params(model, base, steps, tta, outputs, encoding, bev)
+    infer_request, is_json = await off_loop(_complete_request, request, plane, body, query, input, dtype)
+    infer_request.started = started
+    response = await plane.infer(
+        infer_request, on_model=lambda name: label_model(request, name), is_disconnected=request.is_disconnected
     )
     encode_started = time.monotonic()
-    arrays = _output_arrays(result.output, names, encoding)
+    encoding = infer_request.encoding
+    arrays = [(name, response.arrays(name)[0]) for name in infer_request.outputs]
     if is_json:
         payload = await off_loop(_json_outputs, arrays)  # base64 of every output, in a worker thread
-        encode_s = time.monotonic() - encode_started
-        meta, headers = finish(state, result, encode_s, started)
+        meta, headers = plane.finish(response, time.monotonic() - encode_started)
         return await json_response({**meta, "encoding": encoding, "outputs": payload}, headers)
     data = b"".join(arr.tobytes() for _, arr in arrays)
     data, content_encoding = await off_loop(codecs.encode_content, data, request.headers.get("accept-encoding"))
-    encode_s = time.monotonic() - encode_started
-    meta, headers = finish(state, result, encode_s, started)
+    meta, headers = plane.finish(response, time.monotonic() - encode_started)
     headers["X-GSSC-Outputs"] = ",".join(f"{n}:{a.dtype.name}:{'x'.join(map(str, a.shape))}" for n, a in arrays)
     if content_encoding:
         headers["Content-Encoding"] = content_encoding
@@ -291,13 +298,13 @@ MODELS_RESPONSE = {
 
 
 @router.get("/models", summary="The served models and their cards", responses=MODELS_RESPONSE)
-async def list_models(state: State) -> dict:
-    repository = state.repository_or_503()
+async def list_models(plane: Plane) -> dict:
+    repository = plane.repository()
     defaults = {repository.default_base, repository.default_refiner}
     return {
         "default_refiner": repository.default_refiner,
         "default_base": repository.default_base,
-        "grid": list(state.grid.shape),
+        "grid": list(plane.state.grid.shape),
         "models": [
             card_summary(m, m.name in defaults, repository.execution_path_of(m.name))
             for _, m in sorted(repository.models.items())
@@ -305,10 +312,10 @@ async def list_models(state: State) -> dict:
     }
 
 
-def _decode_evaluate(request: Request, state, body: bytes) -> tuple:
-    """Worker-thread side of :func:`evaluate`: (batch key, decoded input, target raw ids, invalid mask)."""
-    req = _validate(EvaluateRequest, parse_json_object(body, "/v1/evaluate"))
-    grid = state.grid
+def _evaluate_request(request: Request, plane, body: bytes) -> tuple[InferRequest, np.ndarray, np.ndarray | None]:
+    """Worker-thread side of :func:`evaluate`: (the core's request, target raw ids, invalid mask)."""
+    req = _validate(json_models()[1], parse_json_object(body, "/v1/evaluate"))
+    grid = plane.state.grid
     target_bytes = codecs.b64decode(req.target, "target")
     expected = grid.num_voxels * 2
     if len(target_bytes) != expected:
@@ -317,9 +324,11 @@ def _decode_evaluate(request: Request, state, body: bytes) -> tuple:
     invalid = None
     if req.invalid is not None:
         invalid = codecs.decode_occupancy(codecs.b64decode(req.invalid, "invalid"), grid, "packed")
-    key = resolve_key(state, req.model, req.base, req.steps, req.tta, req.base_labels is not None, req.bev)
-    label_model(request, key.refiner)
-    return key, _decode_json_inputs(req, grid, state.settings.max_scan_points), target, invalid
+    infer_request = InferRequest([], model=req.model, base=req.base, steps=req.steps, tta=req.tta, bev=req.bev)
+    infer_request.key = plane.resolve(infer_request, req.base_labels is not None)
+    label_model(request, infer_request.key.refiner)
+    infer_request.inputs = _json_inputs(req, grid)
+    return infer_request, target, invalid
 
 
 @router.post(
@@ -333,23 +342,25 @@ def _decode_evaluate(request: Request, state, body: bytes) -> tuple:
         }
     },
 )
-async def evaluate(request: Request, state: State) -> JSONResponse:
+async def evaluate(request: Request, plane: Plane) -> JSONResponse:
     """Per-frame IoU, mIoU, completion IoU and DW-IoU (docs/method.md, "Official scoring", "Metrics
     (DW-IoU)") of the refined labels. Scores are percent; DW values use the measured end-to-end rate."""
     started = time.monotonic()
-    body, _ = await read_body(request, state)
-    key, decoded, target, invalid = await off_loop(_decode_evaluate, request, state, body)
-    decode_s = time.monotonic() - started
-    result = await run_inference(state, key, decoded, decode_s, request.is_disconnected)
+    body, _ = await read_body(request, plane.state)
+    infer_request, target, invalid = await off_loop(_evaluate_request, request, plane, body)
+    infer_request.started = started
+    response = await plane.infer(
+        infer_request, on_model=lambda name: label_model(request, name), is_disconnected=request.is_disconnected
+    )
     encode_started = time.monotonic()
     confusion = SSCConfusion()
-    prediction_raw = encode_labels(np.asarray(result.output.labels), "raw")
+    prediction_raw = encode_labels(np.asarray(response.results[0].output.labels), "raw")
     try:
         confusion.add_raw(prediction_raw, target, invalid, source="target")
     except ValueError as exc:  # FormatError: a target that the official semantics cannot score
         raise BadInput(str(exc)) from None
     scores = confusion.compute()
-    meta, headers = finish(state, result, time.monotonic() - encode_started, started)
+    meta, headers = plane.finish(response, time.monotonic() - encode_started)
     rate = meta["end_to_end_fps"]
     dw = None
     if rate:

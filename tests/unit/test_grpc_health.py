@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 from grpc_health.v1 import health_pb2
 
+from service.dataplane import DataPlane
 from service.grpc_server import SERVICE_NAME, ReadinessHealth
 
 SERVING, NOT_SERVING = health_pb2.HealthCheckResponse.SERVING, health_pb2.HealthCheckResponse.NOT_SERVING
@@ -16,7 +17,7 @@ SERVING, NOT_SERVING = health_pb2.HealthCheckResponse.SERVING, health_pb2.Health
 
 def test_check_answers_the_readiness_of_the_moment_without_waiting_for_the_poll():
     state = SimpleNamespace(shutting_down=False, load_error=None, ready=False)
-    health = ReadinessHealth(state)
+    health = ReadinessHealth(DataPlane(state))
 
     async def check(service: str) -> int:
         return (await health.servicer.Check(health_pb2.HealthCheckRequest(service=service), None)).status
