@@ -9,6 +9,7 @@ telemetry has numbers to work with.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -114,6 +115,32 @@ def load_failure(settings) -> str:
         assert client.get("/livez").status_code == 200
         assert client.get("/v1/models").status_code == 503
         return response.json()["error"]
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback now (for a listener a test starts)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def in_process_service(repository_dir: Path, *, grpc: bool = False, **settings):
+    """The app in-process on a tiny small-grid repository written to ``repository_dir`` (FastAPI
+    TestClient, lifespan included, ready); ``grpc=True``: its gRPC frontend on a free port too."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    values = {"model_repository": build_tiny_repository(repository_dir, SMALL_GRID), "grid_shape": SMALL_GRID}
+    if grpc:
+        values["grpc_port"] = free_port()
+    with TestClient(create_app(ServiceSettings(**values, **settings)), base_url="http://localhost") as http:
+        wait_until_ready(http)
+        yield http
 
 
 def sparse_occupancy(grid: tuple[int, int, int], fraction: float = 0.02, seed: int = 0) -> np.ndarray:
