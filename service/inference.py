@@ -1,5 +1,6 @@
-"""The one inference path every route uses: check readiness, resolve model names, validate the
-parameters, queue the work on the batcher, wait (deadline, disconnect), record per-stage telemetry.
+"""What the core (:mod:`service.dataplane`) runs every inference with: check readiness, resolve model
+names, validate the parameters, queue the work on the batcher, wait (deadline, disconnect), record
+per-stage telemetry.
 
 ``ServiceState`` is what the app's lifespan builds and stores on ``app.state.service``.
 """
@@ -162,17 +163,6 @@ def check_outputs(names: tuple[str, ...], key: BatchKey) -> None:
     for name in names:
         if OUTPUTS.get(name).needs_steps and key.steps == 0:
             raise UnprocessableInput(f"{name} needs at least one refiner step (steps >= 1); this request has steps=0")
-
-
-async def run_inference(
-    state: ServiceState,
-    key: BatchKey,
-    decoded: DecodedInput,
-    decode_s: float,
-    is_disconnected: Callable[[], Awaitable[bool]] | None,
-) -> InferenceResult:
-    """Queue one decoded request and wait for its pipeline output (429/503/504 on the way)."""
-    return (await run_inferences(state, key, [decoded], decode_s, is_disconnected))[0]
 
 
 async def run_inferences(

@@ -3,7 +3,7 @@ what it returns (Triton's model configuration declares inputs just as outputs).
 
 Each input has a name (the Open Inference Protocol tensor, the ``/v1`` JSON field), the forms it may
 travel in (a ``/v1`` ``dtype=`` name and/or a protocol datatype, one frame's shape on the grid, and
-the decoding of one frame into :class:`service.codecs.DecodedInput` fields), whether it is batched
+the decoding of one frame into :class:`service.DecodedInput` fields), whether it is batched
 (``[B, *frame]``) or one frame, and the ``/v1`` ``input=`` name. ``/v1/complete`` (binary and
 JSON), the inference protocol over HTTP and gRPC, the model metadata and the Triton model
 configuration are all derived from here: a new input is one :class:`InputSpec` registered here.
@@ -11,6 +11,7 @@ configuration are all derived from here: a new input is one :class:`InputSpec` r
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
@@ -18,10 +19,10 @@ import numpy as np
 
 from models.registry import Registry
 from service import codecs
-from service.codecs import Grid
+from service.codecs import DecodedInput, Grid
 from service.errors import BadInput, UnprocessableInput
 
-DECODED_FIELDS = ("occupancy", "scan", "base_labels")  # service.codecs.DecodedInput
+DECODED_FIELDS = tuple(f.name for f in dataclasses.fields(DecodedInput))
 ANY = -1  # an axis of any length in a frame shape (a scan's points)
 
 
@@ -38,7 +39,7 @@ class InputForm:
     None: not offered there); ``datatype``: its inference-protocol datatype (None: not offered there);
     ``wire``: the numpy dtype of its bytes; ``frame(grid)``: one frame's shape (:data:`ANY` for an axis
     of any length); ``decode(array, limits)``: one frame's array, in that shape, to the
-    :class:`~service.codecs.DecodedInput` fields it gives (``service.errors`` 4xx naming the problem)."""
+    :class:`~service.DecodedInput` fields it gives (``service.errors`` 4xx naming the problem)."""
 
     what: str
     wire: str
@@ -62,7 +63,7 @@ class InputForm:
 
 @dataclass(frozen=True)
 class InputSpec:
-    """One input. ``fills``: the :class:`~service.codecs.DecodedInput` fields it gives (two inputs
+    """One input. ``fills``: the :class:`~service.DecodedInput` fields it gives (two inputs
     that fill one field exclude each other); ``batched``: ``[B, *frame]``, else one frame with an
     optional leading axis of 1; ``v1_name``: its ``input=`` name and JSON dtype-field prefix on
     ``/v1`` (default: ``name``); ``followed_by``: an input whose first ``/v1`` form may follow this
@@ -123,7 +124,7 @@ class InputSpec:
         """The input's entry in the inference protocol's model metadata (its first protocol form;
         batch axis ``-1``)."""
         form = self.tensor_forms()[0]
-        frame = [d for d in form.frame_shape(grid)]
+        frame = list(form.frame_shape(grid))
         shape = [-1, *frame] if self.batched else frame
         return {"name": self.name, "datatype": form.datatype, "shape": shape}
 
@@ -304,7 +305,7 @@ def v1_binary_inputs(body: bytes, kind: str, dtype: str | None, grid: Grid) -> l
     return [bytes_input(spec, form, body, grid)]
 
 
-def frames_of(inputs: list[InferInput], limits: Limits) -> list[codecs.DecodedInput]:
+def frames_of(inputs: list[InferInput], limits: Limits) -> list[DecodedInput]:
     """Decode every frame of every input and join them frame by frame: 400 for two inputs that fill
     one field, frame counts that differ, or no input at all."""
     if not inputs:
@@ -321,7 +322,7 @@ def frames_of(inputs: list[InferInput], limits: Limits) -> list[codecs.DecodedIn
             "the inputs hold different numbers of frames: "
             + ", ".join(f"{name} {count}" for name, count in counts.items())
         )
-    frames = [codecs.DecodedInput() for _ in range(next(iter(counts.values())))]
+    frames = [DecodedInput() for _ in range(next(iter(counts.values())))]
     for given in inputs:
         for frame, fields in zip(frames, given.decode(limits)):
             for field, value in fields.items():

@@ -1,10 +1,12 @@
 """The REST API: ``POST /v1/complete`` (binary in and out, or JSON), ``GET /v1/models``,
-``POST /v1/evaluate``.
+``POST /v1/evaluate``; a thin adapter from its bodies and query to
+:class:`service.dataplane.InferRequest` and back.
 
-Binary ``/v1/complete``: the body is one input (``input=occupancy|scan|base``, see
-``service.codecs``); the answer body is the requested outputs concatenated in the order named by
+Binary ``/v1/complete``: the body is one input of :mod:`service.inputs` (``input=occupancy|scan|base``
+and ``dtype=`` name it and its form; a base prediction may be followed by its packed sweep); the answer body is the requested outputs concatenated in the order named by
 the ``X-GSSC-Outputs`` header (``name:dtype:XxYxZ`` entries), labels first by default.
-JSON ``/v1/complete`` (``Content-Type: application/json``): inputs as base64 fields, outputs as
+JSON ``/v1/complete`` (``Content-Type: application/json``): inputs as base64 fields (one per input of
+:mod:`service.inputs`, with a ``<input>_dtype`` field where it has several forms), outputs as
 base64 fields with dtype and shape. Timings, the end-to-end rate and the DW-VRU-IoU estimate come
 in the JSON body and, for both, in response headers (``Server-Timing``, ``X-GSSC-*``).
 """
