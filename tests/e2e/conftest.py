@@ -12,7 +12,8 @@ Use them from any e2e test:
   process's own ``GSSC_*`` variables are never passed on, but these are, e.g.
   ``env={"GSSC_VIEWER_DEMO": "1"}``; the demo scenes are off by default in tests). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
   ``LiveService.stop()`` stops one earlier and returns its exit code. ``grpc=True`` serves the gRPC
-  protocol too, on a free port (``settings["grpc_port"]``); it is off otherwise.
+  protocol too, on a free port (``settings["grpc_port"]``); it is off otherwise. ``args=(...)`` adds
+  command-line arguments after ``--port`` (e.g. ``("--grpc-port", "5001")``).
 - ``tiny_repository_full_grid``: a repository at the full 256 x 256 x 32 grid with LMSCNet-SS and the
   narrowest S2D2 (RANDOM weights, see ``tests/support_service.py``), built once per session.
 - ``tiny_repository_small_grid``: the same at 32 x 32 x 16 (for load tests; pass
@@ -98,7 +99,13 @@ def start_service(tmp_path_factory):
     started: list[LiveService] = []
 
     def start(
-        repository: Path | None, *, wait_ready: bool = True, env: dict | None = None, grpc: bool = False, **settings
+        repository: Path | None,
+        *,
+        wait_ready: bool = True,
+        env: dict | None = None,
+        grpc: bool = False,
+        args: tuple[str, ...] = (),
+        **settings,
     ) -> LiveService:
         port = free_port()
         workdir = tmp_path_factory.mktemp("service")
@@ -138,6 +145,7 @@ def start_service(tmp_path_factory):
                     "127.0.0.1",
                     "--port",
                     str(port),
+                    *args,
                 ],
                 cwd=REPO_ROOT,
                 env=env,
