@@ -18,7 +18,13 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from models.backends import TorchBackend
+from models.backends.compile_cache import use_compile_cache
+from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
+from models.checkpoints import load_checkpoint
+from models.deployment import resolve_model_dir
 from models.geometry import bev_topmost
+from models.labels import labels_and_confidence, one_hot_channels
 from models.schedulers import CorrectionScheduler, DiffusionSchedule
 from models.tta import TTA_MODES, View, fuse_views, make_view, tta_elements
 
@@ -73,62 +79,6 @@ class PipelineCancelled(Exception):
         self.forwards = forwards
 
 
-NO_LABEL = 255  # first_max_labels of a voxel holding NaN (by default)
-
-
-def first_max_labels(logits: torch.Tensor, top: torch.Tensor | None = None, missing: int = NO_LABEL) -> torch.Tensor:
-    """``logits`` ``[B, K, ...]`` (any layout, K < 255) -> ``[B, ...]`` uint8: the first class of largest
-    logit (``argmax(dim=1)``), as one reduction that vectorises across voxels (inside a compiled graph
-    too); ``top`` = ``logits.amax(dim=1, keepdim=True)`` when the caller has it. A voxel holding NaN
-    gets ``missing`` (the caller falls back to ``argmax``, where NaN counts as the maximum)."""
-    k = logits.shape[1]
-    top = logits.amax(dim=1, keepdim=True) if top is None else top
-    index = torch.arange(k, dtype=torch.int32, device=logits.device).view(1, k, *([1] * (logits.ndim - 2)))
-    return torch.where(logits == top, index, missing).amin(dim=1).to(torch.uint8)
-
-
-def labels_and_confidence(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``probs`` ``[B, K, X, Y, Z]`` float -> (``labels`` ``[B, X, Y, Z]`` uint8 when K <= 256 (else int64),
-    ``confidence`` ``[B, X, Y, Z]`` same float dtype), equal to ``probs.argmax(dim=1)`` (the first maximal
-    class where several tie) and ``probs.amax(dim=1)``.
-
-    ``argmax`` over the class axis of a full grid costs about 0.6 s on this CPU (its index-tracking
-    reduction over a strided axis is not vectorised), ``amax`` about 20 ms; so the labels come from the
-    maximum: for k = K-1 .. 0, label = k where ``probs[:, k] == confidence``, so the last write is the
-    smallest tying k. A grid holding NaN falls back to ``argmax`` (NaN counts as the
-    maximum there and compares unequal here)."""
-    probs = probs.detach().cpu()
-    spatial = list(range(2, probs.ndim))
-    order = sorted(spatial, key=lambda d: -probs.stride(d))
-    if order != spatial:  # walk the grid in its memory order (a base may return permuted logits), then put it back
-        labels, confidence = labels_and_confidence(probs.permute(0, 1, *order))
-        back = [0] + [1 + order.index(d) for d in spatial]
-        return labels.permute(*back).contiguous(), confidence.permute(*back).contiguous()
-    confidence = probs.amax(dim=1)
-    num_classes = probs.shape[1]
-    if num_classes > 256 or probs.dtype not in (torch.float32, torch.float64) or bool(torch.isnan(confidence).any()):
-        return probs.argmax(dim=1), confidence
-    values, top = probs.numpy(), confidence.numpy()
-    labels = np.zeros(top.shape, dtype=np.uint8)
-    hit = np.empty(top.shape, dtype=bool)
-    for k in range(num_classes - 1, -1, -1):
-        np.equal(values[:, k], top, out=hit)
-        np.copyto(labels, k, where=hit)
-    return torch.from_numpy(labels), confidence
-
-
-def one_hot_channels(labels: torch.Tensor, num_classes: int, device=None) -> torch.Tensor:
-    """``labels`` ``[B, *S]`` integer -> ``[B, K, *S]`` float32 one-hot on ``device``, equal to
-    ``F.one_hot(labels, K).movedim(-1, 1).float()`` in values and in memory layout (classes innermost;
-    the denoiser makes its inputs contiguous itself, see ``S2D2Denoiser.forward``), built by a scatter
-    into zeros: no int64 one-hot temporary (~4x cheaper at 256x256x32)."""
-    labels = labels.to(device=device, dtype=torch.int64)
-    if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= num_classes):
-        raise ValueError(f"labels must lie in 0..{num_classes - 1}, found {int(labels.min())}..{int(labels.max())}")
-    out = torch.zeros((*labels.shape, num_classes), dtype=torch.float32, device=labels.device)
-    return out.scatter_(-1, labels.unsqueeze(-1), 1.0).movedim(-1, 1)
-
-
 def _as_tensor(value, name: str) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
         return value.detach().cpu()
@@ -155,8 +105,6 @@ class RefinementPipeline:
         num_classes: int | None = None,
     ):
         if isinstance(refiner, torch.nn.Module):
-            from models.backends import TorchBackend
-
             refiner = TorchBackend(refiner, device)
         self.refiner = refiner
         self.base = base.eval() if base is not None else None
@@ -196,21 +144,14 @@ class RefinementPipeline:
         (``compile_cache_dir``, default the user cache). The pipeline's ``card``, ``execution_path`` and
         ``model_dir`` say what was assembled. Raises ``ValueError`` naming the problem (unknown model,
         not a refiner, unknown or unavailable path)."""
-        from models.checkpoints import load_checkpoint
-        from models.deployment import resolve_model_dir
-
         model_dir = None if refiner is None and card is not None else resolve_model_dir(refiner, "refiner", repository)
         if card is None or module is None:
             module, card = load_checkpoint(model_dir, device=device)
         if card.kind != "refiner":
             raise ValueError(f"{model_dir or card.name}: model {card.name!r} is a {card.kind!r}, not a refiner")
         if backend is None:
-            from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
-
             execution_path = path_for_card(execution_path, card, device, model_dir)  # auto: by the gate record
             if EXECUTION_PATHS.get(execution_path).compiles:
-                from models.backends.compile_cache import use_compile_cache
-
                 use_compile_cache(compile_cache_dir)  # the next process reuses the kernels compiled here
             backend = build_backend(execution_path, module, device)
         if isinstance(base, (str, os.PathLike)):

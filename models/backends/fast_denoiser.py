@@ -49,7 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.pipeline import first_max_labels
+from models.labels import first_max_labels
 from models.refiner.lidar_encoder import (
     SparseLiDAREncoder,
     downsample_mask,

@@ -32,7 +32,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from models.pipeline import NO_LABEL, first_max_labels
+from models.labels import NO_LABEL, first_max_labels
 from models.registry import Registry
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,8 @@ import torch
 
 from models.backends.base import ForwardBackend
 from models.geometry import bev_topmost
-from models.pipeline import PipelineRequest, RefinementPipeline, labels_and_confidence, one_hot_channels
+from models.labels import labels_and_confidence, one_hot_channels
+from models.pipeline import PipelineRequest, RefinementPipeline
 from support_refiner import small_scene
 
 GRID = (16, 16, 16)
