@@ -123,7 +123,7 @@ def run_refine_ray(
     card = ModelCard.read(model_dir)
     verify_files(model_dir, card)
     check_refiner_card(card, model_dir)
-    execution_path = resolve_execution_path(execution_path, card, device)
+    execution_path = resolve_execution_path(execution_path, card, device, model_dir)  # its gate.json
     identity = refiner_identity(card, device, threads, execution_path)
     frames = job.frames()
     todo, verified, done_log = plan_frames(job, frames, identity)

@@ -139,24 +139,23 @@ class LocalRefiner:
         import torch
 
         from models.backends.paths import EXECUTION_PATHS
-        from models.checkpoints import load_checkpoint
+        from models.checkpoints import CheckpointError, ModelCard
         from models.pipeline import RefinementPipeline
 
         if threads is not None:
             if threads < 1:
                 raise RefineError(f"--threads must be >= 1, got {threads}")
             torch.set_num_threads(threads)
-        module, card = load_checkpoint(Path(model_dir))
-        check_refiner_card(card, model_dir)
-        self.card = card
-        self.execution_path = resolve_execution_path(execution_path, card, device, model_dir)
-        log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
+        check_refiner_card(ModelCard.read(Path(model_dir)), model_dir)  # before loading: a wrong model fails fast
+        path = execution_path or default_execution_path()
         try:
-            self.pipeline = RefinementPipeline.from_pretrained(
-                model_dir, card=card, module=module, execution_path=self.execution_path, device=device
-            )
-        except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
-            raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
+            self.pipeline = RefinementPipeline.from_pretrained(model_dir, execution_path=path, device=device)
+        except CheckpointError:  # the weights themselves (a hash, a key): as load_checkpoint says it
+            raise
+        except (RuntimeError, ValueError) as exc:  # unknown, unavailable here, or for another device
+            raise RefineError(f"execution path {path!r}: {exc}") from None
+        self.card = card = self.pipeline.card
+        self.execution_path = self.pipeline.execution_path
         self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
         self.identity = refiner_identity(card, device, torch.get_num_threads(), self.execution_path)
         from models.pipeline import BEV_MODES

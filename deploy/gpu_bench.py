@@ -168,12 +168,15 @@ def main(argv=None) -> int:
         else:
             torch.manual_seed(0)
             base = get_base("lmscnet", {"grid": list(grid)})
-        from models.checkpoints import ModelCard
+        # the refiner's card from --weights; random-init weights have none: a card with the default schedule
+        model_card = None
+        if not args.weights:
+            from models.checkpoints import ModelCard
 
-        model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})  # default schedule
+            model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})
         pipe = RefinementPipeline.from_pretrained(
+            args.weights,
             card=model_card,
-            module=model,
             backend=fastest[2],
             execution_path=fastest[0],
             base=base.to(DEVICE).eval(),

@@ -281,13 +281,14 @@ def load_gate_results(
     model_dir: Path | None = None,
 ) -> dict:
     """``{path name: result dict}`` stored for ``model`` ({} if none): the record beside the weights
-    (``model_dir``) when there is one, else the one under ``directory``. With ``weights`` (the
+    (``model_dir``) when there is one (the only one read when ``model`` is None), else the one under
+    ``directory``. With ``weights`` (the
     description) or ``weights_sha256`` (the checkpoint file's sha256) given, results recorded for other
     weights, or with no sha256 on record, are ignored: a gate speaks only for the weights it measured."""
-    if not model:
+    if not model and model_dir is None:
         return {}
     path = gate_file(model, directory, model_dir)
-    if model_dir is not None and not path.is_file():
+    if model and model_dir is not None and not path.is_file():
         path = gate_file(model, directory)  # no record beside the weights: the package's, if any
     if not path.is_file():
         return {}

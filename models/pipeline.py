@@ -20,8 +20,10 @@ import torch
 
 from models.backends import TorchBackend
 from models.backends.compile_cache import use_compile_cache
-from models.backends.paths import EXECUTION_PATHS, build_backend, path_for_card
-from models.checkpoints import load_checkpoint
+from models.backends.paths import AUTO, EXECUTION_PATHS, build_backend, path_for_card
+from models.bases.gate import base_path_for_card, base_path_setting
+from models.bases.paths import BASE_PATHS, REFERENCE, build_base_runner
+from models.checkpoints import ModelCard, load_checkpoint
 from models.deployment import resolve_model_dir
 from models.geometry import bev_topmost
 from models.labels import labels_and_confidence, one_hot_channels
@@ -113,6 +115,9 @@ class RefinementPipeline:
         config = getattr(refiner, "config", None)
         self.num_classes = int(num_classes or getattr(config, "num_classes", NUM_CLASSES_DEFAULT))
         self.grid_divisor = int(getattr(config, "grid_divisor", 16))
+        # what from_pretrained assembled (None: built from parts by hand)
+        self.card = self.model_dir = self.execution_path = self.base_execution_path = None
+        self._shapes_run: set[tuple] = set()  # (grid, batch size, base runs): compiling paths log a new one
 
     @classmethod
     def from_pretrained(
@@ -121,47 +126,73 @@ class RefinementPipeline:
         *,
         repository: str | os.PathLike | None = None,
         base=None,
-        execution_path: str = "auto",
+        execution_path: str = AUTO,
+        base_execution_path: str | None = None,
         device: str = "cpu",
+        use_ema: bool = True,
+        compile_cache_dir: str | os.PathLike | None = None,
         card=None,
         module=None,
         backend=None,
-        compile_cache_dir: str | os.PathLike | None = None,
     ) -> "RefinementPipeline":
-        """The one way a pipeline is assembled (the service, ``gssc refine``, ``gssc heldout``,
-        ``gssc profile``'s end-to-end run and ``deploy/gpu_bench.py`` all come here).
+        """The one way a pipeline is assembled: it loads the models and decides how each one runs, the
+        way the service does (the service, ``gssc refine``, ``gssc heldout``, ``gssc baselines``, the
+        validation scripts and ``deploy/gpu_bench.py`` all come here).
 
         ``refiner``: a model directory (a project folder with ``config.json``, or an official run
         directory / checkpoint file), a model name in ``repository`` (default the bundled
-        ``models/zoo``), or None for the refiner its ``deployment.json`` names. ``card`` and ``module``:
-        that refiner already loaded (the service loads its repository once); else it is loaded here
-        (hashes verified, EMA weights). ``base``: None (base labels come with each request), a base
-        module or runner (used as is), or a directory / name in ``repository`` / ``"default"`` (the
-        deployment's base, loaded here). ``execution_path``: a name in
-        :data:`models.backends.paths.EXECUTION_PATHS` or ``auto`` (the fastest path this refiner's stored
-        fidelity gate allows on ``device``); ``backend``: an already built backend to share instead (one
-        compilation for several pipelines; ``execution_path`` then names its path). A compiling path gets the persistent compile cache
-        (``compile_cache_dir``, default the user cache). The pipeline's ``card``, ``execution_path`` and
-        ``model_dir`` say what was assembled. Raises ``ValueError`` naming the problem (unknown model,
-        not a refiner, unknown or unavailable path)."""
+        ``models/zoo``), or None for the refiner its ``deployment.json`` names; loaded here (hashes
+        verified; EMA weights unless ``use_ema=False``). ``base``: None (base labels come with each
+        request), a directory / name in ``repository`` / ``"default"`` (the deployment's base, loaded
+        here), or a base module or runner (used as is).
+
+        ``execution_path``: the refiner's path, a name in :data:`models.backends.paths.EXECUTION_PATHS`
+        or ``auto`` (the fastest path its fidelity gate record, ``gate.json`` beside its weights, allows
+        on ``device``). ``base_execution_path``: the base's, a name in
+        :data:`models.bases.paths.BASE_PATHS` or ``auto`` (the fastest path its gate record passed);
+        None: ``auto``, or ``eager`` when ``execution_path`` is ``eager`` (every stage exact float32).
+        A compiling path gets the persistent compile cache (``compile_cache_dir``, default the user
+        cache) and compiles on its first call per input shape (logged when it starts).
+
+        Components replace what would be loaded, nothing else: ``module`` the refiner network,
+        ``card`` its model card (with ``module`` and no ``refiner``: a network that was never saved,
+        such as a training state), ``backend`` an already built refiner backend to share (one
+        compilation for several pipelines; ``execution_path`` then names its path).
+
+        The pipeline's ``card``, ``model_dir``, ``execution_path`` and ``base_execution_path`` say what
+        was assembled. Raises ``ValueError`` naming the problem (unknown model, not a refiner / base,
+        unknown or unavailable path)."""
         model_dir = None if refiner is None and card is not None else resolve_model_dir(refiner, "refiner", repository)
-        if card is None or module is None:
-            module, card = load_checkpoint(model_dir, device=device)
+        if module is None and backend is None:
+            loaded, loaded_card = load_checkpoint(model_dir, use_ema=use_ema, device=device)
+            module, card = loaded, card if card is not None else loaded_card
+        elif card is None:
+            card = ModelCard.read(model_dir)
         if card.kind != "refiner":
             raise ValueError(f"{model_dir or card.name}: model {card.name!r} is a {card.kind!r}, not a refiner")
+        requested = execution_path
         if backend is None:
             execution_path = path_for_card(execution_path, card, device, model_dir)  # auto: by the gate record
             if EXECUTION_PATHS.get(execution_path).compiles:
                 use_compile_cache(compile_cache_dir)  # the next process reuses the kernels compiled here
             backend = build_backend(execution_path, module, device)
+            log.info("refiner %s runs on execution path %s (asked: %s)", card.name, execution_path, requested)
+        base_path = getattr(base, "path", REFERENCE) if base is not None else None
         if isinstance(base, (str, os.PathLike)):
             base_dir = resolve_model_dir(None if base == "default" else base, "base", repository)
             base_module, base_card = load_checkpoint(base_dir, device=device)
             if base_card.kind != "base":
                 raise ValueError(f"{base_dir}: model {base_card.name!r} is a {base_card.kind!r}, not a base")
-            base = base_module.to(device)
+            base_module = base_module.to(device)
+            base_path = base_path_for_card(
+                base_path_setting(requested, base_execution_path), base_module, base_card, base_dir, device
+            )
+            if BASE_PATHS.get(base_path).compiles:
+                use_compile_cache(compile_cache_dir)
+            base = build_base_runner(base_path, base_module, device)
         pipe = cls(backend, base, DiffusionSchedule.from_dict(card.schedule or {}), device=device)
         pipe.card, pipe.execution_path, pipe.model_dir = card, execution_path, model_dir
+        pipe.base_execution_path = base_path
         return pipe
 
     # -- public API ---------------------------------------------------------------------------
@@ -259,6 +290,27 @@ class RefinementPipeline:
         )
         return checked, grid
 
+    def _log_first_compilation(self, grid, batch: int, base_runs: bool, steps: int) -> None:
+        """One log line before a compiling path meets a new input shape: its first call compiles (about a
+        minute for the full grid on a CPU; the service does it at warm-up), later calls reuse the graph."""
+        key = (grid, batch, base_runs and self.base is not None, steps >= 1)
+        if key in self._shapes_run:
+            return
+        self._shapes_run.add(key)
+        stages = []
+        if steps >= 1 and self.execution_path in EXECUTION_PATHS and EXECUTION_PATHS.get(self.execution_path).compiles:
+            stages.append(f"refiner path {self.execution_path}")
+        if key[2] and self.base_execution_path in BASE_PATHS and BASE_PATHS.get(self.base_execution_path).compiles:
+            stages.append(f"base path {self.base_execution_path}")
+        if stages:
+            log.info(
+                "compiling %s for grid %s, batch %d: the first call per shape compiles (about a minute for "
+                "256x256x32 on a CPU), later calls reuse it",
+                " and ".join(stages),
+                "x".join(map(str, grid)),
+                batch,
+            )
+
     def _run_base(self, reqs: list[PipelineRequest]) -> torch.Tensor:
         need = [i for i, r in enumerate(reqs) if r.base_labels is None]
         labels = [None if r.base_labels is None else r.base_labels.to(torch.int64) for r in reqs]
@@ -333,6 +385,7 @@ class RefinementPipeline:
         cancelled: Callable[[], bool] | None = None,
     ) -> list[PipelineOutput]:
         total_start = time.perf_counter()
+        self._log_first_compilation(grid, len(reqs), any(r.base_labels is None for r in reqs), steps)
         timings = {"base": 0.0, "bev": 0.0, "refiner": 0.0, "tta": 0.0}
         start = time.perf_counter()
         base_labels = self._run_base(reqs)  # [B, X, Y, Z] int64

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from models.bases.gate import base_path_setting
 from models.deployment import DEPLOYMENT_FILE, read_deployment
 from models.deployment import ZOO_DIR as BUNDLED_REPOSITORY
 from models.semkitti import CLASS_NAMES, VRU_CLASSES
@@ -132,7 +133,7 @@ class ModelRepository:
         self.dtype = dtype
         self.execution_path = execution_path
         # eager means exact float32 for every stage; otherwise the bases' own setting (auto: gated)
-        self.base_execution_path = "eager" if execution_path == "eager" else base_execution_path
+        self.base_execution_path = base_path_setting(execution_path, base_execution_path)
         self.models: dict[str, LoadedModel] = {}
         self.default_base: str | None = None
         self.default_refiner: str | None = None
@@ -247,13 +248,14 @@ class ModelRepository:
         fastest path its gate record (``gate.json`` beside its weights, for these weights' sha256)
         measured and passed; no record: exact float32 eager."""
         if base not in self._base_runners:
-            from models.bases.gate import load_base_gate, weights_sha256_of
-            from models.bases.paths import BASE_PATHS, build_base_runner, resolve_base_path
+            from models.bases.gate import base_path_for_card
+            from models.bases.paths import BASE_PATHS, build_base_runner
 
             model = self.models[base]
-            gate = load_base_gate(model.directory, weights_sha256_of(model.card))
-            try:
-                path = resolve_base_path(self.base_execution_path, model.module, gate, self.device)
+            try:  # the same choice as RefinementPipeline.from_pretrained's (and its log line)
+                path = base_path_for_card(
+                    self.base_execution_path, model.module, model.card, model.directory, self.device
+                )
             except ValueError as exc:
                 raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
             if BASE_PATHS.get(path).compiles:
@@ -262,14 +264,6 @@ class ModelRepository:
                 runner = build_base_runner(path, model.module, self.device)
             except ValueError as exc:
                 raise RepositoryError(f"base {base}: {exc} (setting base_execution_path)") from None
-            logger.info(
-                "base %s runs on execution path %s (%s)",
-                base,
-                path,
-                f"gate record: {', '.join(n for n, r in gate.items() if r.get('passed'))} passed"
-                if gate
-                else "no gate record for these weights",
-            )
             self._base_runners[base] = runner
         return self._base_runners[base]
 
@@ -325,10 +319,8 @@ class ModelRepository:
         loaded = self.models[refiner]
         base_module = None if base == CLIENT_BASE else self._base_runner(base)
         backend = self._backend(refiner)  # built first: execution_path_of names its path
-        return RefinementPipeline.from_pretrained(
+        return RefinementPipeline.from_pretrained(  # shares the refiner's backend and the base's runner
             loaded.directory,
-            card=loaded.card,
-            module=loaded.module,
             backend=backend,
             execution_path=self.execution_path_of(refiner),
             base=base_module,

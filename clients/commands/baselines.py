@@ -179,10 +179,8 @@ def run_realscans(args: argparse.Namespace) -> int:
     base_dir = Path(args.base) if args.base else deployment_model_dir("base")
     refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
     base, base_card = load_checkpoint(base_dir, use_ema=True)
-    refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
-    pipe = RefinementPipeline.from_pretrained(
-        refiner_dir, card=refiner_card, module=refiner, base=base, execution_path="eager"
-    )
+    pipe = RefinementPipeline.from_pretrained(refiner_dir, base=base, execution_path="eager")
+    refiner_card = pipe.card
     confs = {v: PointConfusion() for v in REAL_VARIANTS}
     for s in scans:
         with torch.inference_mode():
@@ -268,10 +266,10 @@ def run_split(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
     base, base_card = load_checkpoint(base_dir, use_ema=args.base_weights == "ema")
-    refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=args.refiner_weights == "ema")
     pipe = RefinementPipeline.from_pretrained(
-        refiner_dir, card=refiner_card, module=refiner, base=None, execution_path="eager"
+        refiner_dir, use_ema=args.refiner_weights == "ema", base=None, execution_path="eager"
     )
+    refiner_card = pipe.card
 
     def run_base(occupancy: np.ndarray) -> np.ndarray:
         with torch.inference_mode():

@@ -139,11 +139,9 @@ class SceneScorer:
             bands=HeightBandRule.read(bands) if bands else None,
         )
         if not prepare_only:
-            refiner, refiner_card = load_checkpoint(refiner_dir, use_ema=True)
-            # exact float32 eager: the held-out numbers are the reference's
-            scorer.pipe = RefinementPipeline.from_pretrained(
-                refiner_dir, card=refiner_card, module=refiner, base=base, execution_path="eager"
-            )
+            # exact float32 eager (the refiner, and the base used as it is): the held-out numbers are the reference's
+            scorer.pipe = RefinementPipeline.from_pretrained(refiner_dir, base=base, execution_path="eager")
+            refiner_card = scorer.pipe.card
             scorer.refiner_hash = refiner_card.files.get(
                 "model_ema.safetensors", refiner_card.files.get("model.safetensors", "")
             )[:12]

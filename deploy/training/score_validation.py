@@ -55,11 +55,9 @@ def main(argv=None) -> int:
     if args.refiner is not None and args.state is not None:
         p.error("give --refiner or --state, not both")
     if args.refiner is not None:
-        from models.checkpoints import load_checkpoint
         from models.pipeline import RefinementPipeline
 
-        refiner, card = load_checkpoint(args.refiner, use_ema=not args.live)
-        pipe = RefinementPipeline.from_pretrained(args.refiner, card=card, module=refiner, execution_path="eager")
+        pipe = RefinementPipeline.from_pretrained(args.refiner, use_ema=not args.live, execution_path="eager")
     elif args.state is not None:
         from models.checkpoints import ModelCard
         from models.pipeline import RefinementPipeline
@@ -87,6 +85,7 @@ def main(argv=None) -> int:
             schedule=saved.get("schedule") or {},
             notes="a training state, not an exported model",
         )
+        # a training state was never saved as a model: nothing to load, the card and network replace it
         pipe = RefinementPipeline.from_pretrained(card=card, module=refiner, execution_path="eager")
     confs: dict[str, SSCConfusion] = {}
     for fr in tqdm(frames, desc="validation", unit="scene"):

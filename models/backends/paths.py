@@ -464,7 +464,7 @@ def select_default_path(
     if gate_results is None:
         from models.fidelity import load_gate_results
 
-        gate_results = load_gate_results(model, weights_sha256=weights_sha256, model_dir=model_dir) if model else {}
+        gate_results = load_gate_results(model or "", weights_sha256=weights_sha256, model_dir=model_dir)
     if kind == "cpu" and native_bf16_cpu is None:
         native_bf16_cpu = native_bf16()[0]
     for name in speed_order or SPEED_ORDER.get(kind, []):
@@ -507,15 +507,19 @@ def build_backend(
     device: str = "cpu",
     model: str | None = None,
     weights_sha256: str | None = None,
+    model_dir=None,
     **options,
 ):
-    """The backend of path ``name`` (``"auto"``: :func:`select_default_path` for ``device``, the model
-    card name ``model`` and its weights' ``weights_sha256``) for the float32 ``module``; raises with the
-    reason if it is unavailable."""
+    """The backend of path ``name`` for the float32 ``module``; raises with the reason if it is
+    unavailable. ``"auto"``: :func:`select_default_path` for ``device`` by the gate record of the model
+    card name ``model`` or of the model directory ``model_dir`` (its ``gate.json``), for the weights'
+    ``weights_sha256``; with neither, no record speaks for the module and only an exact path is chosen
+    (a network's config carries no model name: :meth:`RefinementPipeline.from_pretrained` and
+    :func:`path_for_card` know the card)."""
     if name == AUTO:
-        name = select_default_path(
-            str(device), model or getattr(getattr(module, "config", None), "name", None), weights_sha256=weights_sha256
-        )
+        if model is None and model_dir is None:
+            log.info("execution path auto without a model name or directory: no gate record, exact paths only")
+        name = select_default_path(str(device), model, weights_sha256=weights_sha256, model_dir=model_dir)
         log.info(
             "execution path auto -> %s (%s)", name, native_bf16()[1] if torch.device(device).type == "cpu" else device
         )

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.bases.paths import REFERENCE, build_base_runner
+from models.bases.paths import AUTO, REFERENCE, build_base_runner, resolve_base_path
 from models.fidelity import MAX_MIOU_DELTA_PP, MIN_AGREEMENT, PathResult, _miou_pp
 
 log = logging.getLogger(__name__)
@@ -221,3 +221,27 @@ def load_base_gate(directory: Path | None, weights_sha256: str | None) -> dict:
         )
         return {}
     return dict(data.get("paths", {}))
+
+
+def base_path_setting(execution_path: str, base_execution_path: str | None = None) -> str:
+    """What the base's execution path setting is, given the refiner's: ``eager`` for the refiner makes
+    every stage eager (exact float32 end to end, what the scorers compare); otherwise the base's own
+    setting, ``auto`` when None. The service and :meth:`RefinementPipeline.from_pretrained` both ask here."""
+    return REFERENCE if execution_path == REFERENCE else (base_execution_path or AUTO)
+
+
+def base_path_for_card(setting: str, module: nn.Module, card, directory: Path | None, device: str = "cpu") -> str:
+    """The concrete path ``setting`` means for the base ``module`` of ``card`` loaded from ``directory``:
+    ``auto`` is the fastest path its gate record (``gate.json`` beside the weights, for their sha256)
+    measured and passed, else ``eager``; a registered name is itself. Logs the choice and its reason.
+    Raises ``ValueError`` for an unknown name."""
+    gate = load_base_gate(directory, weights_sha256_of(card))
+    path = resolve_base_path(setting, module, gate, device)
+    passed = ", ".join(n for n, r in gate.items() if r.get("passed"))
+    log.info(
+        "base %s runs on execution path %s (%s)",
+        card.name,
+        path,
+        f"gate record: {passed or 'none'} passed" if gate else "no gate record for these weights",
+    )
+    return path

@@ -137,3 +137,113 @@ def test_the_gate_record_travels_with_the_weights(tmp_path):
     assert path == gated / REFINER_NAME / GATE_FILE
     assert RefinementPipeline.from_pretrained(repository=gated).execution_path == "fast"
     assert RefinementPipeline.from_pretrained(repository=plain).execution_path == "fast_compile"
+
+
+def _pass_channels_last_for_the_base(root: Path) -> None:
+    """A base gate record for the very weights saved (``channels_last`` passed and faster than eager)."""
+    import json
+
+    from models.bases.gate import weights_sha256_of
+    from models.checkpoints import ModelCard
+
+    record = {
+        "weights_sha256": weights_sha256_of(ModelCard.read(root / BASE_NAME)),
+        "paths": {"eager": {"passed": True, "seconds": 2.0}, "channels_last": {"passed": True, "seconds": 1.5}},
+    }
+    (root / BASE_NAME / "gate.json").write_text(json.dumps(record))
+
+
+@pytest.mark.parametrize(
+    "setting, base_path",
+    [("auto", "channels_last"), ("channels_last", "channels_last"), ("eager", "eager")],
+)
+def test_the_python_api_and_the_service_choose_the_same_paths(tmp_path, setting, base_path):
+    """The same models and the same setting: ``from_pretrained(base="default")`` runs the refiner and the
+    base on the paths the service's repository runs them on. The base's record passed ``channels_last``,
+    so ``auto`` runs it there (not eager); ``eager`` makes every stage eager in both."""
+    from service.repository import ModelRepository
+
+    root = build_tiny_repository(tmp_path / "repo")
+    _pass_channels_last_for_the_base(root)
+    service = ModelRepository(root, grid_shape=SMALL_GRID, execution_path=setting)
+    service.load()
+    served = service.pipeline(service.default_refiner, service.default_base)
+    pipe = RefinementPipeline.from_pretrained(repository=root, base="default", execution_path=setting)
+    assert (pipe.execution_path, pipe.base_execution_path) == (
+        service.execution_path_of(REFINER_NAME),
+        service.execution_path_of(BASE_NAME),
+    )
+    assert pipe.base.path == served.base.path == base_path
+    occupancy = np.zeros(SMALL_GRID, dtype=bool)
+    occupancy[:, :, :2] = True
+    assert np.array_equal(pipe(occupancy=occupancy, steps=0).labels, served(occupancy=occupancy, steps=0).labels)
+
+
+def test_the_bundled_pair_runs_on_the_services_paths(monkeypatch):
+    """The README's ``from_pretrained(base="default")`` on the bundled ``models/zoo`` runs on the paths the
+    service serves the deployment on with its default settings, the refiner's and the base's (each from
+    its own gate record)."""
+    from models.deployment import ZOO_DIR, read_deployment
+    from service.repository import ModelRepository
+    from service.settings import ServiceSettings
+
+    for name in (
+        "GSSC_EXECUTION_PATH",
+        "GSSC_BASE_EXECUTION_PATH",
+        "GSSC_DTYPE",
+        "GSSC_MODEL_REPOSITORY",
+        "GSSC_CONFIG_FILE",
+    ):
+        monkeypatch.delenv(name, raising=False)
+    settings = ServiceSettings()
+    deployment = read_deployment(ZOO_DIR)
+    service = ModelRepository(  # as service.app builds it from the settings
+        settings.model_repository,
+        grid_shape=settings.grid_shape,
+        device=settings.device,
+        dtype=settings.dtype,
+        execution_path=settings.execution_path,
+        base_execution_path=settings.base_execution_path,
+    )
+    service.load()
+    service.pipeline(service.default_refiner, service.default_base)
+    pipe = RefinementPipeline.from_pretrained(base="default")
+    assert pipe.card.name == service.default_refiner and pipe.model_dir == ZOO_DIR / deployment["refiner"]
+    assert pipe.execution_path == service.execution_path_of(service.default_refiner)
+    assert pipe.base_execution_path == service.execution_path_of(service.default_base) == pipe.base.path
+
+
+def test_auto_reads_the_gate_record_beside_the_weights_without_a_model_name(tmp_path):
+    """``build_backend("auto", module, model_dir=...)``: the network's config names no model, so the record
+    is found by its directory: a record failing ``fast_compile`` gives the next exact path."""
+    from models.backends.paths import build_backend
+    from models.checkpoints import ModelCard, load_checkpoint
+    from models.fidelity import PathResult, card_weights_sha256, save_gate_results
+
+    root = build_tiny_repository(tmp_path / "repo")
+    module, card = load_checkpoint(root / REFINER_NAME)
+    sha = card_weights_sha256(ModelCard.read(root / REFINER_NAME))
+    assert build_backend("auto", module, model_dir=root / REFINER_NAME, weights_sha256=sha).name == "fast_compile"
+    save_gate_results(
+        card.name,
+        {"fast_compile": PathResult(passed=False, agreement=0.5)},
+        "test weights",
+        [],
+        SMALL_GRID,
+        weights_sha256=sha,
+        model_dir=root / REFINER_NAME,
+    )
+    assert build_backend("auto", module, model_dir=root / REFINER_NAME, weights_sha256=sha).name == "fast"
+    assert build_backend("auto", module).name == "fast_compile"  # no model, no directory: no record speaks
+
+
+def test_a_component_replaces_only_what_it_names(tmp_path):
+    """``module=`` replaces the loaded network and keeps the directory's card; nothing is loaded twice."""
+    from models.checkpoints import load_checkpoint
+
+    root = build_tiny_repository(tmp_path / "repo")
+    other = build_tiny_repository(tmp_path / "other", seed=1)
+    module, _ = load_checkpoint(other / REFINER_NAME)
+    pipe = RefinementPipeline.from_pretrained(root / REFINER_NAME, module=module, execution_path="eager")
+    assert pipe.refiner.module is module and pipe.model_dir == root / REFINER_NAME
+    assert pipe.card.files == load_checkpoint(root / REFINER_NAME)[1].files
