@@ -35,6 +35,29 @@ from models.semkitti import NUM_CLASSES, train_to_raw
 log = logging.getLogger(__name__)
 
 RETRY_STATUSES = (429, 503)
+HTTP_SCHEMES = ("http", "https")
+
+
+def server_url(url: str) -> str:
+    """The base URL of a server: ``http(s)://host[:port][/prefix]`` as given, or ``host:port`` (the form
+    Triton's tools take) as ``http://host:port``. Raises ``ValueError`` at once for an address no HTTP
+    request can reach (another scheme, no host, a port that is not a number), instead of a server that
+    is merely "not ready"."""
+    from urllib.parse import urlsplit
+
+    text = str(url).strip()
+    parts = urlsplit(text if "://" in text else f"http://{text}")
+    if parts.scheme not in HTTP_SCHEMES:
+        raise ValueError(f"server {url!r}: {parts.scheme}:// is not HTTP; give http://HOST:PORT or HOST:PORT")
+    try:
+        parts.port  # noqa: B018  (raises for a port that is not a number)
+    except ValueError:
+        raise ValueError(f"server {url!r}: the port is not a number; give http://HOST:PORT or HOST:PORT") from None
+    if not parts.hostname:
+        raise ValueError(f"server {url!r} names no host; give http://HOST:PORT or HOST:PORT")
+    return parts.geturl().rstrip("/")
+
+
 BINARY = "application/octet-stream"
 OUTPUT_DTYPES = {"uint8": np.uint8, "uint16": np.dtype("<u2"), "float32": np.dtype("<f4")}
 # Open Inference Protocol datatypes <-> numpy
@@ -328,7 +351,7 @@ class _Base:
     def __init__(
         self, url: str, token: str | None, timeout_s: float, max_retries: int, backoff_s: float, max_backoff_s: float
     ):
-        self.url = url.rstrip("/")
+        self.url = server_url(url)
         self.headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.timeout_s, self.max_retries = timeout_s, max_retries
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s

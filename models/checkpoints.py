@@ -26,6 +26,7 @@ from torch import nn
 # (defined beside the bases' importers, which need them without importing this module).
 from models.bases.interface import (
     CheckpointError,
+    lfs_pointer,
     one_line,
     read_safetensors,
     strict_load,
@@ -33,6 +34,7 @@ from models.bases.interface import (
     torch_load_weights_only,
 )
 from models.registry import ARCHITECTURES
+from models.semkitti import CLASS_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +189,8 @@ def verify_files(directory, card: ModelCard) -> None:
         if not path.is_file():
             raise CheckpointError(f"{path} is listed in the model card but does not exist")
         actual = sha256_file(path)
+        if actual != expected and (pointer := lfs_pointer(path)) is not None:
+            raise CheckpointError(pointer)
         if actual != expected:
             raise CheckpointError(f"sha256 mismatch for {path}: card says {expected}, file is {actual}")
 
@@ -336,11 +340,14 @@ def official_card(path, use_ema: bool = True) -> ModelCard:
         if (directory / CARD_FILE).is_file():
             files[CARD_FILE] = sha256_file(directory / CARD_FILE)
     name = directory.name if path.is_dir() or weights.stem in ("model_ema", "model") else weights.stem
+    num_classes = int(config.get("num_classes", len(CLASS_NAMES)))
     return ModelCard(
         name=name or weights.stem,
         kind=kind,
         architecture=architecture,
         config=config,
+        num_classes=num_classes,
+        class_names=list(CLASS_NAMES) if num_classes == len(CLASS_NAMES) else [],  # the SemanticKITTI classes
         schedule=DiffusionSchedule().to_dict() if kind == "refiner" else None,
         files=files,
         notes=f"official checkpoint as it ships ({fmt}); never validated in this project",
@@ -423,6 +430,8 @@ def import_official_to_repository(source, out, name: str | None = None, use_ema:
         kind=card.kind,
         architecture=card.architecture,
         config=card.config or dict(getattr(model, "config", {}) or {}),
+        num_classes=card.num_classes,
+        class_names=list(card.class_names),
         schedule=card.schedule,
         notes=f"imported from the official checkpoint {source} ({card.provenance['format']}); "
         "never validated in this project",

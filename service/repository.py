@@ -99,10 +99,26 @@ def validated_vru_iou(card: Any) -> tuple[float, float, float] | None:
     return tuple(values)  # type: ignore[return-value]
 
 
+PROVENANCE_PATHS = ("weights", "source")  # provenance entries that hold a file path on the server
+
+
+def public_provenance(provenance: dict, repository: Path) -> dict:
+    """``provenance`` with its file paths shown relative to the model ``repository`` (None for one outside
+    it): a client learns which file of the repository was read, not the server's directory layout."""
+    shown = dict(provenance)
+    for key in PROVENANCE_PATHS:
+        if isinstance(shown.get(key), str):
+            path = Path(shown[key])
+            inside = path.is_absolute() and path.is_relative_to(repository.resolve())
+            shown[key] = str(path.relative_to(repository.resolve())) if inside else None
+    return shown
+
+
 def card_summary(model: LoadedModel, default: bool, execution_path: str | None = None) -> dict:
     """The public description of a model (``GET /v1/models``): its card, plus where it serves and, for
     a refiner, the execution path it runs on (``None`` until its backend is built)."""
     card = dataclasses.asdict(model.card) if dataclasses.is_dataclass(model.card) else dict(vars(model.card))
+    card["provenance"] = public_provenance(card.get("provenance") or {}, model.directory.parent)
     card["default"] = default
     card["execution_path"] = execution_path  # refiners and bases alike
     vru = validated_vru_iou(model.card)

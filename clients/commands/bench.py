@@ -19,7 +19,9 @@ log = logging.getLogger(__name__)
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("bench", help="load-test a running server (latency, throughput, stages, DW-VRU-IoU)")
-    p.add_argument("--server", required=True, help="server URL, e.g. http://127.0.0.1:8000")
+    p.add_argument(
+        "--server", required=True, help="server URL or HOST:PORT, e.g. http://127.0.0.1:8000 or 127.0.0.1:8000"
+    )
     p.add_argument(
         "--concurrency",
         type=int,
@@ -115,9 +117,14 @@ def _server_failure(exc: Exception) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from clients.bench import BenchConfig, run_bench, summary_lines, write_report
-    from clients.client import GSSCClient, GSSCError
+    from clients.client import GSSCClient, GSSCError, server_url
 
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one INFO line per request otherwise
+    try:  # host:port as Triton's tools take it; an address no HTTP request can reach fails here, at once
+        args.server = server_url(args.server)
+        args.reference = server_url(args.reference) if args.reference else args.reference
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     if args.requests is None and args.duration is None:
         args.requests = 20
     cfg = BenchConfig(

@@ -1,7 +1,9 @@
 """`gssc describe NAME [--json] [--grid XxYxZ] [--weights DIR]`: the architecture summary of a refiner
 configuration ("s2d2-full", "s2d2-small", ...) or of any architecture registered in
-``models.registry.ARCHITECTURES`` (built with its default config ``{}``): parameters, state tensors,
-parameters per top-level module, FLOPs at a grid, and the model card (hashes verified) with --weights.
+``models.registry.ARCHITECTURES`` (built with its default config ``{}``; its kind: refiner, base or
+architecture): parameters, state tensors, parameters per top-level module, FLOPs at a grid, and the
+model card (hashes verified) of a checkpoint: ``--weights DIR``, or NAME a model directory or a model
+of the bundled ``models/zoo``.
 
 FLOPs are 2 x multiply-accumulates of every Conv/ConvTranspose/Linear, counted by forward hooks. For
 the refiner the dense network is counted at a small grid with the same level structure and scaled by
@@ -47,8 +49,8 @@ def add_parser(subparsers) -> None:
         "name",
         nargs="?",
         default=None,
-        help="refiner config (s2d2-full, s2d2-small, s2d2-tiny) or architecture name; "
-        "optional with --weights (the card names it)",
+        help="refiner config (s2d2-full, s2d2-small, s2d2-tiny), architecture name, model directory or "
+        "model of models/zoo (s2d2-small-ps3-v2); optional with --weights (the card names it)",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--grid", type=parse_grid, default=FULL_GRID, help="grid for FLOPs (default 256x256x32)")
@@ -98,8 +100,10 @@ def build(name: str, config: dict | None = None) -> tuple[nn.Module, dict]:
         cfg = refiner_configs.get(name)
         return S2D2Denoiser(cfg), {"kind": "refiner", "architecture": "s2d2", "config": cfg.to_dict()}
     if name in architectures:
+        from models.bases import BASES
+
         module = architectures.get(name)(dict(config or {}))
-        kind = "refiner" if name == "s2d2" else "architecture"
+        kind = "refiner" if name == "s2d2" else "base" if name in BASES else "architecture"
         cfg = (
             module.config.to_dict()
             if hasattr(getattr(module, "config", None), "to_dict")
@@ -107,7 +111,33 @@ def build(name: str, config: dict | None = None) -> tuple[nn.Module, dict]:
         )
         return module, {"kind": kind, "architecture": name, "config": cfg}
     known = sorted(set(refiner_configs.names()) | set(architectures.names()))
-    raise ValueError(f"unknown model {name!r}; known: {', '.join(known)}")
+    raise ValueError(
+        f"unknown model {name!r}; known: {', '.join(known)}, a model directory or a model in models/zoo "
+        f"({', '.join(zoo_models())})"
+    )
+
+
+def zoo_models() -> list[str]:
+    """The model folders of the bundled repository."""
+    from models.checkpoints import is_model_folder
+    from models.deployment import ZOO_DIR
+
+    return sorted(p.name for p in ZOO_DIR.iterdir() if is_model_folder(p)) if ZOO_DIR.is_dir() else []
+
+
+def model_directory(name: str) -> Path | None:
+    """The checkpoint ``name`` means when it is no configuration or architecture name: a model directory
+    (or official checkpoint file), or a model of the bundled ``models/zoo``; None otherwise."""
+    from models.checkpoints import is_model_folder
+    from models.deployment import ZOO_DIR
+
+    refiner_configs, architectures = _registries()
+    if name in refiner_configs or name in architectures:
+        return None
+    path = Path(name)
+    if is_model_folder(path) or path.is_file():
+        return path
+    return ZOO_DIR / name if is_model_folder(ZOO_DIR / name) else None
 
 
 # --- counting -------------------------------------------------------------------------------------
@@ -240,6 +270,8 @@ def describe(
     card = None
     config = None
     loaded = None
+    if weights is None and name is not None and (directory := model_directory(name)) is not None:
+        weights, name = directory, None  # a path or a zoo model: describe its checkpoint
     if weights is not None:
         from models.checkpoints import load_checkpoint
 
@@ -258,6 +290,8 @@ def describe(
         raise ValueError("give a model name or --weights DIR")
     module, info = build(name, config)
     module = loaded if loaded is not None else module
+    if card is not None:
+        info["kind"] = card.kind
     report = {"name": card.name if card else name, **info, **parameter_summary(module)}
     if flops:
         from models.refiner import S2D2Denoiser

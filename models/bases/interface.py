@@ -155,14 +155,38 @@ def strict_load(module: nn.Module, state_dict: Mapping[str, torch.Tensor], *, wh
     module.load_state_dict(dict(state_dict), strict=True)
 
 
+LFS_POINTER_PREFIX = b"version https://git-lfs.github.com/spec/v1"
+
+
+def lfs_pointer(path: str | os.PathLike) -> str | None:
+    """Where ``path`` is a Git LFS pointer (the small text file a clone without ``git lfs`` holds in place
+    of the real file), a sentence saying so and what to run; None otherwise."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+    except OSError:
+        return None
+    if not head.startswith(LFS_POINTER_PREFIX):
+        return None
+    size = next(
+        (line.split()[1] for line in head.decode("ascii", "replace").splitlines() if line.startswith("size ")), "?"
+    )
+    return (
+        f"{os.fspath(path)} is a Git LFS pointer, not the weights (the real file has {size} bytes): "
+        "fetch it with `git lfs pull` (or clone with git-lfs installed)"
+    )
+
+
 def read_safetensors(path: str | os.PathLike, *, who: str) -> dict[str, torch.Tensor]:
-    """Every tensor of a safetensors file; a missing, truncated, corrupt or non-safetensors file is one
-    :class:`CheckpointError` naming the file."""
+    """Every tensor of a safetensors file; a missing, truncated, corrupt or non-safetensors file (a Git
+    LFS pointer named as such) is one :class:`CheckpointError` naming the file."""
     from safetensors.torch import load_file
 
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CheckpointError(f"{who}: checkpoint {path} does not exist")
+    if (pointer := lfs_pointer(path)) is not None:
+        raise CheckpointError(f"{who}: {pointer}")
     try:
         return load_file(path)
     except Exception as exc:  # SafetensorError, OSError, ...: one line naming the file
@@ -175,6 +199,8 @@ def torch_load_weights_only(path: str | os.PathLike, *, who: str):
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CheckpointError(f"{who}: checkpoint {path} does not exist")
+    if (pointer := lfs_pointer(path)) is not None:
+        raise CheckpointError(f"{who}: {pointer}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError/RuntimeError with long texts

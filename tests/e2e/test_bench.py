@@ -133,3 +133,11 @@ def test_paired_comparison_of_two_servers(small_service, start_service, tiny_rep
         cmd[:-2] + ["--concurrency", "2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120
     )
     assert bad.returncode == 2 and "one at a time" in bad.stderr
+
+
+def test_bench_takes_host_port_as_tritons_tools_do(small_service, tmp_path):
+    """``--server 127.0.0.1:PORT`` (no scheme) is the same server as ``http://127.0.0.1:PORT``."""
+    before = completed_requests(small_service.url)
+    stdout, report = _bench(f"127.0.0.1:{small_service.port}", tmp_path / "hostport", "--requests", "2")
+    assert report["sent"] == 2 == completed_requests(small_service.url) - before, stdout
+    assert report["server_count_matches"] is True and report["status_counts"] == {"200": 2}

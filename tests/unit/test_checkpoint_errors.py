@@ -301,3 +301,43 @@ def test_the_service_fails_start_up_with_the_same_line(tmp_path):
     line = check_one_line(info.value, broken.weights)
     error = load_failure(ServiceSettings(model_repository=repository, grid_shape=SMALL_GRID, warmup_runs=0))
     assert error == f"the model repository failed to load: CheckpointError: {line}"
+
+
+LFS_POINTER = (
+    "version https://git-lfs.github.com/spec/v1\n"
+    "oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e2ca24d17e2393\n"
+    "size 8388608\n"
+)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_git_lfs_pointer_in_place_of_the_weights_is_named(tmp_path, capsys, kind):
+    """A clone without git-lfs holds a small text pointer where the weights should be: `gssc describe`
+    says so and what to run, instead of the container's "header too large" or a bare sha256 mismatch."""
+    release = Release(kind, tmp_path / kind)
+    release.weights.write_text(LFS_POINTER)
+    assert cli_main(["describe", "--weights", str(release.root), "--no-flops"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(release.weights) in err[0], err
+    assert "is a Git LFS pointer" in err[0] and "8388608 bytes" in err[0] and "git lfs pull" in err[0]
+
+
+# the SemanticKITTI train-id classes, as semantic-kitti-api's config/semantic-kitti.yaml names them
+# (learning_map_inv order; class 0 is "unlabeled" there, the empty space of the completion task here)
+SEMANTIC_KITTI_CLASSES = [
+    "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist", "road",
+    "parking", "sidewalk", "other-ground", "building", "fence", "vegetation", "trunk", "terrain", "pole",
+    "traffic-sign",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["official-run", "official-pt", "lmscnet"])
+def test_an_official_checkpoint_names_its_classes(tmp_path, capsys, kind):
+    """Official releases carry no class names; their card names the 20 SemanticKITTI classes, as
+    `gssc describe` shows and `gssc import official` keeps."""
+    release = Release(kind, tmp_path / kind)
+    assert cli_main(["describe", "--weights", str(release.root), "--json", "--no-flops"]) == 0
+    names = json.loads(capsys.readouterr().out)["model_card"]["class_names"]
+    assert len(names) == 20 and names[1:] == SEMANTIC_KITTI_CLASSES
+    assert cli_main(["import", "official", str(release.root), "--out", str(tmp_path / "imported")]) == 0
+    assert ModelCard.read(tmp_path / "imported").class_names == names
