@@ -30,6 +30,7 @@ from typing import Any, Iterable, Mapping
 import httpx
 import numpy as np
 
+from models.outputs import OIP_DATATYPES
 from models.semkitti import NUM_CLASSES, train_to_raw
 
 log = logging.getLogger(__name__)
@@ -60,20 +61,6 @@ def server_url(url: str) -> str:
 
 BINARY = "application/octet-stream"
 OUTPUT_DTYPES = {"uint8": np.uint8, "uint16": np.dtype("<u2"), "float32": np.dtype("<f4")}
-# Open Inference Protocol datatypes <-> numpy
-V2_DATATYPES = {
-    "BOOL": np.bool_,
-    "UINT8": np.uint8,
-    "UINT16": np.dtype("<u2"),
-    "UINT32": np.dtype("<u4"),
-    "INT8": np.int8,
-    "INT16": np.dtype("<i2"),
-    "INT32": np.dtype("<i4"),
-    "INT64": np.dtype("<i8"),
-    "FP16": np.dtype("<f2"),
-    "FP32": np.dtype("<f4"),
-    "FP64": np.dtype("<f8"),
-}
 
 
 class GSSCError(RuntimeError):
@@ -127,7 +114,7 @@ class V2Tensor:
 
     def __post_init__(self):
         if self.datatype is None:
-            self.datatype = next((k for k, v in V2_DATATYPES.items() if np.dtype(v) == self.data.dtype), None)
+            self.datatype = next((k for k, v in OIP_DATATYPES.items() if np.dtype(v) == self.data.dtype), None)
             if self.datatype is None:
                 raise ValueError(f"tensor {self.name!r}: no inference-protocol datatype for numpy {self.data.dtype}")
 
@@ -259,7 +246,7 @@ def build_v2_request(
         data = np.ascontiguousarray(t.data)
         entry: dict[str, Any] = {"name": t.name, "shape": list(data.shape), "datatype": t.datatype}
         if binary:
-            blob = data.astype(V2_DATATYPES[t.datatype], copy=False).tobytes()
+            blob = data.astype(OIP_DATATYPES[t.datatype], copy=False).tobytes()
             entry["parameters"] = {"binary_data_size": len(blob)}
             blobs.append(blob)
         else:
@@ -283,7 +270,7 @@ def parse_v2_response(response: httpx.Response) -> dict[str, np.ndarray]:
     header = json.loads(body[:head_len])
     offset, out = head_len, {}
     for t in header.get("outputs", []):
-        dt = np.dtype(V2_DATATYPES[t["datatype"]])
+        dt = np.dtype(OIP_DATATYPES[t["datatype"]])
         shape = tuple(t["shape"])
         size = (t.get("parameters") or {}).get("binary_data_size")
         if size is not None:

@@ -15,7 +15,8 @@ from typing import Iterable
 
 import numpy as np
 
-from clients.client import V2_DATATYPES, CompletionResult, GSSCError, v2_completion_request, v2_completion_result
+from clients.client import CompletionResult, GSSCError, v2_completion_request, v2_completion_result
+from models.outputs import OIP_DATATYPES
 
 GRPC_SCHEME = "grpc://"
 MAX_MESSAGE_BYTES = 2**31 - 1  # what tritonclient.grpc allows: a full batch of full-grid outputs fits
@@ -68,7 +69,7 @@ def infer_request(model: str, inputs, outputs: Iterable[str], parameters: dict):
 
 def completion_result(response, model: str, latency_s: float) -> CompletionResult:
     arrays = {
-        out.name: np.frombuffer(raw, dtype=np.dtype(V2_DATATYPES[out.datatype])).reshape(list(out.shape))
+        out.name: np.frombuffer(raw, dtype=np.dtype(OIP_DATATYPES[out.datatype])).reshape(list(out.shape))
         for out, raw in zip(response.outputs, response.raw_output_contents)
     }
     result = v2_completion_result(arrays)

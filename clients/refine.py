@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from models.bases.precomputed import PredictionFolder
+from models.checkpoints import sha256_file
 from models.semkitti import GRID_SHAPE, LABEL_BYTES, FormatError, Frame, list_frames, read_bits, train_to_raw
 from models.tta import TTA_MODES
 
@@ -210,14 +211,6 @@ class RemoteRefiner:
 
 # ---------------------------------------------------------------------------------------------
 # One frame
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def write_atomic(path: Path, data: bytes) -> None:

@@ -20,8 +20,24 @@ from models.registry import Registry
 from models.semkitti import TRAIN_TO_RAW
 
 LABEL_ENCODINGS = ("train", "raw")  # uint8 train ids | uint16 raw ids
-# numpy dtype -> the inference protocol's datatype
-DATATYPE_OF = {"uint8": "UINT8", "uint16": "UINT16", "float32": "FP32", "int32": "INT32", "bool": "BOOL"}
+# The Open Inference Protocol's tensor datatypes (its REST/gRPC spec, "Tensor Data Types"; BYTES aside)
+# and the little-endian numpy dtype of each: the client's encoders and decoders read them here.
+OIP_DATATYPES: dict[str, np.dtype] = {
+    "BOOL": np.dtype(bool),
+    "UINT8": np.dtype("u1"),
+    "UINT16": np.dtype("<u2"),
+    "UINT32": np.dtype("<u4"),
+    "UINT64": np.dtype("<u8"),
+    "INT8": np.dtype("i1"),
+    "INT16": np.dtype("<i2"),
+    "INT32": np.dtype("<i4"),
+    "INT64": np.dtype("<i8"),
+    "FP16": np.dtype("<f2"),
+    "FP32": np.dtype("<f4"),
+    "FP64": np.dtype("<f8"),
+}
+# numpy dtype name -> the inference protocol's datatype
+DATATYPE_OF = {dtype.name: name for name, dtype in OIP_DATATYPES.items()}
 
 
 class OutputUnavailable(ValueError):

@@ -47,6 +47,33 @@ CLASS_NAMES: tuple[str, ...] = (
     "traffic-sign",
 )
 VRU_CLASSES: tuple[int, ...] = (6, 7, 8)
+# Voxel counts per train id over the SemanticKITTI training set (docs/method.md, "Label map"): the class
+# weights of LMSCNet's loss and the prior of the PS³ scene filters.
+CLASS_VOXEL_COUNTS: np.ndarray = np.array(
+    [
+        5.41773033e9,
+        1.57835390e7,
+        1.25136e5,
+        1.18809e5,
+        6.46799e5,
+        8.21951e5,
+        2.62978e5,
+        2.83696e5,
+        2.0475e5,
+        6.16887030e7,
+        4.502961e6,
+        4.4883650e7,
+        2.269923e6,
+        5.6840218e7,
+        1.5719652e7,
+        1.58442623e8,
+        2.061623e6,
+        3.6970522e7,
+        1.151988e6,
+        3.34146e5,
+    ],
+    dtype=np.float64,
+)
 
 # raw id -> (name, train id or None for "ignore", BGR colour), as in semantic-kitti.yaml (docs/method.md, "Label map").
 RAW_CLASSES: dict[int, tuple[str, int | None, tuple[int, int, int]]] = {

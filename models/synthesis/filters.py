@@ -19,38 +19,13 @@ import dataclasses
 import cc3d
 import numpy as np
 
+from models.semkitti import CLASS_VOXEL_COUNTS
 from models.synthesis.scenes import GROUND_CLASSES, ROAD
 
 OCCUPANCY_RANGE: tuple[float, float] = (0.02, 0.12)
 JS_TAU: float = 0.35
 STRUCTURAL_CLASSES: tuple[int, ...] = (10, 11, 12, 13, 14, 15, 16, 17, 18, 19)  # static classes besides road
 SUPPORTED_FRACTION: float = 0.99
-
-# docs/method.md, "Label map": voxel class frequencies of the SemanticKITTI training set (train ids 0..19)
-SEMANTIC_KITTI_PRIOR: np.ndarray = np.array(
-    [
-        5.41773033e9,
-        1.57835390e7,
-        1.25136e5,
-        1.18809e5,
-        6.46799e5,
-        8.21951e5,
-        2.62978e5,
-        2.83696e5,
-        2.0475e5,
-        6.16887030e7,
-        4.502961e6,
-        4.4883650e7,
-        2.269923e6,
-        5.6840218e7,
-        1.5719652e7,
-        1.58442623e8,
-        2.061623e6,
-        3.6970522e7,
-        1.151988e6,
-        3.34146e5,
-    ]
-)
 
 
 def occupancy_ratio(labels: np.ndarray) -> float:
@@ -90,7 +65,7 @@ def class_histogram(labels: np.ndarray) -> np.ndarray:
     return np.bincount(np.asarray(labels).ravel(), minlength=20)[:20].astype(np.float64)
 
 
-def js_divergence(hist: np.ndarray, prior: np.ndarray = SEMANTIC_KITTI_PRIOR) -> float:
+def js_divergence(hist: np.ndarray, prior: np.ndarray = CLASS_VOXEL_COUNTS) -> float:
     """Base-2 Jensen–Shannon divergence of the non-empty class distributions (classes 1..19)."""
     p = np.asarray(hist, dtype=np.float64)[1:20]
     q = np.asarray(prior, dtype=np.float64)[1:20]
@@ -118,7 +93,7 @@ class FilterVerdict:
         return lo <= self.occupancy <= hi and self.structure and self.gravity and self.divergence <= tau
 
 
-def judge(labels: np.ndarray, prior: np.ndarray = SEMANTIC_KITTI_PRIOR) -> FilterVerdict:
+def judge(labels: np.ndarray, prior: np.ndarray = CLASS_VOXEL_COUNTS) -> FilterVerdict:
     return FilterVerdict(
         occupancy=occupancy_ratio(labels),
         structure=has_structure(labels),

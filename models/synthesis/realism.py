@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from models.semkitti import CLASS_NAMES, GRID_SHAPE, SENSOR_VOXEL, VOXEL_SIZE_M, read_bits
-from models.synthesis.filters import SEMANTIC_KITTI_PRIOR, js_divergence
+from models.semkitti import CLASS_NAMES, CLASS_VOXEL_COUNTS, GRID_SHAPE, SENSOR_VOXEL, VOXEL_SIZE_M, read_bits
+from models.synthesis.filters import js_divergence
 
 log = logging.getLogger(__name__)
 
@@ -140,11 +140,11 @@ class RealismReport:
         """(synthetic, the training-set prior of docs/method.md, "Label map") percent of the occupied voxels
         per class 1..19."""
         syn = self.synthetic_class_counts[1:] / self.synthetic_class_counts[1:].sum()
-        spec = SEMANTIC_KITTI_PRIOR[1:] / SEMANTIC_KITTI_PRIOR[1:].sum()
+        spec = CLASS_VOXEL_COUNTS[1:] / CLASS_VOXEL_COUNTS[1:].sum()
         return 100 * syn, 100 * spec
 
     def class_divergence(self) -> float:
-        return js_divergence(self.synthetic_class_counts, SEMANTIC_KITTI_PRIOR)
+        return js_divergence(self.synthetic_class_counts, CLASS_VOXEL_COUNTS)
 
     def markdown(self) -> str:
         lines = [

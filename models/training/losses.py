@@ -19,34 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.semkitti import IGNORE_INDEX, NUM_CLASSES
-
-# Voxel counts per train id over the SemanticKITTI training set (docs/method.md, "Label map"), as LMSCNet uses them.
-LMSCNET_CLASS_COUNTS = np.array(
-    [
-        5.41773033e9,
-        1.57835390e7,
-        1.25136e5,
-        1.18809e5,
-        6.46799e5,
-        8.21951e5,
-        2.62978e5,
-        2.83696e5,
-        2.0475e5,
-        6.16887030e7,
-        4.502961e6,
-        4.4883650e7,
-        2.269923e6,
-        5.6840218e7,
-        1.5719652e7,
-        1.58442623e8,
-        2.061623e6,
-        3.6970522e7,
-        1.151988e6,
-        3.34146e5,
-    ],
-    dtype=np.float64,
-)
+from models.semkitti import CLASS_VOXEL_COUNTS, IGNORE_INDEX, NUM_CLASSES
 
 # Class frequency table of the S²D² class-balanced weights (docs/method.md, "Training objective"), train ids 0..19.
 S2D2_CLASS_FREQUENCIES = np.array(
@@ -78,7 +51,7 @@ S2D2_CLASS_FREQUENCIES = np.array(
 SCALES = ("1_1", "1_2", "1_4", "1_8")
 
 
-def lmscnet_class_weights(counts: np.ndarray = LMSCNET_CLASS_COUNTS, epsilon: float = 0.001) -> torch.Tensor:
+def lmscnet_class_weights(counts: np.ndarray = CLASS_VOXEL_COUNTS, epsilon: float = 0.001) -> torch.Tensor:
     """LMSCNet's cross-entropy weights ``1 / ln(count + epsilon)``, float32 ``[20]``."""
     counts = np.asarray(counts, dtype=np.float64)
     if np.any(counts + epsilon <= 1.0):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from models.semkitti import CLASS_VOXEL_COUNTS
 from models.synthesis.filters import (
-    SEMANTIC_KITTI_PRIOR,
     FilterVerdict,
     gravity_consistent,
     has_structure,
@@ -76,5 +76,5 @@ def test_select_keeps_the_lowest_divergence_half_of_the_passing_scenes():
 
 def test_generated_street_scenes_pass_the_filter():
     for i in range(4):
-        verdict = judge(generate_scene(np.random.default_rng(100 + i)), SEMANTIC_KITTI_PRIOR)
+        verdict = judge(generate_scene(np.random.default_rng(100 + i)), CLASS_VOXEL_COUNTS)
         assert verdict.passes(), verdict
