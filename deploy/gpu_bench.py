@@ -91,9 +91,9 @@ def main(argv=None) -> int:
     torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference stays IEEE fp32
     torch.backends.cudnn.allow_tf32 = False
 
-    from clients.commands.profile import load_model, nominal_gflop, parse_grid, profile_scene
     from models.backends.paths import EXECUTION_PATHS, REFERENCE_PATH, build_backend
     from models.fidelity import denoiser_inputs
+    from models.profiling import load_model, nominal_gflop, parse_grid, profile_scene
 
     grid = parse_grid(args.grid)
     model, desc = load_model(args.model, args.weights)

@@ -6,12 +6,12 @@ order differs) with three changes that inductor cannot find by itself:
 
 - **BEV along z** (as in :mod:`models.backends.fast_denoiser`): the one-hot BEV broadcast along z makes
   ``bev_embed`` z-constant except the two boundary layers, so it runs on a 3-layer stack, its avg-pooled
-  levels stay :class:`~models.backends.fast_denoiser.ZProfile`\\ s, and every block's ``bev_proj`` runs on
+  levels stay :class:`~models.backends.zprofile.ZProfile`\\ s, and every block's ``bev_proj`` runs on
   at most 5 layers; the gather back to Z layers fuses into the block's addition.
 - **First step**: where ``x_t`` is ``x_src`` (the first correction step; the caller says so),
   ``voxel_embed(x_t) + ssc_embed(x_src)`` is one conv with the summed kernels (``first`` is a Python
   bool: one graph per value).
-- **GroupNorm** through :func:`~models.backends.fast_denoiser.channel_stats_group_norm`: per-channel
+- **GroupNorm** through :func:`~models.backends.kernels.channel_stats_group_norm`: per-channel
   sums that inductor vectorises.
 
 :meth:`DenseCompilePieces.prepare` (the BEV levels and the LiDAR encoder, whose sparse sizes change per
@@ -26,14 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.backends.fast_denoiser import (
-    ZProfile,
-    _axis_index,
-    channel_stats_group_norm,
-    z_gather,
-    zprofile_avg_pool2,
-    zprofile_conv3,
-)
+from models.backends.kernels import channel_stats_group_norm
+from models.backends.zprofile import ZProfile, axis_index, z_gather, zprofile_avg_pool2, zprofile_conv3
 from models.refiner.unet import S2D2Denoiser, strided_conv3d, timestep_embedding, unet_step
 
 
@@ -93,7 +87,7 @@ class DenseCompilePieces(nn.Module):
         nz = x_src.shape[-1]
         # bev_embed of the z-broadcast one-hot on min(Z, 3) layers, pooled as ZProfiles
         short = self._format(bev.unsqueeze(-1).expand(-1, -1, -1, -1, min(nz, 3)))
-        bev_levels = [ZProfile(net.bev_embed(short), tuple(_axis_index(nz)))]
+        bev_levels = [ZProfile(net.bev_embed(short), tuple(axis_index(nz)))]
         for _ in range(cfg.num_levels):  # pooled in float32 like the reference (no bf16 avg_pool3d on CPU)
             bev_levels.append(zprofile_avg_pool2(bev_levels[-1].to(torch.float32)).to(self.dtype))
         lidar_embs = list(net.lidar_encoder(self._format(lidar)))

@@ -3,7 +3,9 @@
 Variants: ``eager`` (fp32, the reference), ``channels_last`` (fp32, channels-last 3D), ``bf16_autocast``
 (autocast to bfloat16 + channels-last; logits returned as float32), ``bf16`` (weights and activations
 bfloat16), ``compile`` (``torch.compile`` of the eager step), ``compile_bf16`` (``torch.compile`` of the
-bfloat16 channels-last network through :class:`~models.backends.compiled_dense.DenseCompilePieces`).
+bfloat16 channels-last network through :class:`~models.backends.compiled_dense.DenseCompilePieces`),
+``cuda_fp32`` (the GPU reference). Each variant's traits come from its declaration
+(:mod:`models.backends.declarations`).
 On CPU, bf16 stride-2 Conv3d layers whose output has Z = 1 run in fp32: oneDNN's kernel returns
 garbage there (:func:`models.refiner.unet.strided_conv3d`).
 """
@@ -18,42 +20,49 @@ import torch
 from torch import nn
 
 from models.backends.base import StepBackend
+from models.backends.compiled_dense import DenseCompilePieces
+from models.backends.declarations import EXECUTION_PATHS, ExecutionPath, paths_of_backend
 
 log = logging.getLogger(__name__)
 
-TORCH_PATHS = ("eager", "channels_last", "bf16_autocast", "bf16", "compile", "compile_bf16")
+TORCH_PATHS = paths_of_backend("torch")  # the declared paths this backend runs
 
 
 class TorchBackend(StepBackend):
     """``TorchBackend(module, device="cpu", path="eager")``: ``prepare`` / ``step`` of
     :mod:`models.backends.base` on the float32 ``module`` (not modified: a path that changes dtype or
-    layout works on a copy); logits ``[B, K, X, Y, Z]`` float32 on ``device``."""
+    layout works on a copy); logits ``[B, K, X, Y, Z]`` float32 on ``device``. ``path``: a declared
+    torch path (:mod:`models.backends.declarations`) or its name; its traits (compute dtype, autocast,
+    channels-last, compilation) say how the step runs."""
 
-    def __init__(self, module: nn.Module, device: str | torch.device = "cpu", path: str = "eager"):
-        if path not in TORCH_PATHS:
-            raise ValueError(f"unknown torch execution path {path!r}; choose one of {', '.join(TORCH_PATHS)}")
+    def __init__(self, module: nn.Module, device: str | torch.device = "cpu", path: str | ExecutionPath = "eager"):
+        if not isinstance(path, ExecutionPath):
+            if path not in TORCH_PATHS:
+                raise ValueError(f"unknown torch execution path {path!r}; choose one of {', '.join(TORCH_PATHS)}")
+            path = EXECUTION_PATHS.get(path)
+        if path.backend != "torch":
+            raise ValueError(
+                f"execution path {path.name!r} is not a torch path; choose one of {', '.join(TORCH_PATHS)}"
+            )
         self.device = torch.device(device)
-        self.path = path
-        self.name = f"torch-{path}"
+        self.path = path.name
+        self.name = f"torch-{path.name}"
         self.module = module.to(self.device).eval()
         self.config = getattr(module, "config", None)
-        self._autocast = path == "bf16_autocast"
-        self._dtype = torch.bfloat16 if path in ("bf16", "compile_bf16") else torch.float32
-        self._channels_last = path in ("channels_last", "bf16_autocast", "bf16", "compile_bf16")
+        self._autocast = path.autocast
+        # autocast keeps float32 weights and computes in bfloat16; otherwise the weights take the dtype
+        self._dtype = torch.float32 if path.autocast else path.compute_dtype
+        self._channels_last = path.channels_last
         net = self.module
         if self._dtype != torch.float32 or self._channels_last:
             net = copy.deepcopy(self.module).to(self._dtype)
         if self._channels_last:
             net = net.to(memory_format=torch.channels_last_3d)
             net.activation_memory_format = torch.channels_last_3d  # the denoiser keeps this layout
-        pieces = net
-        if path == "compile_bf16":
-            from models.backends.compiled_dense import DenseCompilePieces
-
-            pieces = DenseCompilePieces(net, reference=self.module)
+        pieces = DenseCompilePieces(net, reference=self.module) if path.compile_pieces else net
         self._pieces = pieces
         self._step = pieces.step
-        if path in ("compile", "compile_bf16"):
+        if path.compiles:
             self._step = torch.compile(pieces.step, dynamic=False)
 
     def _input(self, x: torch.Tensor, floating: bool = True) -> torch.Tensor:

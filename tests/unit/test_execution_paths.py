@@ -12,10 +12,8 @@ import torch
 import torch.nn.functional as F
 
 from models.backends.base import StepBackend
-from models.backends.fast_denoiser import (
-    FastS2D2Denoiser,
-    SparseLevel,
-    ZProfile,
+from models.backends.fast_denoiser import FastS2D2Denoiser
+from models.backends.kernels import (
     channel_stats_group_norm,
     conv3d_guarded,
     onednn_bf16_hazard,
@@ -23,9 +21,6 @@ from models.backends.fast_denoiser import (
     onehot_labels,
     onehot_table,
     softmax_labels,
-    sparse_lidar_levels,
-    zprofile_avg_pool2,
-    zprofile_conv3,
 )
 from models.backends.paths import (
     EXECUTION_PATHS,
@@ -35,6 +30,8 @@ from models.backends.paths import (
     paths_for,
     select_default_path,
 )
+from models.backends.sparse_lidar import SparseLevel, sparse_lidar_levels
+from models.backends.zprofile import ZProfile, zprofile_avg_pool2, zprofile_conv3
 from models.fidelity import GateScene, denoiser_inputs, load_gate_results, run_gate, save_gate_results
 from models.refiner import S2D2Denoiser
 
@@ -487,6 +484,25 @@ def test_build_backend_rejects_unknown_and_wrong_device_paths(small_model):
         build_backend("cuda_fp32", small_model, "cpu")
 
 
+def test_a_torch_backend_runs_as_its_declaration_says(small_model, small_inputs, reference_logits):
+    """The traits come from the declaration handed over, not from a path's name: an unregistered
+    declaration asking for bfloat16 weights and channels-last activations gets exactly those, and its
+    logits stay near the float32 reference; a declaration of another backend family is refused."""
+    from models.backends.declarations import ExecutionPath
+    from models.backends.torch_backend import TorchBackend
+
+    declared = ExecutionPath("test_bf16_cl", "torch", compute_dtype=torch.bfloat16, channels_last=True)
+    backend = TorchBackend(small_model, "cpu", declared)
+    net = backend._pieces
+    assert backend.name == "torch-test_bf16_cl" and net.voxel_embed.weight.dtype == torch.bfloat16
+    assert net.voxel_embed.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    logits = backend(*[v.clone() for v in small_inputs])
+    agreement = (logits.argmax(1) == reference_logits.argmax(1)).float().mean()
+    assert logits.dtype == torch.float32 and agreement > 0.95
+    with pytest.raises(ValueError, match="not a torch path"):
+        TorchBackend(small_model, "cpu", EXECUTION_PATHS.get("fast"))
+
+
 # ---------------------------------------------------------------------------------------------------
 # the fidelity gate itself
 
@@ -601,7 +617,7 @@ def test_profile_command_writes_the_documented_json(tmp_path, capsys):
 
 
 def test_paired_ratios_and_the_drift_check_by_hand():
-    from clients.commands.profile import paired_ratios, reference_drift
+    from models.profiling import paired_ratios, reference_drift
 
     paired = paired_ratios([10.0, 12.0, 8.0], [5.0, 4.0, 4.0])
     assert paired["ratios"] == [2.0, 3.0, 2.0] and paired["median"] == 2.0
@@ -620,7 +636,7 @@ def test_profile_flags_a_reference_that_drifts_after_the_other_paths_are_built(m
     import time as _time
 
     import models.backends.paths as paths
-    from clients.commands.profile import run_profile
+    from models.profiling import run_profile
 
     real_build = paths.build_backend
 

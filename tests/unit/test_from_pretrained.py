@@ -79,7 +79,7 @@ def test_gssc_refine_assembles_through_from_pretrained(tmp_path, spy):
 
 
 def test_gssc_heldout_assembles_through_from_pretrained(tmp_path, spy):
-    from clients.commands.heldout import SceneScorer
+    from models.heldout import SceneScorer
 
     repo = build_tiny_repository(tmp_path / "repo")
     scorer = SceneScorer.load(str(repo / BASE_NAME), str(repo / REFINER_NAME), None)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.commands.heldout import markdown_tables
-from models.heldout import paired_bootstrap
+from models.heldout import markdown_tables, paired_bootstrap
 
 
 def _scene(tp_road: int, fp_road: int, n_empty: int = 100) -> np.ndarray:
