@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from models.bases.precomputed import PredictionFolder
+from models.checkpoints import sha256_file
 from models.semkitti import GRID_SHAPE, LABEL_BYTES, FormatError, Frame, list_frames, read_bits, train_to_raw
 from models.tta import TTA_MODES
 
@@ -139,24 +140,23 @@ class LocalRefiner:
         import torch
 
         from models.backends.paths import EXECUTION_PATHS
-        from models.checkpoints import load_checkpoint
+        from models.checkpoints import CheckpointError, ModelCard
         from models.pipeline import RefinementPipeline
 
         if threads is not None:
             if threads < 1:
                 raise RefineError(f"--threads must be >= 1, got {threads}")
             torch.set_num_threads(threads)
-        module, card = load_checkpoint(Path(model_dir))
-        check_refiner_card(card, model_dir)
-        self.card = card
-        self.execution_path = resolve_execution_path(execution_path, card, device, model_dir)
-        log.info("refiner %s runs on execution path %s", card.name, self.execution_path)
+        check_refiner_card(ModelCard.read(Path(model_dir)), model_dir)  # before loading: a wrong model fails fast
+        path = execution_path or default_execution_path()
         try:
-            self.pipeline = RefinementPipeline.from_pretrained(
-                model_dir, card=card, module=module, execution_path=self.execution_path, device=device
-            )
-        except (RuntimeError, ValueError) as exc:  # unavailable here, or for another device
-            raise RefineError(f"execution path {self.execution_path!r}: {exc}") from None
+            self.pipeline = RefinementPipeline.from_pretrained(model_dir, execution_path=path, device=device)
+        except CheckpointError:  # the weights themselves (a hash, a key): as load_checkpoint says it
+            raise
+        except (RuntimeError, ValueError) as exc:  # unknown, unavailable here, or for another device
+            raise RefineError(f"execution path {path!r}: {exc}") from None
+        self.card = card = self.pipeline.card
+        self.execution_path = self.pipeline.execution_path
         self._serial = threading.Lock() if EXECUTION_PATHS.get(self.execution_path).compiles else None
         self.identity = refiner_identity(card, device, torch.get_num_threads(), self.execution_path)
         from models.pipeline import BEV_MODES
@@ -211,14 +211,6 @@ class RemoteRefiner:
 
 # ---------------------------------------------------------------------------------------------
 # One frame
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def write_atomic(path: Path, data: bytes) -> None:

@@ -91,9 +91,9 @@ def main(argv=None) -> int:
     torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference stays IEEE fp32
     torch.backends.cudnn.allow_tf32 = False
 
-    from clients.commands.profile import load_model, nominal_gflop, parse_grid, profile_scene
     from models.backends.paths import EXECUTION_PATHS, REFERENCE_PATH, build_backend
     from models.fidelity import denoiser_inputs
+    from models.profiling import load_model, nominal_gflop, parse_grid, profile_scene
 
     grid = parse_grid(args.grid)
     model, desc = load_model(args.model, args.weights)
@@ -168,12 +168,15 @@ def main(argv=None) -> int:
         else:
             torch.manual_seed(0)
             base = get_base("lmscnet", {"grid": list(grid)})
-        from models.checkpoints import ModelCard
+        # the refiner's card from --weights; random-init weights have none: a card with the default schedule
+        model_card = None
+        if not args.weights:
+            from models.checkpoints import ModelCard
 
-        model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})  # default schedule
+            model_card = ModelCard(name=args.model, kind="refiner", architecture="s2d2", schedule={})
         pipe = RefinementPipeline.from_pretrained(
+            args.weights,
             card=model_card,
-            module=model,
             backend=fastest[2],
             execution_path=fastest[0],
             base=base.to(DEVICE).eval(),
