@@ -22,7 +22,7 @@ from typing import Any, Awaitable, Callable, NamedTuple
 
 import numpy as np
 
-from models.outputs import LABEL_ENCODINGS, OUTPUTS, output_names
+from models.outputs import LABEL_ENCODINGS, OIP_DATATYPES, OUTPUTS, output_names
 from service import codecs
 from service.errors import BadInput, NotFound, NotReady
 from service.inference import (
@@ -41,21 +41,9 @@ SERVER_NAME = "gssc-serve"
 MODEL_VERSION = "1"
 PLATFORM = "pytorch"
 EXTENSIONS = ("binary_tensor_data",)
-DATATYPES: dict[str, np.dtype] = {
-    "BOOL": np.dtype(bool),
-    "UINT8": np.dtype("u1"),
-    "UINT16": np.dtype("<u2"),
-    "UINT32": np.dtype("<u4"),
-    "UINT64": np.dtype("<u8"),
-    "INT8": np.dtype("i1"),
-    "INT16": np.dtype("<i2"),
-    "INT32": np.dtype("<i4"),
-    "INT64": np.dtype("<i8"),
-    "FP16": np.dtype("<f2"),
-    "FP32": np.dtype("<f4"),
-    "FP64": np.dtype("<f8"),
-}
-"""The inference protocol's tensor datatypes and their little-endian numpy dtypes."""
+DATATYPES: dict[str, np.dtype] = OIP_DATATYPES
+"""The inference protocol's tensor datatypes and their little-endian numpy dtypes (one table, shared with the
+clients: :data:`models.outputs.OIP_DATATYPES`)."""
 MAX_DIMS = 8  # the inputs are at most [B, X, Y, Z]
 MAX_DIM = 2**31 - 1
 PARAMETER_TYPES: dict[str, tuple[tuple[type, ...], str]] = {

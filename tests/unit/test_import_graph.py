@@ -9,20 +9,14 @@ import pytest
 
 from support_imports import PACKAGES, cycles, import_graph
 
-MODELS_CYCLE = pytest.mark.xfail(
-    strict=True,
-    reason="models/: backends/fast_denoiser.py imports a label helper from pipeline.py, which imports the "
-    "backends (issue 26, item 3), removed on another branch; drop this mark when that lands",
-)
-
 
 @pytest.mark.parametrize(
     "packages",
     [
-        pytest.param(("models",), id="models", marks=MODELS_CYCLE),
+        pytest.param(("models",), id="models"),
         pytest.param(("service",), id="service"),
         pytest.param(("clients",), id="clients"),
-        pytest.param(PACKAGES, id="all", marks=MODELS_CYCLE),
+        pytest.param(PACKAGES, id="all"),
     ],
 )
 def test_the_import_graph_has_no_cycle(packages):

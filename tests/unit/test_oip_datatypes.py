@@ -1,10 +1,8 @@
 """The Open Inference Protocol datatype table lives once, in ``models.outputs.OIP_DATATYPES`` (the client
-encodes and decodes with it); the server's own table must agree with it, entry for entry, and the gRPC
-contents fields must name only datatypes in it."""
+encodes and decodes with it, and so does the server's core, ``service.dataplane``); the gRPC contents fields
+must name only datatypes in it."""
 
 from __future__ import annotations
-
-import numpy as np
 
 from models.outputs import DATATYPE_OF, OIP_DATATYPES
 
@@ -22,11 +20,11 @@ def test_the_table_holds_every_fixed_size_datatype_of_the_protocol():
     assert all(DATATYPE_OF[dtype.name] == name for name, dtype in OIP_DATATYPES.items())
 
 
-def test_the_server_agrees_with_the_table():
+def test_the_server_decodes_with_the_table():
+    from service.dataplane import DATATYPES
     from service.grpc_server import _CONTENTS
-    from service.routes.oip import DATATYPES
 
-    assert {name: np.dtype(dtype) for name, dtype in DATATYPES.items()} == OIP_DATATYPES
+    assert DATATYPES is OIP_DATATYPES
     assert set(_CONTENTS) <= set(OIP_DATATYPES)
 
 
