@@ -194,6 +194,7 @@ def test_ray_job_runs_a_command_the_cli_accepts():
 
 def test_dockerfile_runs_unprivileged_with_a_health_check_on_a_real_route(get_routes):
     from clients.cli import COMMAND_MODULES
+    from clients.commands.serve import DEFAULT_GRPC_PORT  # what `gssc serve` binds when no setting names one
     from service.settings import ServiceSettings
 
     text = (REPO / "Dockerfile").read_text()
@@ -204,9 +205,9 @@ def test_dockerfile_runs_unprivileged_with_a_health_check_on_a_real_route(get_ro
     paths = re.findall(r"(/v2/health/\w+|/\w+z)", health)
     assert paths and all(p in get_routes for p in paths)
     exposed = {int(p) for p in re.findall(r"^EXPOSE (\d+)$", text, re.M)}
-    assert exposed == {ServiceSettings().port, ServiceSettings().grpc_port}  # HTTP and gRPC
+    assert exposed == {ServiceSettings().port, DEFAULT_GRPC_PORT}  # HTTP and gRPC
     env = dict(re.findall(r"^\s+(GSSC_\w+)=(\S+)", text, re.M))
-    assert int(env["GSSC_PORT"]) == ServiceSettings().port and int(env["GSSC_GRPC_PORT"]) == ServiceSettings().grpc_port
+    assert int(env["GSSC_PORT"]) == ServiceSettings().port and int(env["GSSC_GRPC_PORT"]) == DEFAULT_GRPC_PORT
     (volume,) = re.findall(r"^VOLUME \[\"(.+)\"\]$", text, re.M)
     assert env["GSSC_COMPILE_CACHE_DIR"].startswith(volume + "/")  # the compile cache lies on the volume
     (entry,) = re.findall(r"^ENTRYPOINT (\[.*\])$", text, re.M)
