@@ -203,6 +203,67 @@ def evaluate_split(
     return result
 
 
+REAL_BANDS = Path(__file__).resolve().parent / "configs" / "baselines" / "height_bands_real_val.json"
+"""The height-band rule fitted on validation sequence 09 (``gssc fit-bands --real-split val``)."""
+
+
+def score_split(
+    split: str | Sequence[str],
+    base: str | Path | None = None,
+    refiner: str | Path | None = None,
+    *,
+    base_weights: str = "live",
+    refiner_weights: str = "ema",
+    variants: Sequence[str] = VARIANTS,
+    bands: str | Path | None = None,
+    root: str | Path = SAMPLE_ROOT,
+    resamples: int = 2000,
+    progress: bool = True,
+) -> dict:
+    """:func:`evaluate_split` of a base and a refiner named by zoo name or directory (None: the deployment's),
+    on the exact (eager) paths, with the weights named (``live`` / ``ema``; ``ema`` falls back to live where a
+    card has none) and the height-band rule of ``bands`` (default :data:`REAL_BANDS`). Raises ValueError on an
+    unknown variant or a sample that is not there, FileNotFoundError on a model that is not."""
+    import torch
+
+    from models.baselines import HeightBandRule
+    from models.checkpoints import load_checkpoint
+    from models.deployment import resolve_model_dir
+    from models.pipeline import RefinementPipeline
+
+    root = Path(root)
+    if not (root / "velo_to_cam.tsv").is_file():
+        raise ValueError(f"real sample not found: {root} (no velo_to_cam.tsv there)")
+    variants = tuple(variants)
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown or not variants:
+        raise ValueError(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    base_dir = resolve_model_dir(base, "base")
+    refiner_dir = resolve_model_dir(refiner, "refiner")
+    base_module, base_card = load_checkpoint(base_dir, use_ema=base_weights == "ema")
+    pipe = RefinementPipeline.from_pretrained(
+        refiner_dir, use_ema=refiner_weights == "ema", base=None, execution_path="eager"
+    )
+
+    def run_base(occupancy: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            logits = base_module(torch.from_numpy(occupancy).float()[None, None])
+        return logits.argmax(1)[0].to(torch.uint8).numpy()
+
+    rule = HeightBandRule.read(bands or REAL_BANDS)
+    predictor = Predictor(base=run_base, pipeline=pipe, bands=rule, variants=variants)
+    with torch.no_grad():
+        result = evaluate_split(split, predictor, root=root, resamples=resamples, progress=progress)
+    result.update(
+        base_model=base_card.name,
+        base_weights=base_weights,
+        refiner_model=pipe.card.name,
+        refiner_weights=refiner_weights,
+        height_bands=rule.to_dict(),
+    )
+    return result
+
+
 def _per_class_draws(matrices: np.ndarray, name: str, resamples: int, seed: int = 0) -> list[float]:
     c = CLASS_NAMES.index(name)
     rng = np.random.default_rng(seed)
@@ -346,4 +407,5 @@ __all__ = [
     "fit_real_bands",
     "markdown",
     "plot_per_class",
+    "score_split",
 ]

@@ -16,7 +16,6 @@ log = logging.getLogger("gssc.baselines")
 
 REAL_DEFAULT = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
 # the height-band rule fitted on the real validation sequence 09 (`gssc fit-bands --real-split val`)
-REAL_BANDS = Path(__file__).resolve().parents[2] / "models" / "configs" / "baselines" / "height_bands_real_val.json"
 
 
 def add_parser(subparsers) -> None:
@@ -243,54 +242,26 @@ def realscans_markdown(out: dict) -> str:
 
 
 def run_split(args: argparse.Namespace) -> int:
-    """``gssc realscans --split NAME``: models.real_eval over a split of the real sample."""
-    import torch
-
+    """``gssc realscans --split NAME``: :func:`models.real_eval.score_split` over a split of the real sample."""
     from models import real_eval
-    from models.baselines import HeightBandRule
-    from models.checkpoints import load_checkpoint
-    from models.deployment import resolve_model_dir
-    from models.pipeline import RefinementPipeline
     from models.realdata import SAMPLE_ROOT
 
-    sample = args.sample or SAMPLE_ROOT
-    if not (sample / "velo_to_cam.tsv").is_file():
-        raise UsageError(f"real sample not found: {sample} (pass --sample)")
-    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
-    unknown = sorted(set(variants) - set(real_eval.VARIANTS))
-    if unknown or not variants:
-        raise UsageError(f"unknown variants {unknown}; choose from {', '.join(real_eval.VARIANTS)}")
     try:
-        base_dir = resolve_model_dir(args.base, "base")
-        refiner_dir = resolve_model_dir(args.refiner, "refiner")
+        result = real_eval.score_split(
+            args.split,
+            args.base,
+            args.refiner,
+            base_weights=args.base_weights,
+            refiner_weights=args.refiner_weights,
+            variants=[v.strip() for v in args.variants.split(",") if v.strip()],
+            bands=args.bands,
+            root=args.sample or SAMPLE_ROOT,
+            resamples=args.resamples,
+            progress=not args.no_progress,
+        )
     except (ValueError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
-    base, base_card = load_checkpoint(base_dir, use_ema=args.base_weights == "ema")
-    pipe = RefinementPipeline.from_pretrained(
-        refiner_dir, use_ema=args.refiner_weights == "ema", base=None, execution_path="eager"
-    )
-    refiner_card = pipe.card
-
-    def run_base(occupancy: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            logits = base(torch.from_numpy(occupancy).float()[None, None])
-        return logits.argmax(1)[0].to(torch.uint8).numpy()
-
-    bands_path = args.bands or REAL_BANDS
-    bands = HeightBandRule.read(bands_path)
-    predictor = real_eval.Predictor(base=run_base, pipeline=pipe, bands=bands, variants=variants)
-    torch.set_grad_enabled(False)
-    result = real_eval.evaluate_split(
-        args.split, predictor, root=sample, resamples=args.resamples, progress=not args.no_progress
-    )
-    result.update(
-        base_model=base_card.name,
-        base_weights=args.base_weights,
-        refiner_model=refiner_card.name,
-        refiner_weights=args.refiner_weights,
-        height_bands=bands.to_dict(),
-        command="gssc realscans " + " ".join(_argv_tail()),
-    )
+    result["command"] = "gssc realscans " + " ".join(_argv_tail())
     pl = result["point_level"]
     for v, s in pl["variants"].items():
         ci = pl["bootstrap"]["intervals"][v]["miou"]
