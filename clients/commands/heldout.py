@@ -51,8 +51,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, required=True, help="synthesis seed (never used for training data)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--plot", type=Path, default=None, help="write a per-class IoU bar chart (PNG) here")
-    p.add_argument("--base", default=None, help="base model directory (default: deployment.json's base)")
-    p.add_argument("--refiner", default=None, help="refiner model directory (default: deployment.json's refiner)")
+    p.add_argument(
+        "--base", default=None, help="base model: a directory or a zoo name (default: deployment.json's base)"
+    )
+    p.add_argument(
+        "--refiner", default=None, help="refiner model: a directory or a zoo name (default: deployment.json's refiner)"
+    )
     p.add_argument(
         "--subset",
         type=int,
@@ -86,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from models.checkpoints import ModelCard
-    from models.deployment import deployment_model_dir
+    from models.deployment import resolve_model_dir
     from models.metrics import SSCScores
 
     if args.scenes < 1 or args.seed < 0:
@@ -97,12 +101,15 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--workers must be >= 1")
     if args.prepare_only and args.cache is None:
         raise UsageError("--prepare-only needs --cache DIR")
-    base_dir = Path(args.base) if args.base else deployment_model_dir("base")
+    try:  # a directory or a zoo name; None: the deployment's
+        base_dir = resolve_model_dir(args.base, "base")
+        refiner_dir = None if args.prepare_only else resolve_model_dir(args.refiner, "refiner")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     base_card = ModelCard.read(base_dir)
     if args.prepare_only:
         refiner_dir, refiner_name = Path("."), None
     else:
-        refiner_dir = Path(args.refiner) if args.refiner else deployment_model_dir("refiner")
         refiner_name = ModelCard.read(refiner_dir).name
     subset = args.scenes if args.subset is None else args.subset
     log.info(

@@ -33,6 +33,7 @@ USAGE_ERRORS = [
     ("heldout", ["heldout", "--scenes", "2", "--seed", "1", "--subset", "3"], "--subset must lie in 0..--scenes"),
     ("heldout", ["heldout", "--scenes", "1", "--seed", "1", "--workers", "0"], "--workers must be >= 1"),
     ("heldout", ["heldout", "--scenes", "1", "--seed", "1", "--prepare-only"], "--prepare-only needs --cache"),
+    ("heldout", ["heldout", "--scenes", "1", "--seed", "1", "--base", "no-such-base"], "unknown model 'no-such-base'"),
     ("dump-base", ["dump-base", "--root", "{tmp}", "--first", "-1", "--out", "{tmp}/dump"], "--first must be >= 0"),
     ("fit-bands", ["fit-bands", "--root", "{tmp}/no-root", "--out", "{tmp}/bands.json"], "no-root/sequences"),
     ("realscans", ["realscans", "--real", "{tmp}/no-real"], "real data root not found"),
