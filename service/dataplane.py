@@ -22,7 +22,7 @@ from typing import Any, Awaitable, Callable, NamedTuple
 
 import numpy as np
 
-from models.outputs import LABEL_ENCODINGS, OIP_DATATYPES, OUTPUTS, output_names
+from models.outputs import OIP_DATATYPES, OUTPUTS, output_names
 from service import codecs
 from service.errors import BadInput, NotFound, NotReady
 from service.inference import (
@@ -35,6 +35,7 @@ from service.inference import (
     run_inferences,
 )
 from service.inputs import INPUTS, InferInput, Limits, fills_base_labels, frames_of, input_names, tensor_input
+from service.parameters import PARAMETER_TYPES, check_parameters, short  # noqa: F401  (re-exported)
 from service.repository import ModelRepository
 
 SERVER_NAME = "gssc-serve"
@@ -46,27 +47,11 @@ DATATYPES: dict[str, np.dtype] = OIP_DATATYPES
 clients: :data:`models.outputs.OIP_DATATYPES`)."""
 MAX_DIMS = 8  # the inputs are at most [B, X, Y, Z]
 MAX_DIM = 2**31 - 1
-PARAMETER_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
-    "base": ((str,), "a string"),
-    "steps": ((int,), "an integer"),
-    "tta": ((str,), "a string"),
-    "bev": ((str,), "a string"),
-    "encoding": ((str,), "a string"),
-    "binary_data_output": ((bool,), "true or false"),
-    "timeout": ((int, float), "a number"),
-}
-"""The inference protocol's request parameters this service takes, and their types."""
 
 
 class Readiness(NamedTuple):
     ready: bool
     reason: str  # why not ('' when ready)
-
-
-def short(value: Any, limit: int = 200) -> str:
-    """``repr(value)`` cut to ``limit`` characters, for messages that quote client input."""
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + f"... ({len(text):,} characters)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,26 +113,6 @@ def check_request_id(request_id: Any) -> str | None:
     except UnicodeEncodeError:
         raise BadInput(f"id {short(request_id)} is not valid UTF-8 text (it holds a lone surrogate)") from None
     return request_id
-
-
-def check_parameters(parameters: Any) -> dict:
-    """The request's parameters checked before any work: known names, types as the protocol and
-    this service define them; 400 naming the field otherwise."""
-    if parameters is None:
-        parameters = {}
-    if not isinstance(parameters, dict):
-        raise BadInput(f"parameters must be a JSON object, got {type(parameters).__name__}")
-    unknown = sorted(set(parameters) - set(PARAMETER_TYPES))
-    if unknown:
-        raise BadInput(f"unknown request parameters {short(unknown)}; known: {sorted(PARAMETER_TYPES)}")
-    for key, (types, what) in PARAMETER_TYPES.items():
-        value = parameters.get(key)
-        if value is not None and (not isinstance(value, types) or (bool not in types and isinstance(value, bool))):
-            raise BadInput(f"parameter {key} must be {what}, got {short(value)}")
-    encoding = parameters.get("encoding", "train")
-    if encoding not in LABEL_ENCODINGS:
-        raise BadInput(f"parameter encoding must be 'train' or 'raw', got {short(encoding)}")
-    return parameters
 
 
 def requested_outputs(outputs: Any, default_binary: bool = False) -> list[tuple[str, bool]]:
