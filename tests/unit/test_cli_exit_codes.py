@@ -52,6 +52,12 @@ USAGE_ERRORS = [
         ["export", "triton", "--model", "{tmp}", "--out", "{tmp}/triton", "--max-batch-size", "0"],
         "--max-batch-size must be >= 1",
     ),
+    ("export", ["export", "triton", "--step", "--out", "{tmp}/triton"], "--step needs --model"),
+    (
+        "export",
+        ["export", "triton", "--pipeline", "--out", "{tmp}/triton", "--model", "no-such-refiner"],
+        "unknown model 'no-such-refiner'",
+    ),
     ("render", ["render", "--out", "{tmp}/render", "--base", "{tmp}/no-base.label"], "no-base.label"),
     (
         "refine",
