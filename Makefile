@@ -13,8 +13,13 @@ $(BIN)/python:
 install: $(BIN)/python
 	$(BIN)/pip install -q -e .
 
+# The second line installs the real Triton Inference Server for tests/e2e/test_triton_server.py:
+# nvidia-pytriton ships the tritonserver binary (2.51) and its Python backend. It declares numpy<2
+# for its own Python client, which the tests never import; --no-deps keeps this project's numpy 2
+# (the model passes tensors by DLPack, which works under numpy 2), so it cannot join the extras.
 install-test: $(BIN)/python
 	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q --no-deps 'nvidia-pytriton==0.7.0'
 
 # Debian's Chromium for the viewer's browser test (Playwright drives it; no browser download).
 browser:

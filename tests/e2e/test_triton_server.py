@@ -1,0 +1,185 @@
+"""``gssc export triton --pipeline`` served by the REAL Triton Inference Server (the ``tritonserver``
+2.51 that the ``nvidia-pytriton`` wheel ships; ``make install-test`` installs it), side by side with
+``gssc serve`` on the same random-weight models and the same small grid, through the unchanged
+``tritonclient.http`` and ``tritonclient.grpc``: the metadata and configuration Triton reads back,
+labels equal to ``gssc serve``'s on the exact (eager) path, and Triton's own 4xx / INVALID_ARGUMENT
+for a malformed request. Nothing here is skipped when Triton is missing: that is a failure.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import tritonclient.grpc as grpcclient
+import tritonclient.http as httpclient
+from tritonclient.utils import InferenceServerException
+
+from conftest import LiveService, free_port
+from support_service import BASE_NAME, REFINER_NAME, SMALL_GRID, build_tiny_repository, sparse_occupancy
+
+pytestmark = pytest.mark.slow
+
+READY_TIMEOUT_S = 300.0
+OUTPUT_NAMES = ("labels", "bev", "base_labels", "confidence")
+
+
+def triton_root() -> Path:
+    """The wheel's ``pytriton/tritonserver`` folder (found by path: importing ``pytriton`` would
+    need its own Python dependencies, which these tests do not use)."""
+    root = Path(sysconfig.get_paths()["purelib"]) / "pytriton" / "tritonserver"
+    assert (root / "bin" / "tritonserver").is_file(), f"no tritonserver at {root}: run `make install-test`"
+    return root
+
+
+def start_triton(model_repository: Path, workdir: Path) -> LiveService:
+    """``tritonserver`` on ``model_repository``, on free loopback ports (``settings["grpc_port"]``);
+    stopped by its process (:meth:`LiveService.stop`: SIGTERM, then SIGKILL)."""
+    root = triton_root()
+    # a backend directory of our own: the wheel's Python backend plus the stub for this CPython
+    backends = workdir / "backends"
+    shutil.copytree(root / "backends" / "python", backends / "python")
+    stub = root / "python_backend_stubs" / f"{sys.version_info.major}.{sys.version_info.minor}"
+    shutil.copy2(stub / "triton_python_backend_stub", backends / "python" / "triton_python_backend_stub")
+    http_port, grpc_port, metrics_port = free_port(), free_port(), free_port()
+    env = dict(os.environ)
+    # the stub runs the first `python3` on PATH: this environment's, so it finds this package
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    libs = Path(sysconfig.get_paths()["purelib"]) / "nvidia_pytriton.libs"
+    env["LD_LIBRARY_PATH"] = os.pathsep.join(p for p in (str(libs), env.get("LD_LIBRARY_PATH", "")) if p)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    log_path = workdir / "tritonserver.log"
+    command = [str(root / "bin" / "tritonserver"), "--model-repository", str(model_repository)]
+    command += ["--backend-directory", str(backends)]
+    for listener, port in (("http", http_port), ("grpc", grpc_port), ("metrics", metrics_port)):
+        command += [f"--{listener}-address", "127.0.0.1", f"--{listener}-port", str(port)]
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
+    server = LiveService(
+        f"http://127.0.0.1:{http_port}", http_port, model_repository, {"grpc_port": grpc_port}, log_path, process
+    )
+    try:
+        server.wait_ready(READY_TIMEOUT_S)
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> Path:
+    return build_tiny_repository(tmp_path_factory.mktemp("models"), SMALL_GRID)
+
+
+@pytest.fixture(scope="module")
+def triton(models, tmp_path_factory):
+    from clients.cli import main
+
+    out = tmp_path_factory.mktemp("triton-repo")
+    args = ["export", "triton", "--pipeline", "--out", str(out), "--model", str(models / REFINER_NAME)]
+    assert main([*args, "--base", str(models / BASE_NAME)]) == 0
+    server = start_triton(out, tmp_path_factory.mktemp("triton"))
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def gssc(start_service, models):
+    return start_service(models, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1, grpc=True)
+
+
+def http_client(port: int):
+    return httpclient.InferenceServerClient(url=f"127.0.0.1:{port}", network_timeout=300, connection_timeout=300)
+
+
+def grpc_client(port: int):
+    return grpcclient.InferenceServerClient(url=f"127.0.0.1:{port}")
+
+
+def packed(occupancy: np.ndarray) -> np.ndarray:
+    return np.packbits(occupancy.reshape(-1))[None]
+
+
+def infer(module, client, occupancy: np.ndarray, parameters: dict, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """One request through ``module`` (tritonclient.http or .grpc): the outputs ``names``, as numpy."""
+    tensor = module.InferInput("occupancy", list(packed(occupancy).shape), "UINT8")
+    tensor.set_data_from_numpy(packed(occupancy))
+    outputs = [module.InferRequestedOutput(n) for n in names]
+    timeout = {"client_timeout": 300} if module is grpcclient else {}  # http: the client's network_timeout
+    result = client.infer(REFINER_NAME, [tensor], outputs=outputs, parameters=parameters, **timeout)
+    return {n: result.as_numpy(n) for n in names}
+
+
+def test_metadata_and_config_read_back_as_gssc_serves_them(triton, gssc):
+    ours = http_client(gssc.port).get_model_metadata(REFINER_NAME)
+    for client in (http_client(triton.port), grpc_client(triton.settings["grpc_port"])):
+        grpc = isinstance(client, grpcclient.InferenceServerClient)
+        meta = (
+            client.get_model_metadata(REFINER_NAME, as_json=True) if grpc else client.get_model_metadata(REFINER_NAME)
+        )
+        for side in ("inputs", "outputs"):
+            assert [(t["name"], t["datatype"]) for t in meta[side]] == [(t["name"], t["datatype"]) for t in ours[side]]
+            # a batched tensor's shape is gssc's; the scan ([N, 4], sent as [1, N, 4]) gains Triton's batch axis
+            for theirs, mine in zip(meta[side], ours[side]):
+                shape = [int(d) for d in theirs["shape"]]
+                assert shape == mine["shape"] or shape == [-1, *mine["shape"]], (theirs, mine)
+    config = http_client(triton.port).get_model_config(REFINER_NAME)
+    assert config["backend"] == "python"
+    assert config["max_batch_size"] == 4
+    assert "dynamic_batching" in config
+    assert [g["kind"] for g in config["instance_group"]] == ["KIND_CPU"]
+    assert all(t["optional"] for t in config["input"])
+    grpc_config = grpc_client(triton.settings["grpc_port"]).get_model_config(REFINER_NAME, as_json=True)["config"]
+    assert [t["name"] for t in grpc_config["output"]] == list(OUTPUT_NAMES)
+
+
+@pytest.mark.parametrize(
+    "parameters", [{"steps": 1, "tta": "none"}, {"steps": 2, "tta": "d4"}, {"steps": 0}], ids=["n1", "n2-d4", "n0"]
+)
+def test_outputs_equal_gssc_serve_over_http_and_grpc(triton, gssc, parameters):
+    names = OUTPUT_NAMES if parameters["steps"] else OUTPUT_NAMES[:3]  # confidence needs a refiner step
+    clients = ((httpclient, http_client(triton.port)), (grpcclient, grpc_client(triton.settings["grpc_port"])))
+    for seed in range(3):
+        occupancy = sparse_occupancy(SMALL_GRID, fraction=0.05, seed=seed)
+        ours = infer(httpclient, http_client(gssc.port), occupancy, parameters, names)
+        for module, client in clients:
+            theirs = infer(module, client, occupancy, parameters, names)
+            for name in names:
+                what = f"{module.__name__} {name} seed {seed}"
+                assert (theirs[name].dtype, theirs[name].shape) == (ours[name].dtype, ours[name].shape), what
+                if name == "confidence":
+                    np.testing.assert_allclose(theirs[name], ours[name], atol=1e-5, err_msg=what)
+                else:
+                    np.testing.assert_array_equal(theirs[name], ours[name], err_msg=what)
+
+
+def test_a_malformed_request_is_a_4xx_and_invalid_argument(triton):
+    url = f"http://127.0.0.1:{triton.port}/v2/models/{REFINER_NAME}/infer"
+    size = SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8
+    wrong_datatype = {"inputs": [{"name": "occupancy", "datatype": "FP32", "shape": [1, size], "data": [0.0] * size}]}
+    wrong_shape = {"inputs": [{"name": "occupancy", "datatype": "UINT8", "shape": [1, 7], "data": [0] * 7}]}
+    for body in (wrong_datatype, wrong_shape):
+        response = httpx.post(url, json=body, timeout=60)
+        assert 400 <= response.status_code < 500, response.text
+        assert response.json()["error"]
+    client = grpc_client(triton.settings["grpc_port"])
+    for datatype, array in (("FP32", np.zeros((1, size), np.float32)), ("UINT8", np.zeros((1, 7), np.uint8))):
+        tensor = grpcclient.InferInput("occupancy", list(array.shape), datatype)
+        tensor.set_data_from_numpy(array)
+        with pytest.raises(InferenceServerException) as raised:
+            client.infer(REFINER_NAME, [tensor], client_timeout=60)
+        assert raised.value.status() == "StatusCode.INVALID_ARGUMENT", raised.value
+    # what the model itself refuses (a parameter out of range) is INVALID_ARGUMENT too, with gssc's message
+    tensor = grpcclient.InferInput("occupancy", [1, size], "UINT8")
+    tensor.set_data_from_numpy(np.zeros((1, size), np.uint8))
+    with pytest.raises(InferenceServerException) as raised:
+        client.infer(REFINER_NAME, [tensor], parameters={"steps": 1000}, client_timeout=60)
+    assert raised.value.status() == "StatusCode.INVALID_ARGUMENT", raised.value
+    assert "steps must lie in" in raised.value.message()
