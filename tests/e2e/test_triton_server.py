@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import time
 from pathlib import Path
 
 import httpx
@@ -158,6 +159,74 @@ def test_outputs_equal_gssc_serve_over_http_and_grpc(triton, gssc, parameters):
                     np.testing.assert_allclose(theirs[name], ours[name], atol=1e-5, err_msg=what)
                 else:
                     np.testing.assert_array_equal(theirs[name], ours[name], err_msg=what)
+
+
+def send(module, client, tensors: dict[str, np.ndarray], parameters: dict) -> np.ndarray:
+    """The labels of one request of ``tensors`` (name -> array of its datatype) through ``module``."""
+    inputs = []
+    for name, array in tensors.items():
+        tensor = module.InferInput(name, list(array.shape), "FP32" if array.dtype == np.float32 else "UINT8")
+        tensor.set_data_from_numpy(array)
+        inputs.append(tensor)
+    timeout = {"client_timeout": 300} if module is grpcclient else {}
+    result = client.infer(
+        REFINER_NAME, inputs, outputs=[module.InferRequestedOutput("labels")], parameters=parameters, **timeout
+    )
+    return result.as_numpy("labels")
+
+
+def test_a_scan_and_a_client_base_give_gssc_serves_labels(triton, gssc):
+    rng = np.random.default_rng(0)
+    # a scan is one frame [N, 4], sent as [1, N, 4]: points in the KITTI volume (x ahead, y left, z up)
+    points = np.stack(
+        [
+            rng.uniform(0, 51.2, 3000),
+            rng.uniform(-25.6, 25.6, 3000),
+            rng.uniform(-2, 4.4, 3000),
+            rng.uniform(0, 1, 3000),
+        ],
+        axis=1,
+    ).astype(np.float32)
+    occupancy = sparse_occupancy(SMALL_GRID, fraction=0.05, seed=7)
+    base = rng.integers(0, 20, SMALL_GRID, dtype=np.uint8) * occupancy
+    requests = [
+        ({"scan": points[None]}, {"steps": 1}),
+        ({"occupancy": packed(occupancy), "base_labels": base[None].astype(np.uint8)}, {"steps": 1, "base": "client"}),
+    ]
+    clients = ((httpclient, http_client(triton.port)), (grpcclient, grpc_client(triton.settings["grpc_port"])))
+    for tensors, parameters in requests:
+        ours = send(httpclient, http_client(gssc.port), tensors, parameters)
+        assert len(np.unique(ours)) > 1, "a request whose labels are one class compares nothing"
+        for module, client in clients:
+            np.testing.assert_array_equal(
+                send(module, client, tensors, parameters), ours, err_msg=f"{module.__name__} {sorted(tensors)}"
+            )
+
+
+def test_requests_queued_behind_a_long_one_run_as_one_batch_with_their_own_answers(triton):
+    from concurrent.futures import ThreadPoolExecutor
+
+    def counts() -> tuple[int, int]:
+        stats = http_client(triton.port).get_inference_statistics(REFINER_NAME)["model_stats"][0]
+        return stats["inference_count"], stats["execution_count"]
+
+    frames = [sparse_occupancy(SMALL_GRID, fraction=0.05, seed=seed) for seed in range(4)]
+    settings = [{"steps": 20}, {"steps": 1}, {"steps": 2}, {"steps": 1, "tta": "d4"}]
+    alone = [send(httpclient, http_client(triton.port), {"occupancy": packed(f)}, p) for f, p in zip(frames, settings)]
+    before = counts()
+    with ThreadPoolExecutor(4) as pool:
+        slow = pool.submit(send, httpclient, http_client(triton.port), {"occupancy": packed(frames[0])}, settings[0])
+        time.sleep(0.5)  # the three others queue while the one instance runs the 20-step request
+        quick = [
+            pool.submit(send, httpclient, http_client(triton.port), {"occupancy": packed(f)}, p)
+            for f, p in zip(frames[1:], settings[1:])
+        ]
+        together = [slow.result(), *(q.result() for q in quick)]
+    inferences, executions = (after - start for after, start in zip(counts(), before))
+    assert inferences == 4
+    assert executions < inferences, "Triton's dynamic batcher never put two requests in one execute()"
+    for i, (a, b) in enumerate(zip(together, alone)):
+        np.testing.assert_array_equal(a, b, err_msg=f"request {i} ({settings[i]})")
 
 
 def test_a_malformed_request_is_a_4xx_and_invalid_argument(triton):
