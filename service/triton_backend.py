@@ -44,8 +44,13 @@ class TritonPythonModel:
         config = json.loads(args["model_config"])
         params = {k: v["string_value"] for k, v in config.get("parameters", {}).items()}
         version = Path(args["model_repository"]) / args["model_version"]
+        # a KIND_GPU instance runs on its own GPU (the tensors still cross the stub in CPU memory)
+        gpu = args.get("model_instance_kind") == "GPU"
         self.pipeline = RefinementPipeline.from_pretrained(
-            version / "refiner", base=version / "base", execution_path=params["execution_path"]
+            version / "refiner",
+            base=version / "base",
+            execution_path=params["execution_path"],
+            device=f"cuda:{args['model_instance_device_id']}" if gpu else "cpu",
         )
         self.grid = Grid(tuple(json.loads(params["grid"])))
         self.limits = Limits(self.grid, int(params["max_scan_points"]))
