@@ -219,8 +219,8 @@ def test_describe_full_reports_the_official_counts(capsys):
 
 
 def test_describe_flops_scaling_equals_a_direct_count():
-    from clients.commands.describe import refiner_flops
     from models.checkpoints import example_inputs
+    from models.describe import refiner_flops
     from models.flops import count_macs
 
     model = S2D2Denoiser("s2d2-tiny").eval()
