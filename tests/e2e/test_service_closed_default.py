@@ -329,8 +329,8 @@ def test_viewer_reveals_no_filesystem_path(token_service, samples_root):
             "source": "GSSC_VIEWER_SAMPLES",
             "demo": "disabled",
             "samples": [
-                {"key": "08/000000", "ground_truth": False, "base": False},
-                {"key": "08/000001", "ground_truth": True, "base": False},
+                {"key": "08/000000", "ground_truth": False, "base": False, "invalid": False, "points": False},
+                {"key": "08/000001", "ground_truth": True, "base": False, "invalid": False, "points": False},
             ],
         }
         answers = [listed, c.get("/viewer"), c.get("/viewer/palette"), c.get("/viewer/samples/08/000001/ground_truth")]
@@ -344,7 +344,7 @@ def test_viewer_reveals_no_filesystem_path(token_service, samples_root):
             ),
             (
                 c.get("/viewer/samples/08/000000/passwd"),
-                "unknown sample file 'passwd'; known: sweep, ground_truth, base",
+                "unknown sample file 'passwd'; known: sweep, ground_truth, base, invalid",
             ),
         ]
         for response, expected in missing:
