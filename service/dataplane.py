@@ -40,7 +40,12 @@ from service.repository import ModelRepository
 
 SERVER_NAME = "gssc-serve"
 MODEL_VERSION = "1"
-PLATFORM = "pytorch"
+BACKEND = "python"
+"""The Triton backend that runs what this service runs: its models are PyTorch modules (eager, compiled
+with ``torch.compile``, or onnxruntime sessions) driven from a Python process, which Triton calls the
+``python`` backend (``gssc export triton --pipeline`` writes that model, and a real Triton reads it back
+as ``backend: "python"``). ``platform: "pytorch_libtorch"`` would claim a TorchScript file that Triton's
+C++ libtorch backend runs, which no model here is."""
 EXTENSIONS = ("binary_tensor_data",)
 DATATYPES: dict[str, np.dtype] = OIP_DATATYPES
 """The inference protocol's tensor datatypes and their little-endian numpy dtypes (one table, shared with the
@@ -253,15 +258,18 @@ class DataPlane:
         return {
             "name": name,
             "versions": [MODEL_VERSION],
-            "platform": PLATFORM,
+            "platform": BACKEND,  # Triton's metadata names a backend model's backend here
             "inputs": [INPUTS.get(n).metadata(grid) for n in input_names()],
             "outputs": [OUTPUTS.get(n).metadata(grid.shape) for n in output_names()],
         }
 
     def model_config(self, name: str, version: str | None = None) -> dict:
-        """The Triton model configuration of a served refiner, as Triton writes it in JSON: every input
-        optional (a request sends a subset), the batch dimension first (up to the queue size), dynamic
-        batching as the batcher's settings say."""
+        """The Triton model configuration of a served refiner, as Triton writes it in JSON (proto3 JSON:
+        fields at their default left out): every input optional (a request sends a subset), the batch
+        dimension first, ``max_batch_size`` the largest batch the batcher forms, dynamic batching as the
+        batcher's settings say: its wait (``max_queue_delay_microseconds``), its queue (``max_queue_size``,
+        frames) and the request deadline (``default_timeout_microseconds``, the default action REJECT:
+        a request not started by then is refused)."""
         meta = self.model_metadata(name, version)
         settings = self.state.settings
 
@@ -276,14 +284,18 @@ class DataPlane:
                 for s in specs
             ]
 
-        batching: dict[str, Any] = {"preferred_batch_size": [settings.max_batch_size]}
+        batching: dict[str, Any] = {}
         delay_us = int(settings.max_wait_ms * 1000)
         if delay_us:  # proto3 JSON leaves a zero out
             batching["max_queue_delay_microseconds"] = delay_us
+        batching["default_queue_policy"] = {
+            "default_timeout_microseconds": int(settings.request_deadline_s * 1e6),
+            "max_queue_size": settings.queue_size,
+        }
         return {
             "name": meta["name"],
-            "platform": meta["platform"],
-            "max_batch_size": settings.queue_size,
+            "backend": BACKEND,
+            "max_batch_size": settings.max_batch_size,
             "input": tensors(meta["inputs"], True),
             "output": tensors(meta["outputs"], False),
             "dynamic_batching": batching,

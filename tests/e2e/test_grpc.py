@@ -100,7 +100,7 @@ def test_live_ready_metadata_config_and_health(grpc_service, client):
     assert server["name"] == "gssc-serve" and "binary_tensor_data" in server["extensions"]
     meta = client.get_model_metadata(REFINER_NAME, as_json=True)
     http_meta = httpx.get(f"{grpc_service.url}/v2/models/{REFINER_NAME}", timeout=30).json()
-    assert meta["name"] == REFINER_NAME and meta["versions"] == ["1"] and meta["platform"] == "pytorch"
+    assert meta["name"] == REFINER_NAME and meta["versions"] == ["1"] and meta["platform"] == "python"
     for kind in ("inputs", "outputs"):  # the same tensors as the HTTP protocol's metadata
         assert [(t["name"], t["datatype"], [int(d) for d in t["shape"]]) for t in meta[kind]] == [
             (t["name"], t["datatype"], t["shape"]) for t in http_meta[kind]

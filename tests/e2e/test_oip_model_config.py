@@ -1,10 +1,13 @@
 """`GET /v2/models/{name}/config`: the official Triton client's `get_model_config` over HTTP against a
-real uvicorn reads a Triton model configuration whose batching follows the service's settings and whose
-tensors are the served grid's, and it is the configuration the gRPC `ModelConfig` answers."""
+real uvicorn reads a Triton model configuration whose batching follows the service's settings in
+Triton's own fields and whose tensors are the served grid's, and it is the configuration the gRPC
+`ModelConfig` answers."""
 
 from __future__ import annotations
 
 import pytest
+from google.protobuf import json_format
+from tritonclient.grpc import model_config_pb2 as mc
 
 from support_service import REFINER_NAME, SMALL_GRID
 
@@ -30,10 +33,17 @@ def test_tritonclient_http_reads_the_model_configuration(service):
     finally:
         client.close()
     assert versioned == config
-    assert config["name"] == REFINER_NAME and config["platform"] == "pytorch"
-    # the settings above: batches of up to 4 formed within 7.5 ms, 9 requests queued at most
-    assert config["max_batch_size"] == 9
-    assert config["dynamic_batching"] == {"preferred_batch_size": [4], "max_queue_delay_microseconds": 7500}
+    # Triton's ModelConfig, field for field (ParseDict refuses a field the message does not have)
+    json_format.ParseDict(config, mc.ModelConfig())
+    # PyTorch modules run from Python: Triton's python backend (as the exported Triton repository says)
+    assert config["name"] == REFINER_NAME and config["backend"] == "python" and "platform" not in config
+    # the settings above: batches of up to 4 formed within 7.5 ms, 9 frames queued at most, requests
+    # refused once the 300 s default request deadline passes (the queue policy's default action, REJECT)
+    assert config["max_batch_size"] == 4
+    assert config["dynamic_batching"] == {
+        "max_queue_delay_microseconds": 7500,
+        "default_queue_policy": {"default_timeout_microseconds": 300_000_000, "max_queue_size": 9},
+    }
     inputs = {t["name"]: t for t in config["input"]}
     outputs = {t["name"]: t for t in config["output"]}
     # 32 x 32 x 16 voxels: 2048 packed bytes per sweep; dims exclude the batch axis
@@ -63,7 +73,7 @@ def test_http_and_grpc_answer_the_same_configuration(service):
         http.close()
         grpc.close()
     # proto3 JSON quotes 64-bit integers; Triton's HTTP JSON (and ours) writes numbers
-    unquote = {"dims", "preferred_batch_size", "max_queue_delay_microseconds"}
+    unquote = {"dims", "max_queue_delay_microseconds", "default_timeout_microseconds"}
 
     def numbers(value, key=""):
         if isinstance(value, dict):
