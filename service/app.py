@@ -125,6 +125,7 @@ async def _load_models(state: ServiceState) -> None:
             max_wait_s=settings.max_wait_ms / 1000.0,
             queue_size=settings.queue_size,
             on_batch=state.telemetry.observe_batch,
+            on_executed=lambda key, size, seconds: state.statistics.record_execution(key.refiner, size, seconds),
             estimate=lambda key: price(state, key),  # Retry-After on a cold server: the measured step time
         )
         batcher.start()

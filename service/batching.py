@@ -147,6 +147,7 @@ class Batcher:
         estimate: Callable[[Hashable], float | None] | None = None,
         cancellable: bool = False,
         on_cancelled: Callable[[str, str], None] | None = None,
+        on_executed: Callable[[Hashable, int, float], None] | None = None,
     ):
         if max_batch_size < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("max_batch_size and queue_size must be >= 1 and max_wait_s >= 0")
@@ -159,6 +160,7 @@ class Batcher:
         # run_batch(key, payloads, cancelled) takes a stop check (see the module docstring)
         self._cancellable = cancellable
         self._on_cancelled = on_cancelled or (lambda reason, stage: None)  # (client_gone | deadline, queued | running)
+        self._on_executed = on_executed  # (key, batch size, seconds) of every batch that ran to its results
         self._pending: collections.deque[WorkItem] = collections.deque()
         self._wakeup: asyncio.Event | None = None
         self._worker: asyncio.Task | None = None
@@ -447,6 +449,8 @@ class Batcher:
                 for item in live:
                     self._resolve_error(item, exc)
             else:
+                if self._on_executed is not None:
+                    self._on_executed(first.key, len(live), time.monotonic() - started)
                 for item, result in zip(live, results):
                     if not item.future.done():
                         item.future.set_result(result)

@@ -1,5 +1,7 @@
 """The protocol-neutral core every frontend holds (as KServe's ``DataPlane``): readiness as a bool
-with its reason, server and model metadata, the Triton model configuration, and ``infer``.
+with its reason, server and model metadata, the Triton model configuration, the repository index,
+the per-model statistics (:mod:`service.model_statistics`), the log settings
+(:mod:`service.log_settings`), and ``infer``.
 
 The frontends are thin adapters around it that never import each other: ``routes/v1.py`` (REST),
 ``routes/oip.py`` (the Open Inference Protocol over HTTP), ``routes/health.py`` and the gRPC
@@ -15,6 +17,7 @@ and flat response parameters), shared by its HTTP and gRPC frontends, live here 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,8 +38,11 @@ from service.inference import (
     run_inferences,
 )
 from service.inputs import INPUTS, InferInput, Limits, fills_base_labels, frames_of, input_names, tensor_input
+from service.log_settings import LogSettings
 from service.parameters import PARAMETER_TYPES, check_parameters, short  # noqa: F401  (re-exported)
 from service.repository import ModelRepository
+
+logger = logging.getLogger(__name__)
 
 SERVER_NAME = "gssc-serve"
 MODEL_VERSION = "1"
@@ -46,7 +52,32 @@ with ``torch.compile``, or onnxruntime sessions) driven from a Python process, w
 ``python`` backend (``gssc export triton --pipeline`` writes that model, and a real Triton reads it back
 as ``backend: "python"``). ``platform: "pytorch_libtorch"`` would claim a TorchScript file that Triton's
 C++ libtorch backend runs, which no model here is."""
-EXTENSIONS = ("binary_tensor_data",)
+EXTENSIONS = (
+    "model_repository",
+    "model_configuration",
+    "binary_tensor_data",
+    "parameters",
+    "statistics",
+    "logging",
+)
+"""The Triton protocol extensions served, by Triton's names (``GET /v2``, gRPC ServerMetadata):
+``model_repository`` the index (models load at start: loading and unloading are :data:`NOT_OFFERED`,
+as in Triton's model control mode ``none``), ``model_configuration`` ``/config``,
+``binary_tensor_data``, ``parameters`` (request and response parameters), ``statistics``,
+``logging``. Not served: ``classification``, ``schedule_policy``, ``sequence``, ``trace``,
+``system_shared_memory``, ``cuda_shared_memory``."""
+NOT_OFFERED = {
+    "trace": "trace settings (Triton's trace extension) are not offered by gssc-serve; per-stage timings come "
+    "with every answer (Server-Timing, timing_*_s) and in /metrics",
+    "system_shared_memory": "system shared memory (Triton's system_shared_memory extension) is not offered by "
+    "gssc-serve; send tensors in the request (the binary tensor extension, raw_input_contents)",
+    "cuda_shared_memory": "CUDA shared memory (Triton's cuda_shared_memory extension) is not offered by "
+    "gssc-serve; send tensors in the request (the binary tensor extension, raw_input_contents)",
+    "model_control": "loading and unloading models is not offered by gssc-serve: it loads its model repository "
+    "at start (Triton's model control mode none); restart it with another model_repository",
+}
+"""What the protocol defines and this service does not offer: the sentence both frontends answer with
+(HTTP 404, gRPC UNIMPLEMENTED)."""
 DATATYPES: dict[str, np.dtype] = OIP_DATATYPES
 """The inference protocol's tensor datatypes and their little-endian numpy dtypes (one table, shared with the
 clients: :data:`models.outputs.OIP_DATATYPES`)."""
@@ -208,6 +239,11 @@ class DataPlane:
 
     def __init__(self, state: ServiceState):
         self.state = state
+        self.logs = LogSettings()
+
+    @property
+    def statistics(self):
+        return self.state.statistics
 
     # --- health
     def ready(self) -> Readiness:
@@ -238,7 +274,10 @@ class DataPlane:
         """404 unless ``name`` (and ``version``) is a served refiner (503 while not ready)."""
         repository = self.repository()
         if name not in repository.refiner_names():
-            raise NotFound(f"unknown model {name!r}; known models: {', '.join(repository.refiner_names())}")
+            known = f"known models: {', '.join(repository.refiner_names())}"
+            if name in repository.base_names():
+                raise NotFound(f"{name!r} is a base: it runs inside a refiner's pipeline (parameter base); {known}")
+            raise NotFound(f"unknown model {name!r}; {known}")
         if version not in (None, "", MODEL_VERSION):
             raise NotFound(f"model {name!r} has no version {version!r}; known versions: {MODEL_VERSION}")
 
@@ -301,6 +340,56 @@ class DataPlane:
             "dynamic_batching": batching,
         }
 
+    # --- the repository, statistics, log settings (Triton's extensions)
+    def repository_index(self, ready: bool = False, repository_name: Any = "") -> list[dict]:
+        """Triton's repository index: every model of the repository (refiners and bases) with its
+        version, state (``READY``, ``UNAVAILABLE``) and, when not ready, the reason; ``ready``: only the
+        ready ones; ``repository_name``: '' (there is one repository; 400 otherwise). A base is
+        ``UNAVAILABLE``: it is no model a request names, it runs inside a refiner's pipeline. 503 while
+        the repository is still loading or failed to load."""
+        if repository_name != "":
+            raise BadInput(
+                f"repository_name: the service serves one repository; send '' or leave it out, got "
+                f"{short(repository_name)}"
+            )
+        repository = self.state.repository
+        if repository is None:
+            repository = self.repository()  # raises the 503 with its reason
+        readiness = self.ready()
+        index = []
+        for name in sorted(repository.models):
+            if name in repository.refiner_names():
+                state, reason = ("READY", "") if readiness.ready else ("UNAVAILABLE", readiness.reason)
+            else:
+                state, reason = "UNAVAILABLE", "a base: it runs inside a refiner's pipeline (parameter base)"
+            if ready and state != "READY":
+                continue
+            entry = {"name": name, "version": MODEL_VERSION, "state": state}
+            if reason:  # as Triton (and proto3 JSON) leave an empty reason out
+                entry["reason"] = reason
+            index.append(entry)
+        return index
+
+    def model_statistics(self, name: str = "", version: str | None = None) -> list[dict]:
+        """Triton's ``model_stats``: of ``name`` (404 unless a served refiner and version), or of every
+        served refiner when ``name`` is empty (:mod:`service.model_statistics`)."""
+        if name:
+            self.check_model(name, version)
+            names = [name]
+        else:
+            if version not in (None, ""):
+                raise BadInput("a version needs a model name")
+            names = self.repository().refiner_names()
+        return [self.statistics.model_stats(n, MODEL_VERSION) for n in names]
+
+    def log_settings(self) -> dict[str, Any]:
+        """Triton's log settings (:mod:`service.log_settings`)."""
+        return self.logs.current()
+
+    def update_log_settings(self, changes: dict[str, Any]) -> dict[str, Any]:
+        """Apply the named log settings (400 naming the setting otherwise); the settings after it."""
+        return self.logs.update(changes)
+
     # --- inference
     def limits(self) -> Limits:
         return Limits(self.state.grid, self.state.settings.max_scan_points)
@@ -338,20 +427,40 @@ class DataPlane:
         key = request.key or self.resolve(request, fills_base_labels(request.inputs))
         if on_model is not None:
             on_model(key.refiner)
-        check_outputs(request.outputs, key)
-        count = len(request.inputs[0].frames) if request.inputs else 0
-        if count > state.settings.queue_size:
-            raise BadInput(
-                f"{count} frames in one request exceed the queue size of {state.settings.queue_size}; split the batch"
-            )
-        frames = await asyncio.to_thread(frames_of, request.inputs, self.limits())  # no body holds the loop
-        decode_s = time.monotonic() - request.started
-        results = await run_inferences(state, key, frames, decode_s, is_disconnected, deadline_s)
+        try:
+            check_outputs(request.outputs, key)
+            count = len(request.inputs[0].frames) if request.inputs else 0
+            if count > state.settings.queue_size:
+                raise BadInput(
+                    f"{count} frames in one request exceed the queue size of {state.settings.queue_size}; "
+                    "split the batch"
+                )
+            frames = await asyncio.to_thread(frames_of, request.inputs, self.limits())  # no body holds the loop
+            decode_s = time.monotonic() - request.started
+            results = await run_inferences(state, key, frames, decode_s, is_disconnected, deadline_s)
+        except BaseException:  # bad frames, a full queue, a deadline, the client gone: the model's fail count
+            self.statistics.record_failure(key.refiner, time.monotonic() - request.started)
+            raise
         return InferResponse(request, key, results)
 
     def finish(self, response: InferResponse, encode_s: float) -> tuple[dict, dict[str, str]]:
-        """Record the end-to-end latency; (the response's metadata, its HTTP headers / gRPC trailers)."""
-        return finish(self.state, response.results[0], encode_s, response.request.started)
+        """Record the end-to-end latency and the model's statistics; (the response's metadata, its HTTP
+        headers / gRPC trailers)."""
+        results = response.results
+        meta, headers = finish(self.state, results[0], encode_s, response.request.started)
+        # the frames of one request may run in one batch or several: each batch's time counts once
+        batches = {r.batch_started_at: float(r.timings.get("total", 0.0)) for r in results}
+        self.statistics.record_success(
+            response.key.refiner,
+            frames=len(results),
+            total_s=meta["timings_s"]["total"],
+            queue_s=max(r.queue_s for r in results),
+            compute_input_s=results[0].decode_s,
+            compute_infer_s=sum(batches.values()),
+            compute_output_s=encode_s,
+        )
+        logger.debug("inference %s: %d frames, %s", response.key.refiner, len(results), short(meta["timings_s"], 400))
+        return meta, headers
 
 
 def _server_version() -> str:

@@ -12,7 +12,8 @@ The protocol definitions are the generated modules ``tritonclient[grpc]`` ships.
 RPCs: ServerLive, ServerReady, ModelReady, ServerMetadata, ModelMetadata, ModelConfig, ModelInfer
 (``raw_input_contents`` or typed ``contents``; answers ``raw_output_contents``) and ModelStreamInfer
 (bidirectional: results in request order, a failed request answered with ``error_message`` while the
-stream goes on), plus the standard ``grpc.health.v1.Health`` service (never behind the token).
+stream goes on), RepositoryIndex, ModelStatistics and LogSettings (Triton's extensions, the answers
+of the HTTP routes), plus the standard ``grpc.health.v1.Health`` service (never behind the token).
 
 Errors are gRPC status codes: INVALID_ARGUMENT (bad input, the same message as the HTTP 400/422),
 NOT_FOUND (unknown model), RESOURCE_EXHAUSTED (queue full; trailing metadata ``retry-after`` in
@@ -20,8 +21,9 @@ seconds), DEADLINE_EXCEEDED (the client's deadline, or the service's ``request_d
 before the work started: the queued work is skipped), UNAVAILABLE (loading, draining; ``retry-after``),
 UNAUTHENTICATED (a token is set and ``authorization: Bearer <token>`` metadata is missing or wrong).
 A message that does not decode as the RPC's request is INVALID_ARGUMENT (a stream item: its
-``error_message``); the protocol's RPCs this service does not implement (repository control, shared
-memory, statistics, trace and log settings) are UNIMPLEMENTED, naming the RPC. Every call and stream
+``error_message``); the protocol's RPCs this service does not offer (loading and unloading models,
+shared memory, trace settings) are UNIMPLEMENTED with a sentence naming the RPC and what is not offered
+(:data:`service.dataplane.NOT_OFFERED`). Every call and stream
 item is counted by its status (CANCELLED when the client left, DEADLINE_EXCEEDED when its deadline
 passed).
 
@@ -52,6 +54,7 @@ from tritonclient.grpc import service_pb2_grpc as pb_grpc
 from service.dataplane import (
     DATATYPES,
     MODEL_VERSION,
+    NOT_OFFERED,
     DataPlane,
     InferRequest,
     array_from_bytes,
@@ -317,13 +320,14 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         return await self._call(method, context, handler, authorize=method not in _OPEN_METHODS)
 
     async def unimplemented(self, method: str, context):
-        """UNIMPLEMENTED naming the RPC (after the token check), counted, no traceback."""
+        """UNIMPLEMENTED naming the RPC and what is not offered (after the token check), counted, no
+        traceback."""
 
         async def handler():
+            what = NOT_OFFERED.get(_NOT_OFFERED_METHODS.get(method, ""), "it is not offered by gssc-serve")
             raise GrpcError(
                 grpc.StatusCode.UNIMPLEMENTED,
-                f"{SERVICE_NAME}/{method} is not implemented by this service; it implements "
-                f"{', '.join(IMPLEMENTED_METHODS)}",
+                f"{SERVICE_NAME}/{method}: {what}. It implements {', '.join(IMPLEMENTED_METHODS)}",
             )
 
         return await self._call(method, context, handler)
@@ -373,6 +377,41 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             return pb.ModelConfigResponse(config=json_format.ParseDict(config, mc.ModelConfig()))
 
         return await self._call("ModelConfig", context, handler, model=self._known_model(request.name))
+
+    # --- Triton's extensions: repository index, statistics, log settings
+    async def RepositoryIndex(self, request, context):
+        async def handler():
+            models = self.plane.repository_index(request.ready, request.repository_name)
+            return pb.RepositoryIndexResponse(models=[pb.RepositoryIndexResponse.ModelIndex(**m) for m in models])
+
+        return await self._call("RepositoryIndex", context, handler)
+
+    async def ModelStatistics(self, request, context):
+        async def handler():
+            stats = self.plane.model_statistics(request.name, request.version or None)
+            return json_format.ParseDict({"model_stats": stats}, pb.ModelStatisticsResponse())
+
+        return await self._call("ModelStatistics", context, handler, model=self._known_model(request.name))
+
+    async def LogSettings(self, request, context):
+        """An empty request reads the settings; one naming settings changes them (``bool_param``,
+        ``uint32_param``, ``string_param`` as ``tritonclient.grpc`` sends them). Either way: every
+        setting after it."""
+
+        async def handler():
+            changes = {key: _parameter_value(value) for key, value in request.settings.items()}
+            settings = self.plane.update_log_settings(changes) if changes else self.plane.log_settings()
+            response = pb.LogSettingsResponse()
+            for key, value in settings.items():
+                if isinstance(value, bool):
+                    response.settings[key].bool_param = value
+                elif isinstance(value, int):
+                    response.settings[key].uint32_param = value
+                else:
+                    response.settings[key].string_param = str(value)
+            return response
+
+        return await self._call("LogSettings", context, handler)
 
     # --- inference
     async def _infer(self, request: pb.ModelInferRequest, context, labels: dict) -> tuple[pb.ModelInferResponse, dict]:
@@ -474,6 +513,18 @@ async def _value(value):
 
 
 _OPEN_METHODS = ("ServerLive", "ServerReady")  # answered without the token, as the HTTP health routes
+_NOT_OFFERED_METHODS = {
+    "RepositoryModelLoad": "model_control",
+    "RepositoryModelUnload": "model_control",
+    "SystemSharedMemoryStatus": "system_shared_memory",
+    "SystemSharedMemoryRegister": "system_shared_memory",
+    "SystemSharedMemoryUnregister": "system_shared_memory",
+    "CudaSharedMemoryStatus": "cuda_shared_memory",
+    "CudaSharedMemoryRegister": "cuda_shared_memory",
+    "CudaSharedMemoryUnregister": "cuda_shared_memory",
+    "TraceSetting": "trace",
+}
+"""Each RPC the service does not offer, and the entry of :data:`service.dataplane.NOT_OFFERED` saying why."""
 _METHODS = pb.DESCRIPTOR.services_by_name["GRPCInferenceService"].methods
 IMPLEMENTED_METHODS = tuple(
     m.name

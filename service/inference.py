@@ -18,6 +18,7 @@ from models.tta import TTA_MODES
 from service.batching import Batcher, ComputeBudget
 from service.codecs import DecodedInput, Grid
 from service.errors import NotReady, UnprocessableInput, WorkStopped
+from service.model_statistics import ModelStatistics
 from service.repository import CLIENT_BASE, ModelRepository
 from service.settings import ServiceSettings
 from service.telemetry import Telemetry
@@ -47,6 +48,7 @@ class ServiceState:
     load_error: str | None = None
     draining: bool = False
     started_at: float = field(default_factory=time.monotonic)
+    statistics: ModelStatistics = field(default_factory=ModelStatistics)  # Triton's per-model statistics
 
     @property
     def shutting_down(self) -> bool:
@@ -82,6 +84,7 @@ class InferenceResult:
     batch_size: int
     decode_s: float
     timings: dict[str, float] = field(default_factory=dict)
+    batch_started_at: float | None = None  # when its pipeline batch started (shared by the batch's frames)
 
 
 def run_pipeline_batch(
@@ -215,7 +218,7 @@ def _observed(state: ServiceState, key: BatchKey, item, output, decode_s: float)
             telemetry.observe_stage(stage, timings[stage])
     for step_s in timings.get("refiner_steps", []) or []:
         telemetry.observe_stage("refiner_step", step_s)
-    return InferenceResult(output, key, item.queue_s, item.batch_size, decode_s, timings)
+    return InferenceResult(output, key, item.queue_s, item.batch_size, decode_s, timings, item.started_at)
 
 
 def timing_summary(result: InferenceResult, encode_s: float, total_s: float) -> dict[str, float]:

@@ -7,6 +7,12 @@ Models are the served refiners; their inputs are :mod:`service.inputs`' (any sub
 request, batch ``B`` first), their outputs :mod:`models.outputs`'. Request parameters: ``base``,
 ``steps``, ``tta``, ``bev`` (``base``|``zero``), ``encoding`` (``train``|``raw``). Errors are
 ``{"error": "..."}``.
+
+Triton's extensions beside inference (:data:`service.dataplane.EXTENSIONS`): the repository index
+(``POST /v2/repository/index``), statistics (``GET /v2/models[/{name}[/versions/{v}]]/stats``; an
+unknown model is 400, as Triton answers it there), logging (``GET``/``POST /v2/logging``). What the
+protocol defines and the service does not offer (trace settings, shared memory, loading and unloading
+models) answers 404 with a sentence naming it (:data:`service.dataplane.NOT_OFFERED`).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from fastapi.responses import Response
 
 from service.dataplane import (
     MODEL_VERSION,
+    NOT_OFFERED,
     InferRequest,
     InferResponse,
     array_from_bytes,
@@ -31,14 +38,17 @@ from service.dataplane import (
     requested_outputs,
     reshape,
     response_parameters,
+    short,
 )
-from service.errors import BadInput
+from service.errors import BadInput, NotFound, UnsupportedMediaType
 from service.routes.deps import (
+    SIMPLE_CONTENT_TYPES,
     Plane,
     json_array,
     json_bytes,
     json_response,
     label_model,
+    media_type,
     off_loop,
     parse_json_object,
     read_body,
@@ -55,6 +65,89 @@ _INFER_BODY = refuse_simple_content_types(f"application/json, or application/oct
 @router.get("", summary="Server metadata")
 async def server_metadata(plane: Plane) -> dict:
     return plane.server_metadata()
+
+
+# ---------------------------------------------------------------------------------------------
+# Triton's extensions: repository index, statistics, logging; what is not offered
+
+
+async def _json_body(request: Request, plane, what: str) -> dict:
+    """The body as a JSON object ({} when empty: ``tritonclient.http`` posts the index request without
+    one, and its requests carry no ``Content-Type``); 415 for the types a browser posts from any page."""
+    if media_type(request) in SIMPLE_CONTENT_TYPES:
+        raise UnsupportedMediaType(
+            f"Content-Type {media_type(request)} is not accepted on {request.url.path}; send JSON"
+        )
+    body, _ = await read_body(request, plane.state)
+    return parse_json_object(body, what) if body.strip() else {}
+
+
+@router.post("/repository/index", summary="Repository index (Triton's model_repository extension)")
+async def repository_index(request: Request, plane: Plane) -> list[dict]:
+    """Every model of the repository with its version and state (``READY``, ``UNAVAILABLE`` and the
+    reason); body ``{"ready": true}``: only the ready ones."""
+    body = await _json_body(request, plane, "repository index request")
+    unknown = sorted(set(body) - {"ready", "repository_name"})
+    if unknown:
+        raise BadInput(f"unknown fields {unknown} in the repository index request; known: ['ready', 'repository_name']")
+    ready = body.get("ready", False)
+    if not isinstance(ready, bool):
+        raise BadInput(f"ready must be true or false, got {short(ready)}")
+    return plane.repository_index(ready, body.get("repository_name", ""))
+
+
+@router.post("/repository/models/{name}/load", summary="Load a model (not offered)", include_in_schema=False)
+@router.post("/repository/models/{name}/unload", summary="Unload a model (not offered)", include_in_schema=False)
+async def model_control(name: str) -> None:
+    raise NotFound(NOT_OFFERED["model_control"])
+
+
+def _statistics(plane, name: str, version: str | None) -> dict:
+    try:
+        return {"model_stats": plane.model_statistics(name, version)}
+    except NotFound as exc:  # Triton's statistics extension answers an unknown model with 400
+        raise BadInput(exc.message) from None
+
+
+@router.get("/models/stats", summary="Statistics of every model (Triton's statistics extension)")
+async def all_model_statistics(plane: Plane) -> dict:
+    """Triton's statistics of every served model: counts and cumulative nanoseconds of its requests
+    and pipeline batches (:mod:`service.model_statistics`)."""
+    return _statistics(plane, "", None)
+
+
+@router.get("/models/{name}/stats", summary="Statistics of a model")
+@router.get("/models/{name}/versions/{version}/stats", summary="Statistics of a model version")
+async def model_statistics(name: str, plane: Plane, version: str | None = None) -> dict:
+    return _statistics(plane, name, version)
+
+
+@router.get("/logging", summary="Log settings (Triton's logging extension)")
+async def log_settings(plane: Plane) -> dict:
+    return plane.log_settings()
+
+
+@router.post("/logging", summary="Update the log settings")
+async def update_log_settings(request: Request, plane: Plane) -> dict:
+    """Body: the settings to change (``log_info``, ``log_warning``, ``log_error``, ``log_verbose_level``,
+    ``log_level``, ...); answers every setting after the change (:mod:`service.log_settings`)."""
+    return plane.update_log_settings(await _json_body(request, plane, "log settings"))
+
+
+@router.api_route("/trace/setting", methods=["GET", "POST"], include_in_schema=False)
+@router.api_route("/models/{name}/trace/setting", methods=["GET", "POST"], include_in_schema=False)
+async def trace_setting() -> None:
+    raise NotFound(NOT_OFFERED["trace"])
+
+
+@router.api_route("/systemsharedmemory/{rest:path}", methods=["GET", "POST"], include_in_schema=False)
+async def system_shared_memory(rest: str) -> None:
+    raise NotFound(NOT_OFFERED["system_shared_memory"])
+
+
+@router.api_route("/cudasharedmemory/{rest:path}", methods=["GET", "POST"], include_in_schema=False)
+async def cuda_shared_memory(rest: str) -> None:
+    raise NotFound(NOT_OFFERED["cuda_shared_memory"])
 
 
 @router.get("/models/{name}", summary="Model metadata")

@@ -104,7 +104,7 @@ def test_an_unimplemented_rpc_answers_a_sentence_without_traceback(service, chan
     stub = pb_grpc.GRPCInferenceServiceStub(channel)
     before = metrics(service)
     for method, message in (
-        ("RepositoryIndex", pb.RepositoryIndexRequest()),
+        ("TraceSetting", pb.TraceSettingRequest()),
         ("SystemSharedMemoryStatus", pb.SystemSharedMemoryStatusRequest()),
     ):
         call = getattr(stub, method)
@@ -115,10 +115,11 @@ def test_an_unimplemented_rpc_answers_a_sentence_without_traceback(service, chan
             call(message, metadata=AUTH, timeout=30)
         assert refused.value.code() == grpc.StatusCode.UNIMPLEMENTED
         details = refused.value.details()
-        assert f"inference.GRPCInferenceService/{method} is not implemented by this service" in details, details
+        assert details.startswith(f"inference.GRPCInferenceService/{method}: "), details
+        assert "is not offered by gssc-serve" in details, details
         assert "ModelInfer" in details, details  # what it does implement
     after = metrics(service)
-    for method in ("RepositoryIndex", "SystemSharedMemoryStatus"):
+    for method in ("TraceSetting", "SystemSharedMemoryStatus"):
         assert counted(after, method, "UNIMPLEMENTED") == counted(before, method, "UNIMPLEMENTED") + 1
     assert "Traceback" not in service.log() and "NotImplementedError" not in service.log()
 

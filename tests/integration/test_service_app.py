@@ -179,7 +179,7 @@ def test_compressed_request_body_is_decoded(client, reference, occupancy, coding
 
 
 def test_open_inference_protocol_json_tensors(client, reference, occupancy):
-    assert client.get("/v2").json()["extensions"] == ["binary_tensor_data"]
+    assert "binary_tensor_data" in client.get("/v2").json()["extensions"]
     assert client.get(f"/v2/models/{REFINER_NAME}/ready").status_code == 200
     meta = client.get(f"/v2/models/{REFINER_NAME}").json()
     assert {i["name"] for i in meta["inputs"]} == {"occupancy", "scan", "base_labels"}

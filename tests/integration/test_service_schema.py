@@ -3,6 +3,8 @@ a 32 x 32 x 16 grid): whatever the generated request, the answer is never a 5xx 
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
@@ -10,6 +12,7 @@ from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
 
 from service.app import create_app
+from service.log_settings import LOGGERS
 from service.settings import ServiceSettings
 from support_service import SMALL_GRID, build_tiny_repository, wait_until_ready
 
@@ -30,9 +33,14 @@ def client(tmp_path_factory):
             max_steps=2,
         )
     )
-    with TestClient(app, base_url="http://localhost", raise_server_exceptions=False) as c:
-        wait_until_ready(c)
-        yield c
+    levels = {name: logging.getLogger(name).level for name in LOGGERS}
+    try:
+        with TestClient(app, base_url="http://localhost", raise_server_exceptions=False) as c:
+            wait_until_ready(c)
+            yield c
+    finally:  # a generated POST /v2/logging changes the process's log level: put it back
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
 
 
 SEEN: dict[str, set[int]] = {}
