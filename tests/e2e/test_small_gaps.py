@@ -116,7 +116,7 @@ def test_an_unimplemented_rpc_answers_a_sentence_without_traceback(service, chan
         assert refused.value.code() == grpc.StatusCode.UNIMPLEMENTED
         details = refused.value.details()
         assert details.startswith(f"inference.GRPCInferenceService/{method}: "), details
-        assert "is not offered by gssc-serve" in details, details
+        assert "not offered by gssc-serve" in details, details
         assert "ModelInfer" in details, details  # what it does implement
     after = metrics(service)
     for method in ("TraceSetting", "SystemSharedMemoryStatus"):
