@@ -8,11 +8,7 @@ for a malformed request. Nothing here is skipped when Triton is missing: that is
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
-import sys
-import sysconfig
 import time
 from pathlib import Path
 
@@ -29,38 +25,25 @@ from support_service import BASE_NAME, REFINER_NAME, SMALL_GRID, build_tiny_repo
 pytestmark = pytest.mark.slow
 
 READY_TIMEOUT_S = 300.0
+THREADS = 2  # torch threads on both servers, so both run the same kernels (and use both CI cores)
 OUTPUT_NAMES = ("labels", "bev", "base_labels", "confidence")
-
-
-def triton_root() -> Path:
-    """The wheel's ``pytriton/tritonserver`` folder (found by path: importing ``pytriton`` would
-    need its own Python dependencies, which these tests do not use)."""
-    root = Path(sysconfig.get_paths()["purelib"]) / "pytriton" / "tritonserver"
-    assert (root / "bin" / "tritonserver").is_file(), f"no tritonserver at {root}: run `make install-test`"
-    return root
+FULL_GRID_NAME = f"{REFINER_NAME}-full-grid"
+REAL_SWEEPS = ("000000", "000005", "000010")  # sequence 08 of the mini sample
 
 
 def start_triton(model_repository: Path, workdir: Path) -> LiveService:
     """``tritonserver`` on ``model_repository``, on free loopback ports (``settings["grpc_port"]``);
     stopped by its process (:meth:`LiveService.stop`: SIGTERM, then SIGKILL)."""
-    root = triton_root()
-    # a backend directory of our own: the wheel's Python backend plus the stub for this CPython
-    backends = workdir / "backends"
-    shutil.copytree(root / "backends" / "python", backends / "python")
-    stub = root / "python_backend_stubs" / f"{sys.version_info.major}.{sys.version_info.minor}"
-    shutil.copy2(stub / "triton_python_backend_stub", backends / "python" / "triton_python_backend_stub")
+    from service import triton_launch
+
     http_port, grpc_port, metrics_port = free_port(), free_port(), free_port()
-    env = dict(os.environ)
-    # the stub runs the first `python3` on PATH: this environment's, so it finds this package
-    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
-    libs = Path(sysconfig.get_paths()["purelib"]) / "nvidia_pytriton.libs"
-    env["LD_LIBRARY_PATH"] = os.pathsep.join(p for p in (str(libs), env.get("LD_LIBRARY_PATH", "")) if p)
-    env.setdefault("OMP_NUM_THREADS", "1")
+    env = triton_launch.environment()
+    env["OMP_NUM_THREADS"] = str(THREADS)
     log_path = workdir / "tritonserver.log"
-    command = [str(root / "bin" / "tritonserver"), "--model-repository", str(model_repository)]
-    command += ["--backend-directory", str(backends)]
-    for listener, port in (("http", http_port), ("grpc", grpc_port), ("metrics", metrics_port)):
-        command += [f"--{listener}-address", "127.0.0.1", f"--{listener}-port", str(port)]
+    backends = triton_launch.backend_directory(workdir)
+    command = triton_launch.command(
+        model_repository, backends, http_port=http_port, grpc_port=grpc_port, metrics_port=metrics_port
+    )
     with open(log_path, "wb") as log:
         process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
     server = LiveService(
@@ -80,12 +63,16 @@ def models(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def triton(models, tmp_path_factory):
+def triton(models, tiny_repository_full_grid, tmp_path_factory):
+    """One Triton serving two exports: the small-grid pair as REFINER_NAME, and the session's full-grid
+    pair as FULL_GRID_NAME (for the real sweeps)."""
     from clients.cli import main
 
     out = tmp_path_factory.mktemp("triton-repo")
-    args = ["export", "triton", "--pipeline", "--out", str(out), "--model", str(models / REFINER_NAME)]
-    assert main([*args, "--base", str(models / BASE_NAME)]) == 0
+    for name, repository in ((REFINER_NAME, models), (FULL_GRID_NAME, tiny_repository_full_grid)):
+        args = ["export", "triton", "--pipeline", "--out", str(out), "--name", name]
+        args += ["--model", str(repository / REFINER_NAME), "--base", str(repository / BASE_NAME)]
+        assert main(args) == 0
     server = start_triton(out, tmp_path_factory.mktemp("triton"))
     yield server
     server.stop()
@@ -93,7 +80,7 @@ def triton(models, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def gssc(start_service, models):
-    return start_service(models, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=1, grpc=True)
+    return start_service(models, grid_shape=SMALL_GRID, warmup_runs=0, torch_threads=THREADS, grpc=True)
 
 
 def http_client(port: int):
@@ -108,13 +95,15 @@ def packed(occupancy: np.ndarray) -> np.ndarray:
     return np.packbits(occupancy.reshape(-1))[None]
 
 
-def infer(module, client, occupancy: np.ndarray, parameters: dict, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+def infer(
+    module, client, occupancy: np.ndarray, parameters: dict, names: tuple[str, ...], model: str = REFINER_NAME
+) -> dict[str, np.ndarray]:
     """One request through ``module`` (tritonclient.http or .grpc): the outputs ``names``, as numpy."""
     tensor = module.InferInput("occupancy", list(packed(occupancy).shape), "UINT8")
     tensor.set_data_from_numpy(packed(occupancy))
     outputs = [module.InferRequestedOutput(n) for n in names]
     timeout = {"client_timeout": 300} if module is grpcclient else {}  # http: the client's network_timeout
-    result = client.infer(REFINER_NAME, [tensor], outputs=outputs, parameters=parameters, **timeout)
+    result = client.infer(model, [tensor], outputs=outputs, parameters=parameters, **timeout)
     return {n: result.as_numpy(n) for n in names}
 
 
@@ -159,6 +148,26 @@ def test_outputs_equal_gssc_serve_over_http_and_grpc(triton, gssc, parameters):
                     np.testing.assert_allclose(theirs[name], ours[name], atol=1e-5, err_msg=what)
                 else:
                     np.testing.assert_array_equal(theirs[name], ours[name], err_msg=what)
+
+
+def test_real_sweeps_give_gssc_serves_labels_over_http_and_grpc(
+    triton, start_service, tiny_repository_full_grid, mini_root
+):
+    """Three real sweeps of sequence 08 at the full 256 x 256 x 32 grid, base + one refiner step on the
+    exact float32 path (eager on both servers): Triton's labels over HTTP and over gRPC are gssc serve's."""
+    from models.semkitti import read_bits
+
+    gssc_full = start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=THREADS)
+    names = ("labels", "base_labels")
+    clients = ((httpclient, http_client(triton.port)), (grpcclient, grpc_client(triton.settings["grpc_port"])))
+    for frame in REAL_SWEEPS:
+        occupancy = read_bits(mini_root / "sequences" / "08" / "voxels" / f"{frame}.bin")
+        ours = infer(httpclient, http_client(gssc_full.port), occupancy, {"steps": 1}, names)
+        assert len(np.unique(ours["labels"])) > 1, frame  # random weights still vary over a real sweep
+        for module, client in clients:
+            theirs = infer(module, client, occupancy, {"steps": 1}, names, model=FULL_GRID_NAME)
+            for name in names:
+                np.testing.assert_array_equal(theirs[name], ours[name], err_msg=f"{module.__name__} {name} {frame}")
 
 
 def send(module, client, tensors: dict[str, np.ndarray], parameters: dict) -> np.ndarray:
