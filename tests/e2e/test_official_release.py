@@ -61,15 +61,16 @@ def sha256(path: Path) -> str:
 @pytest.fixture(scope="module")
 def release(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("official")
-    state = refiner_state(seed=0)
     paths = {
-        "run": write_run_directory(root / "gssc_mf" / "gssc_31k_mf_step40000", state),
+        "run": root / "gssc_mf" / "gssc_31k_mf_step40000",
         "v1": root / "v1.0.0" / "checkpoint_best.pt",
         "lmscnet": root / "LMSCNet" / "LMSCNet_SemanticKITTI.pth",
         "scpnet": root / "SCPNet" / "model_save.pt",
         "js3c": root / "JS3C-Net" / "JS3C-Net-kitti.pth",
     }
-    write_v1_pt(paths["v1"], refiner_state(seed=1))
+    # the two forms hold the same network: the .pt's EMA view (what its loader must pick) is the run's
+    # model_ema, so both give the labels of one in-process forward (`expected`)
+    write_run_directory(paths["run"], write_v1_pt(paths["v1"], refiner_state(seed=1)))
     write_lmscnet(paths["lmscnet"])
     write_scpnet(paths["scpnet"])
     write_js3c(paths["js3c"])
@@ -169,13 +170,28 @@ def in_process(refiner_dir: Path, base_path: Path | None, occupancy, base_labels
     return pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
 
 
-@pytest.mark.parametrize("form", ["run", "v1"])  # the run directory, and the v1.0.0 .pt file as it ships
-def test_refine_with_the_official_release(release, mini_root, tmp_path, form):
-    from support_refine import make_base_predictions, make_dataset
+@pytest.fixture(scope="module")
+def expected(release, sweep):
+    """The official LMSCNet and refiner composed in-process on the real sweep 08/000000, N = 1: the labels
+    every form of the release must give (the full-size refiner at the full grid, computed once)."""
+    torch.set_num_threads(2)
+    return in_process(release["run"], release["lmscnet"], sweep)
+
+
+def test_refine_with_the_official_release(release, mini_root, expected, sweep, tmp_path):
+    """`gssc refine --model RUN_DIR` on the sweep, the official LMSCNet's labels as its base predictions:
+    the refined labels are the in-process pipeline's."""
+    from models.semkitti import train_to_raw
+    from support_refine import make_dataset
 
     dataset, base = tmp_path / "kitti", tmp_path / "base"
-    keys = make_dataset(mini_root, dataset, {"08": 1})
-    make_base_predictions(dataset, base, keys)
+    make_dataset(mini_root, dataset, {"08": 1})
+    occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
+    np.testing.assert_array_equal(occupancy, sweep)  # the sweep of `expected`
+    predictions = base / "sequences" / "08" / "predictions"
+    predictions.mkdir(parents=True)
+    raw = train_to_raw(np.asarray(expected.base_labels, dtype=np.uint8).reshape(-1)).astype(np.uint16)
+    raw.tofile(predictions / "000000.label")
     gssc(
         "refine",
         "--dataset",
@@ -187,7 +203,7 @@ def test_refine_with_the_official_release(release, mini_root, tmp_path, form):
         "--sequences",
         "08",
         "--model",
-        str(release[form]),
+        str(release["run"]),
         "--execution-path",
         "eager",
         "--threads",
@@ -195,13 +211,10 @@ def test_refine_with_the_official_release(release, mini_root, tmp_path, form):
         cwd=tmp_path,
     )
     refined = read_labels(tmp_path / "out" / "sequences" / "08" / "predictions" / "000000.label")
-    occupancy = read_bits(dataset / "sequences" / "08" / "voxels" / "000000.bin")
-    base_labels = raw_to_train(read_labels(base / "sequences" / "08" / "predictions" / "000000.label"))
-    expected = in_process(release[form], None, occupancy, base_labels.reshape(GRID_SHAPE))
     np.testing.assert_array_equal(raw_to_train(refined).reshape(GRID_SHAPE), expected.labels)
 
 
-def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sweep, tmp_path_factory):
+def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sweep, expected, tmp_path_factory):
     repository = tmp_path_factory.mktemp("official-repository")
     shutil.copytree(release["run"], repository / "s2d2-official")
     (repository / "lmscnet-official").mkdir()
@@ -235,8 +248,7 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
         assert response.status_code == 200, response.text
         assert response.headers["x-gssc-model"] == refiner_name
         labels = np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE)
-        expected = in_process(repository / refiner_name, repository / "lmscnet-official", sweep)
-        np.testing.assert_array_equal(labels, expected.labels)
+        np.testing.assert_array_equal(labels, expected.labels, err_msg=refiner_name)
 
 
 @pytest.fixture(scope="module")
