@@ -55,7 +55,7 @@ DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
 
 def scrape(metrics_text: str) -> dict:
     """The figures the bench needs from ``/metrics``: request counts per (route, status) and the
-    stage-latency ``sum`` / ``count`` per stage."""
+    stage-latency ``sum`` / ``count`` per stage (over every model)."""
     from prometheus_client.parser import text_string_to_metric_families
 
     requests: dict[tuple[str, str], float] = {}
@@ -66,10 +66,10 @@ def scrape(metrics_text: str) -> dict:
             if s.name == "gssc_requests_total":
                 key = (s.labels.get("route", ""), s.labels.get("status", ""))
                 requests[key] = requests.get(key, 0.0) + s.value
-            elif s.name == "gssc_stage_latency_seconds_sum":
-                stage_sum[s.labels["stage"]] = s.value
+            elif s.name == "gssc_stage_latency_seconds_sum":  # summed over the served models
+                stage_sum[s.labels["stage"]] = stage_sum.get(s.labels["stage"], 0.0) + s.value
             elif s.name == "gssc_stage_latency_seconds_count":
-                stage_count[s.labels["stage"]] = s.value
+                stage_count[s.labels["stage"]] = stage_count.get(s.labels["stage"], 0.0) + s.value
     return {"requests": requests, "stage_sum": stage_sum, "stage_count": stage_count}
 
 

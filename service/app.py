@@ -108,6 +108,7 @@ async def _load_models(state: ServiceState) -> None:
         if settings.warmup_delay_s:
             await asyncio.sleep(settings.warmup_delay_s)
         for name in repository.refiner_names():
+            state.telemetry.expose_model(name)
             path = repository.execution_path_of(name)
             if path is not None:
                 state.telemetry.set_execution_path(name, path)
@@ -186,7 +187,11 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the app. ``settings=None`` reads :func:`service.settings.get_settings`."""
     settings = settings or get_settings()
     log_to_stderr(settings.log_level)
-    telemetry = Telemetry(max_batch_size=settings.max_batch_size)
+    telemetry = Telemetry(
+        max_batch_size=settings.max_batch_size,
+        queue_size=settings.queue_size,
+        latency_objective_s=settings.latency_objective_s,
+    )
     state = ServiceState(
         settings=settings,
         telemetry=telemetry,
@@ -195,6 +200,9 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     )
 
     plane = DataPlane(state)
+    telemetry.watch(
+        ready=lambda: plane.ready().ready, queued=lambda: 0 if state.batcher is None else state.batcher.queued
+    )
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -208,13 +208,14 @@ def _observed(state: ServiceState, key: BatchKey, item, output, decode_s: float)
     timings = dict(getattr(output, "timings", {}) or {})
     if state.budget is not None:
         state.budget.observe(key.refiner, _base_run(key), timings)
-    telemetry.observe_stage("queue", item.queue_s)
-    telemetry.observe_stage("decode", decode_s)
+    model = key.refiner
+    telemetry.observe_stage("queue", model, item.queue_s)
+    telemetry.observe_stage("decode", model, decode_s)
     for stage in ("base", "bev", "tta"):
         if isinstance(timings.get(stage), (int, float)):
-            telemetry.observe_stage(stage, timings[stage])
+            telemetry.observe_stage(stage, model, timings[stage])
     for step_s in timings.get("refiner_steps", []) or []:
-        telemetry.observe_stage("refiner_step", step_s)
+        telemetry.observe_stage("refiner_step", model, step_s)
     return InferenceResult(output, key, item.queue_s, item.batch_size, decode_s, timings)
 
 
@@ -236,8 +237,8 @@ def finish(
     """Record the end-to-end latency; return (body metadata, response headers)."""
     total_s = time.monotonic() - started
     telemetry = state.telemetry
-    telemetry.observe_stage("encode", encode_s)
-    telemetry.observe_stage("total", total_s)
+    telemetry.observe_stage("encode", result.key.refiner, encode_s)
+    telemetry.observe_stage("total", result.key.refiner, total_s)
     telemetry.record_end_to_end(total_s)
     timings = timing_summary(result, encode_s, total_s)
     rate = telemetry.rate_fps()

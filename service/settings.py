@@ -77,6 +77,13 @@ class ServiceSettings(BaseSettings):
     max_wait_ms: float = Field(5.0, ge=0.0, description="how long the batcher waits to fill a batch")
     queue_size: int = Field(16, ge=1, description="requests that may wait in the queue; more get 429")
     request_deadline_s: float = Field(300.0, gt=0.0, description="a request not answered by then gets 504")
+    latency_objective_s: float = Field(
+        30.0,
+        gt=0.0,
+        description="p95 end-to-end latency objective, seconds, exported as gssc_latency_objective_seconds: the "
+        "shipped alert GsscLatencyOverObjective (deploy/prometheus/rules) fires above it; the service itself "
+        "never acts on it (30 s: a CPU request at the full grid with room to spare; a GPU deployment sets ~1 s)",
+    )
     drain_timeout_s: float = Field(30.0, ge=0.0, description="how long shutdown waits for queued work")
     max_body_bytes: int = Field(24 * MIB, ge=1024, description="largest request body on the wire; more get 413")
     max_decompressed_bytes: int = Field(24 * MIB, ge=1024, description="largest body after zstd decoding; more get 413")

@@ -3,9 +3,15 @@
 - ``gssc_requests_total{route,model,status,protocol}``: every answered request (protocol ``http``:
   route = the route template, status = the HTTP status; ``grpc``: route = the full method name,
   status = the gRPC status code's name);
-- ``gssc_stage_latency_seconds{stage}``: queue, decode, base, bev, refiner_step, tta, encode, total;
+- ``gssc_stage_latency_seconds{stage,model}``: queue, decode, base, bev, refiner_step, tta, encode,
+  total, per served refiner (``model``, the label ``gssc_requests_total`` carries);
 - ``gssc_batch_size``: requests per pipeline batch;
 - ``gssc_requests_in_flight``: accepted work not answered yet;
+- ``gssc_queue_depth`` / ``gssc_queue_capacity``: requests waiting in the batcher's queue and how many
+  may (``queue_size``; one more is answered 429);
+- ``gssc_ready``: 1 while the service reports ready (``/readyz``), else 0;
+- ``gssc_latency_objective_seconds``: the p95 end-to-end latency the shipped alert holds the service to
+  (``latency_objective_s``);
 - ``gssc_work_cancelled_total{reason,stage}``: accepted work nobody waited for any more (reason
   ``client_gone``: the client disconnected or cancelled its call; ``deadline``: its deadline passed),
   skipped while ``queued`` or stopped between two correction steps while ``running``;
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import threading
+from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -34,7 +41,13 @@ CANCEL_REASONS = ("client_gone", "deadline")
 STAGES = ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total")
 DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
 VRU_NAMES = ("person", "bicyclist", "motorcyclist")
-_LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+# Seconds: 1, 2.5, 5, 7.5 a decade from 1 ms (a GPU's refiner step) to 10 s, every 2.5 s from 10 s to
+# 30 s (a CPU's step, a CPU's whole request), then up to the default request deadline (300 s).
+_LATENCY_BUCKETS_S = (
+    *(m * 10.0**e for e in range(-3, 1) for m in (1.0, 2.5, 5.0, 7.5)),
+    *(10.0 + 2.5 * i for i in range(9)),
+    40.0, 50.0, 60.0, 90.0, 120.0, 180.0, 240.0, 300.0,
+)  # fmt: skip
 METRICS_CONTENT_TYPE = CONTENT_TYPE_LATEST
 
 
@@ -42,10 +55,24 @@ def window_label(window_s: float) -> str:
     return f"{window_s:g}"
 
 
+def batch_size_buckets(max_batch_size: int) -> tuple[float, ...]:
+    """Upper bounds k + 1/2 for k = 0 .. ``max_batch_size``: every batch size has a bucket of its own,
+    centred on it. ``histogram_quantile`` interpolates linearly inside the bucket a quantile falls in,
+    so a bucket (k - 1/2, k + 1/2] holding every batch reads k at the median; a bucket (0, 1] would
+    read 0.5 for batches that all held one request."""
+    return tuple(k + 0.5 for k in range(max_batch_size + 1))
+
+
 class Telemetry:
     """The service's metrics and the rolling end-to-end rate."""
 
-    def __init__(self, max_batch_size: int = 64, rate_window: int = 64):
+    def __init__(
+        self,
+        max_batch_size: int = 64,
+        rate_window: int = 64,
+        queue_size: int = 16,
+        latency_objective_s: float = 30.0,
+    ):
         self.registry = CollectorRegistry(auto_describe=True)
         self.requests = Counter(
             "gssc_requests_total",
@@ -56,20 +83,34 @@ class Telemetry:
         )
         self.stage_latency = Histogram(
             "gssc_stage_latency_seconds",
-            "Latency per stage of an inference request, seconds.",
-            ("stage",),
+            "Latency per stage of an inference request, seconds, by the refiner it ran on (model).",
+            ("stage", "model"),
             buckets=_LATENCY_BUCKETS_S,
             registry=self.registry,
         )
         self.batch_size = Histogram(
             "gssc_batch_size",
             "Requests per pipeline batch.",
-            buckets=tuple(float(b) for b in sorted({1, 2, 4, 8, 16, 32, 64, max_batch_size})),
+            buckets=batch_size_buckets(max_batch_size),
             registry=self.registry,
         )
         self.in_flight = Gauge(
             "gssc_requests_in_flight", "Accepted inference requests not answered yet.", registry=self.registry
         )
+        self.queue_depth = Gauge("gssc_queue_depth", "Requests waiting in the batcher's queue.", registry=self.registry)
+        self.queue_capacity = Gauge(
+            "gssc_queue_capacity",
+            "Requests that may wait in the batcher's queue (queue_size); one more is answered 429.",
+            registry=self.registry,
+        )
+        self.queue_capacity.set(queue_size)
+        self.ready = Gauge("gssc_ready", "1 while the service reports ready (/readyz), else 0.", registry=self.registry)
+        self.latency_objective = Gauge(
+            "gssc_latency_objective_seconds",
+            "The p95 end-to-end latency objective of the shipped alert (latency_objective_s), seconds.",
+            registry=self.registry,
+        )
+        self.latency_objective.set(latency_objective_s)
         self.work_cancelled = Counter(
             "gssc_work_cancelled",
             "Accepted inference work nobody waited for any more, skipped (queued) or stopped within a step (running).",
@@ -106,17 +147,26 @@ class Telemetry:
         self._totals_s: collections.deque[float] = collections.deque(maxlen=rate_window)
         self._vru_ious: dict[str, tuple[float, float, float]] = {}
         self._lock = threading.Lock()
-        for stage in STAGES:  # expose every stage from the start, even before the first request
-            self.stage_latency.labels(stage)
+
+    # --- wiring
+    def expose_model(self, model: str) -> None:
+        """Expose every stage of ``model`` (a served refiner) from the start, before its first request."""
+        for stage in STAGES:
+            self.stage_latency.labels(stage, model)
+
+    def watch(self, ready: Callable[[], bool], queued: Callable[[], int]) -> None:
+        """Read readiness and the queue's depth from these callables at each scrape."""
+        self.ready.set_function(lambda: 1.0 if ready() else 0.0)
+        self.queue_depth.set_function(lambda: float(queued()))
 
     # --- recording
     def count_request(self, route: str, model: str, status: int | str, protocol: str = "http") -> None:
         self.requests.labels(route, model, str(status), protocol).inc()
 
-    def observe_stage(self, stage: str, seconds: float) -> None:
+    def observe_stage(self, stage: str, model: str, seconds: float) -> None:
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
-        self.stage_latency.labels(stage).observe(max(0.0, float(seconds)))
+        self.stage_latency.labels(stage, model).observe(max(0.0, float(seconds)))
 
     def count_cancelled(self, reason: str, stage: str) -> None:
         self.work_cancelled.labels(reason, stage).inc()

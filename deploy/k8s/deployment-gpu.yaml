@@ -52,6 +52,8 @@ spec:
             - {name: GSSC_MAX_BATCH_SIZE, value: "4"}
             - {name: GSSC_MAX_WAIT_MS, value: "10"}
             - {name: GSSC_QUEUE_SIZE, value: "32"}
+            # the p95 the GsscLatencyOverObjective alert holds a GPU pod to (deploy/prometheus/rules)
+            - {name: GSSC_LATENCY_OBJECTIVE_S, value: "1"}
           resources:
             requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: 1}
             limits: {cpu: "8", memory: 24Gi, nvidia.com/gpu: 1}

@@ -51,6 +51,8 @@ spec:
             - {name: GSSC_TORCH_THREADS, value: "4"}
             - {name: GSSC_MAX_BATCH_SIZE, value: "1"}
             - {name: GSSC_QUEUE_SIZE, value: "16"}
+            # the p95 the GsscLatencyOverObjective alert holds a CPU pod to (deploy/prometheus/rules)
+            - {name: GSSC_LATENCY_OBJECTIVE_S, value: "30"}
           resources:
             requests: {cpu: "4", memory: 8Gi}
             limits: {cpu: "4", memory: 12Gi}

@@ -361,9 +361,13 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="200") == ok + 2
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="400") == bad + 1
     for stage in ("queue", "decode", "base", "bev", "refiner_step", "encode", "total"):
-        assert metric_value(text, "gssc_stage_latency_seconds_count", stage=stage) > 0, stage
+        assert metric_value(text, "gssc_stage_latency_seconds_count", stage=stage, model=REFINER_NAME) > 0, stage
     assert metric_value(text, "gssc_batch_size_count") > 0
     assert metric_value(text, "gssc_requests_in_flight") == 0
+    assert metric_value(text, "gssc_ready") == 1 and metric_value(text, "gssc_queue_depth") == 0
+    assert metric_value(text, "gssc_queue_capacity") == ServiceSettings.model_fields["queue_size"].default
+    objective = ServiceSettings.model_fields["latency_objective_s"].default
+    assert metric_value(text, "gssc_latency_objective_seconds") == objective
     # tests pin eager (tests/conftest.py)
     assert metric_value(text, "gssc_refiner_execution_path", model=REFINER_NAME, path="eager") == 1
     rate = metric_value(text, "gssc_end_to_end_fps")

@@ -163,6 +163,7 @@ def test_dashboard_queries_only_metrics_the_service_declares():
     from service.telemetry import Telemetry
 
     telemetry = Telemetry()
+    telemetry.expose_model("m")  # the stage-latency series exist once a model is served
     declared = set()
     for family in telemetry.registry.collect():
         declared |= {s.name for s in family.samples} | {family.name}
