@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: serve test install install-test browser
+.PHONY: serve test install install-test browser prometheus
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,10 +25,25 @@ install-test: $(BIN)/python
 browser:
 	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)
 
+# Debian's Prometheus and promtool for tests/e2e/test_prometheus.py, which starts its own server on a
+# temporary directory. The package's system service is never started: where no policy-rc.d keeps
+# services from starting at install (Docker images ship one), a temporary one does, and its unit is
+# disabled. Debian's build has no Kubernetes service discovery: deploy/prometheus/prometheus.yml holds
+# none, deploy/prometheus/kubernetes.yml (for upstream builds) does.
+POLICY_RC_D ?= /usr/sbin/policy-rc.d
+prometheus:
+	@command -v prometheus >/dev/null 2>&1 && command -v promtool >/dev/null 2>&1 || { \
+		own=; log=$$(mktemp); \
+		if [ ! -e $(POLICY_RC_D) ]; then printf '#!/bin/sh\nexit 101\n' >$(POLICY_RC_D) && chmod +x $(POLICY_RC_D) && own=1; fi; \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus; } >$$log 2>&1; \
+		rc=$$?; [ -z "$$own" ] || rm -f $(POLICY_RC_D); \
+		[ $$rc -ne 0 ] || ! command -v systemctl >/dev/null 2>&1 || systemctl disable prometheus.service >/dev/null 2>&1 || true; \
+		[ $$rc -eq 0 ] || cat $$log; rm -f $$log; exit $$rc; }
+
 serve: install
 	$(BIN)/gssc serve
 
-test: install-test browser
+test: install-test browser prometheus
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest

@@ -149,17 +149,33 @@ def test_service_hpa_and_kustomization_fit_the_deployment():
     assert all((DEPLOY / "k8s" / r).is_file() for r in kust["resources"])
 
 
-def test_prometheus_scrapes_the_metrics_route(get_routes):
+def _prometheus_config(name: str) -> dict:
+    return yaml.safe_load((DEPLOY / "prometheus" / name).read_text())
+
+
+@pytest.mark.parametrize("name", ["prometheus.yml", "kubernetes.yml"])
+def test_prometheus_scrapes_the_metrics_route_and_loads_the_shipped_rules(name, get_routes):
+    config = _prometheus_config(name)
+    assert all(j["metrics_path"] in get_routes for j in config["scrape_configs"])
+    rule_files = sorted(f for pattern in config["rule_files"] for f in (DEPLOY / "prometheus").glob(pattern))
+    assert rule_files == sorted((DEPLOY / "prometheus" / "rules").glob("*.yml")) and rule_files
+
+
+def test_the_default_prometheus_config_needs_no_kubernetes_discovery():
+    """Debian's Prometheus has no Kubernetes service discovery: the default file scrapes loopback,
+    the Kubernetes discovery lives in kubernetes.yml (upstream builds)."""
     from service.settings import ServiceSettings
 
-    config = yaml.safe_load((DEPLOY / "prometheus" / "prometheus.yml").read_text())
-    jobs = {j["job_name"]: j for j in config["scrape_configs"]}
-    assert all(j["metrics_path"] in get_routes for j in jobs.values())
-    (target,) = jobs["gssc-serve-local"]["static_configs"][0]["targets"]
+    local = _prometheus_config("prometheus.yml")
+    assert "kubernetes_sd_configs" not in json.dumps(local)
+    (job,) = local["scrape_configs"]
+    (target,) = job["static_configs"][0]["targets"]
     assert target == f"{ServiceSettings().host}:{ServiceSettings().port}"
+    (pods,) = _prometheus_config("kubernetes.yml")["scrape_configs"]
+    assert pods["kubernetes_sd_configs"] == [{"role": "pod"}]
 
 
-def test_dashboard_queries_only_metrics_the_service_declares():
+def _declared_metrics() -> set[str]:
     from service.telemetry import Telemetry
 
     telemetry = Telemetry()
@@ -169,14 +185,33 @@ def test_dashboard_queries_only_metrics_the_service_declares():
         declared |= {s.name for s in family.samples} | {family.name}
         if family.type == "counter":
             declared.add(family.name + "_total")
+    return declared
+
+
+def _rule_exprs() -> tuple[list[str], set[str]]:
+    """Every rule's expression in the shipped rule files, and the names the recording rules record."""
+    exprs, recorded = [], set()
+    for path in sorted((DEPLOY / "prometheus" / "rules").glob("*.yml")):
+        for group in yaml.safe_load(path.read_text())["groups"]:
+            for rule in group["rules"]:
+                exprs.append(rule["expr"])
+                recorded |= {rule["record"]} if "record" in rule else set()
+    return exprs, recorded
+
+
+def test_dashboard_and_rules_query_only_metrics_the_service_declares():
+    from service.telemetry import STAGES
+
+    declared = _declared_metrics()
     dash = json.loads((DEPLOY / "grafana" / "gssc-dashboard.json").read_text())
-    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
-    assert exprs
+    rules, recorded = _rule_exprs()
+    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]] + rules
+    assert exprs and rules
     used = {m for e in exprs for m in re.findall(r"\b(gssc_[a-z_]+)", e)}
     assert used and used <= declared, used - declared
+    used_recorded = {m for e in rules for m in re.findall(r"\b(gssc:[a-z0-9_:]+)", e)}
+    assert used_recorded <= recorded, used_recorded - recorded
     for stage in {m for e in exprs for m in re.findall(r'stage="([a-z_]+)"', e)}:
-        from service.telemetry import STAGES
-
         assert stage in STAGES
 
 
