@@ -46,4 +46,4 @@ serve: install
 test: install-test browser prometheus
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest
+	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest
