@@ -17,8 +17,6 @@ in the server log, and the server keeps answering good requests afterwards:
 
 from __future__ import annotations
 
-import base64
-import copy
 import gzip
 import json
 import random
@@ -34,14 +32,20 @@ import zstandard
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 
+from support_corpus import (
+    DEEP,
+    JSON_HEADERS,
+    encode_body,
+    exhaustive_mutations,
+    oip_templates,
+    random_mutations,
+    scan_request,
+    v1_template,
+)
 from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
 PACKED = SMALL_GRID[0] * SMALL_GRID[1] * SMALL_GRID[2] // 8
 INFER = f"/v2/models/{REFINER_NAME}/infer"
-JSON_HEADERS = {"Content-Type": "application/json"}
-DEEP = "[" * 50_000 + "]" * 50_000
-# two points in front of the sensor: a tiny scan the server voxelises itself
-SCAN = [[10.0, 1.0, -1.0, 0.5], [12.0, -2.0, 0.0, 0.2]]
 
 
 @pytest.fixture(scope="module")
@@ -80,17 +84,6 @@ def assert_serving(client: httpx.Client, packed: bytes) -> None:
 def assert_clean_log(service) -> None:
     log = service.log()
     assert "Traceback" not in log and "unhandled error" not in log, log[-4000:]
-
-
-def scan_request(**changes) -> dict:
-    body = {
-        "id": "hardening",
-        "parameters": {"steps": 0, "encoding": "train"},
-        "inputs": [{"name": "scan", "shape": [2, 4], "datatype": "FP32", "data": sum(SCAN, [])}],
-        "outputs": [{"name": "bev", "parameters": {"binary_data": False}}],
-    }
-    body.update(changes)
-    return body
 
 
 def post_json_text(client, path: str, text: str, **kwargs) -> httpx.Response:
@@ -296,153 +289,25 @@ def test_compressed_bodies_with_trailing_garbage_are_400(client, packed):
 # type-confusion fuzz
 
 
-class _Huge:
-    """A JSON integer of 5,000 digits: more than Python converts (json.dumps cannot write it)."""
-
-
-HUGE_TEXT = "9" * 5000
-# one representative of each JSON type for the exhaustive pass; variants for the random pass
-REPLACEMENTS = {
-    "null": [None],
-    "bool": [True, False],
-    "int": [0, 1, -1, 7, 2**31],
-    "huge int": [10**30, -(10**40), _Huge()],
-    "float": [1.5, -0.0, 1e308, float("nan"), float("inf")],
-    "string": ["x", "", "FP32", "labels"],
-    "lone surrogate": ["\ud800", "a\udfffb"],
-    "list": [[], [1, "a", None], [[0, 0]]],
-    "object": [{}, {"k": 1}, {"name": "scan"}],
-    "deep nesting": [
-        json.loads("[" * 100 + "]" * 100),
-        json.loads("[" * 40 + "]" * 40),
-        json.loads('{"a":' * 80 + "1" + "}" * 80),
-    ],
-}
 ALLOWED = {200, 400, 404, 413, 422}
-
-
-def _dumps(value) -> bytes:
-    text = json.dumps(value, default=lambda o: "__HUGE__" if isinstance(o, _Huge) else o)
-    return text.replace('"__HUGE__"', HUGE_TEXT).encode("utf-8", "surrogatepass")
-
-
-def _paths(value, prefix=()):
-    """Every path into a JSON value (the root included)."""
-    yield prefix
-    if isinstance(value, dict):
-        for key, item in value.items():
-            yield from _paths(item, prefix + (key,))
-    elif isinstance(value, list):
-        for index, item in enumerate(value):
-            yield from _paths(item, prefix + (index,))
-
-
-def _replace(value, path, new):
-    if not path:
-        return copy.deepcopy(new)
-    out = copy.deepcopy(value)
-    target = out
-    for step in path[:-1]:
-        target = target[step]
-    target[path[-1]] = copy.deepcopy(new)
-    return out
-
-
-def _drop(value, path):
-    out = copy.deepcopy(value)
-    target = out
-    for step in path[:-1]:
-        target = target[step]
-    del target[path[-1]]
-    return out
 
 
 def _templates(packed: bytes) -> list[tuple[str, str, dict, bytes]]:
     """(name, route, JSON body, binary tail): valid, tiny requests (each answers 200 as it is)."""
-    scan_b64 = base64.b64encode(np.asarray(SCAN, dtype="<f4").tobytes()).decode()
-    return [
-        (
-            "oip-json",
-            INFER,
-            scan_request(parameters={"steps": 0, "tta": "none", "encoding": "train", "binary_data_output": False}),
-            b"",
-        ),
-        (
-            "oip-binary",
-            INFER,
-            {
-                "id": "b",
-                "parameters": {"steps": 0},
-                "inputs": [
-                    {
-                        "name": "occupancy",
-                        "shape": [1, PACKED],
-                        "datatype": "UINT8",
-                        "parameters": {"binary_data_size": PACKED},
-                    }
-                ],
-                "outputs": [{"name": "bev", "parameters": {"binary_data": True}}],
-            },
-            packed,
-        ),
-        (
-            "v1-json",
-            "/v1/complete",
-            {
-                "scan": scan_b64,
-                "steps": 0,
-                "tta": "none",
-                "outputs": ["bev"],
-                "encoding": "train",
-                "model": REFINER_NAME,
-            },
-            b"",
-        ),
-    ]
+    return [*oip_templates(packed), v1_template()]
 
 
 def _send(client, route: str, body, tail: bytes) -> httpx.Response:
-    head = _dumps(body)
-    headers = dict(JSON_HEADERS)
-    if tail:
-        headers["Inference-Header-Content-Length"] = str(len(head))
-        headers["Content-Type"] = "application/octet-stream"
-    return client.post(route, content=head + tail, headers=headers)
+    headers, content = encode_body(body, tail)
+    return client.post(route, content=content, headers=headers)
 
 
 def test_type_confusion_fuzz_never_answers_500(client, service, packed):
     rng = random.Random(20240611)
     templates = _templates(packed)
-    cases = []
-    for name, route, body, tail in templates:
-        for path in _paths(body):  # every field x every JSON type (the first variant of each)
-            for kind, variants in REPLACEMENTS.items():
-                cases.append((f"{name} {path} <- {kind}", route, _replace(body, path, variants[0]), tail))
+    cases = exhaustive_mutations(templates)  # every field x every JSON type (the first variant of each)
     exhaustive = len(cases)
-    while len(cases) < exhaustive + 700:  # random multi-field mutations: replace, drop, add a key
-        name, route, body, tail = rng.choice(templates)
-        mutated, what = body, []
-        for _ in range(rng.randint(1, 3)):
-            path = rng.choice([p for p in _paths(mutated) if p] or [()])
-            action = rng.random()
-            if action < 0.15 and path:
-                mutated, label = _drop(mutated, path), "drop"
-            elif action < 0.25 and isinstance(mutated, dict):
-                mutated, label = (
-                    _replace(
-                        mutated,
-                        (rng.choice(["extra", "\ud800", "outputs", "id"]),),
-                        rng.choice(rng.choice(list(REPLACEMENTS.values()))),
-                    ),
-                    "add",
-                )
-            else:
-                kind = rng.choice(list(REPLACEMENTS))
-                mutated, label = _replace(mutated, path, rng.choice(REPLACEMENTS[kind])), kind
-            what.append(f"{path} {label}")
-            if not isinstance(mutated, (dict, list)):
-                break
-        cases.append((f"{name} random {what}", route, mutated, tail if rng.random() < 0.9 else b""))
+    cases += random_mutations(templates, rng, 700)  # random multi-field mutations: replace, drop, add a key
     assert len(cases) >= 1000
 
     statuses: dict[int, int] = {}

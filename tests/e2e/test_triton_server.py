@@ -8,7 +8,6 @@ for a malformed request. Nothing here is skipped when Triton is missing: that is
 
 from __future__ import annotations
 
-import subprocess
 import time
 from pathlib import Path
 
@@ -19,42 +18,15 @@ import tritonclient.grpc as grpcclient
 import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
-from conftest import LiveService, free_port
-from support_service import BASE_NAME, REFINER_NAME, SMALL_GRID, build_tiny_repository, sparse_occupancy
+from support_servers import export_pipeline, start_triton
+from support_service import REFINER_NAME, SMALL_GRID, build_tiny_repository, sparse_occupancy
 
 pytestmark = pytest.mark.slow
 
-READY_TIMEOUT_S = 300.0
 THREADS = 2  # torch threads on both servers, so both run the same kernels (and use both CI cores)
 OUTPUT_NAMES = ("labels", "bev", "base_labels", "confidence")
 FULL_GRID_NAME = f"{REFINER_NAME}-full-grid"
 REAL_SWEEPS = ("000000", "000005", "000010")  # sequence 08 of the mini sample
-
-
-def start_triton(model_repository: Path, workdir: Path) -> LiveService:
-    """``tritonserver`` on ``model_repository``, on free loopback ports (``settings["grpc_port"]``);
-    stopped by its process (:meth:`LiveService.stop`: SIGTERM, then SIGKILL)."""
-    from service import triton_launch
-
-    http_port, grpc_port, metrics_port = free_port(), free_port(), free_port()
-    env = triton_launch.environment()
-    env["OMP_NUM_THREADS"] = str(THREADS)
-    log_path = workdir / "tritonserver.log"
-    backends = triton_launch.backend_directory(workdir)
-    command = triton_launch.command(
-        model_repository, backends, http_port=http_port, grpc_port=grpc_port, metrics_port=metrics_port
-    )
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
-    server = LiveService(
-        f"http://127.0.0.1:{http_port}", http_port, model_repository, {"grpc_port": grpc_port}, log_path, process
-    )
-    try:
-        server.wait_ready(READY_TIMEOUT_S)
-    except BaseException:
-        server.stop()
-        raise
-    return server
 
 
 @pytest.fixture(scope="module")
@@ -66,14 +38,10 @@ def models(tmp_path_factory) -> Path:
 def triton(models, tiny_repository_full_grid, tmp_path_factory):
     """One Triton serving two exports: the small-grid pair as REFINER_NAME, and the session's full-grid
     pair as FULL_GRID_NAME (for the real sweeps)."""
-    from clients.cli import main
-
     out = tmp_path_factory.mktemp("triton-repo")
     for name, repository in ((REFINER_NAME, models), (FULL_GRID_NAME, tiny_repository_full_grid)):
-        args = ["export", "triton", "--pipeline", "--out", str(out), "--name", name]
-        args += ["--model", str(repository / REFINER_NAME), "--base", str(repository / BASE_NAME)]
-        assert main(args) == 0
-    server = start_triton(out, tmp_path_factory.mktemp("triton"))
+        export_pipeline(out, repository, name)
+    server = start_triton(out, tmp_path_factory.mktemp("triton"), threads=THREADS)
     yield server
     server.stop()
 
