@@ -29,8 +29,8 @@ def short(value: Any, limit: int = 200) -> str:
 
 
 def check_parameters(parameters: Any) -> dict:
-    """The request's parameters checked before any work: known names, types as the protocol and
-    this service define them; 400 naming the field otherwise."""
+    """The request's parameters checked before any work: known names, each with a value, types as
+    the protocol and this service define them; 400 naming the field otherwise."""
     if parameters is None:
         parameters = {}
     if not isinstance(parameters, dict):
@@ -38,6 +38,14 @@ def check_parameters(parameters: Any) -> dict:
     unknown = sorted(set(parameters) - set(PARAMETER_TYPES))
     if unknown:
         raise BadInput(f"unknown request parameters {short(unknown)}; known: {sorted(PARAMETER_TYPES)}")
+    # the protocol's parameter is a string, a number or a boolean: a null (JSON) or an InferParameter
+    # with none of its values set (gRPC) is no value at all, refused as Triton refuses it
+    empty = sorted(key for key, value in parameters.items() if value is None)
+    if empty:
+        raise BadInput(
+            f"request parameters {empty} have no value; a parameter is a string, a number or true/false "
+            "(leave a parameter out for its default)"
+        )
     for key, (types, what) in PARAMETER_TYPES.items():
         value = parameters.get(key)
         if value is not None and (not isinstance(value, types) or (bool not in types and isinstance(value, bool))):

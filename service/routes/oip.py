@@ -203,6 +203,8 @@ def _tensor(spec: Any, binary: memoryview, offset: int) -> tuple[str, str, np.nd
     if not isinstance(parameters, dict):
         raise BadInput(f"input {name!r}: parameters must be an object")
     if "binary_data_size" in parameters:
+        if "data" in spec:  # as gRPC refuses raw and typed contents at once (Triton refuses both ways)
+            raise BadInput(f"input {name!r}: both JSON data and binary_data_size; send one of them")
         size = parameters["binary_data_size"]
         if not isinstance(size, int) or isinstance(size, bool) or size < 0:
             raise BadInput(f"input {name!r}: binary_data_size must be a non-negative integer")
