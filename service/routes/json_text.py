@@ -16,8 +16,11 @@ refuses (a backslash outside a string), which lands in some piece, so such a bod
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import re
+import threading
 from typing import Any, Iterator
 
 import numpy as np
@@ -118,9 +121,42 @@ class _Index:
         self.depths = np.concatenate(depths) if depths else np.zeros(0, np.int32)
 
 
+_GC_LOCK = threading.Lock()
+_gc_pauses = 0
+_gc_resume = False
+
+
+@contextlib.contextmanager
+def _collections_paused():
+    """Automatic garbage collection paused while bodies are parsed (process-wide, so paused from the
+    first parse that starts to the last that ends). A body of many small containers, 260,000 empty
+    lists in 1 MiB, otherwise sets off full collections, each walking every container parsed so far
+    while it holds the GIL: 40-70 ms on a 2-core CPU where the parse's longest hold is otherwise about
+    20 ms. Reference counting still frees what the parse makes; a cycle waits for the next collection."""
+    global _gc_pauses, _gc_resume
+    with _GC_LOCK:
+        if _gc_pauses == 0:
+            _gc_resume = gc.isenabled()
+            gc.disable()
+        _gc_pauses += 1
+    try:
+        yield
+    finally:
+        with _GC_LOCK:
+            _gc_pauses -= 1
+            if _gc_pauses == 0 and _gc_resume:
+                gc.enable()
+
+
 def parse_json(body: bytes, max_depth: int) -> Any:
     """``json.loads(body)`` for a body nested at most ``max_depth`` deep (:class:`JSONTooDeep`
-    otherwise), in pieces of about :data:`JSON_PIECE_BYTES` (the module docstring)."""
+    otherwise), in pieces of about :data:`JSON_PIECE_BYTES` (the module docstring), with automatic
+    garbage collection paused meanwhile (:func:`_collections_paused`)."""
+    with _collections_paused():
+        return _parse_json(body, max_depth)
+
+
+def _parse_json(body: bytes, max_depth: int) -> Any:
     encoding = json.detect_encoding(body)
     if encoding == "utf-8-sig":
         body = body[3:]

@@ -152,3 +152,31 @@ def test_too_deep_names_the_full_depth_even_in_utf16():
     assert raised.value.depth == 101
     # an escaped quote in UTF-16 ("\\" then '"', each two bytes) still does not end the string
     assert parse_json(json.dumps({"a": '"[[[' * 40}).encode("utf-16-le"), 2) == {"a": '"[[[' * 40}
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_parse_json_pauses_garbage_collection_and_restores_it(monkeypatch, enabled):
+    """Collections are off while the pieces are parsed (a body of many small containers otherwise sets
+    off full collections holding the GIL) and back as they were afterwards, after an error too."""
+    import gc
+
+    seen = []
+    real_loads = json.loads
+
+    def loads(*args, **kwargs):
+        seen.append(gc.isenabled())
+        return real_loads(*args, **kwargs)
+
+    monkeypatch.setattr(json_text.json, "loads", loads)
+    body = b'{"a":[' + b"[]," * 100_000 + b"0]}"
+    was = gc.isenabled()
+    try:
+        gc.enable() if enabled else gc.disable()
+        value = json_text.parse_json(body, 64)
+        assert len(value["a"]) == 100_001 and seen and not any(seen)
+        assert gc.isenabled() is enabled
+        with pytest.raises(json_text.JSONTooDeep):
+            json_text.parse_json(b"[" * 100 + b"]" * 100, 64)
+        assert gc.isenabled() is enabled
+    finally:
+        gc.enable() if was else gc.disable()
