@@ -447,9 +447,14 @@ def http_infer_cases(packed: bytes, model: str = REFINER_NAME, scan_shape=(1, 2,
     return cases
 
 
+def frame_shapes(grid) -> dict[str, list[int]]:
+    """One frame's shape for each input: the packed occupancy, a two-point scan, the base labels."""
+    return {"occupancy": [1, grid[0] * grid[1] * grid[2] // 8], "scan": [1, 2, 4], "base_labels": [1, *grid]}
+
+
 def http_datatype_cases(grid=SMALL_GRID, model: str = REFINER_NAME) -> list[HttpCase]:
     """Every datatype for every input, as binary data of the right size for the input's frame shape."""
-    frames = {"occupancy": [1, grid[0] * grid[1] * grid[2] // 8], "scan": [1, 2, 4], "base_labels": [1, *grid]}
+    frames = frame_shapes(grid)
     cases = []
     for name, shape in frames.items():
         for datatype in DATATYPES:
@@ -709,7 +714,7 @@ def grpc_infer_cases(packed: bytes, model: str = REFINER_NAME) -> list[GrpcCase]
 
 def grpc_datatype_cases(grid=SMALL_GRID, model: str = REFINER_NAME) -> list[GrpcCase]:
     """Every datatype for every input, as raw contents of the right size for the input's frame shape."""
-    frames = {"occupancy": [1, grid[0] * grid[1] * grid[2] // 8], "scan": [1, 2, 4], "base_labels": [1, *grid]}
+    frames = frame_shapes(grid)
     cases = []
     for name, shape in frames.items():
         for datatype in DATATYPES:
