@@ -49,7 +49,7 @@ logger = logging.getLogger(__name__)
 
 VIEWER_MODULE = "service.viewer"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"  # as `gssc`'s own (clients.cli)
-MEASURE_RUNS = 2  # the step and base times the budget starts from: the last of these warm runs
+MEASURE_RUNS = 2  # the step and base times the budget starts from: the fastest of these warm runs
 
 
 class RequestCounter:
@@ -159,6 +159,7 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
         base = repository.default_base or CLIENT_BASE
         steps = 2 if repository.compiles(refiner) else 1
         pipe = repository.pipeline(refiner, base)
+        runs = []
         for _ in range(MEASURE_RUNS):
             if base == CLIENT_BASE:
                 labels = np.where(occupancy, 9, 0).astype(np.uint8)
@@ -166,7 +167,11 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
             else:
                 output = pipe(occupancy=occupancy, steps=steps)
             logger.debug("measured %s: %s", refiner, output.timings)
-        budget.observe(refiner, None if base == CLIENT_BASE else base, output.timings)
+            runs.append(output.timings)
+        # the fastest run: a neighbour's burst of CPU during start-up (a test server exiting, a build)
+        # otherwise prices every request, and the Retry-After of a cold server, by its slowdown
+        fastest = min(runs, key=lambda t: float(t.get("base") or 0.0) + sum(t.get("refiner_steps") or []))
+        budget.observe(refiner, None if base == CLIENT_BASE else base, fastest)
         logger.info(
             "priced %s: %.1f ms a refiner step, %s base %.1f ms",
             refiner,
