@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numba
 import numpy as np
 
 from models.semkitti import SENSOR_VOXEL, VOXEL_SIZE_M
@@ -155,16 +156,33 @@ def _unit(el: np.ndarray, az: np.ndarray) -> np.ndarray:
 
 
 def _ego_blocked_steps(step_vox: np.ndarray, origin: np.ndarray, config: HaloConfig) -> np.ndarray | None:
-    """First march step of each beam inside ``config.ego_box_m`` (a large value if never) or None."""
+    """First march step of each beam inside ``config.ego_box_m`` (a large value if never) or None.
+    Step s of a beam lies at ``step_vox * s * VOXEL_SIZE_M`` metres from the sensor, inside when every
+    axis is in ``[low, high)`` of the box."""
     if config.ego_box_m is None:
         return None
-    box = np.asarray(config.ego_box_m, dtype=np.float64)
+    box = np.ascontiguousarray(config.ego_box_m, dtype=np.float64)
     reach_m = float(np.linalg.norm(np.abs(box).max(axis=1)))
-    steps = np.arange(1, int(np.ceil(reach_m / config.step_m)) + 1, dtype=np.float64)
-    xyz_m = step_vox[:, None, :] * steps[None, :, None] * VOXEL_SIZE_M  # metres from the sensor
-    inside = np.all((xyz_m >= box[:, 0]) & (xyz_m < box[:, 1]), axis=-1)
-    never = np.iinfo(np.int64).max
-    return np.where(inside.any(axis=1), steps[np.argmax(inside, axis=1)].astype(np.int64), never)
+    n_steps = int(np.ceil(reach_m / config.step_m))
+    out = np.full(step_vox.shape[0], np.iinfo(np.int64).max, np.int64)
+    _first_inside(np.ascontiguousarray(step_vox, dtype=np.float64), n_steps, float(VOXEL_SIZE_M), box, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_inside(step_vox, n_steps, voxel_m, box, out):  # pragma: no cover - compiled
+    for b in range(step_vox.shape[0]):
+        for j in range(1, n_steps + 1):
+            s = float(j)
+            inside = True
+            for a in range(3):
+                m = step_vox[b, a] * s * voxel_m  # the product's order of the numpy reference in the tests
+                if not (m >= box[a, 0] and m < box[a, 1]):
+                    inside = False
+                    break
+            if inside:
+                out[b] = j
+                break
 
 
 def render_sweep(

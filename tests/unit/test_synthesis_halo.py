@@ -157,3 +157,28 @@ def test_bad_input_is_rejected():
         render_sweep(np.zeros(SMALL, dtype=np.uint8), np.random.default_rng(0), SPEC_CONFIG)
     with pytest.raises(ValueError, match="outside the grid"):
         render_sweep(np.zeros(SMALL, dtype=bool), np.random.default_rng(0), HaloConfig(origin_voxel=(0, 300, 10)))
+
+
+@pytest.mark.parametrize("revolution_azimuths", [None, 4096])
+def test_the_ego_blocked_steps_are_the_brute_force_ones(revolution_azimuths):
+    """Every beam's first march step inside the ego box equals a brute-force numpy scan of all steps
+    (metres = direction per step x step x voxel edge, inside when every axis is in [low, high)), for the
+    frame's HALO beams and a full turn at an arbitrary yaw."""
+    from models.semkitti import VOXEL_SIZE_M
+    from models.synthesis.halo import _ego_blocked_steps, _unit
+
+    config = HaloConfig(ego_box_m=KITTI_EGO_BOX_M)
+    el, az = beam_directions(config)
+    if revolution_azimuths is not None:
+        az = np.deg2rad(-180.0 + 360.0 * np.arange(revolution_azimuths) / revolution_azimuths)
+        el = np.repeat(np.deg2rad(np.asarray(config.elevations_deg)), revolution_azimuths)
+        az = np.tile(az, len(config.elevations_deg)) + 0.3
+    step_vox = _unit(el, az) * (config.step_m / VOXEL_SIZE_M)
+    box = np.asarray(KITTI_EGO_BOX_M, dtype=np.float64)
+    steps = np.arange(1, int(np.ceil(np.linalg.norm(np.abs(box).max(axis=1)) / config.step_m)) + 1, dtype=np.float64)
+    xyz_m = step_vox[:, None, :] * steps[None, :, None] * VOXEL_SIZE_M
+    inside = np.all((xyz_m >= box[:, 0]) & (xyz_m < box[:, 1]), axis=-1)
+    expected = np.where(inside.any(axis=1), steps[np.argmax(inside, axis=1)].astype(np.int64), np.iinfo(np.int64).max)
+    got = _ego_blocked_steps(step_vox, np.zeros(3), config)
+    assert inside.any(axis=1).sum() > 100  # the low forward beams meet the body
+    np.testing.assert_array_equal(got, expected)
