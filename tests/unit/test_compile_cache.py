@@ -54,26 +54,6 @@ def test_an_unusable_default_falls_back_with_a_warning(clean_env, tmp_path, capl
     assert "GSSC_COMPILE_CACHE_DIR" in caplog.text and str(blocker) in caplog.text
 
 
-@pytest.mark.slow
-def test_a_compiling_repository_writes_its_kernels_into_the_setting(clean_env, tmp_path):
-    from service.repository import ModelRepository
-    from support_service import SMALL_GRID, build_tiny_repository
-
-    root = build_tiny_repository(tmp_path / "repo")
-    cache = tmp_path / "compile-cache"
-    repository = ModelRepository(root, grid_shape=SMALL_GRID, execution_path="fast_compile", compile_cache_dir=cache)
-    repository.load()
-    repository.warm_up(1)
-    assert os.environ[INDUCTOR_ENV] == str(cache)
-    written = [p for p in cache.rglob("*") if p.is_file()]
-    assert written, "inductor wrote nothing into the compile cache"
-    assert any(p.suffix in (".so", ".py", ".cpp") for p in written), sorted(p.name for p in written)[:10]
-    out = repository.pipeline(repository.default_refiner, repository.default_base)(
-        occupancy=np.zeros(SMALL_GRID, dtype=bool), steps=1
-    )
-    assert out.labels.shape == SMALL_GRID
-
-
 def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_path, monkeypatch):
     """Static-shape compilation: each batch size is its own graph, so warm-up runs batches of 2 ..
     max_batch_size on a compiling path (and none on a path that does not compile)."""
@@ -103,8 +83,10 @@ def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_pat
 
 
 @pytest.mark.slow
-def test_after_warm_up_a_real_looking_scene_compiles_nothing_new(clean_env, tmp_path):
-    """The reformulation takes each level's LiDAR conditioning sparse or dense by its share of active
+def test_a_compiling_repository_writes_its_kernels_into_the_setting_and_a_real_scene_compiles_nothing_new(
+    clean_env, tmp_path
+):
+    """Warm-up on a compiling path writes inductor's kernels into the compile-cache setting. The reformulation takes each level's LiDAR conditioning sparse or dense by its share of active
     sites, a compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
     finest level, dense once dilated at the coarser ones, unlike the warm-up's slab) compiles nothing
     while it is answered, with one correction step (the default request) or two."""
@@ -115,11 +97,14 @@ def test_after_warm_up_a_real_looking_scene_compiles_nothing_new(clean_env, tmp_
 
     grid = (64, 64, 32)  # two levels of at least 16^3 voxels: the sparse form applies to both
     root = build_tiny_repository(tmp_path / "repo", grid=grid)
-    repository = ModelRepository(
-        root, grid_shape=grid, execution_path="fast_compile", compile_cache_dir=tmp_path / "compile-cache"
-    )
+    cache = tmp_path / "compile-cache"
+    repository = ModelRepository(root, grid_shape=grid, execution_path="fast_compile", compile_cache_dir=cache)
     repository.load()
     repository.warm_up(1)
+    assert os.environ[INDUCTOR_ENV] == str(cache)
+    written = [p for p in cache.rglob("*") if p.is_file()]
+    assert written, "inductor wrote nothing into the compile cache"
+    assert any(p.suffix in (".so", ".py", ".cpp") for p in written), sorted(p.name for p in written)[:10]
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     rng = np.random.default_rng(0)
     occupancy = rng.random(grid) < 0.03
