@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: serve test install install-test browser prometheus
+.PHONY: serve test test-release install install-test browser prometheus
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -46,4 +46,9 @@ serve: install
 test: install-test browser prometheus
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest
+	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release"
+
+# The release tier (docs/contributing.md): the official checkpoints at their full size on the full
+# grid (SCPNet, JS3C-Net, the headline refiner in both forms), about 15 minutes on the 2-core CPU.
+test-release: install-test
+	$(BIN)/python -m pytest -m release

@@ -170,6 +170,28 @@ def in_process(refiner_dir: Path, base_path: Path | None, occupancy, base_labels
     return pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
 
 
+def small_official_run(run: Path) -> Path:
+    """An official run directory (``model_ema.safetensors`` + the trainer's ``config.json``) of the
+    smaller official configuration base_channels 8, read from that file: the full grid in seconds."""
+    from safetensors.torch import save_file
+
+    from models.refiner import RefinerConfig, S2D2Denoiser
+    from support_official import OFFICIAL_TRAINER_CONFIG
+
+    run.mkdir(parents=True)
+    g = torch.Generator().manual_seed(3)
+    module = S2D2Denoiser(RefinerConfig(base_channels=8))
+    save_file(
+        {
+            k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v.clone())
+            for k, v in module.state_dict().items()
+        },
+        str(run / "model_ema.safetensors"),
+    )
+    (run / "config.json").write_text(json.dumps({**OFFICIAL_TRAINER_CONFIG, "base_channels": 8}, indent=2))
+    return run
+
+
 @pytest.fixture(scope="module")
 def expected(release, sweep):
     """The official LMSCNet and refiner composed in-process on the real sweep 08/000000, N = 1: the labels
@@ -178,6 +200,7 @@ def expected(release, sweep):
     return in_process(release["run"], release["lmscnet"], sweep)
 
 
+@pytest.mark.release
 def test_refine_with_the_official_release(release, mini_root, expected, sweep, tmp_path):
     """`gssc refine --model RUN_DIR` on the sweep, the official LMSCNet's labels as its base predictions:
     the refined labels are the in-process pipeline's."""
@@ -214,6 +237,7 @@ def test_refine_with_the_official_release(release, mini_root, expected, sweep, t
     np.testing.assert_array_equal(raw_to_train(refined).reshape(GRID_SHAPE), expected.labels)
 
 
+@pytest.mark.release
 def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sweep, expected, tmp_path_factory):
     repository = tmp_path_factory.mktemp("official-repository")
     shutil.copytree(release["run"], repository / "s2d2-official")
@@ -251,6 +275,55 @@ def test_a_real_server_serves_the_release_as_it_ships(release, start_service, sw
         np.testing.assert_array_equal(labels, expected.labels, err_msg=refiner_name)
 
 
+def test_a_real_server_serves_a_small_official_run_directory_over_http_and_grpc(
+    release, start_service, sweep, tmp_path_factory
+):
+    """The release tier's served check at a size CI affords: an official run directory of the smaller
+    official configuration (base_channels 8, from its config.json) and the official LMSCNet, each in
+    its folder as they ship, answer the real sweep 08/000000 over HTTP and gRPC with the labels of the
+    pipeline composed in-process from the same files."""
+    import tritonclient.grpc as grpcclient
+
+    repository = tmp_path_factory.mktemp("small-official-repository")
+    run = small_official_run(repository / "s2d2-small-official")
+    (repository / "lmscnet-official").mkdir()
+    shutil.copyfile(release["lmscnet"], repository / "lmscnet-official" / release["lmscnet"].name)
+    (repository / "deployment.json").write_text(json.dumps({"base": "lmscnet-official", "refiner": run.name}))
+    service = start_service(repository, execution_path="eager", warmup_runs=0, torch_threads=2, grpc=True)
+    listed = {m["name"]: m for m in httpx.get(f"{service.url}/v1/models", timeout=60).json()["models"]}
+    assert listed[run.name]["provenance"]["layout"] == "official" and listed[run.name]["default"]
+    assert listed[run.name]["provenance"]["source_files"] == {
+        "model_ema.safetensors": sha256(run / "model_ema.safetensors"),
+        "config.json": sha256(run / "config.json"),
+    }
+    torch.set_num_threads(2)
+    expected = in_process(run, release["lmscnet"], sweep)
+    packed = np.packbits(sweep.reshape(-1))
+    response = httpx.post(
+        f"{service.url}/v1/complete",
+        content=packed.tobytes(),
+        params={"outputs": "labels", "steps": 1},
+        timeout=TIMEOUT_S,
+        headers=OCTET_STREAM,
+    )
+    assert response.status_code == 200, response.text
+    np.testing.assert_array_equal(np.frombuffer(response.content, dtype=np.uint8).reshape(GRID_SHAPE), expected.labels)
+    client = grpcclient.InferenceServerClient(url=f"127.0.0.1:{service.settings['grpc_port']}")
+    try:
+        tensor = grpcclient.InferInput("occupancy", [1, packed.size], "UINT8")
+        tensor.set_data_from_numpy(packed[None])
+        result = client.infer(
+            run.name,
+            [tensor],
+            outputs=[grpcclient.InferRequestedOutput("labels")],
+            parameters={"steps": 1},
+            client_timeout=TIMEOUT_S,
+        )
+    finally:
+        client.close()
+    np.testing.assert_array_equal(result.as_numpy("labels")[0], expected.labels)
+
+
 @pytest.fixture(scope="module")
 def scan_bases_repository(release, tmp_path_factory) -> Path:
     """SCPNet's and JS3C-Net's official checkpoints, each alone in its folder, beside the official run."""
@@ -268,6 +341,7 @@ def scan(mini_root) -> np.ndarray:
     return np.fromfile(mini_root / "sequences" / "08" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
 
 
+@pytest.mark.release
 def test_a_real_server_serves_the_official_scan_bases(release, scan_bases_repository, start_service, scan):
     """SCPNet and JS3C-Net as they ship, each answering the real scan 08/000000 (input=scan, steps=0: the
     base alone) with the labels of the official checkpoint loaded in-process. SCPNet's dense completion
@@ -306,25 +380,10 @@ def test_heldout_with_an_official_run_directory_and_base_checkpoint(release, tmp
     cached scene, scored with the official semantics. The run directory has the trainer's config.json
     with base_channels 8 (a smaller official configuration, read from that file), so the full-grid
     scene costs seconds, not minutes."""
-    from safetensors.torch import save_file
-
     from models.metrics import SSCConfusion, SSCScores
-    from models.refiner import RefinerConfig, S2D2Denoiser
     from models.semkitti import train_to_raw
-    from support_official import OFFICIAL_TRAINER_CONFIG
 
-    run = tmp_path / "gssc_small" / "step1000"
-    run.mkdir(parents=True)
-    g = torch.Generator().manual_seed(3)
-    module = S2D2Denoiser(RefinerConfig(base_channels=8))
-    save_file(
-        {
-            k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v.clone())
-            for k, v in module.state_dict().items()
-        },
-        str(run / "model_ema.safetensors"),
-    )
-    (run / "config.json").write_text(json.dumps({**OFFICIAL_TRAINER_CONFIG, "base_channels": 8}, indent=2))
+    run = small_official_run(tmp_path / "gssc_small" / "step1000")
     out, cache = tmp_path / "heldout.json", tmp_path / "cache"
     gssc(
         "heldout",
