@@ -47,7 +47,7 @@ def sweeps(mini_root) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def grpc_service(start_service, tiny_repository_full_grid):
-    return start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=1, grpc=True)
+    return start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=2, grpc=True)
 
 
 @pytest.fixture(scope="module")
