@@ -10,12 +10,12 @@ real sweeps of sequence 08 (the mini sample), base + one refiner step, the label
    be equal (``labels_equal``).
 2. One at a time, interleaved: pair i sends to gssc serve first when i is even, to Triton first when
    odd. Per pair the latency ratio gssc / Triton; the median with its spread.
-3. Each server alone at each concurrency (closed loop: C clients sending back to back, ``--rounds``
-   requests each): throughput and latency percentiles; the servers take turns (gssc first at the
-   first level, Triton first at the next).
+3. Each server alone at each concurrency, in ``--rounds`` alternating rounds (gssc first in even
+   rounds): C clients send one request each at once. Throughput and latency percentiles per server,
+   and the median of the per-round throughput ratios.
 4. Overhead beyond the pipeline, from the one-at-a-time requests: the client latency minus the server's
-   own compute time. gssc serve: the pipeline's stage times in the response parameters (base, bev,
-   refiner, tta: every ``timing_*_s`` but decode, queue and encode, the server's own work, and total).
+   own compute time. gssc serve: its ``timing_total_s`` less its decode, queue and encode (the
+   pipeline call as a whole, as Triton's execute is).
    Triton: the growth of the model's ``compute_infer`` statistic across the request (the Python
    backend's ``execute``, which holds the whole pipeline).
 
@@ -117,10 +117,15 @@ def compute_ns(client, model: str) -> int:
 
 
 def pipeline_seconds(params: dict) -> float:
-    """gssc serve's pipeline time of one request: its stage times but the server's own."""
+    """gssc serve's pipeline time of one request, the counterpart of Triton's ``compute_infer`` (the
+    Python backend's whole ``execute``): the server's total less its own decode, queue and encode.
+    Without a total: the sum of the pipeline's stages (base, bev, refiner, tta), which leaves out the
+    pipeline's work between them."""
     stages = {k[len("timing_") : -len("_s")]: float(v) for k, v in params.items() if k.startswith("timing_")}
     if not stages:
         raise SystemExit("gssc serve's response has no timing_*_s parameters")
+    if "total" in stages:
+        return stages["total"] - sum(stages.get(k, 0.0) for k in SERVER_STAGES if k != "total")
     return sum(v for k, v in stages.items() if k not in SERVER_STAGES)
 
 
@@ -167,7 +172,107 @@ def closed_loop(make_client, module, model: str, sweeps: list[np.ndarray], concu
         "wall_s": wall,
         "throughput_rps": len(latencies) / wall,
         "latency_s": percentiles(latencies) if latencies else None,
+        "latencies": latencies,
     }
+
+
+def summarize_pairs(pairs: list[dict], resamples: int = 10_000, seed: int = 0) -> dict:
+    """The one-at-a-time summary: the median paired latency ratio with its IQR, range and a percentile
+    bootstrap 95 % interval (pairs resampled with replacement), the ratio of the two median latencies,
+    the median paired ratio of the compute times alone (gssc serve's pipeline stages / Triton's
+    ``compute_infer``: a gap there is the machine or the process, not the server around the pipeline),
+    and each server's median latency, compute and overhead."""
+    for r in pairs:  # gssc serve's compute from its recorded stage times (pipeline_seconds' definition)
+        if r["gssc"].get("timings_s"):
+            params = r["gssc"]["timings_s"]
+            r["gssc"]["compute_s"] = pipeline_seconds(params)
+            r["gssc"]["overhead_s"] = r["gssc"]["latency_s"] - r["gssc"]["compute_s"]
+    ratios = np.asarray([r["ratio"] for r in pairs])
+    rng = np.random.default_rng(seed)
+    medians = np.median(ratios[rng.integers(0, len(ratios), (resamples, len(ratios)))], axis=1)
+
+    def side(name):
+        lat = [r[name]["latency_s"] for r in pairs]
+        over = [r[name]["overhead_s"] for r in pairs]
+        return {
+            "latency_median_s": statistics.median(lat),
+            "compute_median_s": statistics.median(r[name]["compute_s"] for r in pairs),
+            "overhead_median_s": statistics.median(over),
+            "overhead_range_s": [min(over), max(over)],
+        }
+
+    out = {
+        "pairs": pairs,
+        "ratio_median": float(np.median(ratios)),
+        "ratio_min": float(ratios.min()),
+        "ratio_max": float(ratios.max()),
+        "ratio_iqr": [float(np.percentile(ratios, 25)), float(np.percentile(ratios, 75))],
+        "ratio_median_bootstrap_95": [float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))],
+        "bootstrap": {"resamples": resamples, "seed": seed, "unit": "pair"},
+        "gssc": side("gssc"),
+        "triton": side("triton"),
+    }
+    out["median_latency_ratio"] = out["gssc"]["latency_median_s"] / out["triton"]["latency_median_s"]
+    out["compute_ratio_median"] = float(np.median([r["gssc"]["compute_s"] / r["triton"]["compute_s"] for r in pairs]))
+    return out
+
+
+def print_summary(report: dict) -> None:
+    s = report["sequential"]
+    if s is None:
+        s = {"pairs": []}
+    for lv in report["concurrency"]:
+        print(
+            f"concurrency {lv['concurrency']}: gssc {lv['gssc']['throughput_rps']:.3f} req/s, Triton "
+            f"{lv['triton']['throughput_rps']:.3f} req/s (ratio {lv['throughput_ratio']:.3f}"
+            + (f"; per round pair median {lv['round_ratio_median']:.3f})" if "round_ratio_median" in lv else ")")
+        )
+    if not s["pairs"]:
+        return
+    lo, hi = s["ratio_median_bootstrap_95"]
+    print(
+        f"one at a time, {len(s['pairs'])} pairs: gssc / Triton latency median {s['ratio_median']:.3f} "
+        f"(bootstrap 95 % {lo:.3f}-{hi:.3f}; min {s['ratio_min']:.3f}, max {s['ratio_max']:.3f}); "
+        f"ratio of the medians {s['median_latency_ratio']:.3f}; compute alone {s['compute_ratio_median']:.3f}"
+    )
+    for name in ("gssc", "triton"):
+        print(
+            f"  {name}: latency {s[name]['latency_median_s']:.3f} s, compute {s[name]['compute_median_s']:.3f} s, "
+            f"overhead {1000 * s[name]['overhead_median_s']:.1f} ms"
+        )
+
+
+def concurrency_level(make_client, module, model: str, sweeps, concurrency: int, rounds: int) -> dict:
+    """``rounds`` alternating rounds per server (gssc first in even rounds, Triton first in odd ones),
+    each round ``concurrency`` clients sending one request each at once: a drift of the machine's speed
+    then meets both servers alike. Per round pair the throughput ratio gssc / Triton; the level reports
+    their median and range, and each server's throughput and latencies over all its rounds."""
+    from tqdm import tqdm
+
+    runs: dict[str, list[dict]] = {"gssc": [], "triton": []}
+    for r in tqdm(range(rounds), desc=f"concurrency {concurrency}", unit="round pair"):
+        for name in ("gssc", "triton") if r % 2 == 0 else ("triton", "gssc"):
+            runs[name].append(
+                closed_loop(lambda n=name: make_client(n), module, model, sweeps, concurrency, concurrency)
+            )
+    level: dict = {"concurrency": concurrency, "rounds": rounds}
+    for name, done in runs.items():
+        wall = sum(d["wall_s"] for d in done)
+        completed = sum(d["completed"] for d in done)
+        level[name] = {
+            "requests": sum(d["requests"] for d in done),
+            "completed": completed,
+            "errors": [e for d in done for e in d["errors"]],
+            "wall_s": wall,
+            "throughput_rps": completed / wall,
+            "round_throughput_rps": [d["throughput_rps"] for d in done],
+            "latency_s": percentiles([x for d in done for x in d["latencies"]]) if completed else None,
+        }
+    paired = [g["throughput_rps"] / t["throughput_rps"] for g, t in zip(runs["gssc"], runs["triton"])]
+    level["throughput_ratio"] = level["gssc"]["throughput_rps"] / level["triton"]["throughput_rps"]
+    level["round_ratio_median"] = float(np.median(paired))
+    level["round_ratios"] = paired
+    return level
 
 
 def write_plot(report: dict, path: Path) -> None:
@@ -177,13 +282,20 @@ def write_plot(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    ratios = [p["ratio"] for p in report["sequential"]["pairs"]]
-    left.plot(range(1, len(ratios) + 1), ratios, "o-")
+    if report["sequential"]:
+        ratios = [p["ratio"] for p in report["sequential"]["pairs"]]
+        left.plot(range(1, len(ratios) + 1), ratios, "o-")
+        left.axhline(1.02, color="red", lw=0.8, ls="--", label="1.02")
+        left.set_xlabel("pair")
+        left.set_ylabel("latency gssc serve / Triton")
+        left.set_title(f"one at a time: median {report['sequential']['ratio_median']:.3f}")
+    else:  # the per-round throughput ratios of each concurrency level
+        for lv in report["concurrency"]:
+            left.plot(range(1, len(lv["round_ratios"]) + 1), lv["round_ratios"], "o-", label=f"c{lv['concurrency']}")
+        left.set_xlabel("round pair")
+        left.set_ylabel("throughput gssc serve / Triton")
+        left.set_title("alternating rounds")
     left.axhline(1.0, color="grey", lw=0.8)
-    left.axhline(1.02, color="red", lw=0.8, ls="--", label="1.02")
-    left.set_xlabel("pair")
-    left.set_ylabel("latency gssc serve / Triton")
-    left.set_title(f"one at a time: median {report['sequential']['ratio_median']:.3f}")
     left.legend()
     levels = report["concurrency"]
     x = np.arange(len(levels))
@@ -211,7 +323,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pairs", type=int, default=9, help="one-at-a-time interleaved pairs (default 9)")
     p.add_argument("--concurrency", type=int, nargs="+", default=[4, 8])
     p.add_argument("--rounds", type=int, default=3, help="requests per client at each concurrency (default 3)")
+    p.add_argument(
+        "--summarize",
+        type=Path,
+        metavar="JSON",
+        help="only recompute the one-at-a-time summary of a written report from its pairs (and its PNG)",
+    )
     args = p.parse_args(argv)
+    if args.summarize is not None:
+        report = json.loads(args.summarize.read_text())
+        if report["sequential"]:
+            report["sequential"] = summarize_pairs(report["sequential"]["pairs"])
+        args.summarize.write_text(json.dumps(report, indent=2) + "\n")
+        write_plot(report, args.summarize.with_suffix(".png"))
+        print_summary(report)
+        return 0
     args.out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="bench_vs_triton_"))
     repository = work / "repository"
@@ -296,37 +422,12 @@ def main(argv: list[str] | None = None) -> int:
                     row[name]["timings_s"] = {k: v for k, v in params.items() if k.startswith("timing_")}
             row["ratio"] = row["gssc"]["latency_s"] / row["triton"]["latency_s"]
             pairs.append(row)
-        ratios = [r["ratio"] for r in pairs]
-
-        def side(name):
-            lat = [r[name]["latency_s"] for r in pairs]
-            over = [r[name]["overhead_s"] for r in pairs]
-            return {
-                "latency_median_s": statistics.median(lat),
-                "compute_median_s": statistics.median(r[name]["compute_s"] for r in pairs),
-                "overhead_median_s": statistics.median(over),
-                "overhead_range_s": [min(over), max(over)],
-            }
-
-        sequential = {
-            "pairs": pairs,
-            "ratio_median": statistics.median(ratios),
-            "ratio_min": min(ratios),
-            "ratio_max": max(ratios),
-            "ratio_iqr": [float(np.percentile(ratios, 25)), float(np.percentile(ratios, 75))],
-            "gssc": side("gssc"),
-            "triton": side("triton"),
-        }
+        sequential = summarize_pairs(pairs) if pairs else None
 
         # 3. concurrency
         levels = []
-        for k, c in enumerate(args.concurrency):
-            level = {"concurrency": c}
-            for name in ("gssc", "triton") if k % 2 == 0 else ("triton", "gssc"):
-                print(f"concurrency {c}: {name}", flush=True)
-                level[name] = closed_loop(lambda n=name: http(n), httpclient, model, sweeps, c, c * args.rounds)
-            level["throughput_ratio"] = level["gssc"]["throughput_rps"] / level["triton"]["throughput_rps"]
-            levels.append(level)
+        for c in args.concurrency:
+            levels.append(concurrency_level(lambda n: http(n), httpclient, model, sweeps, c, args.rounds))
     finally:
         for process in processes:
             stop(process)
@@ -352,22 +453,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     (args.out / "bench_vs_triton.json").write_text(json.dumps(report, indent=2) + "\n")
     write_plot(report, args.out / "bench_vs_triton.png")
-    s = sequential
     print(f"labels equal: {all(r['equal'] for r in labels_equal)} ({len(labels_equal)} comparisons)")
-    print(
-        f"one at a time, {len(pairs)} pairs: gssc / Triton latency median {s['ratio_median']:.3f} "
-        f"(min {s['ratio_min']:.3f}, max {s['ratio_max']:.3f})"
-    )
-    for name in ("gssc", "triton"):
-        print(
-            f"  {name}: latency {s[name]['latency_median_s']:.3f} s, compute {s[name]['compute_median_s']:.3f} s, "
-            f"overhead {1000 * s[name]['overhead_median_s']:.1f} ms"
-        )
-    for lv in levels:
-        print(
-            f"concurrency {lv['concurrency']}: gssc {lv['gssc']['throughput_rps']:.3f} req/s, Triton "
-            f"{lv['triton']['throughput_rps']:.3f} req/s (ratio {lv['throughput_ratio']:.3f})"
-        )
+    print_summary(report)
     return 0 if all(r["equal"] for r in labels_equal) else 1
 
 
