@@ -179,13 +179,14 @@ def closed_loop(make_client, module, model: str, sweeps: list[np.ndarray], concu
 def summarize_pairs(pairs: list[dict], resamples: int = 10_000, seed: int = 0) -> dict:
     """The one-at-a-time summary: the median paired latency ratio with its IQR, range and a percentile
     bootstrap 95 % interval (pairs resampled with replacement), the ratio of the two median latencies,
-    the median paired ratio of the compute times alone (gssc serve's pipeline stages / Triton's
+    the median paired ratio of the compute times alone (gssc serve's :func:`pipeline_seconds` / Triton's
     ``compute_infer``: a gap there is the machine or the process, not the server around the pipeline),
-    and each server's median latency, compute and overhead."""
-    for r in pairs:  # gssc serve's compute from its recorded stage times (pipeline_seconds' definition)
+    and each server's median latency, compute and overhead. gssc serve's compute and overhead are
+    recomputed in ``pairs`` from its recorded stage times, so a report written before a change of
+    :func:`pipeline_seconds` reads as a new one."""
+    for r in pairs:
         if r["gssc"].get("timings_s"):
-            params = r["gssc"]["timings_s"]
-            r["gssc"]["compute_s"] = pipeline_seconds(params)
+            r["gssc"]["compute_s"] = pipeline_seconds(r["gssc"]["timings_s"])
             r["gssc"]["overhead_s"] = r["gssc"]["latency_s"] - r["gssc"]["compute_s"]
     ratios = np.asarray([r["ratio"] for r in pairs])
     rng = np.random.default_rng(seed)
@@ -322,7 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "docs/results/bench_vs_triton")
     p.add_argument("--pairs", type=int, default=9, help="one-at-a-time interleaved pairs (default 9)")
     p.add_argument("--concurrency", type=int, nargs="+", default=[4, 8])
-    p.add_argument("--rounds", type=int, default=3, help="requests per client at each concurrency (default 3)")
+    p.add_argument(
+        "--rounds", type=int, default=3, help="alternating rounds per server at each concurrency (default 3)"
+    )
     p.add_argument(
         "--summarize",
         type=Path,
@@ -427,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
         # 3. concurrency
         levels = []
         for c in args.concurrency:
-            levels.append(concurrency_level(lambda n: http(n), httpclient, model, sweeps, c, args.rounds))
+            levels.append(concurrency_level(http, httpclient, model, sweeps, c, args.rounds))
     finally:
         for process in processes:
             stop(process)
