@@ -86,8 +86,9 @@ def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_pat
 def test_a_compiling_repository_writes_its_kernels_into_the_setting_and_a_real_scene_compiles_nothing_new(
     clean_env, tmp_path
 ):
-    """Warm-up on a compiling path writes inductor's kernels into the compile-cache setting. The reformulation takes each level's LiDAR conditioning sparse or dense by its share of active
-    sites, a compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
+    """Warm-up on a compiling path writes inductor's kernels into the compile-cache setting. The
+    reformulation takes each level's LiDAR conditioning sparse or dense by its share of active sites, a
+    compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
     finest level, dense once dilated at the coarser ones, unlike the warm-up's slab) compiles nothing
     while it is answered, with one correction step (the default request) or two."""
     import torch._dynamo.utils
