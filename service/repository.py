@@ -355,7 +355,9 @@ class ModelRepository:
         initialisation and a backend that cannot be built fails here, before readiness. A compiling
         path runs N = 2 there: the first step and the later steps are two compiled graphs; it also runs
         one batch of every size 2 .. ``max_batch_size`` (the batcher's limit), since each batch size is
-        a graph of its own (compiled with static shapes).
+        a graph of its own (compiled with static shapes). The client labels' pipeline shares the
+        refiner's backend, so once the base's pipeline has compiled its graphs it runs the default
+        request (one step) only.
         Returns the seconds of the last run per (refiner, base, steps): the batcher's first service
         time estimates (``Retry-After`` on a cold server)."""
         for refiner in self.refiner_names():
@@ -374,9 +376,21 @@ class ModelRepository:
         dense = np.zeros(self.grid_shape, dtype=bool)
         dense[::2, ::2, ::2] = True
         for refiner in self.refiner_names():
+            compiled = False  # the refiner's graphs (both forms, every batch size) are compiled
             for base in ([self.default_base] if self.default_base else []) + [CLIENT_BASE]:
                 pipe = self.pipeline(refiner, base)
                 steps = 2 if self.compiles(refiner) else 1
+                if compiled and base == CLIENT_BASE:
+                    # The pipelines of a refiner share its backend, so the client labels' pipeline meets
+                    # graphs the base's pipeline already compiled: one run of the default request warms
+                    # what it has of its own (at the full grid on a CPU, a dense run and a batch of each
+                    # size would cost half a minute a refiner and compile nothing).
+                    for _ in range(runs):
+                        started = time.monotonic()
+                        pipe(occupancy=occupancy, base_labels=base_labels, steps=1)
+                        timings[(refiner, base, 1)] = time.monotonic() - started
+                    logger.info("warmed up %s with base %s", refiner, base)
+                    continue
                 if self.compiles(refiner):
                     pipe(occupancy=dense, base_labels=np.where(dense, 9, 0).astype(np.uint8), steps=steps)
                 for _ in range(runs):
@@ -394,5 +408,6 @@ class ModelRepository:
                     )
                     for size in range(2, max_batch_size + 1):
                         pipe.run_batch([one] * size)
+                compiled = self.compiles(refiner)
                 logger.info("warmed up %s with base %s", refiner, base)
         return timings

@@ -78,8 +78,10 @@ def test_a_compiling_path_warms_up_every_batch_size_the_batcher_may_form(tmp_pat
     sizes.clear()
     monkeypatch.setattr(ModelRepository, "compiles", lambda self, refiner: True)
     repository.warm_up(1, max_batch_size=3)
-    # per base (the deployment's and the client's): the single request(s), then one batch of 2 and of 3
-    assert sorted(s for s in sizes if s > 1) == [2, 2, 3, 3], sizes
+    # the deployment base's pipeline: the single request(s), then one batch of 2 and of 3; the client
+    # labels' pipeline shares the refiner's backend, whose graphs those compiled: its single request only
+    assert sorted(s for s in sizes if s > 1) == [2, 3], sizes
+    assert sizes[-1] == 1, sizes
 
 
 @pytest.mark.slow
