@@ -17,6 +17,7 @@ import contextlib
 import gc
 import importlib
 import importlib.util
+import json
 import logging
 import time
 
@@ -151,13 +152,25 @@ async def _load_models(state: ServiceState) -> None:
 
 
 def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
-    """One warm run of every refiner on its default base (the warm-up's dummy sweep, its warm-up step
-    count): the step and base times :class:`ComputeBudget` prices requests with from the start."""
+    """Warm runs of every refiner on its default base (the warm-up's dummy sweep, its warm-up step
+    count): the step and base times :class:`ComputeBudget` prices requests with from the start. Refiners
+    of one network (architecture and configuration) on one execution path cost the same, whatever their
+    weights: the first of them is measured, the others take its times."""
     occupancy = np.zeros(repository.grid_shape, dtype=bool)
     occupancy[: repository.grid_shape[0] // 4, :, : max(1, repository.grid_shape[2] // 8)] = True  # a ground slab
+    measured: dict[str, tuple[str, dict]] = {}  # network and path -> (the refiner measured, its timings)
     for refiner in repository.refiner_names():
         base = repository.default_base or CLIENT_BASE
         steps = 2 if repository.compiles(refiner) else 1
+        card = repository.models[refiner].card
+        network = json.dumps(
+            [card.architecture, card.config, repository.execution_path_of(refiner)], sort_keys=True, default=str
+        )
+        if network in measured:
+            like, fastest = measured[network]
+            budget.observe(refiner, None if base == CLIENT_BASE else base, fastest)
+            logger.info("priced %s as %s (the same network on the same path)", refiner, like)
+            continue
         pipe = repository.pipeline(refiner, base)
         runs = []
         for _ in range(MEASURE_RUNS):
@@ -172,6 +185,7 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
         # otherwise prices every request, and the Retry-After of a cold server, by its slowdown
         fastest = min(runs, key=lambda t: float(t.get("base") or 0.0) + sum(t.get("refiner_steps") or []))
         budget.observe(refiner, None if base == CLIENT_BASE else base, fastest)
+        measured[network] = (refiner, fastest)
         logger.info(
             "priced %s: %.1f ms a refiner step, %s base %.1f ms",
             refiner,

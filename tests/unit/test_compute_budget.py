@@ -60,3 +60,45 @@ def test_a_cold_batcher_estimates_an_unseen_key_from_the_budget():
 
     unseen, seen = asyncio.run(run())
     assert unseen == pytest.approx(0.5 + 8 * 0.25) and seen == 9.0
+
+
+def test_refiners_of_one_network_on_one_path_are_measured_once():
+    """``measure_costs`` runs the warm pipeline of the first refiner of each (architecture, config,
+    execution path); a second refiner of that network takes its times, one of another config is run."""
+    from types import SimpleNamespace
+
+    from service.app import MEASURE_RUNS, measure_costs
+
+    class Pipe:
+        def __init__(self, step_s: float):
+            self.step_s, self.calls = step_s, 0
+
+        def __call__(self, occupancy, steps, base_labels=None):
+            self.calls += 1
+            return SimpleNamespace(timings={"refiner_steps": [self.step_s] * steps, "base": 0.25})
+
+    def card(config: dict):
+        return SimpleNamespace(card=SimpleNamespace(architecture="s2d2", config=config))
+
+    pipes = {"a": Pipe(1.0), "b": Pipe(9.0), "c": Pipe(3.0)}
+    models = {"a": card({"preset": "small"}), "b": card({"preset": "small"}), "c": card({"preset": "tiny"})}
+    repository = SimpleNamespace(
+        grid_shape=(8, 8, 4),
+        default_base="lmscnet",
+        models=models,
+        refiner_names=lambda: ["a", "b", "c"],
+        compiles=lambda refiner: False,
+        execution_path_of=lambda refiner: "eager",
+        pipeline=lambda refiner, base: pipes[refiner],
+    )
+    budget = ComputeBudget(ServiceSettings().max_request_cost)
+    measure_costs(repository, budget)
+    assert [pipes[n].calls for n in "abc"] == [MEASURE_RUNS, 0, MEASURE_RUNS]
+    assert budget.step_s == {"a": 1.0, "b": 1.0, "c": 3.0}
+    assert budget.base_s == {"lmscnet": 0.25}
+    # another path is another network's cost
+    for pipe in pipes.values():
+        pipe.calls = 0
+    repository.execution_path_of = lambda refiner: "fast" if refiner == "b" else "eager"
+    measure_costs(repository, ComputeBudget(ServiceSettings().max_request_cost))
+    assert [pipes[n].calls for n in "abc"] == [MEASURE_RUNS, MEASURE_RUNS, MEASURE_RUNS]
