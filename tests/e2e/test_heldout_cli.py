@@ -52,7 +52,7 @@ def test_heldout_reports_baselines_and_the_ablation_scored_by_the_same_code(tmp_
         capture_output=True,
         text=True,
         timeout=900,
-        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "2"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(out.read_text())

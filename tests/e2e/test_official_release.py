@@ -41,7 +41,7 @@ TIMEOUT_S = 600
 
 def gssc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("GSSC_")}
-    env.update(PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
+    env.update(PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="2")
     result = subprocess.run(
         [sys.executable, "-m", "clients.cli", *args],
         cwd=cwd,

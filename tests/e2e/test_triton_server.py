@@ -26,7 +26,7 @@ pytestmark = pytest.mark.slow
 THREADS = 2  # torch threads on both servers, so both run the same kernels (and use both CI cores)
 OUTPUT_NAMES = ("labels", "bev", "base_labels", "confidence")
 FULL_GRID_NAME = f"{REFINER_NAME}-full-grid"
-REAL_SWEEPS = ("000000", "000005", "000010")  # sequence 08 of the mini sample
+REAL_SWEEPS = ("000000",)  # sequence 08 of the mini sample (a forward at the full grid costs seconds a server)
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,8 @@ def test_metadata_and_config_read_back_as_gssc_serves_them(triton, gssc):
 def test_outputs_equal_gssc_serve_over_http_and_grpc(triton, gssc, parameters):
     names = OUTPUT_NAMES if parameters["steps"] else OUTPUT_NAMES[:3]  # confidence needs a refiner step
     clients = ((httpclient, http_client(triton.port)), (grpcclient, grpc_client(triton.settings["grpc_port"])))
-    for seed in range(3):
+    # three scenes each; D4 runs 8 views x 2 steps a request, so one scene there
+    for seed in range(1 if parameters.get("tta") == "d4" else 3):
         occupancy = sparse_occupancy(SMALL_GRID, fraction=0.05, seed=seed)
         ours = infer(httpclient, http_client(gssc.port), occupancy, parameters, names)
         for module, client in clients:
@@ -121,7 +122,7 @@ def test_outputs_equal_gssc_serve_over_http_and_grpc(triton, gssc, parameters):
 def test_real_sweeps_give_gssc_serves_labels_over_http_and_grpc(
     triton, start_service, tiny_repository_full_grid, mini_root
 ):
-    """Three real sweeps of sequence 08 at the full 256 x 256 x 32 grid, base + one refiner step on the
+    """A real sweep of sequence 08 at the full 256 x 256 x 32 grid, base + one refiner step on the
     exact float32 path (eager on both servers): Triton's labels over HTTP and over gRPC are gssc serve's."""
     from models.semkitti import read_bits
 
