@@ -10,7 +10,9 @@ Use them from any e2e test:
   ``repository=None`` serves the bundled models/zoo; waits until ``/v2/health/ready`` answers 200 (``wait_ready=False`` returns as soon
   as the port answers); ``env={...}`` adds environment variables to the process (the test
   process's own ``GSSC_*`` variables are never passed on, but these are, e.g.
-  ``env={"GSSC_VIEWER_DEMO": "1"}``; the demo scenes are off by default in tests). Every process started is stopped (SIGTERM, then SIGKILL) at session end;
+  ``env={"GSSC_VIEWER_DEMO": "1"}``; the demo scenes are off by default in tests). Every process a test module started is stopped (SIGTERM, then SIGKILL) when that module ends, so
+  the servers of earlier modules neither hold memory nor take CPU from a later module's timings
+  (``live_service``, shared by the session, at session end);
   ``LiveService.stop()`` stops one earlier and returns its exit code. ``grpc=True`` serves the gRPC
   protocol too, on a free port (``settings["grpc_port"]``); it is off otherwise. ``args=(...)`` adds
   command-line arguments after ``--port`` (e.g. ``("--grpc-port", "5001")``).
@@ -35,8 +37,17 @@ from support_service import FULL_GRID, MINIMAL_REFINER, SMALL_GRID, build_tiny_r
 
 
 @pytest.fixture(scope="session")
-def start_service(tmp_path_factory):
-    started: list[LiveService] = []
+def _started_services() -> list[LiveService]:
+    """Every server ``start_service`` started, in order; the session-shared ones are in :data:`SHARED`."""
+    return []
+
+
+SHARED: set[int] = set()  # ids of the services kept until session end (``live_service``)
+
+
+@pytest.fixture(scope="session")
+def start_service(tmp_path_factory, _started_services):
+    started = _started_services
 
     def start(
         repository: Path | None,
@@ -59,6 +70,16 @@ def start_service(tmp_path_factory):
         service.stop(timeout_s=10)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _stop_the_modules_services(_started_services):
+    """At the end of each test module, stop the servers it started (all but the session-shared ones)."""
+    before = len(_started_services)
+    yield
+    for service in _started_services[before:]:
+        if id(service) not in SHARED:
+            service.stop(timeout_s=10)
+
+
 @pytest.fixture(scope="session")
 def tiny_repository_full_grid(tmp_path_factory) -> Path:
     return build_tiny_repository(tmp_path_factory.mktemp("repo-full"), FULL_GRID, refiner_overrides=MINIMAL_REFINER)
@@ -71,4 +92,6 @@ def tiny_repository_small_grid(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def live_service(start_service, tiny_repository_full_grid) -> LiveService:
-    return start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=2)
+    service = start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=2)
+    SHARED.add(id(service))
+    return service

@@ -4,7 +4,7 @@ one request per batch):
 - a 429's ``Retry-After`` is the predicted wait for the work ahead (the measured service time of the
   request's model and step count times the queue ahead): it lies within a factor of 2 of the wait
   measured until that work has been answered; on a cold server (the step and base times measured
-  after warm-up, no request served yet) within a factor of 1.5 (it was 2.4x the wait when it came
+  after warm-up, no request served yet) within a factor of 2 too (it was 2.4x the wait when it came
   from the warm-up's single timed run scaled by the step count);
 - an OIP request of several frames that does not fit the queue is refused whole and holds no slot:
   single requests sent right after it are admitted;
@@ -14,6 +14,7 @@ one request per batch):
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -122,6 +123,7 @@ def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny
     )
     priced = [line for line in cold.log().splitlines() if "priced" in line]
     print("\n".join(priced))  # the step and base times the estimate came from, shown when it fails
+    print("load average at ready: %.2f %.2f %.2f" % os.getloadavg())  # a neighbour's load inflates the price
     _retry_after_and_wait_when_full(cold, body, "cold", factor=2.0)
 
 
