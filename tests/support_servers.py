@@ -34,6 +34,7 @@ class LiveService:
     settings: dict
     log_path: Path
     process: subprocess.Popen = field(repr=False)
+    shared: bool = False  # kept until session end (``live_service``), not stopped with its module
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""

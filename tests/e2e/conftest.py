@@ -38,17 +38,12 @@ from support_service import FULL_GRID, MINIMAL_REFINER, SMALL_GRID, build_tiny_r
 
 @pytest.fixture(scope="session")
 def _started_services() -> list[LiveService]:
-    """Every server ``start_service`` started, in order; the session-shared ones are in :data:`SHARED`."""
+    """Every server ``start_service`` started, in order."""
     return []
-
-
-SHARED: set[int] = set()  # ids of the services kept until session end (``live_service``)
 
 
 @pytest.fixture(scope="session")
 def start_service(tmp_path_factory, _started_services):
-    started = _started_services
-
     def start(
         repository: Path | None,
         *,
@@ -61,12 +56,12 @@ def start_service(tmp_path_factory, _started_services):
         service = launch_service(
             repository, tmp_path_factory.mktemp("service"), env=env, grpc=grpc, args=args, **settings
         )
-        started.append(service)
+        _started_services.append(service)
         service.wait_ready(require_ready=wait_ready)
         return service
 
     yield start
-    for service in started:
+    for service in _started_services:
         service.stop(timeout_s=10)
 
 
@@ -76,7 +71,7 @@ def _stop_the_modules_services(_started_services):
     before = len(_started_services)
     yield
     for service in _started_services[before:]:
-        if id(service) not in SHARED:
+        if not service.shared:
             service.stop(timeout_s=10)
 
 
@@ -93,5 +88,5 @@ def tiny_repository_small_grid(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def live_service(start_service, tiny_repository_full_grid) -> LiveService:
     service = start_service(tiny_repository_full_grid, warmup_runs=0, torch_threads=2)
-    SHARED.add(id(service))
+    service.shared = True
     return service
