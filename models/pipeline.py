@@ -74,11 +74,13 @@ class PipelineOutput:
 class PipelineCancelled(Exception):
     """Raised by :meth:`RefinementPipeline.run_batch` when its ``cancelled`` check returned True between
     two correction steps (or TTA views): nobody waits for the batch any more. ``forwards`` is the
-    number of denoiser forwards the batch had run."""
+    number of denoiser forwards the batch had run, ``last_forward_s`` the seconds of the last of them
+    (None before the first): the most a stop can come after the check that would have stopped it."""
 
-    def __init__(self, forwards: int):
-        super().__init__(f"cancelled after {forwards} denoiser forwards")
-        self.forwards = forwards
+    def __init__(self, step_times: list[float]):
+        self.forwards = len(step_times)
+        self.last_forward_s = step_times[-1] if step_times else None
+        super().__init__(f"cancelled after {self.forwards} denoiser forwards")
 
 
 def _as_tensor(value, name: str) -> torch.Tensor:
@@ -356,13 +358,13 @@ class RefinementPipeline:
         batch = x_src.shape[0]
         start = time.perf_counter()
         if cancelled is not None and cancelled():  # before this view's conditioning, its first step
-            raise PipelineCancelled(len(step_times))
+            raise PipelineCancelled(step_times)
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
         last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
             if i:
                 if cancelled is not None and cancelled():  # between two correction steps
-                    raise PipelineCancelled(len(step_times))
+                    raise PipelineCancelled(step_times)
                 start = time.perf_counter()  # the first step's time includes preparing the conditioning
             t_batch = torch.full((batch,), t, dtype=torch.int64, device=self.device)
             if final is not None and i == last:  # x <- x̂_0 = softmax(logits): straight to its argmax and max

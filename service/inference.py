@@ -108,7 +108,8 @@ def run_pipeline_batch(
     try:
         return pipe.run_batch(requests, cancelled=cancelled)
     except PipelineCancelled as exc:
-        raise WorkStopped(f"its work stopped after {exc.forwards} denoiser forwards") from None
+        last = "" if exc.last_forward_s is None else f" (the last took {exc.last_forward_s:.2f} s)"
+        raise WorkStopped(f"its work stopped after {exc.forwards} denoiser forwards{last}") from None
 
 
 def resolve_key(

@@ -15,6 +15,7 @@ one request per batch):
 from __future__ import annotations
 
 import os
+import re
 import threading
 import time
 
@@ -177,10 +178,19 @@ def test_started_work_stops_within_a_step_once_its_deadline_passes(start_service
     message = error_of(started, 504)
     assert "deadline of 0.5 s" in message and "its work stopped after" in message, message
     step_s, base_s = priced_seconds(service.log())
+    found = re.search(r"stopped after (\d+) denoiser forwards(?: \(the last took ([\d.]+) s\))?", message)
+    assert found, message
+    forwards, last_s = int(found.group(1)), float(found.group(2) or 0.0)
+    # the machine's pace while it ran: a neighbour's load slows the step under way (and the base) beside
+    # the step time priced at start-up (1.43 s against a bound of 1.35 s at 0.28 s priced a step)
+    pace = max(1.0, last_s / step_s)
+    print(
+        f"answered {answered_s:.2f} s after it was sent after {forwards} forwards, the last {last_s:.2f} s; "
+        f"priced: a step {step_s:.2f} s, the base {base_s:.2f} s"
+    )
     # the deadline, plus the base or the step under way when it passed (and the answer's way back)
-    print(f"answered {answered_s:.2f} s after it was sent; a step {step_s:.2f} s, the base {base_s:.2f} s")
-    assert answered_s < 0.5 + base_s + 1.5 * step_s + 0.3, (answered_s, message)
-    assert answered_s < 0.5 + 0.5 * STEPS * step_s  # far from running its STEPS steps
+    assert answered_s < 0.5 + pace * (base_s + 1.5 * step_s) + 0.3, (answered_s, message)
+    assert forwards < STEPS and answered_s < 0.5 + 0.5 * STEPS * pace * step_s  # far from running its STEPS steps
     # the queued request: skipped at its deadline, or (the worker was freed early) started and stopped
     queued_message = error_of(queued, 504)
     ran = "its work stopped after" in queued_message

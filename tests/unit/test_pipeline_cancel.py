@@ -1,8 +1,10 @@
 """The pipeline's cancellation check: asked before every correction step of every view, it stops a
-batch within one step (:class:`PipelineCancelled`, counting the forwards run), between TTA views too;
-a check that never fires changes nothing."""
+batch within one step (:class:`PipelineCancelled`, counting the forwards run and timing the last), between
+TTA views too; a check that never fires changes nothing."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import pytest
@@ -14,12 +16,14 @@ GRID = (16, 16, 16)
 
 
 class CountingRefiner:
-    """A stand-in refiner: counts its forwards, returns zero logits (a uniform x̂_0)."""
+    """A stand-in refiner: counts its forwards, returns zero logits (a uniform x̂_0); a forward takes at
+    least ``sleep_s``."""
 
     name = "counting"
 
-    def __init__(self):
+    def __init__(self, sleep_s: float = 0.0):
         self.forwards = 0
+        self.sleep_s = sleep_s
 
     def prepare(self, x_src, bev, lidar):
         return None
@@ -28,6 +32,7 @@ class CountingRefiner:
         import torch
 
         self.forwards += 1
+        time.sleep(self.sleep_s)
         return torch.zeros_like(x_t)
 
 
@@ -38,11 +43,13 @@ def request(steps: int, tta: str = "none") -> PipelineRequest:
 
 @pytest.mark.parametrize("stop_after", [0, 1, 3])
 def test_a_cancelled_batch_stops_within_one_step(stop_after):
-    refiner = CountingRefiner()
+    refiner = CountingRefiner(sleep_s=0.05)
     with pytest.raises(PipelineCancelled) as stopped:
         RefinementPipeline(refiner).run_batch([request(steps=8)], cancelled=lambda: refiner.forwards >= stop_after)
     assert refiner.forwards == stop_after  # not one forward after the check said stop
     assert stopped.value.forwards == stop_after
+    last = stopped.value.last_forward_s  # the last forward's own seconds: at least its sleep, far from all of them
+    assert (last is None) if stop_after == 0 else (0.05 <= last < 0.05 * stop_after + 1.0), last
 
 
 def test_the_check_is_asked_between_tta_views():
