@@ -92,14 +92,22 @@ def test_a_compiling_repository_writes_its_kernels_into_the_setting_and_a_real_s
     reformulation takes each level's LiDAR conditioning sparse or dense by its share of active sites, a
     compiled graph each: warm-up compiles both, so a sparse scattered sweep (sparse at the
     finest level, dense once dilated at the coarser ones, unlike the warm-up's slab) compiles nothing
-    while it is answered, with one correction step (the default request) or two."""
+    while it is answered, with one correction step (the default request) or two. Those graphs compute
+    eager float32's function (the refiner's norms and biases moved off their initial values, so a
+    mistake in folding them shows)."""
+    import torch
     import torch._dynamo.utils
 
+    from models.checkpoints import load_checkpoint, save_checkpoint
+    from models.fidelity import denoiser_inputs
     from service.repository import ModelRepository
-    from support_service import build_tiny_repository
+    from support_service import REFINER_NAME, build_tiny_repository
+    from support_weights import perturb_like_trained
 
     grid = (64, 64, 32)  # two levels of at least 16^3 voxels: the sparse form applies to both
     root = build_tiny_repository(tmp_path / "repo", grid=grid)
+    refiner, card = load_checkpoint(root / REFINER_NAME)
+    save_checkpoint(root / REFINER_NAME, perturb_like_trained(refiner), card)
     cache = tmp_path / "compile-cache"
     repository = ModelRepository(root, grid_shape=grid, execution_path="fast_compile", compile_cache_dir=cache)
     repository.load()
@@ -118,3 +126,26 @@ def test_a_compiling_repository_writes_its_kernels_into_the_setting_and_a_real_s
             out = pipe(occupancy=occupancy, base_labels=labels if base == "client" else None, steps=steps)
             assert out.labels.shape == grid
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+
+    # against eager float32, loaded afresh from the checkpoint: the one-hot base's first step (its
+    # embeddings are table lookups), a later step on the same conditioning, and a base that is not
+    # exactly one-hot (the embedding convolutions: graphs of their own, compiled here)
+    reference = load_checkpoint(root / REFINER_NAME)[0].eval()
+    backend = repository.pipeline(repository.default_refiner, repository.default_base).refiner
+    base = np.where(rng.random(grid) < 0.2, rng.integers(1, 20, grid), 0).astype(np.uint8)
+    base[:, :, 1] = 9  # a road floor
+    _, t, x_src, bev, lidar = denoiser_inputs(base, occupancy)
+    gen = torch.Generator().manual_seed(4)
+    x_later, t_later = torch.softmax(torch.randn(x_src.shape, generator=gen), dim=1), torch.tensor([33])
+    soft = torch.softmax(torch.randn(x_src.shape, generator=gen), dim=1)
+    cond, soft_cond = backend.prepare(x_src, bev, lidar), backend.prepare(soft, bev, lidar)
+    assert torch.equal(cond.labels, x_src.argmax(1)) and soft_cond.labels is None
+    for out, args in (
+        (backend.step(x_src, t, cond, first=True), (x_src, t, x_src)),
+        (backend.step(x_later, t_later, cond, first=False), (x_later, t_later, x_src)),
+        (backend.step(x_later, t_later, soft_cond, first=False), (x_later, t_later, soft)),
+    ):
+        with torch.inference_mode():
+            expected = reference(*args, bev, lidar)
+        assert out.dtype == torch.float32 and out.shape == expected.shape
+        assert float((out - expected).abs().max()) <= 1e-5 * float(expected.abs().max())

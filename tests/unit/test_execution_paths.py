@@ -34,25 +34,13 @@ from models.backends.sparse_lidar import SparseLevel, sparse_lidar_levels
 from models.backends.zprofile import ZProfile, zprofile_avg_pool2, zprofile_conv3
 from models.fidelity import GateScene, denoiser_inputs, load_gate_results, run_gate, save_gate_results
 from models.refiner import S2D2Denoiser
+from support_weights import perturb_like_trained
 
 
 def trained_like(config: str = "s2d2-small", seed: int = 0) -> S2D2Denoiser:
-    """Random weights with the statistics training leaves behind: non-trivial norm affines, biases and
-    BatchNorm running statistics (default init has unit norms and zero BN means, which would hide
-    mistakes in how biases and norms are folded)."""
+    """Random weights with the statistics training leaves behind (tests/support_weights.py)."""
     torch.manual_seed(seed)
-    model = S2D2Denoiser(config).eval()
-    gen = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for _name, p in model.named_parameters():
-            if p.ndim == 1:
-                p.add_(0.2 * torch.randn(p.shape, generator=gen))
-        for name, b in model.named_buffers():
-            if name.endswith("running_mean"):
-                b.copy_(0.1 * torch.randn(b.shape, generator=gen))
-            elif name.endswith("running_var"):
-                b.copy_(0.5 + torch.rand(b.shape, generator=gen))
-    return model
+    return perturb_like_trained(S2D2Denoiser(config).eval(), seed)
 
 
 def scene(grid=(32, 32, 32), occupied=0.2, observed=0.02, seed=0):
@@ -352,35 +340,23 @@ def test_dense_compile_pieces_are_the_same_function_in_float32(small_model, smal
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["fast_compile", "compile_bf16"])
-def test_compiled_paths_match_eager_fp32(name):
+def test_compile_bf16_matches_eager_fp32():
+    """The compiled bfloat16 path on a first and a later step. (fast_compile is checked against eager
+    float32 on the graphs a compiling repository warms up: tests/unit/test_compile_cache.py.)"""
     model = trained_like("s2d2-tiny")
     inputs = denoiser_inputs(*scene(grid=(32, 32, 16)))
     _, t, x_src, bev, lidar = inputs
     x_later, t_later = _later_state(x_src), torch.tensor([33])
     with torch.inference_mode():
         references = (model(*inputs), model(x_later, t_later, x_src, bev, lidar))
-    backend = build_backend(name, model, "cpu")
+    backend = build_backend("compile_bf16", model, "cpu")
+    assert not is_exact("compile_bf16")
     cond = backend.prepare(x_src, bev, lidar)
-    if name == "fast_compile":  # the one-hot base: its embeddings are lookups (fast_denoiser, (e))
-        assert torch.equal(cond.labels, x_src.argmax(1))
     outs = (backend.step(x_src, t, cond, first=True), backend.step(x_later, t_later, cond, first=False))
-    if name == "fast_compile":  # a base that is not exactly one-hot takes the convs, same function
-        soft = _later_state(x_src, seed=6)
-        soft_cond = backend.prepare(soft, bev, lidar)
-        assert soft_cond.labels is None
-        with torch.inference_mode():
-            expected = model(x_later, t_later, soft, bev, lidar)
-        out = backend.step(x_later, t_later, soft_cond, first=False)
-        assert float((out - expected).abs().max()) <= 1e-5 * float(expected.abs().max())
     for out, reference in zip(outs, references):
-        scale = float(reference.abs().max())
-        err = float((out - reference).abs().max())
-        if is_exact(name):
-            assert err <= 1e-5 * scale, (name, err)
-        else:
-            assert err <= 0.05 * scale, (name, err)
-            assert float((out.argmax(1) == reference.argmax(1)).float().mean()) >= 0.95
+        assert out.dtype == torch.float32 and torch.isfinite(out).all()
+        assert float((out - reference).abs().max()) <= 0.05 * float(reference.abs().max())
+        assert float((out.argmax(1) == reference.argmax(1)).float().mean()) >= 0.95
 
 
 @pytest.mark.slow
