@@ -1,0 +1,47 @@
+# The synthetic-mix question for the real base, from the synthetic base (deploy/training/real_mix_ab.sh), arm C
+# of two, the control: lmscnet-ps3-v2 fine-tuned 1000 steps in one stage on the real training sequences alone,
+# on the corrected known region (the installed lmscnet-real-v1 took two stages, the first on a root that left out
+# most observed surface voxels: docs/real.md), exactly as arm D (base_real_mix_d_mixed_from_synthetic.yaml) but
+# without the synthetic pool. Both are scored on validation sequence 09 only.
+# Data: `gssc real-targets --split train --out data/real_v1_train` (70 scans of sequences 00-04, 06, 07; SPEC
+# §11; non-commercial licence). Resumable: it stops at optim.time_limit_s and the same command continues it.
+task: base
+name: lmscnet-real-mix-c
+seed: 52
+model:
+  architecture: lmscnet
+  config: {}
+  channels_last: true
+  init_from: models/zoo/lmscnet-ps3-v2
+data:
+  sources:
+    - root: data/real_v1_train
+      sequences: ["00", "01", "02", "03", "04", "06", "07"]
+      ignore_invalid: true
+  crop_xy: [64, 64]
+  crop_around_occupied: false
+  flips: true
+  rot90: true
+loss:
+  class_weights: enet
+  enet_c: 1.1
+optim:
+  optimizer: adam
+  lr: 1.0e-3
+  weight_decay: 0.0
+  lr_schedule: cosine
+  min_lr: 1.0e-5
+  grad_clip: 1.0
+  steps: 1000
+  batch_size: 2
+  micro_batch: 2
+  ema_decay: 0.995
+  time_limit_s: 2400
+output:
+  dir: runs/real_mix_c
+  log_every: 10
+  checkpoint_every: 50
+  export_dir: runs/real_mix_c/export
+  onnx: false
+  deploy_weights: live
+notes: "Validation arm, not a deployed model: lmscnet-ps3-v2 fine-tuned 1000 steps on the real SemanticKITTI sample's training sequences 00-04, 06, 07 alone (the control of the synthetic-mix arm). Data: KITTI (CC BY-NC-SA 3.0) and SemanticKITTI (CC BY-NC-SA 4.0): non-commercial research only."
