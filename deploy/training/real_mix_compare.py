@@ -7,7 +7,7 @@ Every labelled scan of the split is fed its own input sweep (v1.1, as ``gssc rea
 labels are scored at the scan's labelled points (``models.point_eval``, the code ``gssc realscans`` uses);
 the bootstrap resamples the scans, one resample serving every base, so a pair's interval is of the
 difference on the same scans (``models.real_eval.bootstrap``). Written for the synthetic-mix arms of the
-real base (``deploy/training/real_mix_ab.sh``); it scores bases only, on the exact eager path."""
+real base (``deploy/training/real_mix_ab.sh``); it scores bases, on the exact eager path, and the trivial rules."""
 
 from __future__ import annotations
 
@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.baselines import HeightBandRule, trivial_predictions
 from models.checkpoints import load_checkpoint
 from models.point_eval import PointConfusion
-from models.real_eval import VERSION, bootstrap, point_scores
+from models.real_eval import REAL_BANDS, VERSION, bootstrap, point_scores
 from models.realdata import SAMPLE_ROOT, open_sequences
 
 
@@ -46,19 +47,25 @@ def main(argv: list[str]) -> int:
         if a not in bases or b not in bases:
             raise SystemExit(f"--pair {a}-{b}: both must be labels of the bases ({', '.join(bases)})")
     sequences = open_sequences(args.split, SAMPLE_ROOT)
-    matrices = {label: [] for label in bases}
+    # the trivial rules of `gssc realscans`, scored beside the bases (the height bands fitted on 09)
+    rule = HeightBandRule.read(REAL_BANDS)
+    infos = {label: info for label, (_, info) in bases.items()}
+    infos.update({name: {"model": name, "weights": "rule"} for name in ("trivial_height_bands", "trivial_all_road")})
+    matrices = {label: [] for label in infos}
     scans = []
-    torch.set_grad_enabled(False)
     for seq in sequences:
         for fid in seq.scan_ids:
             points, semantic = seq.scan(fid)
-            occupancy = torch.from_numpy(seq.input_sweep(fid, VERSION)).float()[None, None]
+            sweep = seq.input_sweep(fid, VERSION)
             scans.append(f"{seq.sequence}/{fid}")
+            predictions = trivial_predictions(sweep, rule)
             for label, (module, _) in bases.items():
                 with torch.inference_mode():
-                    labels = module(occupancy).argmax(1)[0].to(torch.uint8).numpy()
+                    logits = module(torch.from_numpy(sweep).float()[None, None])
+                predictions[label] = logits.argmax(1)[0].to(torch.uint8).numpy()
+            for label in infos:
                 confusion = PointConfusion()
-                confusion.add(labels, points, semantic, VERSION)
+                confusion.add(predictions[label], points, semantic, VERSION)
                 matrices[label].append(confusion.matrix)
             print(f"{scans[-1]} scored", file=sys.stderr)
     stacked = {label: np.stack(m) for label, m in matrices.items()}
@@ -68,7 +75,7 @@ def main(argv: list[str]) -> int:
         "scans": scans,
         "method": "each labelled point takes its voxel's label (models.point_eval); bootstrap over scans, one "
         "resample for every base (models.real_eval.bootstrap)",
-        "bases": {label: info for label, (_, info) in bases.items()},
+        "bases": infos,
         "scores": {label: point_scores(m.sum(axis=0)) for label, m in stacked.items()},
         "bootstrap": bootstrap(stacked, point_scores, ("miou", "accuracy"), pairs=pairs, resamples=args.resamples),
         "command": "python deploy/training/real_mix_compare.py " + " ".join(argv),
