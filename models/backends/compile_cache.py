@@ -9,6 +9,11 @@ that persists:
 - ``TORCHINDUCTOR_CACHE_DIR`` when the environment already sets it (an operator's choice wins), else
 - ``$XDG_CACHE_HOME/gssc/inductor`` (``~/.cache/gssc/inductor`` without ``XDG_CACHE_HOME``).
 
+Importing ``torch._inductor`` sets ``TORCHINDUCTOR_CACHE_DIR`` itself, to inductor's temporary default
+(``/tmp/torchinductor_<user>``), so a process that touched inductor before (a path's availability check,
+the caller's own ``torch.compile``) would otherwise read that as the operator's choice and compile into
+``/tmp`` every time. That value counts as no choice.
+
 Call it before the first compilation; inductor reads the variable when it compiles. A directory asked for
 that cannot be used is an error; the default that cannot (a read-only home) falls back with a warning.
 """
@@ -31,6 +36,21 @@ def default_compile_cache_dir() -> Path:
     return root / "gssc" / "inductor"
 
 
+def _inductor_default() -> str:
+    """The directory inductor writes into when nobody chose one (and sets the variable to on import)."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    return os.path.abspath(default_cache_dir())
+
+
+def _operator_choice() -> str | None:
+    """``TORCHINDUCTOR_CACHE_DIR`` as the operator set it: None when unset or inductor's own default."""
+    value = os.environ.get(INDUCTOR_ENV)
+    if not value or os.path.abspath(value) == _inductor_default():
+        return None
+    return value
+
+
 def _usable(path: Path) -> str | None:
     """Why ``path`` cannot serve as the cache (None: it can), creating it if needed."""
     try:
@@ -50,7 +70,7 @@ def use_compile_cache(directory: str | os.PathLike | None = None) -> Path | None
     temporary directory with a warning, and returns None."""
     if directory is not None:
         path = Path(directory).expanduser()
-    elif os.environ.get(INDUCTOR_ENV):
+    elif _operator_choice():
         path = Path(os.environ[INDUCTOR_ENV])
     else:
         path = default_compile_cache_dir()

@@ -4,6 +4,8 @@ one that cannot be used, and a repository on a compiling path really writes its 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,26 @@ def test_the_setting_wins_then_the_environment_then_the_user_cache(clean_env, tm
     assert os.environ[INDUCTOR_ENV] == str(tmp_path / "setting")
     clean_env.delenv("XDG_CACHE_HOME")
     assert default_compile_cache_dir() == Path.home() / ".cache" / "gssc" / "inductor"
+
+
+def test_inductor_setting_its_own_default_on_import_is_not_an_operator_choice(tmp_path):
+    """Importing torch._inductor sets TORCHINDUCTOR_CACHE_DIR to inductor's temporary default, as any
+    earlier compile or availability check does, as RefinementPipeline.from_pretrained's path check did:
+    the user cache still wins over that, so a second process reuses the kernels (in a fresh process, so
+    the import really happens first)."""
+    env = {k: v for k, v in os.environ.items() if k != INDUCTOR_ENV}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    code = (
+        "import os, torch._inductor\n"
+        f"print(os.environ.get({INDUCTOR_ENV!r}))\n"
+        "from models.backends.compile_cache import use_compile_cache\n"
+        "print(use_compile_cache())\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    set_by_import, chosen = done.stdout.split()
+    assert set_by_import != "None" and "torchinductor" in set_by_import  # the import's side effect is real
+    assert chosen == str(tmp_path / "xdg" / "gssc" / "inductor")
 
 
 def test_a_directory_that_cannot_be_made_is_named(clean_env, tmp_path):
