@@ -43,10 +43,15 @@ prometheus:
 serve: install
 	$(BIN)/gssc serve
 
+# The suite in two runs: two pytest-xdist workers (a module's tests stay on one worker, in order: the
+# `xdist_group` each joins, tests/conftest.py), then the tests marked `serial`, which bound a wall-clock
+# time, alone. A single-process run is `pytest -m "not release"`, as before.
+TEST_WORKERS ?= 2
 test: install-test browser prometheus
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release"
+	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release and not serial" -n $(TEST_WORKERS) --dist loadgroup
+	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release and serial"
 
 # The release tier (docs/contributing.md): the official checkpoints at their full size on the full
 # grid (SCPNet, JS3C-Net, the headline refiner in both forms), about 15 minutes on the 2-core CPU.

@@ -20,6 +20,16 @@ REAL_DATA = Path(os.environ.get("GSSC_REAL_DATA", REPO_ROOT.parent / "shared" / 
 MINI_ROOT = REAL_DATA / "semantickitti_mini_v1.0"
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's ``--dist loadgroup`` (``make test``), a module's tests run on one worker, in
+    order, so its module-scoped servers start once: each test joins its module's group unless it names
+    one (``pytest.mark.xdist_group``; modules that share a compile cache name the same group so the
+    second one finds the first's kernels)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+
+
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     if not REAL_DATA.is_dir():

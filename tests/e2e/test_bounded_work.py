@@ -25,6 +25,7 @@ import pytest
 
 from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
+pytestmark = pytest.mark.serial
 INFER = f"/v2/models/{REFINER_NAME}/infer"
 LOOP_BOUND_S = 0.050
 ESCAPED_QUOTES_128K = b'{"a":"' + b'\\"' * 64_000 + b"}"

@@ -24,7 +24,7 @@ import pytest
 
 from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, metric_value, priced_seconds, sparse_occupancy
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 pb = pytest.importorskip("tritonclient.grpc.service_pb2", reason="tritonclient[grpc] is a test extra")
 pb_grpc = pytest.importorskip("tritonclient.grpc.service_pb2_grpc")
 

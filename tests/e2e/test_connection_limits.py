@@ -25,7 +25,7 @@ import pytest
 
 from support_service import SMALL_GRID, metric_value, sparse_occupancy
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
 IDLE_CONNECTIONS = 3000
 KEEP_ALIVE_S = 4.0

@@ -14,7 +14,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
-pytestmark = pytest.mark.slow
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.xdist_group("bundled-zoo-compiled"),
+]  # the service test reuses these kernels
 
 
 def python_blocks(markdown: str) -> list[str]:

@@ -33,7 +33,7 @@ from support_service import (
     sparse_occupancy,
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
 STEPS = 8  # about 1.5-2.7 s a request on the shared 2-core CPU
 QUEUE = 3

@@ -20,7 +20,7 @@ from models.semkitti import GRID_SHAPE, read_bits
 from service.repository import BUNDLED_REPOSITORY, DEPLOYMENT_FILE
 from support_service import OCTET_STREAM, metric_value
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("bundled-zoo-compiled")]  # after the docs snippet: its kernels
 TIMEOUT_S = 300
 GATE_DIR = BUNDLED_REPOSITORY.parent / "configs" / "fidelity"
 MIN_AGREEMENT = 0.999  # the gate's label-agreement threshold (models/fidelity.py)

@@ -19,7 +19,7 @@ import pytest
 
 from support_service import OCTET_STREAM, SMALL_GRID, error_of, metric_value, sparse_occupancy
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
 DRAIN_S = 5.0
 IN_FLIGHT = 6

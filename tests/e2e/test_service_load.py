@@ -17,7 +17,7 @@ import pytest
 
 from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 logger = logging.getLogger(__name__)
 
 REQUESTS = 40  # hard cap on requests sent

@@ -15,6 +15,7 @@ import pytest
 
 from support_service import REFINER_NAME, SMALL_GRID, metric_value, sparse_occupancy
 
+pytestmark = pytest.mark.serial
 STALL_S = 1.0
 
 
