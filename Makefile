@@ -44,8 +44,9 @@ serve: install
 	$(BIN)/gssc serve
 
 # The suite in two runs: two pytest-xdist workers (a module's tests stay on one worker, in order: the
-# `xdist_group` each joins, tests/conftest.py), then the tests marked `serial`, which bound a wall-clock
-# time, alone. A single-process run is `pytest -m "not release"`, as before.
+# `xdist_group` each joins, tests/conftest.py), then the tests marked `serial` in one process: those
+# that bound a wall-clock time, and schemathesis' (one node id for many tests). A single-process run is
+# `pytest -m "not release"`.
 TEST_WORKERS ?= 2
 test: install-test browser prometheus
 	$(BIN)/ruff check .

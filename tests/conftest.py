@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import os
 from pathlib import Path
 
@@ -18,6 +19,7 @@ os.environ.setdefault("GSSC_VIEWER_DEMO", "0")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("GSSC_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
 MINI_ROOT = REAL_DATA / "semantickitti_mini_v1.0"
+SCOPED_DISTRIBUTIONS = ("loadscope", "loadfile", "loadgroup")  # pytest-xdist modes that key work by node id
 
 
 def pytest_collection_modifyitems(config, items):
@@ -28,6 +30,21 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_node_collection_finished(node, ids):
+    """pytest-xdist's controller, scheduling by module or group, keys its work by node id: tests that
+    share one (the schemathesis operations of one test do) would run once, silently. Stop the run with
+    their names instead; such a module belongs in the single-process run (``serial``)."""
+    dist = node.config.option.dist
+    shared = sorted(nodeid for nodeid, n in collections.Counter(ids).items() if n > 1)
+    if dist in SCOPED_DISTRIBUTIONS and shared:
+        pytest.exit(
+            f"{len(shared)} node id(s) name several tests, so --dist {dist} would run only one of each: "
+            f"{', '.join(shared[:3])}; mark their module serial (the single-process run)",
+            returncode=pytest.ExitCode.USAGE_ERROR,
+        )
 
 
 @pytest.fixture(scope="session")

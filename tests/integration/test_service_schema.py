@@ -17,6 +17,8 @@ from service.settings import ServiceSettings
 from support_service import SMALL_GRID, build_tiny_repository, wait_until_ready
 
 # Building the app reads no models (that happens in its lifespan), so the schema is known at import.
+# one node id for every operation's test: pytest-xdist's module scheduling would run one (tests/conftest.py)
+pytestmark = pytest.mark.serial
 schema = schemathesis.openapi.from_dict(create_app(ServiceSettings(grid_shape=SMALL_GRID)).openapi())
 
 
