@@ -44,14 +44,15 @@ serve: install
 	$(BIN)/gssc serve
 
 # The suite in two runs: two pytest-xdist workers (a module's tests stay on one worker, in order: the
-# `xdist_group` each joins, tests/conftest.py), then the tests marked `serial` in one process: those
+# `xdist_group` each joins, tests/conftest.py; modules in file order, so the long end-to-end ones start
+# first instead of ending the run on one worker), then the tests marked `serial` in one process: those
 # that bound a wall-clock time, and schemathesis' (one node id for many tests). A single-process run is
 # `pytest -m "not release"`.
 TEST_WORKERS ?= 2
 test: install-test browser prometheus
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release and not serial" -n $(TEST_WORKERS) --dist loadgroup
+	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release and not serial" -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 	GSSC_REQUIRE_PROMETHEUS=1 $(BIN)/python -m pytest -m "not release and serial"
 
 # The release tier (docs/contributing.md): the official checkpoints at their full size on the full
