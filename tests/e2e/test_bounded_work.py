@@ -74,6 +74,26 @@ def client(service):
         yield c
 
 
+def read_response(sock: socket.socket) -> bytes:
+    """One whole HTTP/1.1 response from ``sock``: the head, then the Content-Length bytes of its body (a
+    single ``recv`` may return the head alone, before the body's segment arrives)."""
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        chunk = sock.recv(1 << 16)
+        assert chunk, f"the connection closed before the response's head ended: {answer[:300]!r}"
+        answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    lengths = [
+        int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")
+    ]
+    assert len(lengths) == 1, head
+    while len(body) < lengths[0]:
+        chunk = sock.recv(1 << 16)
+        assert chunk, f"the connection closed {lengths[0] - len(body)} bytes before the body's end"
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
 def timed(call) -> tuple[httpx.Response, float]:
     started = time.perf_counter()
     response = call()
@@ -117,7 +137,7 @@ def test_livez_answers_while_a_1_mib_hostile_body_is_checked(service, client, bo
             probes.append(seconds)
             if select.select([sock], [], [], 0)[0]:
                 break
-        answer = sock.recv(1 << 16)
+        answer = read_response(sock)
     assert answer.startswith(b"HTTP/1.1 4"), answer[:300]
     assert "error" in json.loads(answer.partition(b"\r\n\r\n")[2])
     assert max(probes) < LOOP_BOUND_S, [f"{p * 1000:.1f} ms" for p in probes]
