@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -117,10 +118,19 @@ def load_failure(settings) -> str:
         return response.json()["error"]
 
 
+def answer_of(sock: socket.socket) -> tuple[int, dict, dict]:
+    """(status, headers, JSON body) of the one answer on ``sock``, read until the server closes it."""
+    data = b""
+    while chunk := sock.recv(1 << 16):
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    headers = dict(line.lower().split(": ", 1) for line in lines[1:])
+    return int(lines[0].split()[1]), headers, json.loads(body)
+
+
 def free_port() -> int:
     """A TCP port free on the loopback now (for a listener a test starts)."""
-    import socket
-
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]

@@ -70,8 +70,8 @@ def use_compile_cache(directory: str | os.PathLike | None = None) -> Path | None
     temporary directory with a warning, and returns None."""
     if directory is not None:
         path = Path(directory).expanduser()
-    elif _operator_choice():
-        path = Path(os.environ[INDUCTOR_ENV])
+    elif chosen := _operator_choice():
+        path = Path(chosen)
     else:
         path = default_compile_cache_dir()
         problem = _usable(path)

@@ -13,7 +13,6 @@ models):
 
 from __future__ import annotations
 
-import json
 import select
 import socket
 import time
@@ -23,7 +22,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, error_of, metric_value, sparse_occupancy
+from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, answer_of, error_of, metric_value, sparse_occupancy
 
 pytestmark = pytest.mark.serial
 INFER = f"/v2/models/{REFINER_NAME}/infer"
@@ -74,26 +73,6 @@ def client(service):
         yield c
 
 
-def read_response(sock: socket.socket) -> bytes:
-    """One whole HTTP/1.1 response from ``sock``: the head, then the Content-Length bytes of its body (a
-    single ``recv`` may return the head alone, before the body's segment arrives)."""
-    answer = b""
-    while b"\r\n\r\n" not in answer:
-        chunk = sock.recv(1 << 16)
-        assert chunk, f"the connection closed before the response's head ended: {answer[:300]!r}"
-        answer += chunk
-    head, _, body = answer.partition(b"\r\n\r\n")
-    lengths = [
-        int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")
-    ]
-    assert len(lengths) == 1, head
-    while len(body) < lengths[0]:
-        chunk = sock.recv(1 << 16)
-        assert chunk, f"the connection closed {lengths[0] - len(body)} bytes before the body's end"
-        body += chunk
-    return head + b"\r\n\r\n" + body
-
-
 def timed(call) -> tuple[httpx.Response, float]:
     started = time.perf_counter()
     response = call()
@@ -124,7 +103,7 @@ def test_livez_answers_while_a_1_mib_hostile_body_is_checked(service, client, bo
     and ``/livez`` is probed over another connection until the hostile request's answer arrives."""
     head = (
         f"POST /v1/complete HTTP/1.1\r\nHost: 127.0.0.1:{service.port}\r\nContent-Type: application/json\r\n"
-        f"Content-Length: {len(body)}\r\n\r\n"
+        f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n"
     ).encode()
     with socket.create_connection(("127.0.0.1", service.port), timeout=30) as sock:
         sock.sendall(head + body[:-1])
@@ -137,9 +116,9 @@ def test_livez_answers_while_a_1_mib_hostile_body_is_checked(service, client, bo
             probes.append(seconds)
             if select.select([sock], [], [], 0)[0]:
                 break
-        answer = read_response(sock)
-    assert answer.startswith(b"HTTP/1.1 4"), answer[:300]
-    assert "error" in json.loads(answer.partition(b"\r\n\r\n")[2])
+        status, _, answer = answer_of(sock)  # read until the server closes: the whole answer
+    assert 400 <= status < 500, (status, answer)
+    assert "error" in answer
     assert max(probes) < LOOP_BOUND_S, [f"{p * 1000:.1f} ms" for p in probes]
 
 

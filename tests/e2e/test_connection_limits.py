@@ -13,7 +13,6 @@ random-weight models), with short timeouts set by the test:
 
 from __future__ import annotations
 
-import json
 import selectors
 import socket
 import threading
@@ -23,7 +22,7 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import SMALL_GRID, metric_value, sparse_occupancy
+from support_service import SMALL_GRID, answer_of, metric_value, sparse_occupancy
 
 pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
@@ -48,17 +47,6 @@ def service(start_service, tiny_repository_small_grid):
 
 def connect(service) -> socket.socket:
     return socket.create_connection(("127.0.0.1", service.port), timeout=30)
-
-
-def answer_of(sock: socket.socket) -> tuple[int, dict, dict]:
-    """(status, headers, JSON body) of the one answer on ``sock``, read until the server closes it."""
-    data = b""
-    while chunk := sock.recv(1 << 16):
-        data += chunk
-    head, _, body = data.partition(b"\r\n\r\n")
-    lines = head.decode("latin-1").split("\r\n")
-    headers = dict(line.lower().split(": ", 1) for line in lines[1:])
-    return int(lines[0].split()[1]), headers, json.loads(body)
 
 
 def refused(service, request: bytes) -> tuple[int, dict, dict]:
