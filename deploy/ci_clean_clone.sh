@@ -4,7 +4,7 @@
 # for inductor's own default), and the machine's load sampled every 10 s.
 #   bash deploy/ci_clean_clone.sh [OUT]      (default OUT: docs/results/ci)
 # Writes OUT/summary.txt (commit, CPU and its flags, seconds, pytest's closing lines, the mean CPU use) and
-# OUT/ci.log (everything `.ci/run` printed). Run it with nothing else on the machine.
+# OUT/ci.log (everything `.ci/run` printed; git ignores it). Run it with nothing else on the machine.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 REPO=$(pwd)
