@@ -13,6 +13,8 @@ models):
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import select
 import socket
 import time
@@ -73,10 +75,27 @@ def client(service):
         yield c
 
 
+@contextlib.contextmanager
+def collections_paused_here():
+    """No automatic garbage collection in this (the client's) process meanwhile: pytest holds torch and
+    every collected test, and a full collection here, 160-170 ms, would be counted as the server's
+    latency (it was, in every failure of the 50 ms bound: the slow probe was always the one under way
+    when the test process collected). What is measured is the server alone."""
+    gc.collect()
+    resume = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if resume:
+            gc.enable()
+
+
 def timed(call) -> tuple[httpx.Response, float]:
-    started = time.perf_counter()
-    response = call()
-    return response, time.perf_counter() - started
+    with collections_paused_here():
+        started = time.perf_counter()
+        response = call()
+        return response, time.perf_counter() - started
 
 
 @pytest.mark.parametrize("path", ["/v1/complete", INFER])
@@ -105,15 +124,16 @@ def test_livez_answers_while_a_1_mib_hostile_body_is_checked(service, client, bo
         f"POST /v1/complete HTTP/1.1\r\nHost: 127.0.0.1:{service.port}\r\nContent-Type: application/json\r\n"
         f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n"
     ).encode()
-    with socket.create_connection(("127.0.0.1", service.port), timeout=30) as sock:
+    with socket.create_connection(("127.0.0.1", service.port), timeout=30) as sock, collections_paused_here():
         sock.sendall(head + body[:-1])
         client.get("/livez")  # the upload is under way: the server has read the headers
         sock.sendall(body[-1:])
         probes = []
         while True:
-            response, seconds = timed(lambda: client.get("/livez", timeout=5))
+            started = time.perf_counter()
+            response = client.get("/livez", timeout=5)
+            probes.append(time.perf_counter() - started)
             assert response.status_code == 200
-            probes.append(seconds)
             if select.select([sock], [], [], 0)[0]:
                 break
         status, _, answer = answer_of(sock)  # read until the server closes: the whole answer
