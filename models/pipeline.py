@@ -61,7 +61,9 @@ class PipelineOutput:
     """``labels`` ``[X, Y, Z]`` uint8, ``base_labels`` uint8, ``bev`` ``[X, Y]`` uint8 (of the refined
     labels), ``probs`` ``[K, X, Y, Z]`` float32 or None, ``confidence`` ``[X, Y, Z]`` float32 (max fused
     probability; None when steps = 0), ``timings`` seconds per stage: base, bev, refiner, tta, total,
-    and ``refiner_steps`` (one entry per denoiser forward)."""
+    ``refiner_steps`` (one entry per denoiser forward; a view's first includes preparing its
+    conditioning) and ``refiner_conditioning`` (one entry per view: that preparation, once a view
+    whatever its step count)."""
 
     labels: np.ndarray
     base_labels: np.ndarray
@@ -341,8 +343,11 @@ class RefinementPipeline:
         bev_mode: str = "base",
         final=None,
         cancelled: Callable[[], bool] | None = None,
+        conditioning_times: list | None = None,
     ):
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
+        ``step_times`` gets each forward's seconds (the first's include preparing the conditioning),
+        ``conditioning_times`` that preparation's.
         ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot.
         ``final``: the backend's ``final_labels`` (``models.backends.base``), called for the last step
         instead of ``step`` and the sampler's softmax (temperature 1 only): returns ``(labels, confidence)``."""
@@ -360,6 +365,8 @@ class RefinementPipeline:
         if cancelled is not None and cancelled():  # before this view's conditioning, its first step
             raise PipelineCancelled(step_times)
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
+        if conditioning_times is not None:  # once a view: the compute budget prices it apart from the steps
+            conditioning_times.append(time.perf_counter() - start)
         last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
             if i:
@@ -393,6 +400,7 @@ class RefinementPipeline:
         base_labels = self._run_base(reqs)  # [B, X, Y, Z] int64
         timings["base"] = time.perf_counter() - start
         step_times: list[float] = []
+        conditioning_times: list[float] = []
         probs = None
         if steps == 0:
             labels = base_labels
@@ -401,7 +409,7 @@ class RefinementPipeline:
 
             def run_view(view: View, final=None):
                 start_v = time.perf_counter()
-                out = self._sample(view, steps, temperature, step_times, bev_mode, final, cancelled)
+                out = self._sample(view, steps, temperature, step_times, bev_mode, final, cancelled, conditioning_times)
                 timings["refiner"] += time.perf_counter() - start_v
                 return out if final is not None else out.cpu()
 
@@ -416,7 +424,13 @@ class RefinementPipeline:
         elapsed = time.perf_counter() - total_start
         outputs = []
         for b, req in enumerate(reqs):
-            out_timings = dict(timings, total=elapsed, refiner_steps=list(step_times), batch_size=len(reqs))
+            out_timings = dict(
+                timings,
+                total=elapsed,
+                refiner_steps=list(step_times),
+                refiner_conditioning=list(conditioning_times),
+                batch_size=len(reqs),
+            )
             outputs.append(
                 PipelineOutput(
                     labels=labels[b].to(torch.uint8).numpy(),

@@ -28,9 +28,10 @@ Requests with the same batch key (model, base, steps, TTA, outputs) are grouped,
   outputs of a batch is checked against the number of inputs.
 
 :class:`ComputeBudget` prices a request before it is queued (seconds of the worker it would take:
-the base, plus steps x TTA views x the refiner's step time, measured at warm-up and then averaged
-over the served requests) and refuses one over the limit with 422; its prices are also the batcher's
-service-time estimate for a batch key it has not measured yet (``Retry-After`` on a cold server).
+the base, plus for each TTA view the refiner's conditioning and steps x its step time, measured at
+warm-up and then averaged over the served requests) and refuses one over the limit with 422; its
+prices are also the batcher's service-time estimate for a batch key it has not measured yet
+(``Retry-After`` on a cold server).
 """
 
 from __future__ import annotations
@@ -69,23 +70,30 @@ _SMOOTHING = 0.3  # weight of the newest measurement in the moving averages
 
 
 class ComputeBudget:
-    """Prices requests in seconds of the pipeline worker: ``base_s[base] + steps x views x
-    step_s[refiner]``. ``step_s`` is one denoiser forward of one view (its share of the view's
-    conditioning included), ``base_s`` one base forward; both are first measured at warm-up
-    (:meth:`observe` on a warm run's timings), then moving averages of the requests served. A model
-    not measured yet cannot be priced (:meth:`price` returns None) and its requests are admitted."""
+    """Prices requests in seconds of the pipeline worker: ``base_s[base] + views x (cond_s[refiner] +
+    steps x step_s[refiner])``. ``step_s`` is one denoiser forward of one view, ``cond_s`` preparing
+    one view's conditioning (the LiDAR encoder and the BEV embedding, once a view whatever its step
+    count), ``base_s`` one base forward; all are first measured at warm-up (:meth:`observe` on a warm
+    run's timings), then moving averages of the requests served. A model not measured yet cannot be
+    priced (:meth:`price` returns None) and its requests are admitted."""
 
     def __init__(self, max_cost_s: float):
         self.max_cost_s = max_cost_s
         self.step_s: dict[str, float] = {}
+        self.cond_s: dict[str, float] = {}
         self.base_s: dict[str, float] = {}
 
     def observe(self, refiner: str, base: str | None, timings: dict) -> None:
-        """Fold one pipeline output's ``timings`` (``refiner_steps``: seconds of each forward, ``base``)
-        into the averages; ``base`` None: the base did not run (a client's own base prediction)."""
-        forwards = [float(t) for t in timings.get("refiner_steps") or [] if isinstance(t, (int, float))]
+        """Fold one pipeline output's ``timings`` into the averages: ``refiner_steps`` (seconds of each
+        forward, a view's first including its conditioning), ``refiner_conditioning`` (seconds of each
+        view's conditioning; none: counted in the steps), ``base``; ``base`` None: the base did not run
+        (a client's own base prediction)."""
+        forwards = _seconds(timings.get("refiner_steps"))
         if forwards:
-            _fold(self.step_s, refiner, sum(forwards) / len(forwards))
+            conditioning = _seconds(timings.get("refiner_conditioning"))
+            spent = sum(forwards) - sum(conditioning)
+            _fold(self.step_s, refiner, max(0.0, spent) / len(forwards))
+            _fold(self.cond_s, refiner, sum(conditioning) / len(conditioning) if conditioning else 0.0)
         if base is not None and isinstance(timings.get("base"), (int, float)):
             _fold(self.base_s, base, float(timings["base"]))
 
@@ -95,18 +103,25 @@ class ComputeBudget:
         step_s = self.step_s.get(refiner) if steps else 0.0
         if base_s is None or step_s is None:
             return None
-        return base_s + steps * views * step_s
+        if not steps:
+            return base_s
+        return base_s + views * (self.cond_s.get(refiner, 0.0) + steps * step_s)
 
     def check(self, refiner: str, base: str | None, steps: int, views: int, tta: str) -> None:
         """422 naming the limit when the request's price exceeds it."""
         cost = self.price(refiner, base, steps, views)
         if cost is not None and cost > self.max_cost_s:
             step_ms = 1000.0 * self.step_s.get(refiner, 0.0)
+            cond_ms = 1000.0 * self.cond_s.get(refiner, 0.0)
             raise UnprocessableInput(
-                f"steps={steps}, tta={tta} is priced at {cost:.1f} s of compute ({steps} steps x {views} views x "
-                f"{step_ms:.1f} ms a step of {refiner}, plus the base), over the limit of {self.max_cost_s:g} s a "
-                f"request ({COST_SETTING}); ask for fewer steps or views"
+                f"steps={steps}, tta={tta} is priced at {cost:.1f} s of compute ({views} views x ({cond_ms:.1f} ms "
+                f"of conditioning + {steps} steps x {step_ms:.1f} ms a step) of {refiner}, plus the base), over "
+                f"the limit of {self.max_cost_s:g} s a request ({COST_SETTING}); ask for fewer steps or views"
             )
+
+
+def _seconds(values) -> list[float]:
+    return [float(v) for v in values or [] if isinstance(v, (int, float))]
 
 
 def _fold(averages: dict, key: str, seconds: float) -> None:

@@ -13,6 +13,7 @@ import contextlib
 import json
 import socket
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -203,11 +204,27 @@ OCTET_STREAM = {"Content-Type": "application/octet-stream"}
 fetch sends none), so every binary POST names its type."""
 
 
-def priced_seconds(log: str) -> tuple[float, float]:
-    """(refiner step, base) seconds a server measured after warm-up, from its log line
-    ``priced <refiner>: <ms> ms a refiner step, <base> base <ms> ms`` (service.app.measure_costs)."""
+class Priced(NamedTuple):
+    """The seconds a server measured after warm-up: one refiner step (a denoiser forward of one view),
+    one view's conditioning (prepared once a view, in its first step), one base forward."""
+
+    step: float
+    conditioning: float
+    base: float
+
+    def request(self, steps: int, views: int = 1) -> float:
+        """The price of a request of ``steps`` steps over ``views`` TTA views (ComputeBudget.price)."""
+        return self.base + views * (self.conditioning + steps * self.step)
+
+
+def priced_seconds(log: str) -> Priced:
+    """The step, conditioning and base seconds a server measured after warm-up, from its log line
+    ``priced <refiner>: <ms> ms a refiner step, <ms> ms a view's conditioning, <base> base <ms> ms``
+    (service.app.measure_costs)."""
     import re
 
-    found = re.search(r"priced \S+: ([\d.]+) ms a refiner step, \S+ base ([\d.]+) ms", log)
+    found = re.search(
+        r"priced \S+: ([\d.]+) ms a refiner step, ([\d.]+) ms a view's conditioning, \S+ base ([\d.]+) ms", log
+    )
     assert found, f"no 'priced' line in the server log:\n{log[-2000:]}"
-    return float(found.group(1)) / 1000, float(found.group(2)) / 1000
+    return Priced(*(float(found.group(i)) / 1000 for i in (1, 2, 3)))

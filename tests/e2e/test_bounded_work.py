@@ -31,7 +31,7 @@ INFER = f"/v2/models/{REFINER_NAME}/infer"
 LOOP_BOUND_S = 0.050
 ESCAPED_QUOTES_128K = b'{"a":"' + b'\\"' * 64_000 + b"}"
 ESCAPED_QUOTES_1M = b'{"a":"' + b'\\"' * (1 << 19) + b"}"
-BUDGET_S = 8.0  # here steps=1 costs 0.3 s, steps=100 x 8 views 190 s: the limit holds 20x either way
+BUDGET_S = 8.0  # here steps=1 costs about 0.2 s, steps=100 x 8 views about 75 s: the limit holds 9x either way
 OVER_BUDGET = {"steps": 100, "tta": "d4"}
 
 
@@ -173,7 +173,7 @@ def test_a_request_over_the_compute_budget_is_422_naming_the_limit(service, clie
     messages.append(refused.value.details())
     for message in messages:
         assert "GSSC_MAX_REQUEST_COST" in message and f"limit of {BUDGET_S:g} s" in message, message
-        assert "steps=100, tta=d4" in message and "100 steps x 8 views" in message, message
+        assert "steps=100, tta=d4" in message and "8 views x (" in message and "+ 100 steps x" in message, message
     assert batches_run(client) == before  # refused before it was queued
     # within the budget: served, on every transport
     assert client.post("/v1/complete", content=packed, params={"steps": 1}, headers=OCTET_STREAM).status_code == 200

@@ -22,7 +22,15 @@ import httpx
 import numpy as np
 import pytest
 
-from support_service import OCTET_STREAM, REFINER_NAME, SMALL_GRID, metric_value, priced_seconds, sparse_occupancy
+from support_service import (
+    OCTET_STREAM,
+    REFINER_NAME,
+    SMALL_GRID,
+    Priced,
+    metric_value,
+    priced_seconds,
+    sparse_occupancy,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.serial]
 pb = pytest.importorskip("tritonclient.grpc.service_pb2", reason="tritonclient[grpc] is a test extra")
@@ -47,8 +55,8 @@ def service(start_service, tiny_repository_small_grid):
 
 
 @pytest.fixture(scope="module")
-def priced(service) -> tuple[float, float]:
-    """(refiner step, base) seconds the server measured after warm-up."""
+def priced(service) -> Priced:
+    """The step, conditioning and base seconds the server measured after warm-up."""
     return priced_seconds(service.log())
 
 
@@ -56,9 +64,8 @@ def priced(service) -> tuple[float, float]:
 def budget_steps(priced) -> int:
     """Nearly the most steps of a tta=d4 request the budget admits (80 %: the prices move with each
     answered request), at least 4: tens of seconds here."""
-    step_s, base_s = priced
-    steps = min(100, int(0.8 * (BUDGET_S - base_s) / (8 * step_s)))
-    assert steps >= 4, f"a step takes {step_s:.2f} s: the budget of {BUDGET_S} s admits too little to test"
+    steps = min(100, int((0.8 * (BUDGET_S - priced.base) / 8 - priced.conditioning) / priced.step))
+    assert steps >= 4, f"a step takes {priced.step:.2f} s: the budget of {BUDGET_S} s admits too little to test"
     return steps
 
 
@@ -108,12 +115,12 @@ def next_request_started_after(service, packed: bytes, left_at: float) -> tuple[
     return answered - left_at - own_work, stages["queue"]
 
 
-def assert_freed_within_a_step(started: tuple[float, float], priced: tuple[float, float], budget_steps: int) -> None:
+def assert_freed_within_a_step(started: tuple[float, float], priced: Priced, budget_steps: int) -> None:
     started_after, queue_s = started
-    step_s, _ = priced
+    step_s = priced.conditioning + priced.step  # the longest span between two stop checks: a view's first step
     print(
         f"the next request started at most {started_after:.3f} s after the client left (queued {queue_s:.3f} s); "
-        f"a step takes {step_s:.3f} s, the big request {budget_steps} steps x 8 views"
+        f"a view's first step takes {step_s:.3f} s, the big request {budget_steps} steps x 8 views"
     )
     # the step under way when the client left, the 50 ms disconnect poll, the small request's way in
     assert started_after < 1.5 * step_s + 0.5, (started_after, step_s)

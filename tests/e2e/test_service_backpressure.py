@@ -2,10 +2,11 @@
 one request per batch):
 
 - a 429's ``Retry-After`` is the predicted wait for the work ahead (the measured service time of the
-  request's model and step count times the queue ahead): it lies within a factor of 2 of the wait
-  measured until that work has been answered; on a cold server (the step and base times measured
-  after warm-up, no request served yet) within a factor of 2 too (it was 2.4x the wait when it came
-  from the warm-up's single timed run scaled by the step count);
+  request's model and step count times the queue ahead), rounded up to whole seconds: the prediction
+  its message states lies within a factor of 2 of the wait measured until that work has been
+  answered; on a cold server (the step, conditioning and base times measured after warm-up, no
+  request served yet) within a factor of 2 too (it was 2.4x the wait when it came from the warm-up's
+  single timed run scaled by the step count);
 - an OIP request of several frames that does not fit the queue is refused whole and holds no slot:
   single requests sent right after it are admitted;
 - a request whose batch has started stops within a step once its deadline passes (504); one still
@@ -14,6 +15,7 @@ one request per batch):
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import threading
@@ -87,14 +89,19 @@ def _retry_after_and_wait_when_full(service, body, label: str, factor: float = 2
     wait_in_flight(service, 1 + QUEUE)
     refused_at = time.monotonic()
     refused = httpx.post(url, content=body, params={"steps": STEPS}, timeout=60, headers=OCTET_STREAM)
-    assert "queue full" in error_of(refused, 429)
+    message = error_of(refused, 429)
+    assert "queue full" in message
     retry_after = int(refused.headers["retry-after"])
+    found = re.search(r"should be done in about ([\d.]+) s", message)
+    assert found, message
+    predicted = float(found.group(1))  # the estimate itself, to 0.1 s; Retry-After rounds it up to whole seconds
+    assert math.ceil(predicted - 0.05) <= retry_after <= max(1, math.ceil(predicted + 0.05)), (retry_after, message)
     for t in threads:
         t.join(120)
     waited = time.monotonic() - refused_at  # until the work ahead of it was answered
-    print(f"{label}: Retry-After {retry_after} s, waited {waited:.2f} s")
+    print(f"{label}: Retry-After {retry_after} s (predicted {predicted:.1f} s), waited {waited:.2f} s")
     assert [r.status_code for r in answers] == [200] * (1 + QUEUE)
-    assert retry_after / factor <= waited <= factor * retry_after, (retry_after, waited)
+    assert predicted / factor <= waited <= factor * predicted, (predicted, waited)
     return retry_after, waited
 
 
@@ -109,10 +116,12 @@ def test_retry_after_is_within_a_factor_of_2_of_the_measured_wait(service, body)
 
 
 def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny_repository_small_grid, body):
-    """No request served yet: the estimate is the compute budget's price (the base and step times of
-    the faster of two warm runs after warm-up, times the request's steps), within a factor of 2 of the
-    measured wait, as a warm server's (before the fix: 2.4 times the wait). Measured on the 2-core CPU:
-    Retry-After 9-10 s for waits of 8.9-11.6 s alone, 15-17 s for 9.2-10.9 s inside the full suite."""
+    """No request served yet: the estimate is the compute budget's price (the base, conditioning and
+    step times of the faster of two warm runs after warm-up, the steps times the request's), within a
+    factor of 2 of the measured wait, as a warm server's (2.4 times the wait when it came from the
+    warm-up's first run). Measured on the 2-core CPU, this module alone: predicted 4.5-5.3 s for waits
+    of 4.8-5.0 s; 1.3-1.6 times the wait, rounded up, when the one-step warm runs priced every step
+    with the conditioning their single step carries (2.1 times in a full CI run, and it failed)."""
     cold = start_service(
         tiny_repository_small_grid,
         grid_shape=SMALL_GRID,
@@ -177,20 +186,23 @@ def test_started_work_stops_within_a_step_once_its_deadline_passes(start_service
     (started,) = answers
     message = error_of(started, 504)
     assert "deadline of 0.5 s" in message and "its work stopped after" in message, message
-    step_s, base_s = priced_seconds(service.log())
+    priced = priced_seconds(service.log())
+    step_s, base_s = priced.step, priced.base
+    first_s = priced.conditioning + step_s  # a view's first step: its conditioning, then a forward
     found = re.search(r"stopped after (\d+) denoiser forwards(?: \(the last took ([\d.]+) s\))?", message)
     assert found, message
     forwards, last_s = int(found.group(1)), float(found.group(2) or 0.0)
     # the machine's pace while it ran: a neighbour's load slows the step under way (and the base) beside
     # the step time priced at start-up (1.43 s against a bound of 1.35 s at 0.28 s priced a step)
-    pace = max(1.0, last_s / step_s)
+    pace = max(1.0, last_s / (first_s if forwards == 1 else step_s))
     print(
         f"answered {answered_s:.2f} s after it was sent after {forwards} forwards, the last {last_s:.2f} s; "
-        f"priced: a step {step_s:.2f} s, the base {base_s:.2f} s"
+        f"priced: a step {step_s:.2f} s, a view's conditioning {priced.conditioning:.2f} s, the base {base_s:.2f} s"
     )
     # the deadline, plus the base or the step under way when it passed (and the answer's way back)
-    assert answered_s < 0.5 + pace * (base_s + 1.5 * step_s) + 0.3, (answered_s, message)
-    assert forwards < STEPS and answered_s < 0.5 + 0.5 * STEPS * pace * step_s  # far from running its STEPS steps
+    assert answered_s < 0.5 + pace * (base_s + 1.5 * first_s) + 0.3, (answered_s, message)
+    # far from running its STEPS steps: under half the request's price after the deadline
+    assert forwards < STEPS and answered_s < 0.5 + 0.5 * pace * priced.request(STEPS) + 0.3
     # the queued request: skipped at its deadline, or (the worker was freed early) started and stopped
     queued_message = error_of(queued, 504)
     ran = "its work stopped after" in queued_message

@@ -1,5 +1,5 @@
-"""The compute budget (``service.batching.ComputeBudget``): a request's price is the base plus steps x
-TTA views x the refiner's measured step time; the default limit (``max_request_cost``, seconds)
+"""The compute budget (``service.batching.ComputeBudget``): a request's price is the base plus, for each
+TTA view, the refiner's measured conditioning and steps x its step time; the default limit (``max_request_cost``, seconds)
 admits steps=4 with D4 and refuses steps=100 with D4 at the bundled refiner's CPU speed (the issue's
 figure: about 35 s a D4 step, 8 views); its prices are the batcher's service-time estimate for a key
 never measured, so a cold server's Retry-After comes from the warm-up's step time."""
@@ -42,6 +42,19 @@ def test_the_price_is_base_plus_steps_times_views_times_the_step_time():
     assert budget.price("other", "lmscnet", 1, 1) is None  # not measured yet: admitted unpriced
     budget.observe("s2d2", "lmscnet", {"refiner_steps": [1.5], "base": 2.0})
     assert budget.step_s["s2d2"] == pytest.approx(0.7 * 0.5 + 0.3 * 1.5)  # a moving average
+
+
+def test_a_views_conditioning_is_priced_once_whatever_its_step_count():
+    """A warm-up of few steps must not price each step of a longer request with the conditioning the
+    first step carries: 2 views x 3 steps, each view's first forward 0.3 s of which 0.2 s conditioning."""
+    budget = ComputeBudget(ServiceSettings().max_request_cost)
+    timings = {"refiner_steps": [0.3, 0.1, 0.1] * 2, "refiner_conditioning": [0.2, 0.2], "base": 0.5}
+    budget.observe("s2d2", "lmscnet", timings)
+    assert budget.step_s["s2d2"] == pytest.approx(0.1) and budget.cond_s["s2d2"] == pytest.approx(0.2)
+    assert budget.price("s2d2", "lmscnet", 3, 2) == pytest.approx(0.5 + sum(timings["refiner_steps"]))
+    assert budget.price("s2d2", "lmscnet", 8, 8) == pytest.approx(0.5 + 8 * (0.2 + 8 * 0.1))  # not 8 x 8 x 0.3 / 1.8
+    assert budget.price("s2d2", None, 1, 1) == pytest.approx(0.3)
+    assert budget.price("s2d2", "lmscnet", 0, 8) == pytest.approx(0.5)  # no step: no view is prepared
 
 
 def test_a_cold_batcher_estimates_an_unseen_key_from_the_budget():

@@ -139,6 +139,9 @@ def test_outputs_types_and_timings(tiny):
     assert {"base", "bev", "refiner", "tta", "total", "refiner_steps"} <= set(out.timings)
     assert len(out.timings["refiner_steps"]) == 8
     assert out.timings["total"] >= out.timings["refiner"] > 0
+    conditioning = out.timings["refiner_conditioning"]  # once a view: 8 views of one step each
+    assert len(conditioning) == 8
+    assert all(0 < c <= step for c, step in zip(conditioning, out.timings["refiner_steps"]))  # in its first step
 
 
 def test_bad_requests_are_named():

@@ -88,6 +88,7 @@ def test_d4_fusion_with_an_equivariant_network_equals_no_tta(steps):
     np.testing.assert_allclose(fused.probs, plain.probs, atol=1e-6)
     assert np.array_equal(fused.labels, plain.labels)
     assert len(fused.timings["refiner_steps"]) == 8 * steps
+    assert len(fused.timings["refiner_conditioning"]) == 8 and len(plain.timings["refiner_conditioning"]) == 1
 
 
 def test_d4_fusion_differs_for_a_network_that_is_not_equivariant():
