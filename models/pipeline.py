@@ -61,9 +61,9 @@ class PipelineOutput:
     """``labels`` ``[X, Y, Z]`` uint8, ``base_labels`` uint8, ``bev`` ``[X, Y]`` uint8 (of the refined
     labels), ``probs`` ``[K, X, Y, Z]`` float32 or None, ``confidence`` ``[X, Y, Z]`` float32 (max fused
     probability; None when steps = 0), ``timings`` seconds per stage: base, bev, refiner, tta, total,
-    ``refiner_steps`` (one entry per denoiser forward; a view's first includes preparing its
-    conditioning) and ``refiner_conditioning`` (one entry per view: that preparation, once a view
-    whatever its step count)."""
+    ``refiner_steps`` (one entry per correction step of a view: its denoiser forward and the
+    scheduler's update) and ``refiner_conditioning`` (one entry per view: preparing what its steps
+    share, once a view whatever its step count)."""
 
     labels: np.ndarray
     base_labels: np.ndarray
@@ -75,14 +75,15 @@ class PipelineOutput:
 
 class PipelineCancelled(Exception):
     """Raised by :meth:`RefinementPipeline.run_batch` when its ``cancelled`` check returned True between
-    two correction steps (or TTA views): nobody waits for the batch any more. ``forwards`` is the
-    number of denoiser forwards the batch had run, ``last_forward_s`` the seconds of the last of them
-    (None before the first): the most a stop can come after the check that would have stopped it."""
+    two correction steps (or TTA views): nobody waits for the batch any more. ``steps`` is the number
+    of correction steps the batch had run (over all its views), ``last_step_s`` the seconds of the last
+    of them (None before the first): about the most a stop can come after the check that would have
+    stopped it (a view's first step also waits for its conditioning)."""
 
     def __init__(self, step_times: list[float]):
-        self.forwards = len(step_times)
-        self.last_forward_s = step_times[-1] if step_times else None
-        super().__init__(f"cancelled after {self.forwards} denoiser forwards")
+        self.steps = len(step_times)
+        self.last_step_s = step_times[-1] if step_times else None
+        super().__init__(f"cancelled after {self.steps} correction steps")
 
 
 def _as_tensor(value, name: str) -> torch.Tensor:
@@ -346,14 +347,17 @@ class RefinementPipeline:
         conditioning_times: list | None = None,
     ):
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
-        ``step_times`` gets each forward's seconds (the first's include preparing the conditioning),
-        ``conditioning_times`` that preparation's.
+        ``step_times`` gets each correction step's seconds (the denoiser forward and the scheduler's
+        update, or the last step's ``final``), ``conditioning_times`` (once) the seconds of preparing what
+        the view's steps share: its one-hot inputs, the LiDAR encoder and the BEV embedding. Between them
+        they hold all of the view's time but the final copy to the CPU.
         ``bev_mode`` "zero": the BEV condition is all zeros (no class set), else the view's base BEV one-hot.
         ``final``: the backend's ``final_labels`` (``models.backends.base``), called for the last step
         instead of ``step`` and the sampler's softmax (temperature 1 only): returns ``(labels, confidence)``."""
         k = self.num_classes
         scheduler = CorrectionScheduler(self.schedule)
         scheduler.set_timesteps(steps)
+        start = time.perf_counter()
         x_src = one_hot_channels(view.base_labels, k, self.device)
         bev = one_hot_channels(view.bev, k, self.device)
         if bev_mode == "zero":
@@ -361,7 +365,6 @@ class RefinementPipeline:
         lidar = view.lidar.to(self.device)
         x = x_src
         batch = x_src.shape[0]
-        start = time.perf_counter()
         if cancelled is not None and cancelled():  # before this view's conditioning, its first step
             raise PipelineCancelled(step_times)
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
@@ -369,18 +372,17 @@ class RefinementPipeline:
             conditioning_times.append(time.perf_counter() - start)
         last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
-            if i:
-                if cancelled is not None and cancelled():  # between two correction steps
-                    raise PipelineCancelled(step_times)
-                start = time.perf_counter()  # the first step's time includes preparing the conditioning
+            if i and cancelled is not None and cancelled():  # between two correction steps
+                raise PipelineCancelled(step_times)
+            start = time.perf_counter()
             t_batch = torch.full((batch,), t, dtype=torch.int64, device=self.device)
             if final is not None and i == last:  # x <- x̂_0 = softmax(logits): straight to its argmax and max
                 answer = final(x, t_batch, cond, first=i == 0)
                 step_times.append(time.perf_counter() - start)
                 return answer
             logits = self.refiner.step(x, t_batch, cond, first=i == 0)
-            step_times.append(time.perf_counter() - start)
             x = scheduler.step(logits.to(self.device), t, x, x_src, temperature=temperature).prev_sample
+            step_times.append(time.perf_counter() - start)
         return x
 
     def _run_group(

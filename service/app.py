@@ -187,12 +187,15 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
         budget.observe(refiner, None if base == CLIENT_BASE else base, fastest)
         measured[network] = (refiner, fastest)
         logger.info(
-            "priced %s: %.1f ms a refiner step, %.1f ms a view's conditioning, %s base %.1f ms",
+            "priced %s: %.1f ms a refiner step, %.1f ms a view's conditioning, %s base %.1f ms (the faster of %d "
+            "warm runs of steps=%d)",
             refiner,
             1000 * budget.step_s.get(refiner, 0.0),
             1000 * budget.cond_s.get(refiner, 0.0),
             base,
             1000 * budget.base_s.get(base, 0.0),
+            MEASURE_RUNS,
+            steps,
         )
 
 

@@ -71,11 +71,12 @@ _SMOOTHING = 0.3  # weight of the newest measurement in the moving averages
 
 class ComputeBudget:
     """Prices requests in seconds of the pipeline worker: ``base_s[base] + views x (cond_s[refiner] +
-    steps x step_s[refiner])``. ``step_s`` is one denoiser forward of one view, ``cond_s`` preparing
-    one view's conditioning (the LiDAR encoder and the BEV embedding, once a view whatever its step
-    count), ``base_s`` one base forward; all are first measured at warm-up (:meth:`observe` on a warm
-    run's timings), then moving averages of the requests served. A model not measured yet cannot be
-    priced (:meth:`price` returns None) and its requests are admitted."""
+    steps x step_s[refiner])``. ``step_s`` is one correction step of one view (the denoiser forward and
+    the scheduler's update), ``cond_s`` preparing what one view's steps share (its one-hot inputs, the
+    LiDAR encoder and the BEV embedding, once a view whatever its step count), ``base_s`` one base
+    forward; all are first measured at warm-up (:meth:`observe` on a warm run's timings), then moving
+    averages of the requests served. A model not measured yet cannot be priced (:meth:`price` returns
+    None) and its requests are admitted."""
 
     def __init__(self, max_cost_s: float):
         self.max_cost_s = max_cost_s
@@ -85,15 +86,14 @@ class ComputeBudget:
 
     def observe(self, refiner: str, base: str | None, timings: dict) -> None:
         """Fold one pipeline output's ``timings`` into the averages: ``refiner_steps`` (seconds of each
-        forward, a view's first including its conditioning), ``refiner_conditioning`` (seconds of each
-        view's conditioning; none: counted in the steps), ``base``; ``base`` None: the base did not run
-        (a client's own base prediction)."""
-        forwards = _seconds(timings.get("refiner_steps"))
-        if forwards:
-            conditioning = _seconds(timings.get("refiner_conditioning"))
-            spent = sum(forwards) - sum(conditioning)
-            _fold(self.step_s, refiner, max(0.0, spent) / len(forwards))
-            _fold(self.cond_s, refiner, sum(conditioning) / len(conditioning) if conditioning else 0.0)
+        correction step), ``refiner_conditioning`` (seconds of each view's conditioning), ``base``;
+        ``base`` None: the base did not run (a client's own base prediction)."""
+        steps = _seconds(timings.get("refiner_steps"))
+        if steps:
+            _fold(self.step_s, refiner, sum(steps) / len(steps))
+        conditioning = _seconds(timings.get("refiner_conditioning"))
+        if conditioning:
+            _fold(self.cond_s, refiner, sum(conditioning) / len(conditioning))
         if base is not None and isinstance(timings.get("base"), (int, float)):
             _fold(self.base_s, base, float(timings["base"]))
 

@@ -108,8 +108,8 @@ def run_pipeline_batch(
     try:
         return pipe.run_batch(requests, cancelled=cancelled)
     except PipelineCancelled as exc:
-        last = "" if exc.last_forward_s is None else f" (the last took {exc.last_forward_s:.2f} s)"
-        raise WorkStopped(f"its work stopped after {exc.forwards} denoiser forwards{last}") from None
+        last = "" if exc.last_step_s is None else f" (the last took {exc.last_step_s:.2f} s)"
+        raise WorkStopped(f"its work stopped after {exc.steps} correction steps{last}") from None
 
 
 def resolve_key(
@@ -218,6 +218,8 @@ def _observed(state: ServiceState, key: BatchKey, item, output, decode_s: float)
     for stage in ("base", "bev", "tta"):
         if isinstance(timings.get(stage), (int, float)):
             telemetry.observe_stage(stage, model, timings[stage])
+    for seconds in timings.get("refiner_conditioning", []) or []:
+        telemetry.observe_stage("conditioning", model, seconds)
     for step_s in timings.get("refiner_steps", []) or []:
         telemetry.observe_stage("refiner_step", model, step_s)
     return InferenceResult(output, key, item.queue_s, item.batch_size, decode_s, timings, item.started_at)

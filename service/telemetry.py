@@ -3,8 +3,9 @@
 - ``gssc_requests_total{route,model,status,protocol}``: every answered request (protocol ``http``:
   route = the route template, status = the HTTP status; ``grpc``: route = the full method name,
   status = the gRPC status code's name);
-- ``gssc_stage_latency_seconds{stage,model}``: queue, decode, base, bev, refiner_step, tta, encode,
-  total, per served refiner (``model``, the label ``gssc_requests_total`` carries);
+- ``gssc_stage_latency_seconds{stage,model}``: queue, decode, base, bev, conditioning (a view's, once
+  a view), refiner_step (a view's correction step: the denoiser forward and the scheduler's update),
+  tta, encode, total, per served refiner (``model``, the label ``gssc_requests_total`` carries);
 - ``gssc_batch_size``: requests per pipeline batch;
 - ``gssc_requests_in_flight``: accepted work not answered yet;
 - ``gssc_queue_depth`` / ``gssc_queue_capacity``: requests waiting in the batcher's queue and how many
@@ -38,7 +39,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from models.metrics import dw_vru_iou
 
 CANCEL_REASONS = ("client_gone", "deadline")
-STAGES = ("queue", "decode", "base", "bev", "refiner_step", "tta", "encode", "total")
+STAGES = ("queue", "decode", "base", "bev", "conditioning", "refiner_step", "tta", "encode", "total")
 DW_WINDOWS_S = (0.5, 1.0, 2.0, 2.5)
 VRU_NAMES = ("person", "bicyclist", "motorcyclist")
 # Seconds: 1, 2.5, 5, 7.5 a decade from 1 ms (a GPU's refiner step) to 10 s, every 2.5 s from 10 s to

@@ -205,8 +205,8 @@ fetch sends none), so every binary POST names its type."""
 
 
 class Priced(NamedTuple):
-    """The seconds a server measured after warm-up: one refiner step (a denoiser forward of one view),
-    one view's conditioning (prepared once a view, in its first step), one base forward."""
+    """The seconds a server measured after warm-up: one correction step of one view, one view's
+    conditioning (prepared once a view, before its first step), one base forward."""
 
     step: float
     conditioning: float

@@ -119,8 +119,8 @@ def test_retry_after_on_a_cold_server_comes_from_the_warm_up(start_service, tiny
     """No request served yet: the estimate is the compute budget's price (the base, conditioning and
     step times of the faster of two warm runs after warm-up, the steps times the request's), within a
     factor of 2 of the measured wait, as a warm server's (2.4 times the wait when it came from the
-    warm-up's first run). Measured on the 2-core CPU, this module alone: predicted 4.5-5.3 s for waits
-    of 4.8-5.0 s; 1.3-1.6 times the wait, rounded up, when the one-step warm runs priced every step
+    warm-up's first run). Measured on the 2-core CPU, this module alone: predicted 3.1-3.6 s for waits
+    of 4.1-4.9 s; 1.3-1.6 times the wait, rounded up, when the one-step warm runs priced every step
     with the conditioning their single step carries (2.1 times in a full CI run, and it failed)."""
     cold = start_service(
         tiny_repository_small_grid,
@@ -188,21 +188,21 @@ def test_started_work_stops_within_a_step_once_its_deadline_passes(start_service
     assert "deadline of 0.5 s" in message and "its work stopped after" in message, message
     priced = priced_seconds(service.log())
     step_s, base_s = priced.step, priced.base
-    first_s = priced.conditioning + step_s  # a view's first step: its conditioning, then a forward
-    found = re.search(r"stopped after (\d+) denoiser forwards(?: \(the last took ([\d.]+) s\))?", message)
+    first_s = priced.conditioning + step_s  # no stop check between a view's conditioning and its first step
+    found = re.search(r"stopped after (\d+) correction steps(?: \(the last took ([\d.]+) s\))?", message)
     assert found, message
-    forwards, last_s = int(found.group(1)), float(found.group(2) or 0.0)
+    done, last_s = int(found.group(1)), float(found.group(2) or 0.0)
     # the machine's pace while it ran: a neighbour's load slows the step under way (and the base) beside
     # the step time priced at start-up (1.43 s against a bound of 1.35 s at 0.28 s priced a step)
-    pace = max(1.0, last_s / (first_s if forwards == 1 else step_s))
+    pace = max(1.0, last_s / step_s)
     print(
-        f"answered {answered_s:.2f} s after it was sent after {forwards} forwards, the last {last_s:.2f} s; "
+        f"answered {answered_s:.2f} s after it was sent after {done} steps, the last {last_s:.2f} s; "
         f"priced: a step {step_s:.2f} s, a view's conditioning {priced.conditioning:.2f} s, the base {base_s:.2f} s"
     )
     # the deadline, plus the base or the step under way when it passed (and the answer's way back)
     assert answered_s < 0.5 + pace * (base_s + 1.5 * first_s) + 0.3, (answered_s, message)
     # far from running its STEPS steps: under half the request's price after the deadline
-    assert forwards < STEPS and answered_s < 0.5 + 0.5 * pace * priced.request(STEPS) + 0.3
+    assert done < STEPS and answered_s < 0.5 + 0.5 * pace * priced.request(STEPS) + 0.3
     # the queued request: skipped at its deadline, or (the worker was freed early) started and stopped
     queued_message = error_of(queued, 504)
     ran = "its work stopped after" in queued_message

@@ -360,7 +360,7 @@ def test_metrics_count_requests_and_estimate_dw_vru_iou(client):
     text = client.get("/metrics").text
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="200") == ok + 2
     assert metric_value(text, "gssc_requests_total", route="/v1/complete", model=REFINER_NAME, status="400") == bad + 1
-    for stage in ("queue", "decode", "base", "bev", "refiner_step", "encode", "total"):
+    for stage in ("queue", "decode", "base", "bev", "conditioning", "refiner_step", "encode", "total"):
         assert metric_value(text, "gssc_stage_latency_seconds_count", stage=stage, model=REFINER_NAME) > 0, stage
     assert metric_value(text, "gssc_batch_size_count") > 0
     assert metric_value(text, "gssc_requests_in_flight") == 0

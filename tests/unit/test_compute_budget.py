@@ -45,14 +45,14 @@ def test_the_price_is_base_plus_steps_times_views_times_the_step_time():
 
 
 def test_a_views_conditioning_is_priced_once_whatever_its_step_count():
-    """A warm-up of few steps must not price each step of a longer request with the conditioning the
-    first step carries: 2 views x 3 steps, each view's first forward 0.3 s of which 0.2 s conditioning."""
+    """A warm-up of few steps must not price each step of a longer request with the conditioning its
+    view prepared once: 2 views x 3 steps of 0.1 s, each view's conditioning 0.2 s."""
     budget = ComputeBudget(ServiceSettings().max_request_cost)
-    timings = {"refiner_steps": [0.3, 0.1, 0.1] * 2, "refiner_conditioning": [0.2, 0.2], "base": 0.5}
+    timings = {"refiner_steps": [0.1] * 6, "refiner_conditioning": [0.2, 0.2], "base": 0.5}
     budget.observe("s2d2", "lmscnet", timings)
     assert budget.step_s["s2d2"] == pytest.approx(0.1) and budget.cond_s["s2d2"] == pytest.approx(0.2)
-    assert budget.price("s2d2", "lmscnet", 3, 2) == pytest.approx(0.5 + sum(timings["refiner_steps"]))
-    assert budget.price("s2d2", "lmscnet", 8, 8) == pytest.approx(0.5 + 8 * (0.2 + 8 * 0.1))  # not 8 x 8 x 0.3 / 1.8
+    assert budget.price("s2d2", "lmscnet", 3, 2) == pytest.approx(0.5 + 0.6 + 0.4)  # the run observed
+    assert budget.price("s2d2", "lmscnet", 8, 8) == pytest.approx(0.5 + 8 * (0.2 + 8 * 0.1))  # not 8 x 8 x 0.3
     assert budget.price("s2d2", None, 1, 1) == pytest.approx(0.3)
     assert budget.price("s2d2", "lmscnet", 0, 8) == pytest.approx(0.5)  # no step: no view is prepared
 

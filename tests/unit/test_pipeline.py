@@ -140,8 +140,9 @@ def test_outputs_types_and_timings(tiny):
     assert len(out.timings["refiner_steps"]) == 8
     assert out.timings["total"] >= out.timings["refiner"] > 0
     conditioning = out.timings["refiner_conditioning"]  # once a view: 8 views of one step each
-    assert len(conditioning) == 8
-    assert all(0 < c <= step for c, step in zip(conditioning, out.timings["refiner_steps"]))  # in its first step
+    assert len(conditioning) == 8 and min(conditioning) > 0
+    # the views' conditioning and steps are parts of the refiner stage, none counted twice
+    assert sum(conditioning) + sum(out.timings["refiner_steps"]) <= out.timings["refiner"]
 
 
 def test_bad_requests_are_named():

@@ -47,8 +47,8 @@ def test_a_cancelled_batch_stops_within_one_step(stop_after):
     with pytest.raises(PipelineCancelled) as stopped:
         RefinementPipeline(refiner).run_batch([request(steps=8)], cancelled=lambda: refiner.forwards >= stop_after)
     assert refiner.forwards == stop_after  # not one forward after the check said stop
-    assert stopped.value.forwards == stop_after
-    last = stopped.value.last_forward_s  # the last forward's own seconds: at least its sleep
+    assert stopped.value.steps == stop_after
+    last = stopped.value.last_step_s  # the last step's own seconds: at least its forward's sleep
     assert (last is None) if stop_after == 0 else (0.05 <= last < 0.05 * stop_after + 1.0), last
 
 
