@@ -15,23 +15,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "deploy"))
+
+from local_server import LocalServer, ServerFailed  # noqa: E402
 
 MODEL_STAGES = ("base", "bev", "refiner", "tta")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def temporary_repository(refiner_config: str, base: str) -> Path:
@@ -93,37 +87,20 @@ def main(argv=None) -> int:
 
     root = REPO.parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0"
     _, occupancy = real_scene(root, "08", "000000")
-    port = _free_port()
-    env = dict(os.environ, GSSC_PORT=str(port), GSSC_HOST="127.0.0.1")
+    settings = {}
     if args.refiner_config:
         args.repository = str(temporary_repository(args.refiner_config, args.base))
     if args.repository:
-        env["GSSC_MODEL_REPOSITORY"] = str(Path(args.repository).resolve())
+        settings["GSSC_MODEL_REPOSITORY"] = str(Path(args.repository).resolve())
     if args.execution_path:
-        env["GSSC_EXECUTION_PATH"] = args.execution_path
-    log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"gssc-overhead-{port}.log"
-    with open(log_path, "w") as log_file:
-        server = subprocess.Popen(
-            [sys.executable, "-m", "clients.cli", "serve"], cwd=REPO, env=env, stdout=log_file, stderr=subprocess.STDOUT
-        )
-    url = f"http://127.0.0.1:{port}"
-    started = time.monotonic()
-    try:
-        deadline = started + args.ready_timeout_s
-        while True:
-            if server.poll() is not None:
-                print(f"error: the server exited with {server.returncode}; log: {log_path}", file=sys.stderr)
-                return 1
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                print(f"error: not ready after {args.ready_timeout_s:.0f} s; log: {log_path}", file=sys.stderr)
-                return 1
-            time.sleep(1.0)
-        ready_s = time.monotonic() - started  # load + warm-up (a compiling path compiles here)
+        settings["GSSC_EXECUTION_PATH"] = args.execution_path
+    with LocalServer(settings, "overhead") as server:
+        url = server.url
+        try:
+            ready_s = server.wait_ready(args.ready_timeout_s)  # load + warm-up (a compiling path compiles here)
+        except ServerFailed as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
         described = httpx.get(f"{url}/v1/models", timeout=30).json()["models"]
         served_paths = {m["name"]: m.get("execution_path") for m in described if m.get("kind") == "refiner"}
         print(f"ready after {ready_s:.1f} s; refiner execution paths {served_paths}", flush=True)
@@ -182,12 +159,6 @@ def main(argv=None) -> int:
                 + "\n"
             )
         return 0
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
 
 
 if __name__ == "__main__":
