@@ -15,6 +15,7 @@ CLONE=$(mktemp -d "$PARENT/gssc-ci.XXXXXX")  # beside ../shared, as CI's clone i
 WORK=$(mktemp -d)
 trap 'kill "${SAMPLER:-}" 2>/dev/null; rm -rf "$WORK" "$CLONE"' EXIT
 git clone -q "$REPO" "$CLONE"
+COMMIT=$(git -C "$CLONE" rev-parse --short HEAD)  # the commit run, whatever HEAD is by the end
 mkdir -p "$WORK/cache" "$WORK/tmp"
 ( while true; do echo "$(date +%s) $(head -1 /proc/stat)"; sleep 10; done ) > "$WORK/cpu.txt" &
 SAMPLER=$!
@@ -26,7 +27,7 @@ start=$(date +%s)
 rc=$?
 end=$(date +%s)
 kill "$SAMPLER" 2>/dev/null
-python3 - "$WORK/cpu.txt" "$OUT/ci.log" "$start" "$end" "$rc" "$(git rev-parse --short HEAD)" > "$OUT/summary.txt" <<'EOF'
+python3 - "$WORK/cpu.txt" "$OUT/ci.log" "$start" "$end" "$rc" "$COMMIT" > "$OUT/summary.txt" <<'EOF'
 import re, sys
 cpu, log, start, end, rc, commit = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6]
 samples = []
