@@ -24,8 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
+import math
 import re
 import statistics
 import sys
@@ -51,15 +50,11 @@ def warm_up_prices(log: str, refiner: str) -> re.Match | None:
     return re.search(PRICED.format(re.escape(like.group(1) if like else refiner)), log)
 
 
-def cpu_flags() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor()
-    model = re.search(r"model name\s*:\s*(.+)", text)
-    flags = set((re.search(r"flags\s*:\s*(.+)", text) or [None, ""])[1].split())
-    wanted = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
-    return f"{model.group(1).strip() if model else '?'}, {os.cpu_count()} logical, flags {' '.join(wanted)}"
+def machine_line() -> str:
+    from clients.bench import client_machine
+
+    machine = client_machine()
+    return f"{machine['processor']}, {machine['cpu_count']} logical, flags {' '.join(machine['cpu_flags'])}"
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
@@ -101,6 +96,8 @@ def main(argv=None) -> int:
 
     from clients.client import GSSCClient
     from models.fidelity import real_scene
+    from models.geometry import d4_elements
+    from service.batching import ComputeBudget
 
     _, occupancy = real_scene(REPO.parent / "shared" / "data" / "real" / "semantickitti_mini_v1.0", "08", "000000")
     settings = {"GSSC_MAX_REQUEST_COST": "100000"}  # measure every configuration, whatever its price
@@ -125,6 +122,8 @@ def main(argv=None) -> int:
         base = found.group(3)
         step_s, cond_s, base_s = (float(found.group(i)) / 1000 for i in (1, 2, 4))
         warm_steps = int(found.group(5))
+        budget = ComputeBudget(math.inf)  # the service's own prices, from its warm-up's times
+        budget.step_s[refiner], budget.cond_s[refiner], budget.base_s[base] = step_s, cond_s, base_s
         described = httpx.get(f"{server.url}/v1/models", timeout=30).json()["models"]
         path = next(m.get("execution_path") for m in described if m["name"] == refiner)
         print(
@@ -136,7 +135,7 @@ def main(argv=None) -> int:
             bar = tqdm(total=args.rounds * len(configs), desc="requests", unit="req")
             for round_ in range(args.rounds):
                 for steps, tta in configs:
-                    views = 8 if tta == "d4" else 1
+                    views = len(d4_elements(tta))
                     result = client.complete(occupancy=occupancy, steps=steps, tta=tta)
                     measured = sum(float(result.timings_s.get(k, 0.0)) for k in WORKER_STAGES)
                     rows.append(
@@ -145,7 +144,7 @@ def main(argv=None) -> int:
                             "steps": steps,
                             "tta": tta,
                             "measured_s": measured,
-                            "price_s": base_s + views * (cond_s + steps * step_s),
+                            "price_s": budget.price(refiner, base, steps, views),
                             "per_step_s": base_s + views * steps * (step_s + cond_s / warm_steps),
                             "wall_s": result.latency_s,
                         }
@@ -165,7 +164,7 @@ def main(argv=None) -> int:
                 "max": max(ratios),
             }
         summary.append(entry)
-    machine = cpu_flags()
+    machine = machine_line()
     when = time.strftime("%Y-%m-%d", time.gmtime())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -341,10 +341,10 @@ class RefinementPipeline:
         steps: int,
         temperature: float,
         step_times: list,
+        conditioning_times: list,
         bev_mode: str = "base",
         final=None,
         cancelled: Callable[[], bool] | None = None,
-        conditioning_times: list | None = None,
     ):
         """The correction loop on one view: ``[B, K, X, Y, Z]`` float32 probabilities (x̂_0 of the last step).
         ``step_times`` gets each correction step's seconds (the denoiser forward and the scheduler's
@@ -368,8 +368,7 @@ class RefinementPipeline:
         if cancelled is not None and cancelled():  # before this view's conditioning, its first step
             raise PipelineCancelled(step_times)
         cond = self.refiner.prepare(x_src, bev, lidar)  # this view's conditioning, held here for its steps
-        if conditioning_times is not None:  # once a view: the compute budget prices it apart from the steps
-            conditioning_times.append(time.perf_counter() - start)
+        conditioning_times.append(time.perf_counter() - start)  # once a view: priced apart from the steps
         last = len(scheduler.timesteps) - 1
         for i, t in enumerate(scheduler.timesteps):
             if i and cancelled is not None and cancelled():  # between two correction steps
@@ -411,7 +410,7 @@ class RefinementPipeline:
 
             def run_view(view: View, final=None):
                 start_v = time.perf_counter()
-                out = self._sample(view, steps, temperature, step_times, bev_mode, final, cancelled, conditioning_times)
+                out = self._sample(view, steps, temperature, step_times, conditioning_times, bev_mode, final, cancelled)
                 timings["refiner"] += time.perf_counter() - start_v
                 return out if final is not None else out.cpu()
 

@@ -100,11 +100,11 @@ class ComputeBudget:
     def price(self, refiner: str, base: str | None, steps: int, views: int) -> float | None:
         """Predicted seconds of one request alone (None: a model it needs is not measured yet)."""
         base_s = 0.0 if base is None else self.base_s.get(base)
-        step_s = self.step_s.get(refiner) if steps else 0.0
-        if base_s is None or step_s is None:
-            return None
-        if not steps:
+        if base_s is None or not steps:
             return base_s
+        step_s = self.step_s.get(refiner)
+        if step_s is None:
+            return None
         return base_s + views * (self.cond_s.get(refiner, 0.0) + steps * step_s)
 
     def check(self, refiner: str, base: str | None, steps: int, views: int, tta: str) -> None:
