@@ -183,7 +183,7 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
             runs.append(output.timings)
         # the fastest run: a neighbour's burst of CPU during start-up (a test server exiting, a build)
         # otherwise prices every request, and the Retry-After of a cold server, by its slowdown
-        fastest = min(runs, key=lambda t: float(t.get("base") or 0.0) + sum(t.get("refiner_steps") or []))
+        fastest = min(runs, key=_priced_work_s)
         budget.observe(refiner, None if base == CLIENT_BASE else base, fastest)
         measured[network] = (refiner, fastest)
         logger.info(
@@ -197,6 +197,16 @@ def measure_costs(repository: ModelRepository, budget: ComputeBudget) -> None:
             MEASURE_RUNS,
             steps,
         )
+
+
+def _priced_work_s(timings: dict) -> float:
+    """The seconds of a run that the compute budget prices: the base, the views' conditioning, the steps."""
+    parts = [
+        timings.get("base") or 0.0,
+        *(timings.get("refiner_conditioning") or []),
+        *(timings.get("refiner_steps") or []),
+    ]
+    return float(sum(parts))
 
 
 def log_to_stderr(level: str) -> None:
