@@ -61,7 +61,7 @@ class ServiceSettings(BaseSettings):
         description="compute budget of one request, seconds of the pipeline worker: the base plus TTA views x "
         "(the refiner's conditioning + steps x its step time), measured at warm-up; a request priced higher "
         "gets 422 before it is queued (the default, one request deadline, admits steps=4&tta=d4 and refuses "
-        "steps=100&tta=d4 at the bundled refiner's CPU speed, about 4.4 s a view-step)",
+        "steps=100&tta=d4 at the bundled pair's speed on a 2-vCPU EPYC, about 1.6 s a view-step)",
     )
     default_tta: Literal[TTA_MODES] = Field("none", description="test-time augmentation when a request names none")
     warmup_runs: int = Field(1, ge=0, description="dummy forwards per model before the service reports ready")
